@@ -1,0 +1,872 @@
+"""Step-response, hold and control-effort metrics of a logged run (paper section 5, Fig. 7-16).
+
+Every step metric is measured on the *change* from the value just before the step,
+``y - y0``, normalised by the size of the change, so that a -100 ft altitude step and a
++10 ft/s airspeed step are read the same way. The conventions are python-control's
+``step_info`` (rise 10-90 %, settling band 2 % of the change, overshoot relative to the final
+value of the change, first peak); where this module differs it is stated in the docstring:
+crossing times (rise, settling) are interpolated linearly between samples, where
+``step_info`` returns the first sample past the threshold, so the two agree to within one
+sample period.
+
+A value that is not reached (never rises to 90 %, never settles inside the band) is NaN in
+the dataclasses and ``None`` in ``to_dict()``.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from autopilot.errors import ConfigError, LogError
+
+__all__ = [
+    "StepBasis",
+    "StepMetrics",
+    "HoldMetrics",
+    "EffortMetrics",
+    "SignalMetrics",
+    "RunMetrics",
+    "SIGNAL_METRIC_KEYS",
+    "step_metrics",
+    "max_abs_deviation",
+    "hold_metrics",
+    "total_variation",
+    "rms_deviation",
+    "time_in_saturation",
+    "effort_metrics",
+    "run_metrics",
+    "format_metrics_table",
+]
+
+#: The keys of one tracked signal's metrics, in the order tables and JSON show them.
+SIGNAL_METRIC_KEYS: tuple[str, ...] = (
+    "rise_time_s",
+    "settling_time_s",
+    "overshoot_pct",
+    "peak_time_s",
+    "steady_state_error",
+    "iae",
+    "itae",
+    "max_abs_deviation",
+)
+
+_NAN = math.nan
+
+
+class StepBasis(enum.Enum):
+    """What the size of the change is, against which rise, settling and overshoot are read.
+
+    TARGET
+        The commanded change, ``y_target - y0``: a response that stops short of the target
+        by more than the band never settles. Robust when the response barely moves.
+        This is ``step_info(..., yfinal=y_target - y0)``.
+    FINAL
+        The measured change, ``y_final - y0`` with ``y_final`` the mean over the final
+        window: the response is judged against where it ended up, as ``step_info`` does
+        without ``yfinal`` on recorded data.
+    """
+
+    TARGET = "target"
+    FINAL = "final"
+
+
+@dataclass(frozen=True)
+class StepMetrics:
+    """Step-response characteristics of one signal, measured on the change ``y - y0``.
+
+    Times are seconds from the step time. NaN means "not reached".
+
+    Attributes
+    ----------
+    rise_time_s : float
+        Time from the lower to the upper rise fraction (10 % to 90 %) of the change.
+    settling_time_s : float
+        Time from the step after which ``|y - y0 - change| < band * |change|`` for good.
+    overshoot_pct : float
+        Peak excursion beyond the change, in percent of the change (0 if none).
+    undershoot_pct : float
+        Largest excursion in the direction opposite to the change, in percent of the change
+        (0 if none); the altitude response to elevator is non-minimum-phase.
+    peak_time_s : float
+        Time of the first peak of the change, in the direction of the step.
+    peak_change : float
+        The change at that peak, ``y(peak) - y0``, signed, in the signal's units.
+    steady_state_error : float
+        ``y_target - y_final``, in the signal's units.
+    iae : float
+        Integral of ``|y_target - y|`` from the step to the end, signal units times s.
+    itae : float
+        Integral of ``(t - t_step) |y_target - y|`` from the step, signal units times s^2.
+    y_before : float
+        ``y0``, the value the change is measured from.
+    y_final : float
+        Mean of ``y`` over the final window.
+    y_target : float
+        The commanded value after the step.
+    """
+
+    rise_time_s: float
+    settling_time_s: float
+    overshoot_pct: float
+    undershoot_pct: float
+    peak_time_s: float
+    peak_change: float
+    steady_state_error: float
+    iae: float
+    itae: float
+    y_before: float
+    y_final: float
+    y_target: float
+
+    def to_dict(self) -> dict[str, float | None]:
+        """Return the fields as a JSON-ready dict, with ``None`` for NaN."""
+        return {f.name: _json_float(getattr(self, f.name)) for f in fields(self)}
+
+
+@dataclass(frozen=True)
+class HoldMetrics:
+    """How well a signal was held on a constant reference.
+
+    Attributes
+    ----------
+    max_abs_deviation : float
+        ``max |y - y_ref|`` from ``t_from_s`` to the end, in the signal's units.
+    steady_state_error : float
+        ``y_ref - y_final``, ``y_final`` the mean over the final window.
+    iae : float
+        Integral of ``|y_ref - y|`` from ``t_from_s``, signal units times s.
+    itae : float
+        Integral of ``(t - t_from_s) |y_ref - y|``, signal units times s^2.
+    y_ref : float
+        The value the signal was held on.
+    t_from_s : float
+        Start of the interval measured.
+    """
+
+    max_abs_deviation: float
+    steady_state_error: float
+    iae: float
+    itae: float
+    y_ref: float
+    t_from_s: float
+
+    def to_dict(self) -> dict[str, float | None]:
+        """Return the fields as a JSON-ready dict, with ``None`` for NaN."""
+        return {f.name: _json_float(getattr(self, f.name)) for f in fields(self)}
+
+
+@dataclass(frozen=True)
+class EffortMetrics:
+    """Control effort of one command channel (normalised JSBSim command units).
+
+    Attributes
+    ----------
+    total_variation : float
+        ``sum |u[k+1] - u[k]|``: how much the actuator was moved, whatever the trim.
+    rms_deviation : float
+        Time-weighted RMS of ``u - u_trim``: how far from trim the command was held.
+    saturation_time_s : float
+        Seconds spent at or beyond a command limit (zero-order hold between samples).
+    u_trim : float
+        The trim value the RMS is taken about.
+    """
+
+    total_variation: float
+    rms_deviation: float
+    saturation_time_s: float
+    u_trim: float
+
+    def to_dict(self) -> dict[str, float | None]:
+        """Return the fields as a JSON-ready dict, with ``None`` for NaN."""
+        return {f.name: _json_float(getattr(self, f.name)) for f in fields(self)}
+
+
+@dataclass(frozen=True)
+class SignalMetrics:
+    """The metrics of one tracked signal of a run, keyed as ``SIGNAL_METRIC_KEYS``.
+
+    A stepped signal has the step metrics and NaN ``max_abs_deviation``; a held signal has
+    ``max_abs_deviation``, ``steady_state_error``, ``iae`` and ``itae`` and NaN step metrics.
+
+    Attributes
+    ----------
+    stepped : bool
+        True if the reference changed during the run.
+    t_step_s : float
+        Step time (stepped) or start of the measured interval (held), s.
+    """
+
+    stepped: bool
+    t_step_s: float
+    rise_time_s: float = _NAN
+    settling_time_s: float = _NAN
+    overshoot_pct: float = _NAN
+    peak_time_s: float = _NAN
+    steady_state_error: float = _NAN
+    iae: float = _NAN
+    itae: float = _NAN
+    max_abs_deviation: float = _NAN
+
+    def to_dict(self) -> dict[str, float | None]:
+        """Return ``SIGNAL_METRIC_KEYS`` as a JSON-ready dict, with ``None`` for NaN."""
+        return {k: _json_float(getattr(self, k)) for k in SIGNAL_METRIC_KEYS}
+
+
+@dataclass(frozen=True)
+class RunMetrics:
+    """The metrics of one run: one ``SignalMetrics`` per tracked signal, effort per command.
+
+    Attributes
+    ----------
+    signals : Mapping[str, SignalMetrics]
+        Keyed by signal field name, e.g. ``"h_ft"``, ``"vt_fps"``.
+    effort : Mapping[str, EffortMetrics]
+        Keyed by command field name, e.g. ``"elevator"``, ``"throttle"``; may be empty.
+    """
+
+    signals: Mapping[str, SignalMetrics]
+    effort: Mapping[str, EffortMetrics] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, dict]:
+        """Return ``{signal: {key: value}}`` plus ``"effort": {command: {...}}``, NaN as None.
+
+        The top-level keys are the signal names (``"h_ft"``, ``"vt_fps"``), each with the
+        ``SIGNAL_METRIC_KEYS``; the ``"effort"`` key is present only when effort was measured.
+        """
+        out: dict[str, dict] = {name: m.to_dict() for name, m in self.signals.items()}
+        if self.effort:
+            out["effort"] = {name: e.to_dict() for name, e in self.effort.items()}
+        return out
+
+
+# --------------------------------------------------------------------------- validation
+
+
+def _json_float(v: float) -> float | None:
+    v = float(v)
+    return None if math.isnan(v) else v
+
+
+def _series(t_s: ArrayLike, y: ArrayLike, *, name: str = "y") -> tuple[NDArray, NDArray]:
+    """Check a time series: 1-D, equal lengths, >= 2 samples, finite, time increasing."""
+    t = np.asarray(t_s, dtype=float)
+    v = np.asarray(y, dtype=float)
+    if t.ndim != 1 or v.ndim != 1:
+        raise LogError(
+            f"t_s and {name} must be 1-D arrays; found shapes {t.shape} and {v.shape}"
+        )
+    if t.shape != v.shape:
+        raise LogError(
+            f"t_s and {name} must have the same length; found {t.size} and {v.size}"
+        )
+    if t.size < 2:
+        raise LogError(f"a time series needs at least 2 samples; found {t.size}")
+    if not np.all(np.isfinite(t)):
+        raise LogError("t_s has non-finite values; expected finite times in s")
+    bad = np.flatnonzero(~np.isfinite(v))
+    if bad.size:
+        raise LogError(
+            f"{name} has {bad.size} non-finite samples (first at t = {t[bad[0]]:g} s); "
+            "expected a finite record: cut the run where it terminated"
+        )
+    dt = np.diff(t)
+    if np.any(dt <= 0.0):
+        k = int(np.flatnonzero(dt <= 0.0)[0])
+        raise LogError(
+            f"t_s must be strictly increasing; t_s[{k + 1}] = {t[k + 1]:g} s "
+            f"follows t_s[{k}] = {t[k]:g} s"
+        )
+    return t, v
+
+
+def _final_mean(t: NDArray, y: NDArray, *, t_from_s: float, window_s: float) -> float:
+    """Mean of y over the last ``window_s`` seconds, not reaching back before ``t_from_s``."""
+    if not window_s > 0.0:
+        raise ConfigError(f"final_window_s = {window_s!r}; expected a positive duration in s")
+    t0 = max(t_from_s, t[-1] - window_s)
+    return float(np.mean(y[t >= t0]))
+
+
+def _abs_error_integrals(
+    tau: NDArray, e: NDArray
+) -> tuple[float, float]:
+    """IAE and ITAE by the trapezoid rule, tau the time since the event (s)."""
+    a = np.abs(e)
+    return float(np.trapezoid(a, tau)), float(np.trapezoid(tau * a, tau))
+
+
+def _first_crossing(tau: NDArray, x: NDArray, level: float) -> float:
+    """Time at which x first reaches ``level`` from below, interpolated; NaN if never."""
+    hit = np.flatnonzero(x >= level)
+    if hit.size == 0:
+        return _NAN
+    i = int(hit[0])
+    if i == 0:
+        return float(tau[0])
+    x0, x1 = x[i - 1], x[i]
+    return float(tau[i - 1] + (level - x0) / (x1 - x0) * (tau[i] - tau[i - 1]))
+
+
+# --------------------------------------------------------------------------- step
+
+
+def step_metrics(
+    t_s: ArrayLike,
+    y: ArrayLike,
+    *,
+    t_step_s: float,
+    y_target: float,
+    y_before: float | None = None,
+    settling_band: float = 0.02,
+    rise: tuple[float, float] = (0.1, 0.9),
+    final_window_s: float = 2.0,
+    basis: StepBasis = StepBasis.TARGET,
+) -> StepMetrics:
+    """Measure the response of ``y`` to a step of its reference to ``y_target`` at ``t_step_s``.
+
+    Parameters
+    ----------
+    t_s : (n,) array_like
+        Sample times, s, strictly increasing.
+    y : (n,) array_like
+        The signal, finite, in its own units (ft, ft/s, ...).
+    t_step_s : float
+        When the reference stepped; ``t_s[0] <= t_step_s < t_s[-1]``. Samples from the first
+        at or after ``t_step_s`` are measured; times are reported from ``t_step_s``.
+    y_target : float
+        The reference after the step.
+    y_before : float, optional
+        ``y0``, the value the change is measured from. Default: the last sample before
+        ``t_step_s`` (the first sample if the step is at ``t_s[0]``).
+    settling_band : float
+        Half-width of the settling band as a fraction of the change (2 %).
+    rise : (float, float)
+        Lower and upper fractions of the change for the rise time (10 %, 90 %).
+    final_window_s : float
+        ``y_final`` is the mean of ``y`` over this last stretch of the record (not reaching
+        back before the step).
+    basis : StepBasis
+        Whether rise, settling, overshoot and peak are read against the commanded change
+        (``TARGET``, default) or the measured one (``FINAL``).
+
+    Returns
+    -------
+    StepMetrics
+        NaN for what is not reached: no crossing of the upper rise fraction gives NaN rise
+        time; a record whose last sample is outside the band gives NaN settling time.
+
+    Raises
+    ------
+    LogError
+        If the arrays are not a finite, increasing time series of equal lengths.
+    ConfigError
+        If the step time, band, rise fractions or window are out of range, or the change
+        is zero.
+
+    Notes
+    -----
+    With ``x = (y - y0) / change`` on the samples from the step (python-control's
+    ``step_info`` on ``y - y0`` with ``yfinal = change``):
+
+    - rise: interpolated times of the first ``x >= 0.1`` and ``x >= 0.9``;
+    - settling: interpolated time after the last sample with ``|x - 1| >= band``; 0 if no
+      sample is outside; a signal that is outside at its last sample has not settled;
+    - overshoot ``100 max(0, max x - 1)``; undershoot ``100 max(0, -min x)``;
+    - peak: first sample of ``max x``. ``step_info`` takes ``max |y|``; they differ only if
+      the undershoot is larger than the peak. A response without overshoot peaks where it
+      is largest, often the last sample (as in ``step_info``);
+    - IAE, ITAE: trapezoid rule from the first sample at or after ``t_step_s``.
+    """
+    t, v = _series(t_s, y)
+    lo, hi = (float(r) for r in rise)
+    if not 0.0 <= lo < hi <= 1.0:
+        raise ConfigError(f"rise = {rise!r}; expected fractions 0 <= low < high <= 1")
+    if not 0.0 < settling_band < 1.0:
+        raise ConfigError(
+            f"settling_band = {settling_band!r}; expected a fraction of the change in (0, 1)"
+        )
+    if not t[0] <= t_step_s < t[-1]:
+        raise ConfigError(
+            f"t_step_s = {t_step_s!r} s is outside the record; expected "
+            f"{t[0]:g} <= t_step_s < {t[-1]:g} s"
+        )
+    if not isinstance(basis, StepBasis):
+        raise ConfigError(f"basis = {basis!r}; expected a StepBasis")
+    k0 = int(np.searchsorted(t, t_step_s, side="left"))
+    if y_before is None:
+        y0 = float(v[k0 - 1] if k0 > 0 else v[0])
+    else:
+        y0 = float(y_before)
+    y_target = float(y_target)
+    y_final = _final_mean(t, v, t_from_s=t[k0], window_s=final_window_s)
+
+    change = (y_target if basis is StepBasis.TARGET else y_final) - y0
+    if change == 0.0 or not math.isfinite(change):
+        raise ConfigError(
+            f"the {basis.value} change is {change!r} (y_before = {y0!r}, y_target = "
+            f"{y_target!r}, y_final = {y_final!r}); expected a non-zero finite step"
+        )
+
+    tau = t[k0:] - t_step_s
+    ys = v[k0:]
+    x = (ys - y0) / change
+
+    t_lo = _first_crossing(tau, x, lo)
+    t_hi = _first_crossing(tau, x, hi)
+    rise_time = t_hi - t_lo  # NaN propagates when the upper fraction is never reached
+
+    dev = np.abs(x - 1.0)
+    outside = np.flatnonzero(dev >= settling_band)
+    if outside.size == 0:
+        settling_time = float(tau[0])
+    elif outside[-1] == x.size - 1:
+        settling_time = _NAN
+    else:
+        j = int(outside[-1])
+        d0, d1 = dev[j], dev[j + 1]
+        settling_time = float(tau[j] + (d0 - settling_band) / (d0 - d1) * (tau[j + 1] - tau[j]))
+
+    x_max = float(np.max(x))
+    overshoot = 100.0 * max(0.0, x_max - 1.0)
+    undershoot = 100.0 * max(0.0, -float(np.min(x)))
+    i_peak = int(np.argmax(x))
+
+    iae, itae = _abs_error_integrals(tau, y_target - ys)
+    return StepMetrics(
+        rise_time_s=float(rise_time),
+        settling_time_s=settling_time,
+        overshoot_pct=overshoot,
+        undershoot_pct=undershoot,
+        peak_time_s=float(tau[i_peak]),
+        peak_change=float(ys[i_peak] - y0),
+        steady_state_error=y_target - y_final,
+        iae=iae,
+        itae=itae,
+        y_before=y0,
+        y_final=y_final,
+        y_target=y_target,
+    )
+
+
+# --------------------------------------------------------------------------- hold
+
+
+def max_abs_deviation(
+    t_s: ArrayLike,
+    y: ArrayLike,
+    *,
+    reference: float | None = None,
+    t_from_s: float | None = None,
+) -> float:
+    """Largest ``|y - reference|`` from ``t_from_s`` to the end of the record.
+
+    Parameters
+    ----------
+    t_s : (n,) array_like
+        Sample times, s.
+    y : (n,) array_like
+        The held signal.
+    reference : float, optional
+        The value it was held on; default the first sample of the interval.
+    t_from_s : float, optional
+        Start of the interval; default ``t_s[0]``.
+
+    Returns
+    -------
+    float
+        In the signal's units.
+    """
+    t, v = _series(t_s, y)
+    k0 = _start_index(t, t_from_s)
+    ref = float(v[k0]) if reference is None else float(reference)
+    return float(np.max(np.abs(v[k0:] - ref)))
+
+
+def _start_index(t: NDArray, t_from_s: float | None) -> int:
+    if t_from_s is None:
+        return 0
+    if not t[0] <= t_from_s < t[-1]:
+        raise ConfigError(
+            f"t_from_s = {t_from_s!r} s is outside the record; expected "
+            f"{t[0]:g} <= t_from_s < {t[-1]:g} s"
+        )
+    return int(np.searchsorted(t, t_from_s, side="left"))
+
+
+def hold_metrics(
+    t_s: ArrayLike,
+    y: ArrayLike,
+    *,
+    reference: float | None = None,
+    t_from_s: float | None = None,
+    final_window_s: float = 2.0,
+) -> HoldMetrics:
+    """Measure how well ``y`` was held on a constant reference (altitude in a speed step).
+
+    Parameters
+    ----------
+    t_s : (n,) array_like
+        Sample times, s.
+    y : (n,) array_like
+        The held signal.
+    reference : float, optional
+        The value it was held on; default the first sample of the interval.
+    t_from_s : float, optional
+        Start of the interval measured (e.g. the time the other channel stepped or the
+        disturbance began); default ``t_s[0]``. ITAE weights by time from here.
+    final_window_s : float
+        ``y_final`` is the mean over this last stretch of the record.
+
+    Returns
+    -------
+    HoldMetrics
+    """
+    t, v = _series(t_s, y)
+    k0 = _start_index(t, t_from_s)
+    ref = float(v[k0]) if reference is None else float(reference)
+    t_from = float(t[0] if t_from_s is None else t_from_s)
+    y_final = _final_mean(t, v, t_from_s=t[k0], window_s=final_window_s)
+    iae, itae = _abs_error_integrals(t[k0:] - t_from, ref - v[k0:])
+    return HoldMetrics(
+        max_abs_deviation=float(np.max(np.abs(v[k0:] - ref))),
+        steady_state_error=ref - y_final,
+        iae=iae,
+        itae=itae,
+        y_ref=ref,
+        t_from_s=t_from,
+    )
+
+
+# --------------------------------------------------------------------------- effort
+
+
+def total_variation(u: ArrayLike) -> float:
+    """``sum |u[k+1] - u[k]|`` of a command sequence: the actuator travel, command units.
+
+    Parameters
+    ----------
+    u : (n,) array_like
+        The command, finite.
+    """
+    v = np.asarray(u, dtype=float)
+    if v.ndim != 1 or not np.all(np.isfinite(v)):
+        raise LogError(f"u must be a finite 1-D array; found shape {v.shape}")
+    return float(np.sum(np.abs(np.diff(v))))
+
+
+def rms_deviation(t_s: ArrayLike, u: ArrayLike, *, u_trim: float | None = None) -> float:
+    """Time-weighted RMS of ``u - u_trim`` (trapezoid rule over the record).
+
+    Parameters
+    ----------
+    t_s : (n,) array_like
+        Sample times, s.
+    u : (n,) array_like
+        The command.
+    u_trim : float, optional
+        The trim value; default ``u[0]`` (a run starts trimmed).
+    """
+    t, v = _series(t_s, u, name="u")
+    ref = float(v[0]) if u_trim is None else float(u_trim)
+    return float(np.sqrt(np.trapezoid((v - ref) ** 2, t) / (t[-1] - t[0])))
+
+
+def time_in_saturation(
+    t_s: ArrayLike,
+    u: ArrayLike,
+    *,
+    u_min: float,
+    u_max: float,
+    tol: float = 1e-9,
+) -> float:
+    """Seconds the command spent at or beyond a limit.
+
+    Each sample's command is held until the next sample (zero-order hold, as the loop holds
+    it for one frame), so sample ``k`` counts ``t[k+1] - t[k]`` if ``u[k] <= u_min + tol`` or
+    ``u[k] >= u_max - tol``; the last sample counts nothing.
+
+    Parameters
+    ----------
+    t_s : (n,) array_like
+        Sample times, s.
+    u : (n,) array_like
+        The command as written to JSBSim (after clipping, so equal to a limit when saturated).
+    u_min, u_max : float
+        Command limits, ``u_min < u_max``.
+    tol : float
+        Tolerance on the limits, command units.
+    """
+    t, v = _series(t_s, u, name="u")
+    if not u_min < u_max:
+        raise ConfigError(f"command limits ({u_min!r}, {u_max!r}); expected u_min < u_max")
+    sat = (v[:-1] <= u_min + tol) | (v[:-1] >= u_max - tol)
+    return float(np.sum(np.diff(t)[sat]))
+
+
+def effort_metrics(
+    t_s: ArrayLike,
+    u: ArrayLike,
+    *,
+    u_min: float,
+    u_max: float,
+    u_trim: float | None = None,
+) -> EffortMetrics:
+    """Total variation, RMS from trim and time in saturation of one command channel.
+
+    Parameters
+    ----------
+    t_s : (n,) array_like
+        Sample times, s.
+    u : (n,) array_like
+        The command.
+    u_min, u_max : float
+        Command limits.
+    u_trim : float, optional
+        Trim value for the RMS; default ``u[0]``.
+    """
+    t, v = _series(t_s, u, name="u")
+    ref = float(v[0]) if u_trim is None else float(u_trim)
+    return EffortMetrics(
+        total_variation=total_variation(v),
+        rms_deviation=rms_deviation(t, v, u_trim=ref),
+        saturation_time_s=time_in_saturation(t, v, u_min=u_min, u_max=u_max),
+        u_trim=ref,
+    )
+
+
+# --------------------------------------------------------------------------- a whole run
+
+
+def _ref_tol(r: NDArray) -> float:
+    """A reference change smaller than this is float noise, not a command."""
+    return 1e-9 * max(1.0, float(np.max(np.abs(r))))
+
+
+def _change_indices(r: NDArray) -> NDArray:
+    """Indices of the samples where the reference differs from the one before."""
+    return np.flatnonzero(np.abs(np.diff(r)) > _ref_tol(r)) + 1
+
+
+def _field(frames: Mapping[str, ArrayLike], name: str, n: int | None) -> NDArray:
+    if name not in frames:
+        raise LogError(
+            f"frames have no field {name!r}; found {sorted(frames)}"
+        )
+    a = np.asarray(frames[name], dtype=float)
+    if a.ndim != 1 or (n is not None and a.size != n):
+        raise LogError(
+            f"field {name!r} must be 1-D with {n} samples like t_s; found shape {a.shape}"
+        )
+    return a
+
+
+def run_metrics(
+    frames: Mapping[str, ArrayLike],
+    *,
+    signals: Mapping[str, str] | None = None,
+    commands: Mapping[str, tuple[float, float]] | None = None,
+    settling_band: float = 0.02,
+    final_window_s: float = 2.0,
+    basis: StepBasis = StepBasis.TARGET,
+) -> RunMetrics:
+    """Metrics of a logged run: each tracked signal against its reference, effort per command.
+
+    A signal whose reference changes during the run is *stepped*; the step is the first
+    change of the reference and ``y0`` the signal on the sample before it:
+
+    - piecewise-constant reference (the next change, if any, comes at least
+      ``final_window_s`` later): the step is measured up to the next change (a doublet's
+      first step, or the whole record for a single step), ``y_target`` the new value;
+    - otherwise (a ramp, a fast schedule): over the whole record with ``y_target`` the last
+      reference value, and IAE and ITAE are of the tracking error ``r(t) - y``.
+
+    A signal whose reference is constant is *held*: it is measured with ``hold_metrics``
+    from the first step of any tracked signal (or the start), against its reference value.
+
+    Parameters
+    ----------
+    frames : Mapping[str, (n,) array_like]
+        Logged fields by name, with ``"t_s"`` and, for each tracked signal and command,
+        its field.
+    signals : Mapping[str, str], optional
+        ``{signal field: reference field}``; default
+        ``{"h_ft": "h_ref_ft", "vt_fps": "vt_ref_fps"}``.
+    commands : Mapping[str, (float, float)], optional
+        ``{command field: (u_min, u_max)}`` for effort metrics; default none. The trim
+        value is the first sample.
+    settling_band, final_window_s, basis
+        As in ``step_metrics``.
+
+    Returns
+    -------
+    RunMetrics
+    """
+    if signals is None:
+        signals = {"h_ft": "h_ref_ft", "vt_fps": "vt_ref_fps"}
+    t = _field(frames, "t_s", None)
+    n = t.size
+    data = {
+        name: (_field(frames, name, n), _field(frames, ref, n)) for name, ref in signals.items()
+    }
+
+    changes = {name: _change_indices(r) for name, (_, r) in data.items()}
+    first_steps = [t[c[0]] for c in changes.values() if c.size]
+    t_event = min(first_steps) if first_steps else None
+
+    out: dict[str, SignalMetrics] = {}
+    for name, (y, r) in data.items():
+        c = changes[name]
+        if c.size == 0:
+            h = hold_metrics(
+                t, y, reference=float(r[0]), t_from_s=t_event, final_window_s=final_window_s
+            )
+            out[name] = SignalMetrics(
+                stepped=False,
+                t_step_s=h.t_from_s,
+                steady_state_error=h.steady_state_error,
+                iae=h.iae,
+                itae=h.itae,
+                max_abs_deviation=h.max_abs_deviation,
+            )
+            continue
+        k = int(c[0])
+        k_end = int(c[1]) if c.size > 1 else t.size
+        piecewise = t[k_end - 1] - t[k] >= final_window_s
+        if not piecewise:
+            k_end = t.size
+        s = step_metrics(
+            t[:k_end],
+            y[:k_end],
+            t_step_s=float(t[k]),
+            y_target=float(r[k_end - 1]),
+            y_before=float(y[k - 1]),
+            settling_band=settling_band,
+            final_window_s=final_window_s,
+            basis=basis,
+        )
+        iae, itae = s.iae, s.itae
+        if not piecewise:
+            iae, itae = _abs_error_integrals(t[k:] - t[k], r[k:] - y[k:])
+        out[name] = SignalMetrics(
+            stepped=True,
+            t_step_s=float(t[k]),
+            rise_time_s=s.rise_time_s,
+            settling_time_s=s.settling_time_s,
+            overshoot_pct=s.overshoot_pct,
+            peak_time_s=s.peak_time_s,
+            steady_state_error=s.steady_state_error,
+            iae=iae,
+            itae=itae,
+        )
+
+    effort = {
+        name: effort_metrics(t, _field(frames, name, n), u_min=lim[0], u_max=lim[1])
+        for name, lim in (commands or {}).items()
+    }
+    return RunMetrics(signals=out, effort=effort)
+
+
+# --------------------------------------------------------------------------- tables
+
+_UNITS = {"ft": "ft", "fps": "ft/s", "rad": "rad", "deg": "deg", "rad_s": "rad/s", "s": "s"}
+
+# (key, label, unit template): "{u}" is the signal's unit, "{up}" the same bracketed if
+# it is a quotient.
+_SIGNAL_ROWS: tuple[tuple[str, str, str], ...] = (
+    ("rise_time_s", "rise time", "s"),
+    ("settling_time_s", "settling time", "s"),
+    ("overshoot_pct", "overshoot", "%"),
+    ("peak_time_s", "peak time", "s"),
+    ("steady_state_error", "steady-state error", "{u}"),
+    ("iae", "IAE", "{up}*s"),
+    ("itae", "ITAE", "{up}*s^2"),
+    ("max_abs_deviation", "max |deviation|", "{u}"),
+)
+_EFFORT_ROWS: tuple[tuple[str, str, str], ...] = (
+    ("total_variation", "total variation", "-"),
+    ("rms_deviation", "RMS from trim", "-"),
+    ("saturation_time_s", "time saturated", "s"),
+)
+
+
+def _unit_of(name: str) -> str:
+    """The unit from a field name's suffix (``h_ft`` -> ft, ``q_rad_s`` -> rad/s)."""
+    for suffix in sorted(_UNITS, key=len, reverse=True):
+        if name.endswith("_" + suffix):
+            return _UNITS[suffix]
+    return "-"
+
+
+def _fmt(v: float) -> str:
+    if v is None or math.isnan(v):
+        return "-"
+    return f"{v:.4g}"
+
+
+def format_metrics_table(
+    runs: RunMetrics | Mapping[str, RunMetrics],
+    *,
+    width: int = 11,
+) -> str:
+    """Render metrics as a fixed-width text table: one row per (signal, metric), a column per run.
+
+    Parameters
+    ----------
+    runs : RunMetrics or Mapping[str, RunMetrics]
+        One run (one value column headed "value") or several, ``{label: metrics}``, side by
+        side as in the paper's controller comparison (section 5.3).
+    width : int
+        Width of each value column, characters.
+
+    Returns
+    -------
+    str
+        Lines of equal width; units in brackets after each metric; NaN shown as "-".
+        Signals and commands appear in the order of the first run, with those only some
+        runs have appended.
+    """
+    if isinstance(runs, RunMetrics):
+        runs = {"value": runs}
+    if not runs:
+        raise ConfigError("format_metrics_table needs at least one run; found none")
+    labels = list(runs)
+    signal_names: list[str] = []
+    effort_names: list[str] = []
+    for m in runs.values():
+        signal_names += [s for s in m.signals if s not in signal_names]
+        effort_names += [c for c in m.effort if c not in effort_names]
+
+    rows: list[tuple[str, str, list[str]]] = []
+    for s in signal_names:
+        u = _unit_of(s)
+        up = f"({u})" if "/" in u else u  # (ft/s)*s, not ft/s*s
+        for i, (key, label, unit) in enumerate(_SIGNAL_ROWS):
+            vals = [
+                _fmt(getattr(m.signals[s], key)) if s in m.signals else "-" for m in runs.values()
+            ]
+            rows.append((s if i == 0 else "", f"{label} [{unit.format(u=u, up=up)}]", vals))
+    for c in effort_names:
+        for i, (key, label, unit) in enumerate(_EFFORT_ROWS):
+            vals = [
+                _fmt(getattr(m.effort[c], key)) if c in m.effort else "-" for m in runs.values()
+            ]
+            rows.append((c if i == 0 else "", f"{label} [{unit}]", vals))
+
+    w_name = max([len("signal")] + [len(r[0]) for r in rows])
+    w_metric = max([len("metric")] + [len(r[1]) for r in rows])
+    w_val = max([width] + [len(lbl) for lbl in labels])
+    header = f"{'signal':<{w_name}}  {'metric':<{w_metric}}" + "".join(
+        f"  {lbl:>{w_val}}" for lbl in labels
+    )
+    lines = [header, "-" * len(header)]
+    for name, metric, vals in rows:
+        lines.append(
+            f"{name:<{w_name}}  {metric:<{w_metric}}" + "".join(f"  {v:>{w_val}}" for v in vals)
+        )
+    return "\n".join(lines)
