@@ -1,0 +1,843 @@
+"""The MCAP run log writer: every frame of a closed-loop run as CDR messages, crash-safe."""
+
+from __future__ import annotations
+
+import enum
+import json
+import re
+import struct
+import tempfile
+import time
+import zlib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from importlib import metadata as _dist
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any
+
+import numpy as np
+from mcap.data_stream import RecordBuilder
+from mcap.opcode import Opcode
+from mcap.records import (
+    Attachment,
+    AttachmentIndex,
+    Channel,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
+from mcap.well_known import MessageEncoding, SchemaEncoding
+
+from autopilot import __version__
+from autopilot.errors import LogError
+
+__all__ = [
+    "LOG_FORMAT_VERSION",
+    "METADATA_NAME",
+    "EVENTS_TOPIC",
+    "SCHEMA_PACKAGE",
+    "RESERVED_METADATA_KEYS",
+    "DEFAULT_CHUNK_SIZE_BYTES",
+    "BENCH_TOPICS",
+    "Compression",
+    "RunLogWriter",
+    "LogCost",
+    "measure_frame_cost",
+    "ros2msg_schema",
+    "schema_name",
+]
+
+LOG_FORMAT_VERSION = "1"
+"""Version of the layout below (topics, schemas, metadata keys); the reader checks it."""
+
+METADATA_NAME = "autopilot"
+"""Name of the one MCAP Metadata record that marks a file as our run log."""
+
+EVENTS_TOPIC = "/events"
+"""Rare, JSON-encoded messages: termination reason, saturation start and end, steps."""
+
+SCHEMA_PACKAGE = "autopilot_msgs"
+"""ROS 2 package name in the ros2msg schema names (``autopilot_msgs/msg/Frame``)."""
+
+RESERVED_METADATA_KEYS = (
+    "log_format_version",
+    "autopilot_version",
+    "jsbsim_version",
+    "mcap_version",
+    "frame_topic",
+)
+"""Keys the writer fills in itself; a caller's metadata may not use them."""
+
+DEFAULT_CHUNK_SIZE_BYTES = 32 * 1024
+"""A chunk closes at the first frame that starts past this size.
+
+With the ~25-double /frame alone (235 bytes a frame) that is 140 frames, 1.17 s at
+120 Hz; with /frame, /measurement and /estimate (about 500 bytes) 66 frames, 0.55 s.
+A SIGKILL loses at most the chunk in progress.
+"""
+
+MAGIC = b"\x89MCAP0\r\n"
+
+# CDR encapsulation header: representation id CDR_LE (0x0001, big-endian on the wire),
+# then two option bytes. Float64 alignment counts from the byte after this header, so a
+# message of float64 fields only has no padding at all.
+_CDR_LE = b"\x00\x01\x00\x00"
+_MESSAGE_FIXED = 2 + 4 + 8 + 8  # channel_id, sequence, log_time, publish_time
+_CHUNK_HEAD = struct.Struct("<BQQQQII")  # opcode, length, start, end, size, crc, len(c)
+_U64 = struct.Struct("<Q")
+_EVENT_HEAD = struct.Struct("<BQHIQQ")
+
+_TOPIC_RE = re.compile(r"^/[a-z][a-z0-9_]*(/[a-z][a-z0-9_]*)*$")
+# ROS 2 field names: lower case, start with a letter, single underscores between words.
+_FIELD_RE = re.compile(r"^[a-z][a-z0-9]*(_[a-z0-9]+)*$")
+
+_EVENT_SCHEMA = json.dumps(
+    {
+        "title": "autopilot event",
+        "type": "object",
+        "properties": {
+            "t_s": {"type": "number", "description": "simulated time, s"},
+            "kind": {"type": "string"},
+            "detail": {"type": "string"},
+        },
+        "required": ["t_s", "kind", "detail"],
+    },
+    separators=(",", ":"),
+).encode()
+
+_MEDIA_TYPES = {
+    ".json": "application/json",
+    ".toml": "application/toml",
+    ".txt": "text/plain",
+    ".msg": "text/plain",
+    ".csv": "text/csv",
+}
+
+BENCH_TOPICS: Mapping[str, tuple[str, ...]] = MappingProxyType(
+    {
+        "/frame": (
+            "u_fps", "w_fps", "q_rad_s", "theta_rad", "h_ft", "vt_fps", "alpha_rad",
+            "gamma_rad", "elevator", "throttle", "elevator_cmd", "throttle_cmd",
+            "h_ref_ft", "vt_ref_fps", "h_err_ft", "vt_err_fps", "h_err_rate_fps",
+            "vt_err_rate_fps2", "alt_kp", "alt_ki", "alt_kd", "spd_kp", "spd_ki",
+            "spd_kd", "saturated",
+        ),
+        "/measurement": ("u_fps", "w_fps", "q_rad_s", "theta_rad", "h_ft", "vt_fps"),
+        "/estimate": (
+            "u_fps", "w_fps", "q_rad_s", "theta_rad", "h_ft",
+            "p_u", "p_w", "p_q", "p_theta", "p_h",
+            "adaptive_factor", "nu_u", "nu_w", "nu_q", "nu_theta", "nu_h",
+        ),
+    }
+)
+"""A representative field set (25 + 6 + 16 doubles) for measuring the per-frame cost."""
+
+
+class Compression(enum.Enum):
+    """Chunk compression; the value is the MCAP compression string."""
+
+    NONE = ""
+    LZ4 = "lz4"
+    ZSTD = "zstd"
+
+
+def schema_name(topic: str) -> str:
+    """ros2msg schema name of a topic: ``/frame`` -> ``autopilot_msgs/msg/Frame``."""
+    words = re.split(r"[/_]", topic.strip("/"))
+    return f"{SCHEMA_PACKAGE}/msg/" + "".join(w.capitalize() for w in words if w)
+
+
+def ros2msg_schema(fields: Sequence[str]) -> str:
+    """ros2msg text of a message made of float64 fields, one per line, in order."""
+    return "".join(f"float64 {f}\n" for f in fields)
+
+
+def _dist_version(name: str) -> str:
+    try:
+        return _dist.version(name)
+    except _dist.PackageNotFoundError:
+        return "unknown"
+
+
+def _check_topics(topics: Mapping[str, Sequence[str]]) -> list[tuple[str, tuple[str, ...]]]:
+    if not isinstance(topics, Mapping) or not topics:
+        raise LogError(
+            f"topics must be a non-empty mapping of topic name to field names; got {topics!r}"
+        )
+    checked = []
+    for topic, fields in topics.items():
+        if not isinstance(topic, str) or not _TOPIC_RE.match(topic):
+            raise LogError(
+                f"topic {topic!r} is not a valid name; expected '/' then lower-case words, "
+                "e.g. '/frame'"
+            )
+        if topic == EVENTS_TOPIC:
+            raise LogError(f"topic {EVENTS_TOPIC!r} is reserved for events; use event()")
+        if isinstance(fields, str) or not isinstance(fields, Sequence) or not fields:
+            raise LogError(
+                f"fields of topic {topic!r} must be a non-empty sequence of names; "
+                f"got {fields!r}"
+            )
+        fields = tuple(fields)
+        for field in fields:
+            if not isinstance(field, str) or not _FIELD_RE.match(field) or field == "t_s":
+                raise LogError(
+                    f"field {field!r} of topic {topic!r} is not a valid ROS 2 field name; "
+                    "expected lower-case snake_case such as 'h_ft' (and not 't_s')"
+                )
+        if len(set(fields)) != len(fields):
+            twice = sorted({f for f in fields if fields.count(f) > 1})
+            raise LogError(f"topic {topic!r} names field(s) {twice} more than once")
+        checked.append((topic, fields))
+    return checked
+
+
+def _check_metadata(metadata: Mapping[str, str] | None) -> dict[str, str]:
+    if metadata is None:
+        return {}
+    if not isinstance(metadata, Mapping):
+        raise LogError(f"metadata must be a mapping of str to str; got {type(metadata).__name__}")
+    for key, value in metadata.items():
+        if not isinstance(key, str) or not isinstance(value, str):
+            raise LogError(
+                f"metadata {key!r} = {value!r} must map a str to a str "
+                f"(found {type(key).__name__} -> {type(value).__name__}); convert with str()"
+            )
+        if key in RESERVED_METADATA_KEYS:
+            raise LogError(
+                f"metadata key {key!r} is written by the log writer itself; "
+                f"reserved keys are {list(RESERVED_METADATA_KEYS)}"
+            )
+    return dict(metadata)
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, (tuple, set, frozenset)):
+        return list(value)
+    raise TypeError(f"{type(value).__name__} is not JSON serialisable")
+
+
+def _attachment_bytes(name: str, value: Any) -> tuple[str, bytes]:
+    """Media type and bytes of an attachment: bytes as given, str as UTF-8, else JSON."""
+    suffix = Path(name).suffix.lower()
+    if isinstance(value, (bytes, bytearray, memoryview)):
+        return _MEDIA_TYPES.get(suffix, "application/octet-stream"), bytes(value)
+    if isinstance(value, str):
+        return _MEDIA_TYPES.get(suffix, "text/plain"), value.encode("utf-8")
+    try:
+        text = json.dumps(value, default=_jsonable, allow_nan=False, separators=(",", ":"))
+    except (TypeError, ValueError) as err:
+        raise LogError(
+            f"attachment {name!r} is neither bytes, str nor JSON-serialisable finite data: "
+            f"{err}"
+        ) from None
+    return "application/json", text.encode("utf-8")
+
+
+def _compressor(compression: Compression) -> Any:
+    """The chunk compressor, or None; both are deterministic for a given library build."""
+    if compression is Compression.LZ4:
+        import lz4.frame
+
+        return lz4.frame.compress
+    if compression is Compression.ZSTD:
+        import zstandard
+
+        # Level 1: on float64 frames it keeps ~95 % of level 3's ratio at ~70 % the cost.
+        return zstandard.ZstdCompressor(level=1).compress
+    return None
+
+
+def _check_time(t_ns: object) -> None:
+    if isinstance(t_ns, bool) or not isinstance(t_ns, (int, np.integer)) or not (
+        0 <= t_ns < 2**64
+    ):
+        raise LogError(
+            f"t_ns = {t_ns!r}; expected simulated time as a non-negative int of nanoseconds"
+        )
+
+
+def _record(record: Any) -> bytes:
+    builder = RecordBuilder()
+    record.write(builder)
+    return builder.end()
+
+
+class RunLogWriter:
+    """Writes one closed-loop run to an MCAP file, a chunk at a time.
+
+    The first topic of `topics` is the frame topic: write it first in every frame. A full
+    chunk is closed (written and flushed) only just before a frame-topic message, so every
+    complete chunk holds whole frames and a SIGKILL loses at most the chunk in progress.
+    Messages are CDR (little-endian) against a generated ros2msg schema of float64
+    fields, which Foxglove decodes natively; events are JSON against a jsonschema.
+
+    Message, Chunk and Message Index records are packed here with one precompiled
+    `struct.Struct` a topic (about a sixth of the cost of `mcap.writer.Writer`); the
+    header, schemas, channels, metadata, attachments, statistics, indexes and footer
+    are serialised by the mcap library's record classes. No wall-clock time is written
+    anywhere: the same inputs give the same bytes.
+
+    Parameters
+    ----------
+    path : str or Path
+        File to create (overwritten if it exists).
+    topics : Mapping[str, Sequence[str]]
+        Topic name -> ordered float64 field names. Topic ids are 1, 2, ... in this order.
+    metadata : Mapping[str, str], optional
+        Run metadata (scenario text, seed, ...); stored with the writer's own keys
+        (`RESERVED_METADATA_KEYS`) in one Metadata record named `METADATA_NAME`.
+    attachments : Mapping[str, bytes | str | object], optional
+        Name -> content. Bytes are stored as given, str as UTF-8, anything else as JSON
+        (numpy arrays as nested lists). The media type follows the name's suffix.
+    chunk_size_bytes : int
+        Uncompressed size at which a chunk closes; bounds what a crash can lose.
+    compression : Compression
+        Chunk compression.
+
+    Examples
+    --------
+    >>> with RunLogWriter(path, topics={"/frame": ("h_ft", "vt_fps")}) as log:
+    ...     frame = log.topic_id("/frame")
+    ...     log.write(frame, 8_333_333, (5000.0, 180.0))
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        topics: Mapping[str, Sequence[str]],
+        metadata: Mapping[str, str] | None = None,
+        attachments: Mapping[str, Any] | None = None,
+        chunk_size_bytes: int = DEFAULT_CHUNK_SIZE_BYTES,
+        compression: Compression = Compression.LZ4,
+    ) -> None:
+        checked = _check_topics(topics)
+        run_metadata = _check_metadata(metadata)
+        if attachments is not None and not isinstance(attachments, Mapping):
+            raise LogError(
+                f"attachments must be a mapping of name to content; "
+                f"got {type(attachments).__name__}"
+            )
+        blobs = [
+            (name, *_attachment_bytes(name, value))
+            for name, value in (attachments or {}).items()
+        ]
+        if isinstance(chunk_size_bytes, bool) or not isinstance(chunk_size_bytes, int) or not (
+            1024 <= chunk_size_bytes <= 64 * 2**20
+        ):
+            raise LogError(
+                f"chunk_size_bytes = {chunk_size_bytes!r}; expected an int in [1024, 64 MiB]"
+            )
+        if not isinstance(compression, Compression):
+            raise LogError(
+                f"compression = {compression!r}; expected one of "
+                f"{[c.name for c in Compression]} from autopilot.log.Compression"
+            )
+        self._compress = _compressor(compression)
+        self._compression = compression
+        self._chunk_size_bytes = chunk_size_bytes
+        self._path = Path(path)
+
+        self._topics = tuple(topic for topic, _ in checked)
+        self._fields = MappingProxyType({topic: fields for topic, fields in checked})
+        self._ids = MappingProxyType({topic: i + 1 for i, topic in enumerate(self._topics)})
+        self._events_id = len(checked) + 1
+        # Hot-path tables keyed by channel id (dicts: a negative id must not wrap round).
+        self._pack: dict[int, Any] = {}
+        self._prefix: dict[int, bytes] = {}
+        for topic, fields in checked:
+            cid = self._ids[topic]
+            size = _MESSAGE_FIXED + len(_CDR_LE) + 8 * len(fields)
+            self._pack[cid] = struct.Struct(f"<11sIQQ4s{len(fields)}d").pack
+            self._prefix[cid] = struct.pack("<BQH", Opcode.MESSAGE, size, cid)
+        n_channels = self._events_id
+        self._index: dict[int, list[int]] = {cid: [] for cid in range(1, n_channels + 1)}
+        self._counts = {cid: 0 for cid in range(1, n_channels + 1)}
+        self._buf = bytearray()
+        self._frame = 0
+        self._pos = 0
+        self._start_ns = 0
+        self._end_ns = 0
+        self._chunk_indexes: list[ChunkIndex] = []
+        self._attachment_indexes: list[AttachmentIndex] = []
+        self._metadata_indexes: list[MetadataIndex] = []
+        self._schemas: list[Schema] = []
+        self._channels: list[Channel] = []
+        self._finished = False
+
+        try:
+            self._file = open(self._path, "wb")
+        except OSError as err:
+            raise LogError(f"cannot create run log '{path}': {err.strerror}") from None
+        try:
+            self._write_start(checked, run_metadata, blobs)
+        except BaseException:
+            self._file.close()
+            raise
+
+    # -- public ---------------------------------------------------------------------
+
+    @property
+    def path(self) -> Path:
+        """The file being written."""
+        return self._path
+
+    @property
+    def topic_ids(self) -> Mapping[str, int]:
+        """Topic name -> id for `write`, in the order the topics were given."""
+        return self._ids
+
+    @property
+    def fields(self) -> Mapping[str, tuple[str, ...]]:
+        """Topic name -> its float64 field names."""
+        return self._fields
+
+    @property
+    def frames(self) -> int:
+        """Frame-topic messages written so far."""
+        return self._frame
+
+    def topic_id(self, topic: str) -> int:
+        """Id of a data topic, for `write`."""
+        try:
+            return self._ids[topic]
+        except KeyError:
+            raise LogError(
+                f"run log has no topic {topic!r}; its topics are {list(self._topics)}"
+            ) from None
+
+    def write(self, topic_id: int, t_ns: int, values: Sequence[float]) -> None:
+        """Append one message: `values` in field order at simulated time `t_ns`.
+
+        Parameters
+        ----------
+        topic_id : int
+            From `topic_id` / `topic_ids`; id 1 (the frame topic) opens a new frame.
+        t_ns : int
+            Simulated time, integer nanoseconds; it is log_time and publish_time.
+        values : (n_fields,) sequence of float
+            The topic's fields in order.
+        """
+        buf = self._buf
+        try:
+            if topic_id == 1:
+                if len(buf) >= self._chunk_size_bytes:
+                    self._close_chunk()
+                self._frame += 1
+            record = self._pack[topic_id](
+                self._prefix[topic_id], self._frame, t_ns, t_ns, _CDR_LE, *values
+            )
+        except (struct.error, KeyError, TypeError) as err:
+            raise self._write_error(topic_id, t_ns, values, err) from None
+        index = self._index[topic_id]
+        index.append(t_ns)
+        index.append(len(buf))
+        buf += record
+
+    def event(self, t_ns: int, kind: str, detail: str = "") -> None:
+        """Append one event on `EVENTS_TOPIC` (JSON ``{"t_s", "kind", "detail"}``).
+
+        Parameters
+        ----------
+        t_ns : int
+            Simulated time, integer nanoseconds.
+        kind : str
+            What happened, e.g. ``"terminated"``, ``"saturation_start"``, ``"step"``.
+        detail : str
+            Free text, e.g. the termination reason.
+        """
+        if self._finished:
+            raise LogError(f"run log '{self._path}' is finished; no more events")
+        if not isinstance(kind, str) or not kind:
+            raise LogError(f"event kind = {kind!r}; expected a non-empty str")
+        if not isinstance(detail, str):
+            raise LogError(f"event detail = {detail!r}; expected a str")
+        _check_time(t_ns)
+        data = json.dumps(
+            {"t_s": t_ns / 1e9, "kind": kind, "detail": detail},
+            separators=(",", ":"),
+            ensure_ascii=False,
+        ).encode("utf-8")
+        head = _EVENT_HEAD.pack(
+            Opcode.MESSAGE, _MESSAGE_FIXED + len(data), self._events_id, self._frame, t_ns, t_ns
+        )
+        index = self._index[self._events_id]
+        index.append(t_ns)
+        index.append(len(self._buf))
+        self._buf += head + data
+
+    def flush(self) -> None:
+        """Close the chunk in progress and push it to the OS (after a rare, vital event)."""
+        if not self._finished and self._buf:
+            self._close_chunk()
+
+    def finish(self) -> None:
+        """Write the last chunk, the summary and the footer, and close the file.
+
+        Calling it again does nothing; the context manager calls it on exit, also when
+        the run raised, so that everything up to the error is a complete log.
+        """
+        if self._finished:
+            return
+        try:
+            if self._buf:
+                self._close_chunk()
+            # A data-section CRC would cost a second pass over every chunk (~8 us each);
+            # each chunk carries its own CRC, which is what a torn file is checked by.
+            self._emit(_record(DataEnd(data_section_crc=0)))
+            self._write_summary()
+        finally:
+            self._finished = True
+            self._pack = {}
+            self._file.close()
+
+    def __enter__(self) -> RunLogWriter:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.finish()
+
+    # -- internals --------------------------------------------------------------------
+
+    def _emit(self, data: bytes | bytearray) -> None:
+        self._file.write(data)
+        self._pos += len(data)
+
+    def _write_start(
+        self,
+        checked: list[tuple[str, tuple[str, ...]]],
+        run_metadata: dict[str, str],
+        blobs: list[tuple[str, str, bytes]],
+    ) -> None:
+        """Header, schemas, channels, metadata and attachments, flushed at once."""
+        self._emit(MAGIC)
+        library = f"autopilot {__version__} run log {LOG_FORMAT_VERSION}"
+        self._emit(_record(Header(profile="", library=library)))
+        # Schemas and channels go outside the chunks so that a reader of a crashed file
+        # meets them before any chunk; the summary repeats them.
+        for topic, fields in checked:
+            cid = self._ids[topic]
+            self._schemas.append(
+                Schema(
+                    id=cid,
+                    name=schema_name(topic),
+                    encoding=SchemaEncoding.ROS2,
+                    data=ros2msg_schema(fields).encode("utf-8"),
+                )
+            )
+            self._channels.append(
+                Channel(
+                    id=cid,
+                    topic=topic,
+                    message_encoding=MessageEncoding.CDR,
+                    metadata={},
+                    schema_id=cid,
+                )
+            )
+        self._schemas.append(
+            Schema(
+                id=self._events_id,
+                name="autopilot.Event",
+                encoding=SchemaEncoding.JSONSchema,
+                data=_EVENT_SCHEMA,
+            )
+        )
+        self._channels.append(
+            Channel(
+                id=self._events_id,
+                topic=EVENTS_TOPIC,
+                message_encoding=MessageEncoding.JSON,
+                metadata={},
+                schema_id=self._events_id,
+            )
+        )
+        for record in (*self._schemas, *self._channels):
+            self._emit(_record(record))
+
+        own = {
+            "log_format_version": LOG_FORMAT_VERSION,
+            "autopilot_version": __version__,
+            "jsbsim_version": _dist_version("jsbsim"),
+            "mcap_version": _dist_version("mcap"),
+            "frame_topic": self._topics[0],
+        }
+        data = _record(Metadata(name=METADATA_NAME, metadata={**own, **run_metadata}))
+        self._metadata_indexes.append(
+            MetadataIndex(offset=self._pos, length=len(data), name=METADATA_NAME)
+        )
+        self._emit(data)
+
+        for name, media_type, content in blobs:
+            data = _record(
+                Attachment(create_time=0, log_time=0, name=name, media_type=media_type,
+                           data=content)
+            )
+            self._attachment_indexes.append(
+                AttachmentIndex(
+                    offset=self._pos,
+                    length=len(data),
+                    log_time=0,
+                    create_time=0,
+                    data_size=len(content),
+                    name=name,
+                    media_type=media_type,
+                )
+            )
+            self._emit(data)
+        self._file.flush()
+
+    def _close_chunk(self) -> None:
+        """Compress the buffered messages into one Chunk, index it and flush it."""
+        records = self._buf
+        used = [cid for cid, index in self._index.items() if index]
+        times = [self._index[cid][0::2] for cid in used]
+        start = min(min(t) for t in times)
+        end = max(max(t) for t in times)
+        size = len(records)
+        crc = zlib.crc32(records)
+        data = self._compress(records) if self._compress else records
+        name = self._compression.value.encode()
+        head = _CHUNK_HEAD.pack(
+            Opcode.CHUNK,
+            8 + 8 + 8 + 4 + 4 + len(name) + 8 + len(data),
+            start,
+            end,
+            size,
+            crc,
+            len(name),
+        ) + name + _U64.pack(len(data))
+        chunk_start = self._pos
+        chunk_length = len(head) + len(data)
+        pieces = [head, data]
+        offsets = {}
+        position = chunk_start + chunk_length
+        for cid in used:
+            index = self._index[cid]
+            n = len(index)
+            piece = struct.pack(f"<BQHI{n}Q", Opcode.MESSAGE_INDEX, 6 + 8 * n, cid, 8 * n, *index)
+            offsets[cid] = position
+            position += len(piece)
+            pieces.append(piece)
+            self._counts[cid] += n // 2
+            index.clear()
+        self._emit(b"".join(pieces))
+        self._file.flush()
+        records.clear()
+        if not self._chunk_indexes:
+            self._start_ns = start
+        self._start_ns = min(self._start_ns, start)
+        self._end_ns = max(self._end_ns, end)
+        self._chunk_indexes.append(
+            ChunkIndex(
+                message_start_time=start,
+                message_end_time=end,
+                chunk_start_offset=chunk_start,
+                chunk_length=chunk_length,
+                message_index_offsets=offsets,
+                message_index_length=position - chunk_start - chunk_length,
+                compression=self._compression.value,
+                compressed_size=len(data),
+                uncompressed_size=size,
+            )
+        )
+
+    def _write_summary(self) -> None:
+        """Summary groups (each with a Summary Offset), then the footer and the magic."""
+        summary_start = self._pos
+        statistics = Statistics(
+            message_count=sum(self._counts.values()),
+            schema_count=len(self._schemas),
+            channel_count=len(self._channels),
+            attachment_count=len(self._attachment_indexes),
+            metadata_count=len(self._metadata_indexes),
+            chunk_count=len(self._chunk_indexes),
+            message_start_time=self._start_ns,
+            message_end_time=self._end_ns,
+            channel_message_counts=dict(self._counts),
+        )
+        groups = [
+            (Opcode.SCHEMA, self._schemas),
+            (Opcode.CHANNEL, self._channels),
+            (Opcode.STATISTICS, [statistics]),
+            (Opcode.CHUNK_INDEX, self._chunk_indexes),
+            (Opcode.ATTACHMENT_INDEX, self._attachment_indexes),
+            (Opcode.METADATA_INDEX, self._metadata_indexes),
+        ]
+        pieces = []
+        offsets = []
+        position = summary_start
+        for opcode, records in groups:
+            if not records:
+                continue
+            data = b"".join(_record(r) for r in records)
+            offsets.append(
+                SummaryOffset(group_opcode=opcode, group_start=position, group_length=len(data))
+            )
+            pieces.append(data)
+            position += len(data)
+        summary_offset_start = position
+        pieces.extend(_record(o) for o in offsets)
+        summary = b"".join(pieces)
+        footer_head = struct.pack(
+            "<BQQQ", Opcode.FOOTER, 8 + 8 + 4, summary_start, summary_offset_start
+        )
+        summary_crc = zlib.crc32(footer_head, zlib.crc32(summary))
+        footer = _record(
+            Footer(
+                summary_start=summary_start,
+                summary_offset_start=summary_offset_start,
+                summary_crc=summary_crc,
+            )
+        )
+        self._file.write(summary + footer + MAGIC)
+        self._file.flush()
+
+    def _write_error(self, topic_id: object, t_ns: object, values: object, err: Exception
+                     ) -> LogError:
+        """One clear line for a failed `write` (the slow path only)."""
+        if self._finished:
+            return LogError(f"run log '{self._path}' is finished; no more messages")
+        if topic_id not in self._pack:
+            return LogError(
+                f"topic id {topic_id!r} is not a data topic of this log; expected one of "
+                f"{dict(self._ids)}"
+            )
+        topic = self._topics[topic_id - 1]
+        n = len(self._fields[topic])
+        try:
+            count = len(values)  # type: ignore[arg-type]
+        except TypeError:
+            count = None
+        if count != n:
+            return LogError(
+                f"topic {topic!r} takes {n} values {self._fields[topic]}; got "
+                f"{'a ' + type(values).__name__ if count is None else count}"
+            )
+        try:
+            _check_time(t_ns)
+        except LogError as time_error:
+            return time_error
+        return LogError(f"values of topic {topic!r} must be floats; {err}")
+
+
+
+@dataclass(frozen=True)
+class LogCost:
+    """Measured per-frame cost of logging one frame (one message on every topic)."""
+
+    us_per_frame: float
+    """This writer: write() on every topic, chunk closes and finish, per frame (min of repeats)."""
+    mcap_writer_us_per_frame: float
+    """The same messages through `mcap.writer.Writer.add_message` with struct CDR encoding."""
+    bytes_per_frame: float
+    """File size over frames (compressed)."""
+    frames_per_chunk: float
+    """Frames in one chunk: what a SIGKILL can lose at most."""
+    frames: int
+    compression: Compression
+    chunk_size_bytes: int
+
+
+def measure_frame_cost(
+    *,
+    topics: Mapping[str, Sequence[str]] = BENCH_TOPICS,
+    frames: int = 6000,
+    repeats: int = 5,
+    compression: Compression = Compression.LZ4,
+    chunk_size_bytes: int = DEFAULT_CHUNK_SIZE_BYTES,
+    compare_mcap_writer: bool = True,
+    seed: int = 0,
+) -> LogCost:
+    """Time the logging of `frames` frames of `topics` at 120 Hz into a temporary file.
+
+    Values are smooth signals plus noise from ``numpy.random.default_rng(seed)``, so the
+    compression ratio is near that of a real run. Each figure is the minimum over
+    `repeats` runs (the machine is shared; the minimum is the least disturbed).
+
+    Returns
+    -------
+    LogCost
+        Microseconds per frame for this writer and, when `compare_mcap_writer`, for the
+        mcap library's writer doing the same work.
+    """
+    checked = _check_topics(topics)
+    rng = np.random.default_rng(seed)
+    t_s = np.arange(frames) / 120.0
+    t_ns = [int(k * 1_000_000_000 // 120) for k in range(frames)]
+    columns = []
+    for _, fields in checked:
+        n = len(fields)
+        phase = rng.uniform(0, 2 * np.pi, n)
+        scale = rng.uniform(0.1, 1000.0, n)
+        signal = scale * np.sin(0.05 * t_s[:, None] * (1 + np.arange(n)) + phase)
+        columns.append([tuple(row) for row in (signal + rng.normal(0, 1e-3, signal.shape)).tolist()])
+    ids = list(range(1, len(checked) + 1))
+    per_frame = [tuple(col[k] for col in columns) for k in range(frames)]
+
+    def run_ours(path: Path) -> float:
+        with RunLogWriter(path, topics=topics, compression=compression,
+                          chunk_size_bytes=chunk_size_bytes) as log:
+            write = log.write
+            begin = time.perf_counter_ns()
+            for t, rows in zip(t_ns, per_frame):
+                for cid, row in zip(ids, rows):
+                    write(cid, t, row)
+            log.finish()
+            return (time.perf_counter_ns() - begin) / 1e3 / frames
+
+    def run_mcap(path: Path) -> float:
+        from mcap.writer import CompressionType, Writer
+
+        kind = {Compression.NONE: CompressionType.NONE, Compression.LZ4: CompressionType.LZ4,
+                Compression.ZSTD: CompressionType.ZSTD}[compression]
+        with open(path, "wb") as stream:
+            writer = Writer(stream, chunk_size=chunk_size_bytes, compression=kind)
+            writer.start()
+            encoders = []
+            for topic, fields in checked:
+                sid = writer.register_schema(schema_name(topic), SchemaEncoding.ROS2,
+                                             ros2msg_schema(fields).encode())
+                cid = writer.register_channel(topic, MessageEncoding.CDR, sid)
+                encoders.append((cid, struct.Struct(f"<4s{len(fields)}d").pack))
+            begin = time.perf_counter_ns()
+            for t, rows in zip(t_ns, per_frame):
+                for (cid, pack), row in zip(encoders, rows):
+                    writer.add_message(cid, t, pack(_CDR_LE, *row), t)
+            writer.finish()
+            return (time.perf_counter_ns() - begin) / 1e3 / frames
+
+    with tempfile.TemporaryDirectory(prefix="autopilot-bench-log-") as folder:
+        ours_path = Path(folder) / "ours.mcap"
+        ours = min(run_ours(ours_path) for _ in range(repeats))
+        size = ours_path.stat().st_size
+        from mcap.reader import make_reader
+
+        with open(ours_path, "rb") as stream:
+            summary = make_reader(stream).get_summary()
+        chunks = summary.statistics.chunk_count if summary and summary.statistics else 0
+        theirs = (
+            min(run_mcap(Path(folder) / "mcap.mcap") for _ in range(repeats))
+            if compare_mcap_writer
+            else float("nan")
+        )
+    return LogCost(
+        us_per_frame=ours,
+        mcap_writer_us_per_frame=theirs,
+        bytes_per_frame=size / frames,
+        frames_per_chunk=frames / chunks if chunks else float("nan"),
+        frames=frames,
+        compression=compression,
+        chunk_size_bytes=chunk_size_bytes,
+    )
