@@ -1,0 +1,146 @@
+"""Checking TOML documents (profiles, scenarios, campaigns) against a declared schema.
+
+Every message names the file, the dotted key, the value found and what was expected, so a
+user can fix the file from the one line the command prints.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping
+
+from autopilot.errors import ConfigError
+
+__all__ = ["Field", "Table", "load_toml", "check_table", "fail"]
+
+
+@dataclass(frozen=True)
+class Field:
+    """One scalar (or list of scalars) key of a table.
+
+    kind is float, int, str, bool or list; for lists, item is the item kind and length the
+    required length (None for any). lo and hi bound numbers (inclusive); choices bounds strings.
+    """
+
+    kind: type
+    required: bool = True
+    default: Any = None
+    lo: float | None = None
+    hi: float | None = None
+    choices: tuple[str, ...] | None = None
+    item: type | None = None
+    length: int | None = None
+    positive: bool = False
+    doc: str = ""
+
+
+@dataclass(frozen=True)
+class Table:
+    """A sub-table: fields by key, plus nested tables; open=True admits any key (checked later)."""
+
+    fields: Mapping[str, "Field | Table"]
+    required: bool = True
+    open: bool = False
+
+
+def fail(source: str, key: str, value: Any, expected: str) -> ConfigError:
+    """The package's one-line configuration error."""
+    return ConfigError(f"{source}: {key} = {value!r}: expected {expected}")
+
+
+def load_toml(path: str | Path) -> tuple[dict[str, Any], str]:
+    """Read a TOML file; return (document, text). Errors name the file and the TOML problem."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: no such file") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{p}: is a directory, expected a TOML file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{p}: cannot read: {exc}") from None
+    try:
+        return tomllib.loads(text), text
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+
+
+def _kind_name(kind: type) -> str:
+    return {float: "a number", int: "an integer", str: "a string", bool: "true or false",
+            list: "a list"}.get(kind, kind.__name__)
+
+
+def _check_scalar(source: str, key: str, value: Any, kind: type, f: Field) -> Any:
+    if kind is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise fail(source, key, value, _kind_name(float))
+        value = float(value)
+        if not math.isfinite(value):
+            raise fail(source, key, value, "a finite number")
+    elif kind is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise fail(source, key, value, _kind_name(int))
+    elif kind is bool:
+        if not isinstance(value, bool):
+            raise fail(source, key, value, _kind_name(bool))
+    elif kind is str:
+        if not isinstance(value, str):
+            raise fail(source, key, value, _kind_name(str))
+        if f.choices is not None and value not in f.choices:
+            raise fail(source, key, value, "one of " + ", ".join(repr(c) for c in f.choices))
+    if kind in (float, int):
+        if f.positive and value <= 0:
+            raise fail(source, key, value, "a number greater than 0")
+        if f.lo is not None and value < f.lo:
+            raise fail(source, key, value, f"a number >= {f.lo:g}")
+        if f.hi is not None and value > f.hi:
+            raise fail(source, key, value, f"a number <= {f.hi:g}")
+    return value
+
+
+def check_table(source: str, doc: Mapping[str, Any], schema: Table, prefix: str = "") -> dict[str, Any]:
+    """Validate doc against schema; return a copy with defaults filled in.
+
+    Raises ConfigError naming source and the dotted key on the first problem.
+    """
+    if not isinstance(doc, Mapping):
+        raise fail(source, prefix.rstrip(".") or "<document>", doc, "a table")
+    out: dict[str, Any] = {}
+    if not schema.open:
+        for key in doc:
+            if key not in schema.fields:
+                known = ", ".join(sorted(schema.fields))
+                raise ConfigError(f"{source}: unknown key {prefix}{key!s}: expected one of {known}")
+    for key, spec in schema.fields.items():
+        dotted = prefix + key
+        if key not in doc:
+            if isinstance(spec, Table):
+                if spec.required:
+                    raise ConfigError(f"{source}: missing table [{dotted}]")
+                continue
+            if spec.required:
+                raise ConfigError(f"{source}: missing key {dotted} ({_kind_name(spec.kind)}"
+                                  f"{': ' + spec.doc if spec.doc else ''})")
+            if spec.default is not None:
+                out[key] = spec.default
+            continue
+        value = doc[key]
+        if isinstance(spec, Table):
+            out[key] = check_table(source, value, spec, dotted + ".")
+        elif spec.kind is list:
+            if not isinstance(value, list):
+                raise fail(source, dotted, value, _kind_name(list) + (f" of {spec.length}" if spec.length else ""))
+            if spec.length is not None and len(value) != spec.length:
+                raise fail(source, dotted, value, f"a list of {spec.length} {_kind_name(spec.item or float)[2:]}s")
+            out[key] = [_check_scalar(source, f"{dotted}[{i}]", v, spec.item or float, spec)
+                        for i, v in enumerate(value)]
+        else:
+            out[key] = _check_scalar(source, dotted, value, spec.kind, spec)
+    if schema.open:
+        for key in doc:
+            if key not in out:
+                out[key] = doc[key]
+    return out

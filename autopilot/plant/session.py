@@ -1,0 +1,168 @@
+"""One JSBSim FGFDMExec in a temporary folder, its messages routed into Python logging."""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import tempfile
+import threading
+import ctypes
+from contextlib import contextmanager
+from typing import Iterable, Iterator
+
+import jsbsim
+
+from autopilot.errors import ConfigError
+from autopilot.profile import AircraftProfile
+
+__all__ = ["JSBSimSession", "route_jsbsim_logging", "native_stdout_to_log", "DEFAULT_RATE_HZ"]
+
+DEFAULT_RATE_HZ = 120.0
+log = logging.getLogger("autopilot.jsbsim")
+_routed = threading.local()
+
+
+class _LoggingBackend(jsbsim.FGLogger):
+    """JSBSim's logger backend that sends each record to the `autopilot.jsbsim` logger."""
+
+    _LEVELS = {"BULK": logging.DEBUG, "DEBUG": logging.DEBUG, "INFO": logging.INFO,
+               "WARN": logging.WARNING, "ERROR": logging.ERROR, "FATAL": logging.CRITICAL}
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._parts: list[str] = []
+        self._level = logging.INFO
+
+    def set_level(self, level) -> None:  # noqa: D102 - JSBSim's interface
+        self._parts = []
+        self._level = self._LEVELS.get(getattr(level, "name", "INFO"), logging.INFO)
+
+    def file_location(self, filename: str, line: int) -> None:  # noqa: D102
+        self._parts.append(f"{filename}:{line}: ")
+
+    def message(self, message: str) -> None:  # noqa: D102
+        self._parts.append(message)
+
+    def format(self, fmt) -> None:  # noqa: D102 - colours mean nothing in a log
+        pass
+
+    def flush(self) -> None:  # noqa: D102
+        text = "".join(self._parts).strip()
+        self._parts = []
+        if text:
+            log.log(self._level, "%s", text)
+
+
+def route_jsbsim_logging() -> None:
+    """Send JSBSim's banner and messages to logging instead of stdout (per thread, once)."""
+    if getattr(_routed, "backend", None) is None:
+        _routed.backend = _LoggingBackend()
+        jsbsim.set_logger(_routed.backend)
+
+
+_libc = ctypes.CDLL(None)
+
+
+@contextmanager
+def native_stdout_to_log(sink: list[str] | None = None) -> Iterator[list[str]]:
+    """Capture what JSBSim's C++ writes straight to stdout and stderr (the trim's messages
+    bypass its logger) and send it to logging, so that `--json` output stays parseable.
+
+    Yields a list that receives the captured lines.
+    """
+    lines: list[str] = [] if sink is None else sink
+    _libc.fflush(None)
+    saved = [os.dup(1), os.dup(2)]
+    with tempfile.TemporaryFile(mode="w+b") as tmp:
+        os.dup2(tmp.fileno(), 1)
+        os.dup2(tmp.fileno(), 2)
+        try:
+            yield lines
+        finally:
+            _libc.fflush(None)
+            for fd, old in zip((1, 2), saved):
+                os.dup2(old, fd)
+                os.close(old)
+            tmp.seek(0)
+            for line in tmp.read().decode("utf-8", "replace").splitlines():
+                if line.strip():
+                    lines.append(line.strip())
+                    log.info("%s", line.strip())
+
+
+class JSBSimSession:
+    """A stock JSBSim aircraft loaded into a fresh FGFDMExec that lives in its own folder.
+
+    JSBSim writes files into the working directory (the c172x writes JSBout172B.csv even with
+    output disabled), so the session's output path is a temporary folder removed on close.
+    Never call load_model twice on one FGFDMExec (the process segfaults at exit): a session
+    loads exactly once; make a new session for a new run.
+
+    Parameters
+    ----------
+    profile : AircraftProfile
+        Names the JSBSim model and the command properties.
+    rate_hz : float
+        Frame rate; JSBSim's dt is 1 / rate_hz.
+    seed : int, optional
+        Written to ``simulation/randomseed`` right after the model loads (the same point
+        every time: when the seed is set changes the stream).
+    """
+
+    def __init__(self, profile: AircraftProfile, *, rate_hz: float = DEFAULT_RATE_HZ,
+                 seed: int | None = None) -> None:
+        route_jsbsim_logging()
+        self.profile = profile
+        self.rate_hz = float(rate_hz)
+        self.dt_s = 1.0 / self.rate_hz
+        self.workdir = tempfile.mkdtemp(prefix="autopilot-jsbsim-")
+        fdm = jsbsim.FGFDMExec(None)
+        fdm.set_debug_level(0)
+        fdm.set_output_path(self.workdir)
+        fdm.disable_output()
+        # The c172x's own <output> opens its file relative to the process working folder;
+        # switch there only while the model loads, so the user's folder stays clean.
+        cwd = os.getcwd()
+        try:
+            os.chdir(self.workdir)
+            ok = fdm.load_model(profile.model)
+        finally:
+            os.chdir(cwd)
+        if not ok:
+            shutil.rmtree(self.workdir, ignore_errors=True)
+            raise ConfigError(f"{profile.path}: aircraft.model = {profile.model!r}: "
+                              f"JSBSim has no such aircraft in {jsbsim.get_default_root_dir()}")
+        fdm.disable_output()
+        fdm.set_dt(self.dt_s)
+        if seed is not None:
+            fdm["simulation/randomseed"] = int(seed) & 0x7FFFFFFF
+        self.fdm = fdm
+        self.check_properties([profile.elevator_cmd, profile.throttle_cmd, profile.pitch_trim_cmd],
+                              source=f"{profile.path}: commands")
+
+    def check_properties(self, names: Iterable[str], *, source: str) -> None:
+        """Raise ConfigError for the first property the loaded model does not have.
+
+        Writing a missing property silently creates it, so every name is checked once here.
+        """
+        pm = self.fdm.get_property_manager()
+        for name in names:
+            if not pm.hasNode(name):
+                raise ConfigError(f"{source}: property {name!r} does not exist in JSBSim model "
+                                  f"{self.profile.model!r}")
+
+    def node(self, name: str):
+        """The property node for fast per-frame reads and writes (get/set_double_value)."""
+        self.check_properties([name], source="property")
+        return self.fdm.get_property_manager().get_node(name)
+
+    def close(self) -> None:
+        self.fdm = None
+        shutil.rmtree(self.workdir, ignore_errors=True)
+
+    def __enter__(self) -> "JSBSimSession":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

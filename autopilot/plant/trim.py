@@ -1,0 +1,187 @@
+"""Steady wings-level trim of a JSBSim aircraft at an operating point."""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import asdict, dataclass
+
+import jsbsim
+
+from autopilot.errors import ConfigError, TrimError
+from autopilot.plant.session import JSBSimSession, native_stdout_to_log
+
+__all__ = ["TrimPoint", "trim", "KTS_TO_FPS", "check_operating_point", "set_state"]
+
+KTS_TO_FPS = 1.6878098571011957
+# Largest residual accelerations accepted as a trim: JSBSim's own trim converges far below.
+_UDOT_TOL = 0.05    # ft/s^2
+_WDOT_TOL = 0.05    # ft/s^2
+_QDOT_TOL = 0.005   # rad/s^2
+
+
+@dataclass(frozen=True)
+class TrimPoint:
+    """A trimmed operating point (all values read back from JSBSim after do_trim).
+
+    elevator is fcs/pitch-trim-cmd-norm: JSBSim trims through the pitch trim, so the
+    elevator command the autopilot writes is a deviation from it (zero at trim).
+    """
+
+    aircraft: str
+    altitude_ft: float
+    airspeed_kts: float       # calibrated, as requested (ic/vc-kts)
+    gamma_deg: float
+    throttle: float
+    elevator: float
+    theta_rad: float
+    alpha_rad: float
+    u_fps: float
+    w_fps: float
+    q_rad_s: float
+    h_ft: float
+    vt_fps: float
+    rpm: float
+    udot_ft_s2: float
+    wdot_ft_s2: float
+    qdot_rad_s2: float
+
+    @property
+    def x(self) -> tuple[float, float, float, float, float]:
+        """The paper's state at trim, [u w q theta h] (ft/s, ft/s, rad/s, rad, ft)."""
+        return (self.u_fps, self.w_fps, self.q_rad_s, self.theta_rad, self.h_ft)
+
+    def as_dict(self) -> dict[str, float | str]:
+        return asdict(self)
+
+
+def check_operating_point(session: JSBSimSession, *, altitude_ft: float, airspeed_kts: float,
+                          gamma_deg: float, source: str = "operating point") -> None:
+    """Refuse, before asking JSBSim, a point outside the profile's declared envelope."""
+    p = session.profile
+    if not math.isfinite(altitude_ft) or altitude_ft < 0:
+        raise ConfigError(f"{source}: altitude_ft = {altitude_ft!r}: expected a finite altitude >= 0 ft")
+    if altitude_ft > p.altitude_max_ft:
+        raise ConfigError(f"{source}: altitude_ft = {altitude_ft!r}: above the {p.name} envelope "
+                          f"(altitude_max_ft = {p.altitude_max_ft:g})")
+    if not math.isfinite(airspeed_kts) or airspeed_kts <= 0:
+        raise ConfigError(f"{source}: airspeed_kts = {airspeed_kts!r}: expected a finite airspeed > 0 KCAS")
+    if airspeed_kts < p.airspeed_min_kts:
+        raise ConfigError(f"{source}: airspeed_kts = {airspeed_kts!r}: too slow for the {p.name} "
+                          f"envelope (airspeed_min_kts = {p.airspeed_min_kts:g} KCAS)")
+    if airspeed_kts > p.airspeed_max_kts:
+        raise ConfigError(f"{source}: airspeed_kts = {airspeed_kts!r}: too fast for the {p.name} "
+                          f"envelope (airspeed_max_kts = {p.airspeed_max_kts:g} KCAS)")
+    if not math.isfinite(gamma_deg) or abs(gamma_deg) > 10:
+        raise ConfigError(f"{source}: gamma_deg = {gamma_deg!r}: expected a flight-path angle within +/-10 deg")
+
+
+def set_state(fdm, x, *, phi_rad: float = 0.0, psi_rad: float = 0.0) -> None:
+    """Write the initial conditions for state x = [u w q theta h] (wings level)."""
+    u, w, q, theta, h = x
+    # Attitude first, then body velocities: the IC keeps body u, w when they come last.
+    fdm["ic/phi-rad"] = phi_rad
+    fdm["ic/theta-rad"] = theta
+    fdm["ic/psi-true-rad"] = psi_rad
+    fdm["ic/h-sl-ft"] = h
+    fdm["ic/u-fps"] = u
+    fdm["ic/v-fps"] = 0.0
+    fdm["ic/w-fps"] = w
+    fdm["ic/p-rad_sec"] = 0.0
+    fdm["ic/q-rad_sec"] = q
+    fdm["ic/r-rad_sec"] = 0.0
+
+
+def trim(session: JSBSimSession, *, altitude_ft: float, airspeed_kts: float,
+         gamma_deg: float = 0.0) -> TrimPoint:
+    """Trim the session's aircraft in steady wings-level flight.
+
+    Parameters
+    ----------
+    altitude_ft : float
+        Altitude above sea level.
+    airspeed_kts : float
+        Calibrated airspeed in knots (JSBSim's ic/vc-kts).
+    gamma_deg : float
+        Flight-path angle (positive climbing).
+
+    Raises
+    ------
+    ConfigError
+        The point lies outside the profile's declared envelope.
+    TrimError
+        JSBSim cannot trim there; the message says which side of the envelope it fell off.
+    """
+    check_operating_point(session, altitude_ft=altitude_ft, airspeed_kts=airspeed_kts,
+                          gamma_deg=gamma_deg)
+    fdm = session.fdm
+    p = session.profile
+    fdm["ic/h-sl-ft"] = altitude_ft
+    fdm["ic/vc-kts"] = airspeed_kts
+    fdm["ic/gamma-deg"] = gamma_deg
+    fdm["ic/phi-deg"] = 0.0
+    fdm["ic/beta-deg"] = 0.0
+    fdm.run_ic()
+    fdm["propulsion/set-running"] = -1
+    where = f"{p.name} at {altitude_ft:g} ft, {airspeed_kts:g} KCAS, gamma {gamma_deg:g} deg"
+    try:
+        with native_stdout_to_log() as said:
+            fdm.do_trim(1)
+    except jsbsim.TrimFailureError:
+        raise TrimError(f"JSBSim cannot trim the {where}: "
+                        f"{_which_side(session, said, altitude_ft, airspeed_kts)}") from None
+    t = TrimPoint(
+        aircraft=p.name, altitude_ft=float(altitude_ft), airspeed_kts=float(airspeed_kts),
+        gamma_deg=float(gamma_deg),
+        throttle=fdm[p.throttle_cmd], elevator=fdm[p.pitch_trim_cmd],
+        theta_rad=fdm["attitude/theta-rad"], alpha_rad=fdm["aero/alpha-rad"],
+        u_fps=fdm["velocities/u-fps"], w_fps=fdm["velocities/w-fps"],
+        q_rad_s=fdm["velocities/q-rad_sec"], h_ft=fdm["position/h-sl-ft"],
+        vt_fps=fdm["velocities/vt-fps"], rpm=fdm["propulsion/engine/engine-rpm"],
+        udot_ft_s2=fdm["accelerations/udot-ft_sec2"], wdot_ft_s2=fdm["accelerations/wdot-ft_sec2"],
+        qdot_rad_s2=fdm["accelerations/qdot-rad_sec2"],
+    )
+    # A trim is only as good as its residuals: never hand on a silent bad trim.
+    if (abs(t.udot_ft_s2) > _UDOT_TOL or abs(t.wdot_ft_s2) > _WDOT_TOL
+            or abs(t.qdot_rad_s2) > _QDOT_TOL or not all(map(math.isfinite, t.x))):
+        raise TrimError(f"JSBSim's trim of the {where} left residual accelerations "
+                        f"udot {t.udot_ft_s2:.3g} ft/s^2, wdot {t.wdot_ft_s2:.3g} ft/s^2, "
+                        f"qdot {t.qdot_rad_s2:.3g} rad/s^2: {_which_side(session, [], altitude_ft, airspeed_kts)}")
+    lo, hi = p.throttle_limits
+    if not lo <= t.throttle <= hi:
+        raise TrimError(f"the trim of the {where} needs throttle {t.throttle:.3f}, outside "
+                        f"[{lo:g}, {hi:g}]")
+    return t
+
+
+def _which_side(session: JSBSimSession, said: list[str], altitude_ft: float,
+                airspeed_kts: float) -> str:
+    """Say which edge of the envelope a failed trim ran into.
+
+    JSBSim names the axis it could not trim ("udot doesn't appear to be trimmable"). udot
+    means thrust cannot balance drag: too fast, or too high for the engine, told apart by one
+    probe trim at the same airspeed low down. Any other axis (wdot, qdot) means lift or pitch
+    cannot be balanced: too slow.
+    """
+    axes = [m.group(1) for line in said if (m := re.search(r"(\w+) doesn't appear to be trimmable", line))]
+    if axes and axes[0] != "udot":
+        return f"too slow ({axes[0]} cannot be trimmed: the wing or the elevator runs out before the stall)"
+    probe = JSBSimSession(session.profile)
+    try:
+        fdm = probe.fdm
+        fdm["ic/h-sl-ft"] = 500.0
+        fdm["ic/vc-kts"] = airspeed_kts
+        fdm["ic/gamma-deg"] = 0.0
+        fdm.run_ic()
+        fdm["propulsion/set-running"] = -1
+        with native_stdout_to_log():
+            fdm.do_trim(1)
+        low_ok = True
+    except jsbsim.TrimFailureError:
+        low_ok = False
+    finally:
+        probe.close()
+    if low_ok:
+        return (f"too high ({altitude_ft:g} ft): full throttle cannot hold {airspeed_kts:g} KCAS there, "
+                f"though it can at 500 ft")
+    return f"too fast ({airspeed_kts:g} KCAS): full throttle cannot balance the drag even at 500 ft"

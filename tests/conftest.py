@@ -1,0 +1,38 @@
+"""Shared fixtures: trimmed and linearised JSBSim sessions (real JSBSim, cached per session)."""
+
+from __future__ import annotations
+
+import functools
+import os
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@functools.lru_cache(maxsize=None)
+def trimmed_model(aircraft: str, altitude_ft: float, airspeed_kts: float, gamma_deg: float = 0.0):
+    """(TrimPoint, LongitudinalModel) at one operating point, computed once per test session."""
+    from autopilot.plant.linearise import linearise
+    from autopilot.plant.session import JSBSimSession
+    from autopilot.plant.trim import trim
+    from autopilot.profile import load_profile
+
+    with JSBSimSession(load_profile(aircraft)) as s:
+        t = trim(s, altitude_ft=altitude_ft, airspeed_kts=airspeed_kts, gamma_deg=gamma_deg)
+        return t, linearise(s, t)
+
+
+@pytest.fixture
+def c172p_model():
+    return trimmed_model("c172p", 5000.0, 100.0)
+
+
+def run_cli(*args: str, cwd: str | os.PathLike | None = None, timeout: float = 300):
+    """Run `python -m autopilot` as a user would; returns the CompletedProcess."""
+    import subprocess
+
+    return subprocess.run([sys.executable, "-m", "autopilot", *args], capture_output=True,
+                          text=True, cwd=cwd, timeout=timeout)
