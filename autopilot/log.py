@@ -45,6 +45,7 @@ __all__ = [
     "SCHEMA_PACKAGE",
     "RESERVED_METADATA_KEYS",
     "DEFAULT_CHUNK_SIZE_BYTES",
+    "MAGIC",
     "BENCH_TOPICS",
     "Compression",
     "RunLogWriter",
@@ -84,6 +85,7 @@ A SIGKILL loses at most the chunk in progress.
 """
 
 MAGIC = b"\x89MCAP0\r\n"
+"""The 8 bytes an MCAP file starts and ends with."""
 
 # CDR encapsulation header: representation id CDR_LE (0x0001, big-endian on the wire),
 # then two option bytes. Float64 alignment counts from the byte after this header, so a
@@ -709,6 +711,8 @@ class RunLogWriter:
         """One clear line for a failed `write` (the slow path only)."""
         if self._finished:
             return LogError(f"run log '{self._path}' is finished; no more messages")
+        if topic_id == 1:
+            self._frame -= 1  # the frame this message would have opened never was
         if topic_id not in self._pack:
             return LogError(
                 f"topic id {topic_id!r} is not a data topic of this log; expected one of "

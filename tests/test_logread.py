@@ -1,0 +1,296 @@
+"""Tests of autopilot.logread: exact round trips, crashed writers, and bad logs."""
+
+import io
+import os
+import signal
+import struct
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+from mcap.records import Chunk, Message
+from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.writer import CompressionType, Writer
+
+from autopilot.errors import LogError
+from autopilot.log import Compression, RunLogWriter, ros2msg_schema
+from autopilot.logread import parse_ros2msg_fields, read_run_log
+
+TOPICS = {
+    "/frame": ("u_fps", "w_fps", "q_rad_s", "theta_rad", "h_ft", "vt_fps", "elevator",
+               "throttle", "h_ref_ft", "alt_kp"),
+    "/measurement": ("u_fps", "h_ft"),
+    "/estimate": ("u_fps", "h_ft", "adaptive_factor", "nu_h"),
+}
+FRAME_NS = 1_000_000_000 // 120
+SPECIAL = [np.nan, np.inf, -np.inf, -0.0, 5e-324, 1.7976931348623157e308, -1e-300]
+
+
+def make_rows(n_frames, seed=0):
+    """Per-topic (n_frames, n_fields) float64 arrays, a few special values sprinkled in."""
+    rng = np.random.default_rng(seed)
+    rows = {}
+    for topic, fields in TOPICS.items():
+        a = rng.normal(0.0, 1e3, (n_frames, len(fields)))
+        where = rng.integers(0, a.size, len(SPECIAL))
+        a.flat[where] = SPECIAL
+        rows[topic] = a
+    return rows
+
+
+def write(path, rows, *, compression=Compression.LZ4, chunk_size_bytes=2048):
+    n = len(rows["/frame"])
+    lists = {topic: a.tolist() for topic, a in rows.items()}
+    with RunLogWriter(
+        path,
+        topics=TOPICS,
+        metadata={"seed": "11", "scenario": "name = 'alt-step'\n"},
+        attachments={"profile.toml": "[lqr]\nq_h = 1.0\n", "K.json": np.eye(2, 5),
+                     "blob.bin": b"\x00\xff"},
+        compression=compression,
+        chunk_size_bytes=chunk_size_bytes,
+    ) as log:
+        for k in range(n):
+            for topic_id, topic in enumerate(TOPICS, start=1):
+                log.write(topic_id, k * FRAME_NS, lists[topic][k])
+            if k == 10:
+                log.event(k * FRAME_NS, "saturation_start", "elevator")
+            if k == 20:
+                log.event(k * FRAME_NS, "saturation_end", "elevator")
+        log.event((n - 1) * FRAME_NS, "terminated", "time up")
+
+
+@pytest.mark.parametrize("compression", list(Compression))
+def test_round_trip_is_exact(tmp_path, compression):
+    path = tmp_path / "run.mcap"
+    rows = make_rows(700)
+    write(path, rows, compression=compression)
+    log = read_run_log(path, required_topics=TOPICS)
+    assert not log.truncated
+    assert log.frames == 700 and log.frame_topic == "/frame"
+    assert log.format_version == "1"
+    assert list(log.topics) == list(TOPICS)
+    t_ns = np.arange(700, dtype=np.uint64) * FRAME_NS
+    for topic, fields in TOPICS.items():
+        data = log[topic]
+        assert data.fields == fields
+        assert data.values.shape == (700, len(fields))
+        # Bit for bit: NaN, -0.0 and subnormals included.
+        assert data.values.tobytes() == rows[topic].tobytes()
+        np.testing.assert_array_equal(data.t_ns, t_ns)
+        np.testing.assert_allclose(data.t_s, np.arange(700) * FRAME_NS / 1e9, rtol=1e-15, atol=0)
+        np.testing.assert_array_equal(data.sequence, np.arange(1, 701))
+        assert data[fields[1]].tobytes() == rows[topic][:, 1].tobytes()
+    assert [(e.kind, e.detail) for e in log.events] == [
+        ("saturation_start", "elevator"), ("saturation_end", "elevator"),
+        ("terminated", "time up")]
+    np.testing.assert_allclose([e.t_s for e in log.events],
+                               [10 * FRAME_NS / 1e9, 20 * FRAME_NS / 1e9, 699 * FRAME_NS / 1e9],
+                               rtol=0, atol=0)
+    assert log.metadata["seed"] == "11"
+    assert log.metadata["scenario"] == "name = 'alt-step'\n"
+    assert log.attachments["K.json"] == np.eye(2, 5).tolist()
+    assert log.attachments["profile.toml"] == "[lqr]\nq_h = 1.0\n"
+    assert log.attachments["blob.bin"] == b"\x00\xff"
+    assert log.last_t_s == pytest.approx(699 * FRAME_NS / 1e9, abs=1e-12)
+    assert log.library.startswith("autopilot ")
+
+
+def test_arrays_are_read_only_and_lookups_name_what_exists(tmp_path):
+    path = tmp_path / "run.mcap"
+    write(path, make_rows(30))
+    log = read_run_log(path)
+    with pytest.raises(ValueError, match="read-only"):
+        log["/frame"].values[0, 0] = 1.0
+    with pytest.raises(LogError, match=r"topic '/frame' has no field 'h'; its fields are"):
+        log["/frame"]["h"]
+    with pytest.raises(LogError, match=r"has no topic '/wind'; it has \['/frame'"):
+        log["/wind"]
+    np.testing.assert_array_equal(log["/frame"]["t_s"], log["/frame"].t_s)
+
+
+def complete_chunk_frames(path):
+    """Frame-topic messages in the chunks the mcap library can read whole."""
+    frames, chunks = 0, 0
+    with open(path, "rb") as f:
+        records = StreamReader(f, emit_chunks=True).records
+        try:
+            for record in records:
+                if isinstance(record, Chunk):
+                    inner = breakup_chunk(record, validate_crc=True)
+                    frames += sum(isinstance(r, Message) and r.channel_id == 1 for r in inner)
+                    chunks += 1
+        except (McapError, struct.error):
+            pass
+    return frames, chunks
+
+
+CHILD = r"""
+import sys, time
+from autopilot.log import RunLogWriter, Compression
+topics = {topics!r}
+with RunLogWriter(sys.argv[1], topics=topics, metadata={{"seed": "7"}},
+                  attachments={{"trim.json": {{"elevator": -0.05}}}},
+                  chunk_size_bytes=4096, compression=Compression.ZSTD) as log:
+    sizes = [len(f) for f in topics.values()]
+    k = 0
+    while True:
+        for topic_id, n in enumerate(sizes, start=1):
+            log.write(topic_id, k * {frame_ns}, [k + j / 16 for j in range(n)])
+        k += 1
+        if k % 25 == 0:
+            time.sleep(0.001)
+"""
+
+
+def test_sigkilled_writer_leaves_every_complete_chunk(tmp_path):
+    path = tmp_path / "killed.mcap"
+    child = subprocess.Popen(
+        [sys.executable, "-c", CHILD.format(topics=TOPICS, frame_ns=FRAME_NS), str(path)],
+        stderr=subprocess.PIPE,
+    )
+    try:
+        deadline = time.monotonic() + 30.0
+        while not (path.exists() and path.stat().st_size > 6 * 4096):
+            assert child.poll() is None, child.stderr.read().decode()
+            assert time.monotonic() < deadline, "the writer never grew past six chunks"
+            time.sleep(0.005)
+        os.kill(child.pid, signal.SIGKILL)
+    finally:
+        child.wait(timeout=10)
+    assert child.returncode == -signal.SIGKILL
+    assert not path.read_bytes().endswith(b"\x89MCAP0\r\n")
+
+    log = read_run_log(path, required_topics=["/frame", "/estimate"])
+    assert log.truncated
+    frames, chunks = complete_chunk_frames(path)
+    assert log.frames == frames > 0
+    assert log.chunks == chunks >= 5
+    frame_bytes = sum(9 + 22 + 4 + 8 * len(f) for f in TOPICS.values())
+    frames_per_chunk = -(-4096 // frame_bytes)  # a chunk closes at the first frame past 4 KiB
+    assert log.frames == chunks * frames_per_chunk
+    k = np.arange(log.frames)
+    for topic, fields in TOPICS.items():
+        data = log[topic]
+        assert len(data) == log.frames  # whole frames: every topic has the same count
+        np.testing.assert_array_equal(data.values, k[:, None] + np.arange(len(fields)) / 16)
+        np.testing.assert_array_equal(data.t_ns, k * FRAME_NS)
+    assert log.last_t_s == pytest.approx((log.frames - 1) * FRAME_NS / 1e9)
+    assert log.metadata["seed"] == "7"
+    assert log.attachments["trim.json"] == {"elevator": -0.05}
+
+
+def test_cut_files_keep_the_chunks_before_the_cut(tmp_path):
+    path = tmp_path / "run.mcap"
+    write(path, make_rows(400), chunk_size_bytes=2048)
+    blob = path.read_bytes()
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        ends, counts = [], []
+        for index in summary.chunk_indexes:
+            f.seek(index.chunk_start_offset)
+            chunk = next(StreamReader(f, skip_magic=True, emit_chunks=True).records)
+            counts.append(sum(isinstance(r, Message) and r.channel_id == 1
+                              for r in breakup_chunk(chunk)))
+            ends.append(index.chunk_start_offset + index.chunk_length)
+    assert sum(counts) == 400 and len(counts) > 5
+    cut_path = tmp_path / "cut.mcap"
+    for index, end in zip(summary.chunk_indexes, ends):
+        start = index.chunk_start_offset
+        for cut in (start + 5, start + index.chunk_length // 2, end - 1, end,
+                    end + index.message_index_length // 2):
+            cut_path.write_bytes(blob[:cut])
+            log = read_run_log(cut_path)
+            whole = [e <= cut for e in ends]
+            assert log.truncated
+            assert log.chunks == sum(whole)
+            assert log.frames == sum(c for c, w in zip(counts, whole) if w)
+            assert all(len(log[t]) == log.frames for t in TOPICS)
+    cut_path.write_bytes(blob[:-30])  # inside the summary: every frame is there
+    log = read_run_log(cut_path)
+    assert log.truncated and log.frames == 400
+
+
+def test_reads_the_same_layout_written_by_the_mcap_writer(tmp_path):
+    """The reader does not lean on our writer: schemas inside chunks, its own indexes."""
+    path = tmp_path / "lib.mcap"
+    values = np.random.default_rng(5).normal(size=(50, 2))
+    with open(path, "wb") as f:
+        writer = Writer(f, chunk_size=512, compression=CompressionType.ZSTD)
+        writer.start()
+        sid = writer.register_schema("autopilot_msgs/msg/Frame", "ros2msg",
+                                     ros2msg_schema(("h_ft", "vt_fps")).encode())
+        cid = writer.register_channel("/frame", "cdr", sid)
+        writer.add_metadata("autopilot", {"log_format_version": "1", "frame_topic": "/frame"})
+        for k, v in enumerate(values):
+            writer.add_message(cid, k * FRAME_NS, struct.pack("<4s2d", b"\0\1\0\0", *v),
+                               k * FRAME_NS, sequence=k + 1)
+        writer.finish()
+    log = read_run_log(path, required_topics=["/frame"])
+    assert not log.truncated and log.frames == 50
+    assert log["/frame"].values.tobytes() == values.tobytes()
+
+
+def test_parse_ros2msg_fields():
+    assert parse_ros2msg_fields("# header\nfloat64 a\n\nfloat64 b  # metres\n") == ("a", "b")
+    with pytest.raises(LogError, match=r"schema of topic '/x' has the line 'int32 n'"):
+        parse_ros2msg_fields("float64 a\nint32 n\n", topic="/x")
+
+
+def other_tool_log(path, metadata):
+    with open(path, "wb") as f:
+        writer = Writer(f)
+        writer.start(library="some-recorder/2.0")
+        sid = writer.register_schema("x", "jsonschema", b"{}")
+        cid = writer.register_channel("/imu", "json", sid)
+        if metadata is not None:
+            writer.add_metadata("autopilot", metadata)
+        writer.add_message(cid, 0, b"{}", 0)
+        writer.finish()
+
+
+def test_bad_logs_raise_one_clear_line(tmp_path):
+    with pytest.raises(LogError, match=r"run log '.*nope.mcap' does not exist"):
+        read_run_log(tmp_path / "nope.mcap")
+    with pytest.raises(LogError, match=r"is a directory"):
+        read_run_log(tmp_path)
+    (tmp_path / "empty.mcap").write_bytes(b"")
+    with pytest.raises(LogError, match=r"is empty \(0 bytes\)"):
+        read_run_log(tmp_path / "empty.mcap")
+    (tmp_path / "notes.mcap").write_text("t_s,h_ft\n0,5000\n")
+    with pytest.raises(LogError, match=r"is not an MCAP file: it does not start with the MCAP"):
+        read_run_log(tmp_path / "notes.mcap")
+    (tmp_path / "magic.mcap").write_bytes(b"\x89MCA")
+    with pytest.raises(LogError, match=r"ends inside its MCAP header \(4 bytes\)"):
+        read_run_log(tmp_path / "magic.mcap")
+    other_tool_log(tmp_path / "other.mcap", None)
+    with pytest.raises(LogError, match=r"is an MCAP file but not an autopilot run log: it has "
+                                       r"no 'autopilot' metadata record \(written by "
+                                       r"'some-recorder/2.0'\)"):
+        read_run_log(tmp_path / "other.mcap")
+    other_tool_log(tmp_path / "future.mcap", {"log_format_version": "99"})
+    with pytest.raises(LogError, match=r"has log format version '99'; this reader reads "
+                                       r"version '1'"):
+        read_run_log(tmp_path / "future.mcap")
+
+    path = tmp_path / "run.mcap"
+    write(path, make_rows(200), compression=Compression.NONE)
+    with pytest.raises(LogError, match=r"has no topic '/wind'; it has \['/frame', "
+                                       r"'/measurement', '/estimate'\]"):
+        read_run_log(path, required_topics=["/frame", "/wind"])
+    blob = path.read_bytes()
+    (tmp_path / "head.mcap").write_bytes(blob[:60])
+    with pytest.raises(LogError, match=r"truncated after 60 bytes, before its run metadata"):
+        read_run_log(tmp_path / "head.mcap")
+    with open(path, "rb") as f:
+        first = make_reader(f).get_summary().chunk_indexes[0]
+    damaged = bytearray(blob)
+    damaged[first.chunk_start_offset + first.chunk_length - 20] ^= 0xFF
+    (tmp_path / "damaged.mcap").write_bytes(bytes(damaged))
+    with pytest.raises(LogError, match=r"is corrupt: chunk 1 cannot be read"):
+        read_run_log(tmp_path / "damaged.mcap")
