@@ -79,9 +79,10 @@ RESERVED_METADATA_KEYS = (
 DEFAULT_CHUNK_SIZE_BYTES = 32 * 1024
 """A chunk closes at the first frame that starts past this size.
 
-With the ~25-double /frame alone (235 bytes a frame) that is 140 frames, 1.17 s at
-120 Hz; with /frame, /measurement and /estimate (about 500 bytes) 66 frames, 0.55 s.
-A SIGKILL loses at most the chunk in progress.
+A message of n doubles takes 35 + 8 n bytes. With a 25-double /frame alone (235 bytes
+a frame) a chunk is 140 frames, 1.17 s at 120 Hz; with /frame, a 6-double /measurement
+and a 16-double /estimate (481 bytes) it is 69 frames, 0.57 s. A SIGKILL loses at most
+the chunk in progress, that is at most ceil(chunk_size_bytes / frame bytes) frames.
 """
 
 MAGIC = b"\x89MCAP0\r\n"
@@ -143,7 +144,13 @@ BENCH_TOPICS: Mapping[str, tuple[str, ...]] = MappingProxyType(
 
 
 class Compression(enum.Enum):
-    """Chunk compression; the value is the MCAP compression string."""
+    """Chunk compression; the value is the MCAP compression string.
+
+    Float64 state data barely compresses. Measured with `measure_frame_cost` (47 doubles
+    a frame, 32 KiB chunks): LZ4 saves ~14 % of the bytes for ~+0.45 us a frame, ZSTD
+    (level 1) ~20 % for ~+1 us, against ~2.3 us a frame uncompressed. NONE is the
+    default; ZSTD is the choice where disk matters more than time.
+    """
 
     NONE = ""
     LZ4 = "lz4"
@@ -286,7 +293,7 @@ class RunLogWriter:
     fields, which Foxglove decodes natively; events are JSON against a jsonschema.
 
     Message, Chunk and Message Index records are packed here with one precompiled
-    `struct.Struct` a topic (about a sixth of the cost of `mcap.writer.Writer`); the
+    `struct.Struct` a topic (about a fifth of the cost of `mcap.writer.Writer`); the
     header, schemas, channels, metadata, attachments, statistics, indexes and footer
     are serialised by the mcap library's record classes. No wall-clock time is written
     anywhere: the same inputs give the same bytes.
@@ -306,7 +313,7 @@ class RunLogWriter:
     chunk_size_bytes : int
         Uncompressed size at which a chunk closes; bounds what a crash can lose.
     compression : Compression
-        Chunk compression.
+        Chunk compression; NONE by default (see `Compression` for the measured trade).
 
     Examples
     --------
@@ -323,7 +330,7 @@ class RunLogWriter:
         metadata: Mapping[str, str] | None = None,
         attachments: Mapping[str, Any] | None = None,
         chunk_size_bytes: int = DEFAULT_CHUNK_SIZE_BYTES,
-        compression: Compression = Compression.LZ4,
+        compression: Compression = Compression.NONE,
     ) -> None:
         checked = _check_topics(topics)
         run_metadata = _check_metadata(metadata)
@@ -742,9 +749,12 @@ class LogCost:
     """Measured per-frame cost of logging one frame (one message on every topic)."""
 
     us_per_frame: float
-    """This writer: write() on every topic, chunk closes and finish, per frame (min of repeats)."""
+    """This writer: write() on every topic, chunk closes and finish, per frame.
+
+    The minimum over the repeats, net of the benchmark loop's own iteration.
+    """
     mcap_writer_us_per_frame: float
-    """The same messages through `mcap.writer.Writer.add_message` with struct CDR encoding."""
+    """The same messages through `mcap.writer.Writer.add_message`, CDR packed by struct."""
     bytes_per_frame: float
     """File size over frames (compressed)."""
     frames_per_chunk: float
@@ -759,7 +769,7 @@ def measure_frame_cost(
     topics: Mapping[str, Sequence[str]] = BENCH_TOPICS,
     frames: int = 6000,
     repeats: int = 5,
-    compression: Compression = Compression.LZ4,
+    compression: Compression = Compression.NONE,
     chunk_size_bytes: int = DEFAULT_CHUNK_SIZE_BYTES,
     compare_mcap_writer: bool = True,
     seed: int = 0,
@@ -786,9 +796,18 @@ def measure_frame_cost(
         phase = rng.uniform(0, 2 * np.pi, n)
         scale = rng.uniform(0.1, 1000.0, n)
         signal = scale * np.sin(0.05 * t_s[:, None] * (1 + np.arange(n)) + phase)
-        columns.append([tuple(row) for row in (signal + rng.normal(0, 1e-3, signal.shape)).tolist()])
+        noisy = signal + rng.normal(0.0, 1e-3, signal.shape)
+        columns.append([tuple(row) for row in noisy.tolist()])
     ids = list(range(1, len(checked) + 1))
     per_frame = [tuple(col[k] for col in columns) for k in range(frames)]
+
+    def run_loop() -> float:
+        # The benchmark's own iteration, without any call: subtracted from both figures.
+        begin = time.perf_counter_ns()
+        for t, rows in zip(t_ns, per_frame):
+            for cid, row in zip(ids, rows):
+                pass
+        return (time.perf_counter_ns() - begin) / 1e3 / frames
 
     def run_ours(path: Path) -> float:
         with RunLogWriter(path, topics=topics, compression=compression,
@@ -824,7 +843,8 @@ def measure_frame_cost(
 
     with tempfile.TemporaryDirectory(prefix="autopilot-bench-log-") as folder:
         ours_path = Path(folder) / "ours.mcap"
-        ours = min(run_ours(ours_path) for _ in range(repeats))
+        loop = min(run_loop() for _ in range(repeats))
+        ours = min(run_ours(ours_path) for _ in range(repeats)) - loop
         size = ours_path.stat().st_size
         from mcap.reader import make_reader
 
@@ -832,7 +852,7 @@ def measure_frame_cost(
             summary = make_reader(stream).get_summary()
         chunks = summary.statistics.chunk_count if summary and summary.statistics else 0
         theirs = (
-            min(run_mcap(Path(folder) / "mcap.mcap") for _ in range(repeats))
+            min(run_mcap(Path(folder) / "mcap.mcap") for _ in range(repeats)) - loop
             if compare_mcap_writer
             else float("nan")
         )

@@ -247,7 +247,8 @@ def read_run_log(path: str | Path, *, required_topics: Iterable[str] = ()) -> Ru
     """Read a run log written by `autopilot.log.RunLogWriter`.
 
     A file without its footer (the writer was killed) is read up to its last complete
-    chunk and returned with ``truncated=True``.
+    chunk and returned with ``truncated=True``; one killed before its first chunk gives
+    ``frames == 0`` with its metadata and attachments.
 
     Parameters
     ----------
@@ -267,6 +268,8 @@ def read_run_log(path: str | Path, *, required_topics: Iterable[str] = ()) -> Ru
         topic.
     """
     path = Path(path)
+    if isinstance(required_topics, str):
+        required_topics = [required_topics]
     try:
         blob = path.read_bytes()
     except FileNotFoundError:

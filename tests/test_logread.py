@@ -1,6 +1,5 @@
 """Tests of autopilot.logread: exact round trips, crashed writers, and bad logs."""
 
-import io
 import os
 import signal
 import struct
