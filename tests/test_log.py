@@ -3,11 +3,13 @@
 import io
 import json
 import struct
+import zlib
 
 import numpy as np
 import pytest
 from mcap.reader import NonSeekingReader, make_reader
-from mcap.records import Attachment, Chunk, Message, MessageIndex, Metadata
+from mcap.records import (Attachment, Chunk, Message, MessageIndex, Metadata,
+                          SummaryOffset)
 from mcap.stream_reader import StreamReader, breakup_chunk, get_chunk_data_stream
 
 from autopilot.errors import LogError
@@ -177,6 +179,30 @@ def test_message_indexes_point_at_their_messages(log_path):
     assert indexed == summary.statistics.message_count
 
 
+def test_footer_and_summary_offsets_follow_the_spec(log_path):
+    path, _ = log_path
+    blob = path.read_bytes()
+    assert blob.endswith(b"\x89MCAP0\r\n")
+    footer_at = len(blob) - 8 - (1 + 8 + 20)
+    opcode, length, summary_start, offsets_start, crc = struct.unpack_from("<BQQQI", blob,
+                                                                           footer_at)
+    assert (opcode, length) == (0x02, 20)
+    # CRC of the summary through the footer's summary_offset_start field.
+    assert crc == zlib.crc32(blob[summary_start:len(blob) - 8 - 4])
+    assert blob[summary_start - 13] == 0x0F  # Data End closes the data section
+    offsets = [r for r in StreamReader(io.BytesIO(blob[offsets_start:]), skip_magic=True).records
+               if isinstance(r, SummaryOffset)]
+    assert {o.group_opcode for o in offsets} == {0x03, 0x04, 0x08, 0x0A, 0x0B, 0x0D}
+    for o in offsets:
+        group = blob[o.group_start:o.group_start + o.group_length]
+        position = 0
+        while position < len(group):
+            kind, size = struct.unpack_from("<BQ", group, position)
+            assert kind == o.group_opcode
+            position += 9 + size
+        assert position == len(group)
+
+
 def test_chunks_hold_whole_frames_and_respect_the_size(tmp_path):
     path = tmp_path / "run.mcap"
     write_log(path, 400, chunk_size_bytes=2048)
@@ -335,8 +361,11 @@ def test_bad_writes_are_refused_and_the_log_stays_valid(tmp_path):
         log.event(FRAME_NS, "terminated", "time up")
     log.finish()  # a second finish does nothing
     with open(path, "rb") as f:
-        summary = make_reader(f).get_summary()
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        ((_, _, frame),) = list(reader.iter_messages(topics=["/frame"]))
     assert summary.statistics.channel_message_counts == {1: 1, 2: 1, 3: 0}
+    assert frame.sequence == 1  # the refused frame-topic writes opened no frame
 
 
 def test_measure_frame_cost_reports_a_valid_log(tmp_path):

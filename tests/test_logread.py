@@ -1,5 +1,6 @@
 """Tests of autopilot.logread: exact round trips, crashed writers, and bad logs."""
 
+import io
 import os
 import signal
 import struct
@@ -11,7 +12,7 @@ import numpy as np
 import pytest
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
-from mcap.records import Chunk, Message
+from mcap.records import Chunk, Message, SummaryOffset
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
@@ -293,3 +294,22 @@ def test_bad_logs_raise_one_clear_line(tmp_path):
     (tmp_path / "damaged.mcap").write_bytes(bytes(damaged))
     with pytest.raises(LogError, match=r"is corrupt: chunk 1 cannot be read"):
         read_run_log(tmp_path / "damaged.mcap")
+
+
+def test_statistics_that_disagree_with_the_chunks_are_corruption(tmp_path):
+    path = tmp_path / "run.mcap"
+    write(path, make_rows(50))
+    blob = bytearray(path.read_bytes())
+    _, _, _, offsets_start, _ = struct.unpack_from("<BQQQI", blob, len(blob) - 8 - 29)
+    offsets = StreamReader(io.BytesIO(bytes(blob[offsets_start:])), skip_magic=True).records
+    statistics_start = next(o.group_start for o in offsets
+                            if isinstance(o, SummaryOffset) and o.group_opcode == 0x0B)
+    # opcode, length, message_count, 4 counts of u16/u32, two times, map length:
+    first_count = statistics_start + 1 + 8 + 8 + 2 + 4 * 4 + 8 + 8 + 4 + 2
+    (count,) = struct.unpack_from("<Q", blob, first_count)
+    assert count == 50
+    struct.pack_into("<Q", blob, first_count, 51)
+    path.write_bytes(bytes(blob))
+    with pytest.raises(LogError, match=r"is corrupt: its statistics count 51 messages on "
+                                       r"'/frame' but its chunks hold 50"):
+        read_run_log(path)
