@@ -1,0 +1,5 @@
+"""`python -m autopilot` is the `autopilot` command."""
+
+from autopilot.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,152 @@
+"""The `autopilot` command: trim | run | bench (replay and campaign: see the README)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from autopilot.errors import AutopilotError
+
+__all__ = ["main"]
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:   # one line, exit 2, like every other input error
+        self.exit(2, f"autopilot: error: {message}\n")
+
+
+def _finite_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a finite number")
+    return v
+
+
+def _cmd_trim(a) -> int:
+    from autopilot.plant.linearise import linearise
+    from autopilot.plant.session import JSBSimSession
+    from autopilot.plant.trim import trim
+    from autopilot.profile import load_profile
+
+    profile = load_profile(a.aircraft)
+    with JSBSimSession(profile) as s:
+        t = trim(s, altitude_ft=a.altitude_ft, airspeed_kts=a.airspeed_kts, gamma_deg=a.gamma_deg)
+        m = linearise(s, t)
+    ev = m.eigenvalues
+    modes = m.modes()
+    if a.json:
+        out = {"aircraft": profile.name,
+               "operating_point": {"altitude_ft": a.altitude_ft, "airspeed_kts": a.airspeed_kts,
+                                   "airspeed_unit": "KCAS", "gamma_deg": a.gamma_deg},
+               "trim": {"throttle": t.throttle, "elevator": t.elevator, "theta_rad": t.theta_rad,
+                        "alpha_rad": t.alpha_rad, "u_fps": t.u_fps, "w_fps": t.w_fps, "h_ft": t.h_ft,
+                        "vt_fps": t.vt_fps},
+               "states": list(m.states), "state_units": list(m.state_units),
+               "inputs": list(m.inputs), "M": m.M.tolist(), "A": m.A.tolist(), "B": m.B.tolist(),
+               "C": m.C.tolist(), "outputs": list(m.outputs),
+               "eigenvalues": [[float(e.real), float(e.imag)] for e in ev],
+               "modes": {k: {"wn_rad_s": v.wn_rad_s, "zeta": v.zeta, "period_s": v.period_s}
+                         for k, v in modes.items()},
+               "controllability_rank": m.controllability_rank,
+               "observability_rank": m.observability_rank}
+        print(json.dumps(out))
+        return 0
+    np.set_printoptions(precision=5, suppress=False, linewidth=120)
+    print(f"{profile.name} trimmed at {a.altitude_ft:g} ft, {a.airspeed_kts:g} KCAS "
+          f"({t.vt_fps:.1f} ft/s TAS), gamma {a.gamma_deg:g} deg")
+    print(f"  throttle {t.throttle:.4f}   elevator (pitch trim) {t.elevator:+.4f}   "
+          f"theta {math.degrees(t.theta_rad):+.3f} deg   alpha {math.degrees(t.alpha_rad):+.3f} deg")
+    print(f"  u {t.u_fps:.3f} ft/s   w {t.w_fps:.3f} ft/s   h {t.h_ft:.1f} ft")
+    print("\nM x' = A x + B u,  x = [u w q theta] + [h] (ft/s, ft/s, rad/s, rad, ft), u = [elevator throttle]")
+    for name, mat in (("M", m.M), ("A", m.A), ("B", m.B)):
+        print(f"{name} =\n{mat}")
+    print("\neigenvalues of M^-1 A:")
+    for e in sorted(ev, key=lambda z: -abs(z)):
+        print(f"  {e.real:+.5f} {e.imag:+.5f}j")
+    for k, v in modes.items():
+        print(f"  {k:13s} wn {v.wn_rad_s:.4f} rad/s  zeta {v.zeta:.4f}  period {v.period_s:.2f} s")
+    print(f"\ncontrollability rank {m.controllability_rank} of 5; observability rank "
+          f"{m.observability_rank} of 5 (C measures {', '.join(m.outputs)})")
+    return 0
+
+
+def _cmd_run(a) -> int:
+    from autopilot.loop import run_scenario
+    from autopilot.metrics import format_metrics_table
+    from autopilot.scenario import load_scenario
+
+    s = load_scenario(a.scenario)
+    r = run_scenario(s, controller=a.controller, estimator=a.estimator, log_path=a.out)
+    if a.plot:
+        from autopilot.plot import plot_run
+        plot_run(r.data, title=f"{r.scenario} ({r.controller}, {r.aircraft})", path=a.plot)
+    if a.json:
+        d = r.as_dict()
+        d["plot"] = a.plot
+        print(json.dumps(d, allow_nan=False))
+        return 0
+    print(f"{r.scenario}: {r.controller} on {r.aircraft}, estimator {r.estimator}, seed {r.seed}")
+    print(f"  {r.frames} frames, {r.sim_time_s:.2f} s simulated in {r.wall_time_s:.2f} s; "
+          f"{'terminated: ' + r.terminated if r.terminated else 'ran to the end'}")
+    print(f"  log: {r.log}")
+    if r.metrics is not None:
+        print(format_metrics_table(r.metrics))
+    return 0
+
+
+def _cmd_bench(a) -> int:
+    from autopilot.bench import run_bench
+
+    return run_bench(seconds=a.seconds, repeats=a.repeats)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="autopilot", description="Dual LQR + fuzzy-PID longitudinal autopilot on JSBSim's C172.")
+    p.add_argument("-v", "--verbose", action="store_true", help="show JSBSim's messages on stderr")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    t = sub.add_parser("trim", help="trim and linearise into M x' = A x + B u")
+    t.add_argument("--aircraft", default="c172p", help="profile name in aircraft/ or a TOML path (default c172p)")
+    t.add_argument("--altitude-ft", type=_finite_float, default=5000.0)
+    t.add_argument("--airspeed-kts", type=_finite_float, default=100.0, help="calibrated airspeed, knots (JSBSim's ic/vc-kts)")
+    t.add_argument("--gamma-deg", type=_finite_float, default=0.0, help="flight-path angle")
+    t.add_argument("--json", action="store_true")
+    t.set_defaults(func=_cmd_trim)
+
+    r = sub.add_parser("run", help="fly one scenario")
+    r.add_argument("scenario", help="scenario TOML file")
+    r.add_argument("--controller", choices=("fpid-lqr", "pid-lqr", "fpid", "pid", "jsbsim-ap"))
+    r.add_argument("--estimator", choices=("none", "ukf", "aukf"))
+    r.add_argument("--out", help="MCAP log path (default runs/<scenario>-<controller>-seed<seed>.mcap)")
+    r.add_argument("--plot", help="write a PNG of airspeed, altitude, pitch and commands")
+    r.add_argument("--json", action="store_true")
+    r.set_defaults(func=_cmd_run)
+
+    b = sub.add_parser("bench", help="raw JSBSim stepping against the closed loop, as a ratio")
+    b.add_argument("--seconds", type=_finite_float, default=30.0, help="simulated seconds per measurement")
+    b.add_argument("--repeats", type=int, default=3)
+    b.set_defaults(func=_cmd_bench)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.ERROR + 10,
+                        format="%(name)s: %(message)s", stream=sys.stderr)
+    try:
+        return args.func(args)
+    except AutopilotError as exc:
+        print(f"autopilot: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("autopilot: interrupted", file=sys.stderr)
+        return 130

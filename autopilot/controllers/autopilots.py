@@ -1,0 +1,192 @@
+"""The autopilots a scenario can fly: the paper's dual fpid-lqr (Fig. 6) and its baselines.
+
+Structure of fpid-lqr (written down in the README):
+
+    outer  altitude fuzzy-PID:  e_h = h_ref - h,   de_h = -h'        ->  theta_ref offset (rad)
+    outer  airspeed fuzzy-PID:  e_v = vt_ref - vt, de_v filtered      ->  u_ref offset (ft/s)
+    inner  LQR:  [elevator, throttle] = trim + u_ss - K ([u w q theta] - x_ss)
+
+where x_ss = [u_trim + du_ref, w_trim + dw_ss, 0, theta_trim + dtheta_ref] and u_ss are the
+equilibrium of the linear [u w q theta] model that has the commanded forward speed and
+pitch attitude (u' = w' = q' = 0 solved for dw_ss and u_ss: the classic reference
+feedforward N of LQR tracking). Without it the LQR would track a reference that is not an
+equilibrium with a standing error, and the outer integrators would have to soak it up.
+
+The LQR stabilises the short period and damps the phugoid about trim and tracks the state
+reference; the fuzzy-PIDs' integrators give zero steady-state error in altitude and
+airspeed. Altitude acts through the elevator channel (pitch attitude), airspeed through
+the throttle channel (forward speed; the LQR's throttle row carries it). The outer
+integrators freeze in the direction that would push a saturated actuator further.
+
+Baselines: pid-lqr (same structure, fixed gains K0), fpid (the paper's comparison: fuzzy-PID
+straight to the elevator and the throttle, no LQR), pid (fpid with fixed gains), jsbsim-ap
+(the c172x's stock altitude hold with a PI throttle for airspeed).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from autopilot.controllers.fuzzy_pid import FuzzyPID
+from autopilot.controllers.lqr import LQRDesign, design_inner_loop
+from autopilot.controllers.pid import PID, PIDGains
+from autopilot.errors import ConfigError
+from autopilot.plant.linearise import LongitudinalModel
+from autopilot.profile import AircraftProfile, LoopGains
+
+__all__ = ["build_autopilot", "DualLQRFuzzyPID", "DirectFuzzyPID", "JSBSimAltitudeHold",
+           "GAIN_FIELDS"]
+
+GAIN_FIELDS = ("alt_kp", "alt_ki", "alt_kd", "spd_kp", "spd_ki", "spd_kd")
+
+
+def _loop(g: LoopGains, *, fuzzy: bool, dt: float, name: str, tau_d: float = 0.0) -> PID:
+    k0 = PIDGains(g.kp, g.ki, g.kd)
+    if fuzzy:
+        return FuzzyPID(k0=k0, s=PIDGains(g.kp_span, g.ki_span, g.kd_span), e_scale=g.e_scale,
+                        de_scale=g.de_scale, dt=dt, u_min=g.out_min, u_max=g.out_max,
+                        tau_d=tau_d, name=name)
+    return PID(gains=k0, dt=dt, u_min=g.out_min, u_max=g.out_max, tau_d=tau_d, name=name)
+
+
+class _Base:
+    name = ""
+    alt: PID
+    spd: PID
+
+    def gains(self) -> tuple[float, float, float, float, float, float]:
+        a, s = self.alt, self.spd
+        return (a.kp, a.ki, a.kd, s.kp, s.ki, s.kd)
+
+
+class DualLQRFuzzyPID(_Base):
+    """fpid-lqr (fuzzy=True) and pid-lqr (fuzzy=False): see the module docstring."""
+
+    def __init__(self, profile: AircraftProfile, model: LongitudinalModel, *, dt: float,
+                 fuzzy: bool = True) -> None:
+        self.name = "fpid-lqr" if fuzzy else "pid-lqr"
+        g = profile.loops["fpid_lqr"]
+        self.alt = _loop(g["altitude"], fuzzy=fuzzy, dt=dt, name=f"{self.name} altitude")
+        self.spd = _loop(g["airspeed"], fuzzy=fuzzy, dt=dt, name=f"{self.name} airspeed", tau_d=0.5)
+        self.design: LQRDesign = design_inner_loop(model, profile.lqr_q, profile.lqr_r)
+        t = model.trim
+        self.u0, self.w0, self.th0 = t.u_fps, t.w_fps, t.theta_rad
+        self.thr0 = t.throttle
+        lo, hi = profile.elevator_limits
+        # The FCS sums command and pitch trim and clips the sum: limit the command to match.
+        self.el_min, self.el_max = lo - t.elevator, hi - t.elevator
+        self.thr_min, self.thr_max = profile.throttle_limits
+        K = self.design.K
+        self._k = [float(v) for v in K.ravel()]
+        # Reference feedforward: [dw, d_elevator, d_throttle] = N [du_ref, dtheta_ref].
+        F, G = model.F[:4, :4], model.G[:4, :]
+        lhs = np.column_stack([F[:3, 1], G[:3, :]])
+        self.N = -np.linalg.solve(lhs, F[:3][:, [0, 3]])
+        self._n = [float(v) for v in self.N.ravel()]
+        # Sign of d(actuator)/d(outer output): for the anti-windup hold direction.
+        self._alt_sign = 1 if K[0, 3] > 0 else -1     # elevator per theta_ref
+        self._spd_sign = 1 if K[1, 0] > 0 else -1     # throttle per u_ref
+        self._el_sat = 0
+        self._thr_sat = 0
+
+    def step(self, u: float, w: float, q: float, theta: float, h: float, vt: float,
+             h_ref: float, vt_ref: float) -> tuple[float, float]:
+        """One frame: state (absolute) and references in, elevator (about trim) and throttle out."""
+        hdot = u * math.sin(theta) - w * math.cos(theta)
+        dth = self.alt.step(h_ref - h, de=-hdot, hold=self._alt_sign * self._el_sat)
+        du = self.spd.step(vt_ref - vt, hold=self._spd_sign * self._thr_sat)
+        k = self._k
+        nn = self._n
+        x0 = u - self.u0 - du
+        x1 = w - self.w0 - (nn[0] * du + nn[1] * dth)
+        x3 = theta - self.th0 - dth
+        el = nn[2] * du + nn[3] * dth - (k[0] * x0 + k[1] * x1 + k[2] * q + k[3] * x3)
+        thr = self.thr0 + nn[4] * du + nn[5] * dth - (k[4] * x0 + k[5] * x1 + k[6] * q + k[7] * x3)
+        if el > self.el_max:
+            el, self._el_sat = self.el_max, 1
+        elif el < self.el_min:
+            el, self._el_sat = self.el_min, -1
+        else:
+            self._el_sat = 0
+        if thr > self.thr_max:
+            thr, self._thr_sat = self.thr_max, 1
+        elif thr < self.thr_min:
+            thr, self._thr_sat = self.thr_min, -1
+        else:
+            self._thr_sat = 0
+        return el, thr
+
+
+class DirectFuzzyPID(_Base):
+    """fpid (fuzzy=True) and pid (fuzzy=False): the outer loops straight to the actuators."""
+
+    def __init__(self, profile: AircraftProfile, model: LongitudinalModel, *, dt: float,
+                 fuzzy: bool = True) -> None:
+        self.name = "fpid" if fuzzy else "pid"
+        g = profile.loops["fpid"]
+        self.alt = _loop(g["altitude"], fuzzy=fuzzy, dt=dt, name=f"{self.name} altitude")
+        self.spd = _loop(g["airspeed"], fuzzy=fuzzy, dt=dt, name=f"{self.name} airspeed", tau_d=0.5)
+        t = model.trim
+        self.thr0 = t.throttle
+        lo, hi = profile.elevator_limits
+        self.el_min, self.el_max = lo - t.elevator, hi - t.elevator
+        self.thr_min, self.thr_max = profile.throttle_limits
+
+    def step(self, u, w, q, theta, h, vt, h_ref, vt_ref):
+        hdot = u * math.sin(theta) - w * math.cos(theta)
+        # The altitude loop's output is nose-up elevator, the negative of JSBSim's command.
+        el = -self.alt.step(h_ref - h, de=-hdot)
+        thr = self.thr0 + self.spd.step(vt_ref - vt)
+        el = min(max(el, self.el_min), self.el_max)
+        thr = min(max(thr, self.thr_min), self.thr_max)
+        return el, thr
+
+
+class JSBSimAltitudeHold(_Base):
+    """jsbsim-ap: the c172x's own ap/altitude_hold flies the elevator; a PI flies the throttle.
+
+    The stock altitude hold writes ap/elevator_cmd, summed in the FCS with our elevator
+    command (kept at zero) and the pitch trim; the loop reads it back for the log.
+    """
+
+    name = "jsbsim-ap"
+    PROPERTIES = ("ap/altitude_hold", "ap/altitude_setpoint", "ap/elevator_cmd")
+
+    def __init__(self, profile: AircraftProfile, model: LongitudinalModel, *, dt: float) -> None:
+        if "jsbsim_ap" not in profile.loops:
+            raise ConfigError(f"{profile.path}: jsbsim-ap needs a [jsbsim_ap.airspeed] table")
+        self.spd = _loop(profile.loops["jsbsim_ap"]["airspeed"], fuzzy=False, dt=dt,
+                         name="jsbsim-ap airspeed", tau_d=0.5)
+        self.alt = PID(gains=PIDGains(0.0, 0.0, 0.0), dt=dt, name="jsbsim-ap altitude (stock)")
+        self.thr0 = model.trim.throttle
+        self.thr_min, self.thr_max = profile.throttle_limits
+        self.fdm = None
+
+    def attach(self, fdm) -> None:
+        self.fdm = fdm
+        fdm["ap/altitude_hold"] = 1.0
+
+    def step(self, u, w, q, theta, h, vt, h_ref, vt_ref):
+        self.fdm["ap/altitude_setpoint"] = h_ref
+        thr = self.thr0 + self.spd.step(vt_ref - vt)
+        return 0.0, min(max(thr, self.thr_min), self.thr_max)
+
+
+def build_autopilot(name: str, profile: AircraftProfile, model: LongitudinalModel, *, dt: float):
+    """The autopilot called `name` for this profile and linearised model."""
+    if name == "fpid-lqr":
+        return DualLQRFuzzyPID(profile, model, dt=dt, fuzzy=True)
+    if name == "pid-lqr":
+        return DualLQRFuzzyPID(profile, model, dt=dt, fuzzy=False)
+    if name == "fpid":
+        return DirectFuzzyPID(profile, model, dt=dt, fuzzy=True)
+    if name == "pid":
+        return DirectFuzzyPID(profile, model, dt=dt, fuzzy=False)
+    if name == "jsbsim-ap":
+        if profile.model != "c172x":
+            raise ConfigError(f"controller 'jsbsim-ap': JSBSim's stock altitude hold exists only "
+                              f"on the c172x, not on {profile.name!r}")
+        return JSBSimAltitudeHold(profile, model, dt=dt)
+    raise ConfigError(f"controller {name!r}: expected one of fpid-lqr, pid-lqr, fpid, pid, jsbsim-ap")

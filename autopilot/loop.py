@@ -1,0 +1,297 @@
+"""The closed loop: one frame = read, (sense, estimate), control, actuate, step, log."""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import jsbsim
+import numpy as np
+
+from autopilot import __version__
+from autopilot.controllers.autopilots import GAIN_FIELDS, JSBSimAltitudeHold, build_autopilot
+from autopilot.errors import ConfigError
+from autopilot.log import RunLogWriter
+from autopilot.metrics import RunMetrics, run_metrics
+from autopilot.plant.linearise import LongitudinalModel, linearise
+from autopilot.plant.session import JSBSimSession
+from autopilot.plant.trim import TrimPoint, set_state, trim
+from autopilot.profile import AircraftProfile, load_profile
+from autopilot.scenario import Scenario, check_references_in_envelope
+
+__all__ = ["RunResult", "run_scenario", "FRAME_FIELDS", "FRAME_TOPIC", "reference_schedule",
+           "Termination", "prepare"]
+
+FRAME_TOPIC = "/frame"
+TRUTH_FIELDS = ("u_fps", "w_fps", "q_rad_s", "theta_rad", "h_ft", "vt_fps", "alpha_rad")
+FRAME_FIELDS = TRUTH_FIELDS + ("elevator", "throttle", "h_ref_ft", "vt_ref_fps") + GAIN_FIELDS
+_READ = ("velocities/u-fps", "velocities/w-fps", "velocities/q-rad_sec", "attitude/theta-rad",
+         "position/h-sl-ft", "velocities/vt-fps", "aero/alpha-rad", "position/h-agl-ft")
+
+
+class Termination:
+    GROUND = "ground contact"
+    STALL = "stall"
+    NAN = "non-finite state"
+    NAN_COMMAND = "non-finite command"
+    OVERSPEED = "overspeed"
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """What one run did. `terminated` is None when the run reached its duration."""
+
+    scenario: str
+    controller: str
+    estimator: str
+    aircraft: str
+    seed: int
+    frames: int
+    sim_time_s: float
+    terminated: str | None
+    log: str | None
+    metrics: RunMetrics
+    trim: TrimPoint
+    wall_time_s: float
+    data: dict = field(repr=False, default_factory=dict)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"scenario": self.scenario, "controller": self.controller,
+                "estimator": self.estimator, "aircraft": self.aircraft, "seed": self.seed,
+                "frames": self.frames, "sim_time_s": self.sim_time_s,
+                "terminated": self.terminated, "log": self.log,
+                "metrics": self.metrics.to_dict(), "wall_time_s": self.wall_time_s}
+
+
+def reference_schedule(s: Scenario, t0: TrimPoint, n: int, dt: float) -> tuple[list[float], list[float]]:
+    """Per-frame altitude and airspeed references (ft, ft/s TAS) from the scenario's steps and ramps."""
+    t = np.arange(n) * dt
+    h = np.full(n, t0.h_ft)
+    v = np.full(n, t0.vt_fps)
+    for r in s.references:
+        target = h if r.signal == "h_ft" else v
+        if r.kind == "step" or r.ramp_s <= 0:
+            target += np.where(t >= r.t_s, r.change, 0.0)
+        else:
+            target += r.change * np.clip((t - r.t_s) / r.ramp_s, 0.0, 1.0)
+    return h.tolist(), v.tolist()
+
+
+def _input_schedule(s: Scenario, name: str, n: int, dt: float) -> list[float] | None:
+    """Per-frame held value (change from trim) of an input, NaN where not overridden."""
+    ovs = [o for o in s.overrides if o.input == name]
+    if not ovs:
+        return None
+    t = np.arange(n) * dt
+    out = np.full(n, np.nan)
+    for o in ovs:
+        out[(t >= o.t_s) & (t < o.end_s)] = o.value
+    return out.tolist()
+
+
+def _disturbance_schedule(s: Scenario, kind: str, n: int, dt: float) -> list[float] | None:
+    ds = [d for d in s.disturbances if d.kind == kind]
+    if not ds:
+        return None
+    t = np.arange(n) * dt
+    out = np.zeros(n)
+    for d in ds:
+        out[(t >= d.t_s) & (t < d.t_s + d.duration_s)] += d.amplitude
+    return out.tolist()
+
+
+def _configure(session: JSBSimSession, s: Scenario) -> None:
+    """Mass and atmosphere variations (campaign Monte Carlo) before the trim."""
+    fdm = session.fdm
+    if s.mass.get("pointmass_lbs", 0.0) > 0.0:
+        fdm["inertia/pointmass-weight-lbs"] = s.mass["pointmass_lbs"]
+        fdm["inertia/pointmass-location-X-inches"] = s.mass.get("pointmass_x_in", 0.0) + \
+            fdm["inertia/pointmass-location-X-inches"]
+    if s.atmosphere.get("turbulence_severity", 0):
+        fdm["atmosphere/turb-type"] = 3   # Milspec Tustin
+        fdm["atmosphere/turbulence/milspec/severity"] = s.atmosphere["turbulence_severity"]
+        fdm["atmosphere/turbulence/milspec/windspeed_at_20ft_AGL-fps"] = 15.0
+        fdm["atmosphere/randomseed"] = int(s.seed) & 0x7FFFFFFF
+
+
+def prepare(s: Scenario) -> tuple[AircraftProfile, TrimPoint, LongitudinalModel, JSBSimSession]:
+    """Load the profile, trim and linearise: the session is left trimmed, ready to fly."""
+    profile = load_profile(s.aircraft)
+    session = JSBSimSession(profile, rate_hz=s.rate_hz, seed=s.seed)
+    try:
+        _configure(session, s)
+        t0 = trim(session, altitude_ft=s.altitude_ft, airspeed_kts=s.airspeed_kts, gamma_deg=s.gamma_deg)
+        check_references_in_envelope(s, profile, t0)
+        model = linearise(session, t0)
+    except BaseException:
+        session.close()
+        raise
+    return profile, t0, model, session
+
+
+def default_log_path(s: Scenario, controller: str) -> Path:
+    stem = Path(s.source).stem if s.source else s.name
+    return Path("runs") / f"{stem}-{controller}-seed{s.seed}.mcap"
+
+
+def run_scenario(s: Scenario, *, controller: str | None = None, estimator: str | None = None,
+                 log_path: str | Path | None = None, log: bool = True) -> RunResult:
+    """Fly scenario s on JSBSim and return what happened (metrics from the flown frames).
+
+    Parameters
+    ----------
+    controller, estimator : str, optional
+        Override the scenario's choice.
+    log_path : path, optional
+        Where the MCAP goes (default runs/<scenario>-<controller>-seed<seed>.mcap).
+    log : bool
+        False skips the MCAP (benchmarks of the loop without logging).
+    """
+    wall0 = time.perf_counter()
+    if controller is not None or estimator is not None:
+        changes = {}
+        if controller is not None:
+            changes["scenario.controller"] = controller
+        if estimator is not None:
+            changes["scenario.estimator"] = estimator
+        s = s.with_options(**changes)
+    profile, t0, model, session = prepare(s)
+    try:
+        return _fly(s, profile, t0, model, session, log_path=log_path, log=log, wall0=wall0)
+    finally:
+        session.close()
+
+
+def _fly(s, profile, t0, model, session, *, log_path, log, wall0) -> RunResult:
+    fdm = session.fdm
+    dt = session.dt_s
+    n = s.frames
+    ap = build_autopilot(s.controller, profile, model, dt=dt)
+    if isinstance(ap, JSBSimAltitudeHold):
+        session.check_properties(ap.PROPERTIES, source=f"{profile.path}: jsbsim-ap")
+        ap.attach(fdm)
+    if s.initial:
+        x = list(t0.x)
+        x[0] += s.initial.get("du_fps", 0.0)
+        x[2] += s.initial.get("dq_rad_s", 0.0)
+        x[3] += s.initial.get("dtheta_rad", 0.0)
+        set_state(fdm, x)
+        fdm.run_ic()
+    h_ref, v_ref = reference_schedule(s, t0, n, dt)
+    el_hold = _input_schedule(s, "elevator", n, dt)
+    thr_hold = _input_schedule(s, "throttle", n, dt)
+    el_pulse = _disturbance_schedule(s, "elevator_pulse", n, dt)
+    gust = _disturbance_schedule(s, "vertical_gust", n, dt)
+    base_wind = s.atmosphere.get("wind_down_fps", 0.0)
+    if base_wind:
+        fdm["atmosphere/wind-down-fps"] = base_wind
+
+    nodes = [session.node(p) for p in _READ]
+    g_u, g_w, g_q, g_th, g_h, g_vt, g_al, g_agl = [nd.get_double_value for nd in nodes]
+    set_el = session.node(profile.elevator_cmd).set_double_value
+    set_thr = session.node(profile.throttle_cmd).set_double_value
+    ap_el = session.node("ap/elevator_cmd").get_double_value if isinstance(ap, JSBSimAltitudeHold) else None
+    set_wind = session.node("atmosphere/wind-down-fps").set_double_value if gust else None
+    alpha_max = math.radians(profile.alpha_max_deg)
+    vt_max = profile.vt_max_fps
+    h_min = profile.h_min_agl_ft
+    thr0 = t0.throttle
+    run = fdm.run
+    step = ap.step
+    gains = ap.gains
+    rows: list[tuple] = []
+    append = rows.append
+    t_ns = [int(round(k * 1e9 / s.rate_hz)) for k in range(n)]
+
+    writer = None
+    path = None
+    if log:
+        path = Path(log_path) if log_path is not None else default_log_path(s, s.controller)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        writer = RunLogWriter(path, topics={FRAME_TOPIC: FRAME_FIELDS},
+                              metadata=_metadata(s), attachments=_attachments(s, profile, t0, model, ap))
+    terminated = None
+    k = 0
+    try:
+        write = writer.write if writer is not None else None
+        for k in range(n):
+            u = g_u(); w = g_w(); q = g_q(); th = g_th(); h = g_h(); vt = g_vt(); al = g_al()
+            if u != u or w != w or q != q or th != th or h != h:
+                terminated = Termination.NAN
+                break
+            if g_agl() < h_min:
+                terminated = Termination.GROUND
+                break
+            if al > alpha_max:
+                terminated = Termination.STALL
+                break
+            if vt > vt_max:
+                terminated = Termination.OVERSPEED
+                break
+            hr = h_ref[k]
+            vr = v_ref[k]
+            el, thr = step(u, w, q, th, h, vt, hr, vr)
+            if el_hold is not None and el_hold[k] == el_hold[k]:
+                el = el_hold[k]
+            if thr_hold is not None and thr_hold[k] == thr_hold[k]:
+                thr = thr0 + thr_hold[k]
+            if el_pulse is not None:
+                el += el_pulse[k]
+            if el != el or thr != thr:
+                terminated = Termination.NAN_COMMAND
+                break
+            set_el(el)
+            set_thr(thr)
+            if set_wind is not None:
+                set_wind(base_wind + gust[k])
+            if ap_el is not None:
+                el = ap_el()
+            row = (u, w, q, th, h, vt, al, el, thr, hr, vr) + gains()
+            append(row)
+            if write is not None:
+                write(1, t_ns[k], row)
+            run()
+        else:
+            k = n
+        if writer is not None and terminated is not None:
+            writer.event(t_ns[min(k, n - 1)], "terminated", terminated)
+    finally:
+        if writer is not None:
+            writer.finish()
+    frames = len(rows)
+    data = _columns(rows, dt)
+    metrics = run_metrics(data, commands={"elevator": (profile.elevator_limits[0] - t0.elevator,
+                                                       profile.elevator_limits[1] - t0.elevator),
+                                          "throttle": profile.throttle_limits}) if frames > 2 else None
+    return RunResult(scenario=s.name, controller=s.controller, estimator=s.estimator,
+                     aircraft=s.aircraft, seed=s.seed, frames=frames, sim_time_s=frames * dt,
+                     terminated=terminated, log=str(path) if path else None, metrics=metrics,
+                     trim=t0, wall_time_s=time.perf_counter() - wall0, data=data)
+
+
+def _columns(rows: list[tuple], dt: float) -> dict[str, np.ndarray]:
+    arr = np.array(rows, dtype=float).reshape(len(rows), len(FRAME_FIELDS))
+    data = {"t_s": np.arange(len(rows)) * dt}
+    for i, name in enumerate(FRAME_FIELDS):
+        data[name] = arr[:, i]
+    return data
+
+
+def _metadata(s: Scenario) -> dict[str, str]:
+    return {"scenario_name": s.name, "scenario_source": s.source, "scenario_text": s.text,
+            "seed": str(s.seed), "controller": s.controller, "estimator": s.estimator,
+            "aircraft": s.aircraft, "rate_hz": repr(s.rate_hz), "duration_s": repr(s.duration_s),
+            "scenario_doc": json.dumps(s.doc, sort_keys=True, default=str)}
+
+
+def _attachments(s, profile, t0, model, ap) -> dict[str, Any]:
+    out = {"scenario.toml": s.text, "profile.toml": profile.text, "trim.json": t0.as_dict(),
+           "model.json": model.as_dict()}
+    design = getattr(ap, "design", None)
+    if design is not None:
+        out["lqr.json"] = design.as_dict()
+    return out

@@ -1,0 +1,254 @@
+"""Scenarios: TOML files that say what to fly, validated on load.
+
+A scenario names the aircraft, the trim point, the duration, rate and seed, the controller
+and estimator, reference schedules (steps and ramps of altitude and true airspeed, as
+changes from trim), open-loop overrides (hold or step an input, section 5.2), disturbances
+(elevator pulses as in Fig. 16, vertical gusts through JSBSim's wind), sensor noise and the
+initial conditions. See scenarios/paper/*.toml.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+from autopilot.config import Field, Table, check_table, load_toml
+from autopilot.errors import ConfigError
+
+__all__ = ["Scenario", "Reference", "Override", "Disturbance", "load_scenario", "scenario_from_dict",
+           "CONTROLLERS", "ESTIMATORS", "apply_overrides"]
+
+CONTROLLERS = ("fpid-lqr", "pid-lqr", "fpid", "pid", "jsbsim-ap")
+ESTIMATORS = ("none", "ukf", "aukf")
+_SIGNALS = ("h_ft", "vt_fps")
+_INPUTS = ("elevator", "throttle")
+_DISTURBANCES = ("elevator_pulse", "vertical_gust")
+
+_REFERENCE = Table({
+    "signal": Field(str, choices=_SIGNALS, doc="h_ft or vt_fps"),
+    "kind": Field(str, choices=("step", "ramp")),
+    "t_s": Field(float, lo=0.0, doc="when it starts"),
+    "change": Field(float, doc="change from the value before it (ft or ft/s)"),
+    "ramp_s": Field(float, required=False, default=0.0, lo=0.0, doc="ramp duration"),
+})
+_OVERRIDE = Table({
+    "input": Field(str, choices=_INPUTS),
+    "t_s": Field(float, lo=0.0, doc="from when the input is held"),
+    "end_s": Field(float, required=False, default=math.inf, lo=0.0),
+    "value": Field(float, doc="command as a change from trim (normalised)"),
+})
+_DISTURBANCE = Table({
+    "kind": Field(str, choices=_DISTURBANCES),
+    "t_s": Field(float, lo=0.0),
+    "duration_s": Field(float, positive=True),
+    "amplitude": Field(float, doc="elevator_pulse: normalised command; vertical_gust: ft/s, positive down"),
+})
+_SENSOR = Table({
+    "q_rad_s": Field(float, required=False, default=0.0, lo=0.0),
+    "theta_rad": Field(float, required=False, default=0.0, lo=0.0),
+    "vt_fps": Field(float, required=False, default=0.0, lo=0.0),
+    "h_ft": Field(float, required=False, default=0.0, lo=0.0),
+}, required=False)
+_SCHEMA = Table({
+    "scenario": Table({
+        "name": Field(str),
+        "description": Field(str, required=False, default=""),
+        "aircraft": Field(str, required=False, default="c172p"),
+        "controller": Field(str, required=False, default="fpid-lqr", choices=CONTROLLERS),
+        "estimator": Field(str, required=False, default="none", choices=ESTIMATORS),
+        "duration_s": Field(float, positive=True, hi=3600.0),
+        "rate_hz": Field(float, required=False, default=120.0, lo=10.0, hi=1000.0),
+        "seed": Field(int, required=False, default=0, lo=0, hi=2**63 - 1),
+    }),
+    "trim": Table({
+        "altitude_ft": Field(float),
+        "airspeed_kts": Field(float, doc="calibrated airspeed, knots"),
+        "gamma_deg": Field(float, required=False, default=0.0),
+    }),
+    "reference": Field(list, required=False, default=[], item=dict),
+    "override": Field(list, required=False, default=[], item=dict),
+    "disturbance": Field(list, required=False, default=[], item=dict),
+    "sensors": Table({
+        "noise_std": _SENSOR,
+        "bias": _SENSOR,
+        "noise_scale_after_s": Field(float, required=False, default=math.inf, lo=0.0,
+                                     doc="from this time the noise is scaled by noise_scale"),
+        "noise_scale": Field(float, required=False, default=1.0, lo=0.0),
+    }, required=False),
+    "estimator": Table({
+        "alpha": Field(float, required=False, default=0.5, lo=1e-4, hi=1.0),
+        "process_noise": Field(list, required=False, item=float, length=5, lo=0.0),
+        "measurement_noise": Field(list, required=False, item=float, length=4, lo=0.0),
+    }, required=False),
+    "initial": Table({
+        "du_fps": Field(float, required=False, default=0.0),
+        "dtheta_rad": Field(float, required=False, default=0.0),
+        "dq_rad_s": Field(float, required=False, default=0.0),
+    }, required=False),
+    "mass": Table({
+        "pointmass_lbs": Field(float, required=False, default=0.0, lo=0.0, hi=1000.0),
+        "pointmass_x_in": Field(float, required=False, default=0.0, lo=-200.0, hi=200.0),
+    }, required=False),
+    "atmosphere": Table({
+        "wind_down_fps": Field(float, required=False, default=0.0, lo=-50, hi=50),
+        "turbulence_severity": Field(int, required=False, default=0, lo=0, hi=7),
+    }, required=False),
+})
+
+
+@dataclass(frozen=True)
+class Reference:
+    signal: str
+    kind: str
+    t_s: float
+    change: float
+    ramp_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class Override:
+    input: str
+    t_s: float
+    end_s: float
+    value: float
+
+
+@dataclass(frozen=True)
+class Disturbance:
+    kind: str
+    t_s: float
+    duration_s: float
+    amplitude: float
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated scenario; `text` is the TOML it came from (it goes into the log)."""
+
+    source: str
+    text: str
+    doc: dict
+    name: str
+    description: str
+    aircraft: str
+    controller: str
+    estimator: str
+    duration_s: float
+    rate_hz: float
+    seed: int
+    altitude_ft: float
+    airspeed_kts: float
+    gamma_deg: float
+    references: tuple[Reference, ...] = ()
+    overrides: tuple[Override, ...] = ()
+    disturbances: tuple[Disturbance, ...] = ()
+    noise_std: dict = field(default_factory=dict)
+    bias: dict = field(default_factory=dict)
+    noise_scale_after_s: float = math.inf
+    noise_scale: float = 1.0
+    estimator_options: dict = field(default_factory=dict)
+    initial: dict = field(default_factory=dict)
+    mass: dict = field(default_factory=dict)
+    atmosphere: dict = field(default_factory=dict)
+
+    @property
+    def frames(self) -> int:
+        return int(round(self.duration_s * self.rate_hz))
+
+    def with_options(self, **changes: Any) -> "Scenario":
+        """The same scenario with dotted keys changed (e.g. scenario.controller='pid')."""
+        doc = copy.deepcopy(self.doc)
+        for key, value in changes.items():
+            apply_overrides(doc, {key: value})
+        return scenario_from_dict(doc, source=self.source, text=self.text)
+
+
+def apply_overrides(doc: dict, overrides: Mapping[str, Any]) -> dict:
+    """Set dotted keys in a scenario document in place ("trim.altitude_ft": 3000)."""
+    for dotted, value in overrides.items():
+        parts = dotted.split(".")
+        node = doc
+        for i, part in enumerate(parts[:-1]):
+            if isinstance(node, list):
+                try:
+                    node = node[int(part)]
+                except (ValueError, IndexError):
+                    raise ConfigError(f"key {dotted!r}: {part!r} is not an index of the list "
+                                      f"{'.'.join(parts[:i])}") from None
+            else:
+                node = node.setdefault(part, {})
+        last = parts[-1]
+        if isinstance(node, list):
+            try:
+                node[int(last)] = value
+            except (ValueError, IndexError):
+                raise ConfigError(f"key {dotted!r}: {last!r} is not an index") from None
+        else:
+            node[last] = value
+    return doc
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and validate a scenario file; ConfigError names the file, the key and the value."""
+    doc, text = load_toml(path)
+    return scenario_from_dict(doc, source=str(path), text=text)
+
+
+def scenario_from_dict(doc: Mapping[str, Any], *, source: str, text: str = "") -> Scenario:
+    d = check_table(source, doc, _SCHEMA)
+    sc = d["scenario"]
+    refs = tuple(Reference(**check_table(source, r, _REFERENCE, f"reference[{i}]."))
+                 for i, r in enumerate(d["reference"]))
+    ovs = tuple(Override(**check_table(source, o, _OVERRIDE, f"override[{i}]."))
+                for i, o in enumerate(d["override"]))
+    dists = tuple(Disturbance(**check_table(source, o, _DISTURBANCE, f"disturbance[{i}]."))
+                  for i, o in enumerate(d["disturbance"]))
+    for i, r in enumerate(refs):
+        if r.t_s >= sc["duration_s"]:
+            raise ConfigError(f"{source}: reference[{i}].t_s = {r.t_s!r}: expected a time before "
+                              f"the end of the run (scenario.duration_s = {sc['duration_s']!r})")
+    for i, o in enumerate(ovs):
+        if o.end_s <= o.t_s:
+            raise ConfigError(f"{source}: override[{i}].end_s = {o.end_s!r}: expected a time after "
+                              f"override[{i}].t_s = {o.t_s!r}")
+    if sc["controller"] == "jsbsim-ap" and sc["aircraft"] != "c172x":
+        raise ConfigError(f"{source}: scenario.controller = 'jsbsim-ap': JSBSim's stock altitude "
+                          f"hold exists only on the c172x, not on {sc['aircraft']!r}")
+    sensors = d.get("sensors", {})
+    tr = d["trim"]
+    return Scenario(
+        source=source, text=text, doc=copy.deepcopy(dict(doc)), name=sc["name"],
+        description=sc["description"], aircraft=sc["aircraft"], controller=sc["controller"],
+        estimator=sc["estimator"], duration_s=sc["duration_s"], rate_hz=sc["rate_hz"],
+        seed=sc["seed"], altitude_ft=tr["altitude_ft"], airspeed_kts=tr["airspeed_kts"],
+        gamma_deg=tr["gamma_deg"], references=refs, overrides=ovs, disturbances=dists,
+        noise_std=dict(sensors.get("noise_std", {})), bias=dict(sensors.get("bias", {})),
+        noise_scale_after_s=sensors.get("noise_scale_after_s", math.inf),
+        noise_scale=sensors.get("noise_scale", 1.0),
+        estimator_options=dict(d.get("estimator", {})), initial=dict(d.get("initial", {})),
+        mass=dict(d.get("mass", {})), atmosphere=dict(d.get("atmosphere", {})),
+    )
+
+
+def check_references_in_envelope(s: Scenario, profile, trim) -> None:
+    """Refuse references that would leave the trimmable envelope (checked once trimmed)."""
+    h, vt = trim.h_ft, trim.vt_fps
+    # True/calibrated airspeed ratio at the trim altitude, to compare with the KCAS limits.
+    tas_per_kcas = trim.vt_fps / trim.airspeed_kts
+    vt_lo, vt_hi = profile.airspeed_min_kts * tas_per_kcas, profile.airspeed_max_kts * tas_per_kcas
+    for i, r in enumerate(s.references):
+        if r.signal == "h_ft":
+            h += r.change
+            if not profile.h_min_agl_ft < h <= profile.altitude_max_ft:
+                raise ConfigError(f"{s.source}: reference[{i}].change = {r.change!r}: the altitude "
+                                  f"reference {h:g} ft leaves the {profile.name} envelope "
+                                  f"({profile.h_min_agl_ft:g} to {profile.altitude_max_ft:g} ft)")
+        else:
+            vt += r.change
+            if not vt_lo <= vt <= vt_hi:
+                raise ConfigError(f"{s.source}: reference[{i}].change = {r.change!r}: the airspeed "
+                                  f"reference {vt:.1f} ft/s TAS leaves the {profile.name} envelope "
+                                  f"({vt_lo:.0f} to {vt_hi:.0f} ft/s TAS at {s.altitude_ft:g} ft)")
