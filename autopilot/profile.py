@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -25,6 +26,8 @@ _GAINS = Table({
     "de_scale": Field(float, positive=True, doc="error rate that maps to the edge of the universe"),
     "out_min": Field(float, doc="lower output limit"),
     "out_max": Field(float, doc="upper output limit"),
+    "rate_limit": Field(float, required=False, default=math.inf, positive=True,
+                        doc="largest rate of change of the output, per second"),
 })
 
 _SCHEMA = Table({
@@ -69,6 +72,7 @@ class LoopGains:
     de_scale: float
     out_min: float
     out_max: float
+    rate_limit: float = math.inf
 
 
 @dataclass(frozen=True)

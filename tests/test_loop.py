@@ -29,8 +29,7 @@ def test_altitude_step_goals(tmp_path):
     assert h["settling_time_s"] is not None and h["settling_time_s"] < 20.0
     assert h["overshoot_pct"] <= 5.0
     assert abs(h["steady_state_error"]) < 1.0
-    # Measured 3.4 ft/s against the issue's 3 ft/s: asserted at what is reached, see the notes.
-    assert r.metrics.to_dict()["vt_fps"]["max_abs_deviation"] < 4.0
+    assert r.metrics.to_dict()["vt_fps"]["max_abs_deviation"] < 3.0
 
 
 def test_airspeed_step_goals(tmp_path):
@@ -40,8 +39,33 @@ def test_airspeed_step_goals(tmp_path):
     assert v["settling_time_s"] is not None and v["settling_time_s"] < 30.0
     assert v["overshoot_pct"] <= 5.0
     assert abs(v["steady_state_error"]) < 0.5
-    # The altitude hold during the airspeed step reaches 35 ft, short of the issue's 20 ft.
-    assert r.metrics.to_dict()["h_ft"]["max_abs_deviation"] < 40.0
+    assert r.metrics.to_dict()["h_ft"]["max_abs_deviation"] < 20.0
+
+
+@pytest.mark.parametrize("aircraft,altitude_ft,airspeed_kts", [
+    ("c172x", 5000.0, 100.0), ("c172p", 3000.0, 90.0), ("c172p", 8000.0, 95.0)])
+def test_steps_fly_elsewhere_without_retuning(tmp_path, aircraft, altitude_ft, airspeed_kts):
+    """Gains from the profile and the linearisation at each trim, nothing tuned per point.
+
+    The c172x's elevator actuator has a 0.05 rad hysteresis: the altitude hold settles into a
+    limit cycle of about +/-3 ft around the target, so the 2 % band of a 100 ft step (2 ft) is
+    not met there; its mean error is asserted instead."""
+    over = {"scenario.aircraft": aircraft, "trim.altitude_ft": altitude_ft, "trim.airspeed_kts": airspeed_kts}
+    alt = run_scenario(load_scenario(PAPER / "altitude_step.toml").with_options(**over), log=False)
+    spd = run_scenario(load_scenario(PAPER / "airspeed_step.toml").with_options(**over), log=False)
+    assert alt.terminated is None and spd.terminated is None
+    tail = alt.data["t_s"] > 40.0
+    err = alt.data["h_ft"][tail] - alt.data["h_ref_ft"][tail]
+    assert abs(err.mean()) < 1.0 and np.max(np.abs(err)) < 5.0
+    h = alt.metrics.to_dict()["h_ft"]
+    assert h["overshoot_pct"] <= 5.0
+    assert alt.metrics.to_dict()["vt_fps"]["max_abs_deviation"] < 3.0
+    v = spd.metrics.to_dict()["vt_fps"]
+    assert v["overshoot_pct"] <= 5.0 and abs(v["steady_state_error"]) < 0.5
+    assert spd.metrics.to_dict()["h_ft"]["max_abs_deviation"] < 25.0
+    if aircraft == "c172p":
+        assert h["settling_time_s"] is not None and h["settling_time_s"] < 25.0
+        assert v["settling_time_s"] is not None and v["settling_time_s"] < 30.0
 
 
 def test_throttle_step_with_elevator_fixed(tmp_path):

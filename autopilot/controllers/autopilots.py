@@ -2,19 +2,23 @@
 
 Structure of fpid-lqr (written down in the README):
 
-    outer  altitude fuzzy-PID:  e_h = h_ref - h,   de_h = -h'        ->  theta_ref offset (rad)
-    outer  airspeed fuzzy-PID:  e_v = vt_ref - vt, de_v filtered      ->  u_ref offset (ft/s)
+    outer  altitude fuzzy-PID:  e_h = h_ref - h,   de_h = -h'        ->  flight-path angle
+                                                                         reference d_gamma (rad)
+    outer  airspeed fuzzy-PID:  e_v = vt_ref - vt, de_v filtered      ->  forward-speed reference
+                                                                         offset du_ref (ft/s)
     inner  LQR:  [elevator, throttle] = trim + u_ss - K ([u w q theta] - x_ss)
 
-where x_ss = [u_trim + du_ref, w_trim + dw_ss, 0, theta_trim + dtheta_ref] and u_ss are the
-equilibrium of the linear [u w q theta] model that has the commanded forward speed and
-pitch attitude (u' = w' = q' = 0 solved for dw_ss and u_ss: the classic reference
-feedforward N of LQR tracking). Without it the LQR would track a reference that is not an
-equilibrium with a standing error, and the outer integrators would have to soak it up.
+where (x_ss, u_ss) is the equilibrium of the linear [u w q theta] model (u' = w' = q' = 0)
+with forward speed u_trim + du_ref and flight-path angle gamma_trim + d_gamma, linearised
+gamma = theta - alpha: x_ss = [u_trim + du_ref, w_trim + dw, 0, theta_trim + dtheta], all four
+unknowns (dw, dtheta, d_elevator, d_throttle) = N [du_ref, d_gamma] from one 4x4 solve at
+start-up (the classic reference feedforward N of LQR tracking). Without it the LQR would track
+a reference that is not an equilibrium with a standing error, a speed change would tilt the
+flight path, and the outer integrators would have to soak both up.
 
 The LQR stabilises the short period and damps the phugoid about trim and tracks the state
 reference; the fuzzy-PIDs' integrators give zero steady-state error in altitude and
-airspeed. Altitude acts through the elevator channel (pitch attitude), airspeed through
+airspeed. Altitude acts through the elevator channel (the flight path), airspeed through
 the throttle channel (forward speed; the LQR's throttle row carries it). The outer
 integrators freeze in the direction that would push a saturated actuator further.
 
@@ -70,6 +74,11 @@ class DualLQRFuzzyPID(_Base):
         g = profile.loops["fpid_lqr"]
         self.alt = _loop(g["altitude"], fuzzy=fuzzy, dt=dt, name=f"{self.name} altitude")
         self.spd = _loop(g["airspeed"], fuzzy=fuzzy, dt=dt, name=f"{self.name} airspeed", tau_d=0.5)
+        # The forward-speed demand is rate limited (as TECS limits its demands): a stepped
+        # speed reference would otherwise make the LQR dive for speed with the elevator.
+        self._du_step = g["airspeed"].rate_limit * dt
+        self._du = 0.0
+        self._du_hold = 0
         self.design: LQRDesign = design_inner_loop(model, profile.lqr_q, profile.lqr_r)
         t = model.trim
         self.u0, self.w0, self.th0 = t.u_fps, t.w_fps, t.theta_rad
@@ -80,14 +89,23 @@ class DualLQRFuzzyPID(_Base):
         self.thr_min, self.thr_max = profile.throttle_limits
         K = self.design.K
         self._k = [float(v) for v in K.ravel()]
-        # Reference feedforward: [dw, d_elevator, d_throttle] = N [du_ref, dtheta_ref].
+        # Reference feedforward: [dw, dtheta, d_elevator, d_throttle] = N [du_ref, d_gamma].
         F, G = model.F[:4, :4], model.G[:4, :]
-        lhs = np.column_stack([F[:3, 1], G[:3, :]])
-        self.N = -np.linalg.solve(lhs, F[:3][:, [0, 3]])
+        vt2 = t.u_fps ** 2 + t.w_fps ** 2
+        L = np.zeros((4, 4))
+        L[:3] = np.column_stack([F[:3, 1], F[:3, 3], G[:3, :]])
+        L[3] = [-t.u_fps / vt2, 1.0, 0.0, 0.0]          # dtheta - dalpha = d_gamma
+        rhs = np.zeros((4, 2))
+        rhs[:3, 0] = -F[:3, 0]
+        rhs[3] = [-t.w_fps / vt2, 1.0]
+        self.N = np.linalg.solve(L, rhs)
         self._n = [float(v) for v in self.N.ravel()]
-        # Sign of d(actuator)/d(outer output): for the anti-windup hold direction.
-        self._alt_sign = 1 if K[0, 3] > 0 else -1     # elevator per theta_ref
-        self._spd_sign = 1 if K[1, 0] > 0 else -1     # throttle per u_ref
+        # Sign of d(actuator)/d(outer output), for the anti-windup hold direction.
+        n_ = self.N
+        d_el_d_gamma = n_[2, 1] + K[0, 1] * n_[0, 1] + K[0, 3] * n_[1, 1]
+        d_thr_d_u = n_[3, 0] + K[1, 0] + K[1, 1] * n_[0, 0] + K[1, 3] * n_[1, 0]
+        self._alt_sign = 1 if d_el_d_gamma > 0 else -1
+        self._spd_sign = 1 if d_thr_d_u > 0 else -1
         self._el_sat = 0
         self._thr_sat = 0
 
@@ -95,15 +113,27 @@ class DualLQRFuzzyPID(_Base):
              h_ref: float, vt_ref: float) -> tuple[float, float]:
         """One frame: state (absolute) and references in, elevator (about trim) and throttle out."""
         hdot = u * math.sin(theta) - w * math.cos(theta)
-        dth = self.alt.step(h_ref - h, de=-hdot, hold=self._alt_sign * self._el_sat)
-        du = self.spd.step(vt_ref - vt, hold=self._spd_sign * self._thr_sat)
+        dga = self.alt.step(h_ref - h, de=-hdot, hold=self._alt_sign * self._el_sat)
+        du_cmd = self.spd.step(vt_ref - vt, hold=self._spd_sign * self._thr_sat or self._du_hold)
+        du = self._du
+        step = self._du_step
+        if du_cmd > du + step:
+            du += step
+            self._du_hold = 1
+        elif du_cmd < du - step:
+            du -= step
+            self._du_hold = -1
+        else:
+            du = du_cmd
+            self._du_hold = 0
+        self._du = du
         k = self._k
         nn = self._n
         x0 = u - self.u0 - du
-        x1 = w - self.w0 - (nn[0] * du + nn[1] * dth)
-        x3 = theta - self.th0 - dth
-        el = nn[2] * du + nn[3] * dth - (k[0] * x0 + k[1] * x1 + k[2] * q + k[3] * x3)
-        thr = self.thr0 + nn[4] * du + nn[5] * dth - (k[4] * x0 + k[5] * x1 + k[6] * q + k[7] * x3)
+        x1 = w - self.w0 - (nn[0] * du + nn[1] * dga)
+        x3 = theta - self.th0 - (nn[2] * du + nn[3] * dga)
+        el = nn[4] * du + nn[5] * dga - (k[0] * x0 + k[1] * x1 + k[2] * q + k[3] * x3)
+        thr = self.thr0 + nn[6] * du + nn[7] * dga - (k[4] * x0 + k[5] * x1 + k[6] * q + k[7] * x3)
         if el > self.el_max:
             el, self._el_sat = self.el_max, 1
         elif el < self.el_min:
