@@ -8,7 +8,7 @@ centroid defuzzification.
 
 The centroid is computed in closed form, not on a sampled output universe: the sets form a
 trapezoid partition in which only neighbours overlap, so the aggregated set is piecewise
-linear with kinks that can be located exactly on every ramp (see `FuzzyEngine`). A sampled
+linear with kinks that can be located exactly on every ramp (`aggregated_centroid`). A sampled
 universe converges to this value (error O(h**2) in the sampling step h, about 1e-4 at
 h = 0.005); scikit-fuzzy is the oracle in the tests.
 
@@ -38,6 +38,7 @@ __all__ = [
     "parse_rule_table",
     "load_rule_table",
     "FuzzyEngine",
+    "aggregated_centroid",
     "FuzzySurface",
     "DEFAULT_GRID_POINTS",
     "SURFACE_ERROR_BOUND",
@@ -303,10 +304,7 @@ class FuzzyEngine:
     the largest strength among the rules concluding it (implication = min, aggregation = max);
     the output is the centroid of the aggregated set.
 
-    The centroid is exact: on a plateau of set k the aggregated membership is the clip level
-    ``W_k``; on the ramp between sets k and k + 1, in ``t in [0, 1]`` along the ramp, it is
-    ``max(min(A, 1 - t), min(B, t))`` with ``A = W_k``, ``B = W_{k+1}``, whose area and first
-    moment have a closed form (the two pieces cross once, at ``t*``).
+    The centroid is exact, in closed form (`aggregated_centroid`).
 
     Parameters
     ----------
@@ -325,6 +323,11 @@ class FuzzyEngine:
         partition: Partition = DEFAULT_PARTITION,
         output_partition: Partition | None = None,
     ) -> None:
+        if not isinstance(rules, RuleTable):
+            raise ConfigError(f"FuzzyEngine rules = {rules!r}; expected a RuleTable")
+        for name, sets in (("partition", partition), ("output_partition", output_partition)):
+            if not isinstance(sets, Partition) and (sets is not None or name == "partition"):
+                raise ConfigError(f"FuzzyEngine {name} = {sets!r}; expected a Partition")
         self.rules = rules
         self.partition = partition
         self.output_partition = partition if output_partition is None else output_partition
@@ -336,15 +339,10 @@ class FuzzyEngine:
             order = np.argsort(cons[:, o], kind="stable")
             sets, starts = np.unique(cons[order, o], return_index=True)
             self._groups.append((order, sets, starts))
-        plateaus = self.output_partition.plateaus
-        ramps = self.output_partition.ramps
-        self._Lp = plateaus[:, 1] - plateaus[:, 0]
-        self._Lp_mid = self._Lp * plateaus.mean(axis=1)
-        self._Lr = ramps[:, 1] - ramps[:, 0]
-        self._Lr_p = self._Lr * ramps[:, 0]
-        self._Lr2 = self._Lr**2
-        single = self._centroid(np.eye(_N_SETS))
-        #: Centroids of NB and of PB fully fired: the bounds of every output.
+        self._coefficients = _centroid_coefficients(self.output_partition)
+        single = _centroid_kernel(np.eye(_N_SETS), self._coefficients)
+        #: Centroids of NB and of PB fired alone and fully: the bounds of every output for
+        #: sets like the default ones (whose PB centroid lies on the PB plateau).
         self.output_range: tuple[float, float] = (float(single[0]), float(single[-1]))
 
     def strengths(self, e: ArrayLike, de: ArrayLike) -> NDArray[np.float64]:
@@ -378,7 +376,8 @@ class FuzzyEngine:
             dKp, dKi, dKd, each within `output_range`.
         """
         W, shape = self._strengths(e, de)
-        out = np.stack([self._centroid(W[o]) for o in range(len(GAINS))], axis=-1)
+        c = self._coefficients
+        out = np.stack([_centroid_kernel(W[o], c) for o in range(len(GAINS))], axis=-1)
         return out.reshape(shape + (len(GAINS),))
 
     def _strengths(
@@ -403,29 +402,83 @@ class FuzzyEngine:
             W[o, sets] = np.maximum.reduceat(w[order], starts, axis=0)
         return W, e.shape
 
-    def _centroid(self, W: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Centroid of the aggregated set for clip levels W, (7, M) -> (M,)."""
-        area = self._Lp @ W
-        moment = self._Lp_mid @ W
-        A = W[:-1]
-        B = W[1:]
-        # The falling piece min(A, 1 - t) and the rising piece min(B, t) cross once, at the
-        # level min(A, B, 1/2): at t = A, at t = 1 - B, or at t = 1/2 (ties give equal areas).
-        ts = np.where(A < np.minimum(B, 0.5), A, np.where(B < np.minimum(A, 0.5), 1.0 - B, 0.5))
-        # [0, ts]: min(A, 1 - t), flat at A up to t1 = 1 - A, then 1 - t.
-        t1 = np.minimum(ts, 1.0 - A)
-        s2 = ts * ts - t1 * t1
-        s3 = ts**3 - t1**3
-        a_t = A * t1 + (ts - t1) - 0.5 * s2
-        m_t = 0.5 * A * t1 * t1 + 0.5 * s2 - s3 / 3.0
-        # [ts, 1]: min(B, t), rising as t up to t2 = B, then flat at B.
-        t2 = np.maximum(ts, B)
-        a_t += 0.5 * (t2 * t2 - ts * ts) + B * (1.0 - t2)
-        m_t += (t2**3 - ts**3) / 3.0 + 0.5 * B * (1.0 - t2 * t2)
-        # Back to the universe: y = p + L t.
-        area += self._Lr @ a_t
-        moment += self._Lr_p @ a_t + self._Lr2 @ m_t
-        return moment / area
+
+def aggregated_centroid(
+    W: ArrayLike, *, partition: Partition = DEFAULT_PARTITION
+) -> NDArray[np.float64]:
+    """Centroid of the aggregated output set ``max_k min(W_k, mu_k(y))``, in closed form.
+
+    On the plateau of set k the aggregated membership is ``W_k``; on the ramp ``[p, q]``
+    from set k to set k + 1, with ``t = (y - p) / (q - p)``, it is
+    ``max(min(A, 1 - t), min(B, t))`` (``A = W_k``, ``B = W_{k+1}``): a falling and a rising
+    piece that cross once, so its area and first moment are sums of exact integrals of
+    constants and linear pieces.
+
+    Parameters
+    ----------
+    W : (..., 7) array_like
+        Clip level of each output set, in [0, 1], not all zero.
+    partition : Partition
+        The output sets.
+
+    Returns
+    -------
+    (...) ndarray
+        The centroid, in ``[-1, 1]``.
+
+    Raises
+    ------
+    ConfigError
+        W has the wrong shape, values outside [0, 1] or an all-zero row.
+    """
+    W = np.asarray(W, dtype=float)
+    if W.ndim == 0 or W.shape[-1] != _N_SETS:
+        raise ConfigError(f"aggregated_centroid: W has shape {W.shape}; expected (..., 7)")
+    flat = W.reshape(-1, _N_SETS)
+    if not ((flat >= 0.0) & (flat <= 1.0)).all():
+        raise ConfigError("aggregated_centroid: W has values outside [0, 1]; expected clip levels")
+    if not flat.any(axis=1).all():
+        raise ConfigError(
+            "aggregated_centroid: W has an all-zero row; the centroid of an empty set is undefined"
+        )
+    return _centroid_kernel(flat.T, _centroid_coefficients(partition)).reshape(W.shape[:-1])
+
+
+def _centroid_coefficients(partition: Partition) -> tuple[NDArray[np.float64], ...]:
+    """Plateau and ramp lengths and lever arms of `_centroid_kernel`."""
+    plateaus = partition.plateaus
+    ramps = partition.ramps
+    Lp = plateaus[:, 1] - plateaus[:, 0]
+    Lr = ramps[:, 1] - ramps[:, 0]
+    return (Lp, Lp * plateaus.mean(axis=1), Lr, Lr * ramps[:, 0], Lr**2)
+
+
+def _centroid_kernel(
+    W: NDArray[np.float64], coefficients: tuple[NDArray[np.float64], ...]
+) -> NDArray[np.float64]:
+    """`aggregated_centroid` for (7, M) clip levels (inputs last: contiguous ufuncs) -> (M,)."""
+    Lp, Lp_mid, Lr, Lr_p, Lr2 = coefficients
+    area = Lp @ W
+    moment = Lp_mid @ W
+    A = W[:-1]
+    B = W[1:]
+    # The falling piece min(A, 1 - t) and the rising piece min(B, t) cross once, at the
+    # level min(A, B, 1/2): at t = A, at t = 1 - B, or at t = 1/2 (ties give equal areas).
+    ts = np.where(A < np.minimum(B, 0.5), A, np.where(B < np.minimum(A, 0.5), 1.0 - B, 0.5))
+    # [0, ts]: min(A, 1 - t), flat at A up to t1 = 1 - A, then 1 - t.
+    t1 = np.minimum(ts, 1.0 - A)
+    s2 = ts * ts - t1 * t1
+    s3 = ts**3 - t1**3
+    a_t = A * t1 + (ts - t1) - 0.5 * s2
+    m_t = 0.5 * A * t1 * t1 + 0.5 * s2 - s3 / 3.0
+    # [ts, 1]: min(B, t), rising as t up to t2 = B, then flat at B.
+    t2 = np.maximum(ts, B)
+    a_t += 0.5 * (t2 * t2 - ts * ts) + B * (1.0 - t2)
+    m_t += (t2**3 - ts**3) / 3.0 + 0.5 * B * (1.0 - t2 * t2)
+    # Back to the universe: y = p + L t.
+    area += Lr @ a_t
+    moment += Lr_p @ a_t + Lr2 @ m_t
+    return moment / area
 
 
 #: Grid points per axis of the default surface: step 0.005 on [-1, 1], so every knot of
@@ -456,7 +509,8 @@ class FuzzySurface:
     values : (n, n, 3) ndarray, read-only
         ``values[i, j] = engine.evaluate(x[i], x[j])`` with ``x = linspace(-1, 1, n)``.
     output_range : tuple of float
-        The engine's output bounds.
+        Smallest and largest grid value: bilinear interpolation stays within them, so every
+        `lookup` does.
     """
 
     def __init__(self, engine: FuzzyEngine, *, n: int = DEFAULT_GRID_POINTS) -> None:
@@ -465,7 +519,6 @@ class FuzzySurface:
         self.engine = engine
         self.n = n
         self.h = 2.0 / (n - 1)
-        self.output_range = engine.output_range
         x = np.linspace(-1.0, 1.0, n)
         values = np.empty((n, n, len(GAINS)))
         # Chunks of about 4096 nodes keep the intermediates in cache (measured fastest).
@@ -474,6 +527,7 @@ class FuzzySurface:
             values[i : i + rows] = engine.evaluate(x[i : i + rows, None], x[None, :])
         values.flags.writeable = False
         self.values = values
+        self.output_range: tuple[float, float] = (float(values.min()), float(values.max()))
         # Row-major flat lists of Python floats: indexing them is the cheapest read in CPython.
         self._p = _float_list(values[:, :, 0])
         self._i = _float_list(values[:, :, 1])
@@ -562,5 +616,5 @@ def _float_list(a: NDArray[np.float64]) -> list[float]:
 
 @functools.lru_cache(maxsize=1)
 def default_surface() -> FuzzySurface:
-    """The surface of Table 3 on `DEFAULT_PARTITION` at `DEFAULT_GRID_POINTS`, built once a process."""
+    """Table 3 on `DEFAULT_PARTITION` at `DEFAULT_GRID_POINTS`, built once a process."""
     return FuzzySurface(FuzzyEngine(load_rule_table()))

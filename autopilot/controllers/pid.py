@@ -112,7 +112,9 @@ class PID:
             if isinstance(value, bool) or not isinstance(value, (int, float)) or value != value:
                 raise ConfigError(f"{name} {label} = {value!r}; expected a number (or +-inf)")
         if not u_min < u_max:
-            raise ConfigError(f"{name} limits u_min = {u_min!r}, u_max = {u_max!r}; expected u_min < u_max")
+            raise ConfigError(
+                f"{name} limits u_min = {u_min!r}, u_max = {u_max!r}; expected u_min < u_max"
+            )
         self.u_min = float(u_min)
         self.u_max = float(u_max)
         self.k0 = gains
