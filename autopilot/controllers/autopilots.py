@@ -196,10 +196,12 @@ class JSBSimAltitudeHold(_Base):
 
     def attach(self, fdm) -> None:
         self.fdm = fdm
+        # The stock hold compares its setpoint with position/h-agl-ft: convert from MSL.
+        self.terrain_ft = fdm["position/h-sl-ft"] - fdm["position/h-agl-ft"]
         fdm["ap/altitude_hold"] = 1.0
 
     def step(self, u, w, q, theta, h, vt, h_ref, vt_ref):
-        self.fdm["ap/altitude_setpoint"] = h_ref
+        self.fdm["ap/altitude_setpoint"] = h_ref - self.terrain_ft
         thr = self.thr0 + self.spd.step(vt_ref - vt)
         return 0.0, min(max(thr, self.thr_min), self.thr_max)
 
