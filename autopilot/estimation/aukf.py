@@ -1,0 +1,490 @@
+"""The fuzzy-adaptive UKF of the paper's Table 2, read as a bounded, numerically sound filter.
+
+How Table 2 is read
+-------------------
+Table 2 runs, each frame: the residual v_k = z_k - zhat_k; a "degree of divergence" (DOD)
+made of a mean mu = (1/n) sum_i v_i and a covariance xi = v_k^T v_k / n; a fuzzy system with
+inputs (mu, xi) whose output is a "softening factor" alpha; then R_k = R alpha^-2(k+1),
+Q_k = Q alpha^-2(k+1), P_k|k-1 <- alpha^2k P_k|k-1, and the Table 1 update with
+P_k|k-1 = alpha^2 sum Wc dX dX^T + Q, P_vv = alpha^2k sum Wc dZ dZ^T + alpha^-2 R,
+P_xz = alpha^2k sum Wc dX dZ^T.
+
+Those formulas are the fading-memory (exponentially weighted) Kalman filter written twice
+over and garbled: alpha^-2(k+1) is the product of k + 1 per-frame factors alpha^-2, which
+grows or vanishes without bound for any constant alpha != 1, and the mean and covariance mix
+rad/s, rad, ft/s and ft in one sum. What is kept, and what is changed:
+
+1. Innovation: v_k = z_k - zhat_k, as Table 2. It is whitened by the innovation covariance,
+   e_k = L_S^-1 v_k with S = L_S L_S^T (the factor the gain already needs), so channels of
+   different units weigh alike and a consistent filter gives e_k ~ N(0, I).
+2. DOD, over a sliding window of the last N frames (``window_frames``) instead of one
+   frame's components:
+
+   - covariance  xi = sum_k |e_k - ebar|^2 / (m (N - 1)): the innovation spread over what
+     the filter predicted; 1 when the filter is consistent;
+   - mean        mu = sqrt(N / m) |ebar| / sqrt(xi): the window mean as a t-statistic, about
+     1 for a white innovation of any level and large when the innovation is biased or slowly
+     correlated (the estimate lags: the model diverges).
+
+3. Fuzzy system: zero-order Sugeno, trapezoid sets (mu: Z M B; xi: L Z H VH), product AND,
+   weighted average; two outputs from the same 3 x 4 rule table (``RULES_R``,
+   ``RULES_FADING``, kept as data to read beside this text):
+
+   - d in [-1, 1], the per-frame change of the measurement-noise factor. Table 2's R_k is a
+     product of per-frame factors; here each frame multiplies it by exp(eta d) with
+     eta = ``rate_per_s`` * dt, and the product is clipped to
+     [``r_scale_min``, ``r_scale_max``] (default [1, 16]): R_k = s_k R, the *adaptive
+     factor* s_k. Spread above prediction with no bias (the sensors got noisier) raises
+     s_k; spread below it lowers s_k back towards its lower bound (the noise went back
+     down); a biased window leaves it alone (the sensors are not to blame). The default
+     lower bound 1 never trusts the sensors more than their nominal R: a spread below
+     prediction more often means Q is too large than that the sensors beat their data.
+   - f in [0, 1], the fading factor phi_k = 1 + f (``fading_max`` - 1) in
+     [1, ``fading_max``], Table 2's alpha^2 of the Update row: P_k|k-1 = phi sum Wc dX dX^T
+     + Q. Only a biased window (mu large) fades the memory, so the filter trusts the model
+     less when the model, not the noise, diverges.
+
+   Both outputs are convex combinations of the rule consequents, so d and f (hence phi)
+   are bounded by construction, and the product s is bounded by its clip.
+4. The factors computed at frame k apply from frame k + 1, so the innovation is whitened by
+   the same S that the update used and one frame costs one Cholesky of P_k|k-1 and one of S
+   (at 120 Hz the lag is 8 ms against a 1 s window). The measurement sigma points are redrawn
+   from the faded P_k|k-1, which carries Table 2's alpha^2k factor into P_vv and P_xz.
+5. Adaptation starts when the window is first full; before, s = phi = 1 and the AUKF is the
+   UKF exactly. Q is not scaled: Table 2's Update row adds Q unscaled, and the fading factor
+   already inflates the propagated spread.
+
+Symbols: Table 1's sigma-point spread is ``alpha`` (as in ``ukf.py``); Table 2's softening
+factor is split into ``adaptive_factor`` (s, on R) and ``fading_factor`` (phi, on P).
+
+What it buys, and its limits (tests/test_aukf.py)
+-------------------------------------------------
+Sensor noise std doubled mid-run, pooled RMS estimate error AUKF / UKF after the change:
+0.89-0.93 on a linear plant with the filter's own model, 0.75-0.78 on JSBSim's c172p flown
+open loop with its linearisation as the model; 1.00 before the change in both. s settles
+near 4, the true variance ratio, within about 2 s, and comes back to 1 about 2 s after the
+noise does. On the c172p with Q eleven times too small (the model mismatch then dominates),
+the fading factor is what helps: error ratio 0.77 before the noise step and 0.85 after it
+with ``fading_max`` = 1.05, against 1.00 and 1.20 with fading off (raising R alone then
+makes the lag worse). Limits: the innovation alone cannot tell
+a noisier sensor from a zero-mean process disturbance (turbulence is read as sensor noise,
+and the filter then lags); a large *persistent* unmodelled input keeps the window biased and
+the memory fading, which trades lag for noise: an elevator offset of 0.1 (0.04 rad) unknown
+to the filter, on the linear plant, made the AUKF's error 2.7 times the UKF's (1.02-1.03
+times for an offset of 0.02); a bias state would be the cure, not a factor.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+from numba import njit
+
+from autopilot.errors import EstimatorError
+from autopilot.estimation import sensors as _sensors
+from autopilot.estimation import ukf as _ukf
+from autopilot.estimation.sensors import DEFAULT_CHANNELS, _drop_stale_kernel_cache
+from autopilot.estimation.ukf import (
+    UnscentedKalmanFilter,
+    _model_views,
+    _predict_core,
+    _state_views,
+    _update_core,
+)
+
+# The AUKF kernel compiles ukf.py's and sensors.py's kernels in (see the helper).
+_drop_stale_kernel_cache(__file__, [_sensors.__file__, _ukf.__file__])
+
+__all__ = [
+    "MU_SETS",
+    "XI_SETS",
+    "RULES_R",
+    "RULES_FADING",
+    "AdaptationConfig",
+    "trapezoid",
+    "fuzzy_adaptation",
+    "AdaptiveUnscentedKalmanFilter",
+]
+
+_INF = math.inf
+
+# Trapezoids (a, b, c, d): 0 below a, up to 1 at b, 1 to c, down to 0 at d. Adjacent sets
+# cross at half height, so every input fires at least one rule and the firing sums to 1.
+MU_SETS: tuple[tuple[float, float, float, float], ...] = (
+    (-_INF, -_INF, 1.5, 2.5),   # Z: a white innovation (|t| below about 1.5)
+    (1.5, 2.5, 2.5, 3.5),       # M: a bias begins to show
+    (2.5, 3.5, _INF, _INF),     # B: biased or lagging: the model diverges
+)
+"""Fuzzy sets Z, M, B of the DOD mean mu (a t-statistic, about 1 when consistent)."""
+
+XI_SETS: tuple[tuple[float, float, float, float], ...] = (
+    (-_INF, -_INF, 0.6, 1.0),   # L: less spread than predicted
+    (0.6, 1.0, 1.0, 1.5),       # Z: as predicted
+    (1.0, 1.5, 1.5, 3.0),       # H: more than predicted
+    (1.5, 3.0, _INF, _INF),     # VH: much more (noise std up by 1.7 or more)
+)
+"""Fuzzy sets L, Z, H, VH of the DOD covariance xi (1 when consistent)."""
+
+# Rows: mu in Z, M, B; columns: xi in L, Z, H, VH.
+RULES_R: tuple[tuple[float, ...], ...] = (
+    (-1.0, 0.0, 0.5, 1.0),
+    (-0.5, 0.0, 0.25, 0.5),
+    (0.0, 0.0, 0.0, 0.0),
+)
+"""Consequent d (change of log R factor, in [-1, 1]) of each (mu, xi) rule."""
+
+RULES_FADING: tuple[tuple[float, ...], ...] = (
+    (0.0, 0.0, 0.0, 0.0),
+    (0.25, 0.25, 0.25, 0.25),
+    (1.0, 1.0, 1.0, 1.0),
+)
+"""Consequent f (fraction of the fading range, in [0, 1]) of each (mu, xi) rule."""
+
+
+@dataclass(frozen=True)
+class AdaptationConfig:
+    """Bounds and rates of the fuzzy adaptation (Table 2, as read in the module docstring).
+
+    Attributes
+    ----------
+    window_frames : int
+        Sliding window of the DOD, in frames (120 = 1 s at 120 Hz).
+    rate_per_s : float
+        Largest rate of change of ln(s) per second (fuzzy output d = +-1).
+    r_scale_min, r_scale_max : float
+        Bounds of the adaptive factor s on R; 1 must lie within them.
+    fading_max : float
+        Upper bound of the fading factor phi on the predicted covariance (lower bound 1).
+    """
+
+    window_frames: int = 120
+    rate_per_s: float = 1.0
+    r_scale_min: float = 1.0
+    r_scale_max: float = 16.0
+    fading_max: float = 1.05
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.window_frames, int) and self.window_frames >= 2):
+            raise EstimatorError(f"window_frames must be an int >= 2; got "
+                                 f"{self.window_frames!r}")
+        if not (math.isfinite(self.rate_per_s) and self.rate_per_s >= 0):
+            raise EstimatorError(f"rate_per_s must be finite and >= 0; got "
+                                 f"{self.rate_per_s!r}")
+        if not (0 < self.r_scale_min <= 1.0 <= self.r_scale_max < _INF):
+            raise EstimatorError(f"r_scale bounds must satisfy 0 < min <= 1 <= max < inf; "
+                                 f"got [{self.r_scale_min!r}, {self.r_scale_max!r}]")
+        if not (1.0 <= self.fading_max < _INF):
+            raise EstimatorError(f"fading_max must be finite and >= 1; got "
+                                 f"{self.fading_max!r}")
+
+
+def trapezoid(x: float, abcd: Sequence[float]) -> float:
+    """Membership of x in the trapezoid (a, b, c, d); a = b or c = d make a shoulder."""
+    a, b, c, d = abcd
+    if x < a or x > d:
+        return 0.0
+    if x < b:
+        return (x - a) / (b - a)
+    if x <= c:
+        return 1.0
+    if x < d:
+        return (d - x) / (d - c)
+    return 0.0
+
+
+def fuzzy_adaptation(mu: float, xi: float) -> tuple[float, float]:
+    """The Sugeno system of Table 2's softening factor: (mu, xi) -> (d, f).
+
+    Parameters
+    ----------
+    mu : float
+        DOD mean (t-statistic of the whitened innovation window), >= 0.
+    xi : float
+        DOD covariance (innovation spread over prediction), >= 0.
+
+    Returns
+    -------
+    d : float
+        Change of the log R factor per unit rate, in [-1, 1].
+    f : float
+        Fraction of the fading range, in [0, 1].
+    """
+    num_d = num_f = den = 0.0
+    for i, mu_set in enumerate(MU_SETS):
+        a = trapezoid(mu, mu_set)
+        if a == 0.0:
+            continue
+        for j, xi_set in enumerate(XI_SETS):
+            w = a * trapezoid(xi, xi_set)
+            num_d += w * RULES_R[i][j]
+            num_f += w * RULES_FADING[i][j]
+            den += w
+    if not den > 0.0:  # only for a NaN input: no rule fires, change nothing
+        return 0.0, 0.0
+    return num_d / den, num_f / den
+
+
+@njit(cache=True)
+def _trapezoid(x, a, b, c, d):  # pragma: no cover - compiled
+    if x < a or x > d:
+        return 0.0
+    if x < b:
+        return (x - a) / (b - a)
+    if x <= c:
+        return 1.0
+    if x < d:
+        return (d - x) / (d - c)
+    return 0.0
+
+
+@njit(cache=True)
+def _fuzzy_views(fuzzy, ring):  # pragma: no cover - compiled
+    """Views of the packed fuzzy buffer: params, mu sets, xi sets, the two rule tables."""
+    a, b = ring[0], ring[1]
+    o = 4
+    params = fuzzy[0:o]
+    mf_mu = fuzzy[o:o + 4 * a].reshape((a, 4))
+    o += 4 * a
+    mf_xi = fuzzy[o:o + 4 * b].reshape((b, 4))
+    o += 4 * b
+    rules_r = fuzzy[o:o + a * b].reshape((a, b))
+    o += a * b
+    rules_f = fuzzy[o:o + a * b].reshape((a, b))
+    return params, mf_mu, mf_xi, rules_r, rules_f
+
+
+@njit(cache=True)
+def _memory_views(memory, ring, m):  # pragma: no cover - compiled
+    """Views of the packed adaptation memory: [s, phi, mu, xi] and the (N, m) window."""
+    N = ring[2]
+    return memory[0:4], memory[4:4 + N * m].reshape((N, m))
+
+
+@njit(cache=True)
+def _adapt_core(v, Ls, window, ring, adapt, params, mf_mu, mf_xi, rules_r, rules_f
+                ):  # pragma: no cover - compiled
+    """Whiten v, push it into the window, and update adapt = [s, phi, mu, xi] in place."""
+    m = v.shape[0]
+    N = window.shape[0]
+    head = ring[4]
+    # e = Ls^-1 v by forward substitution.
+    for j in range(m):
+        t = v[j]
+        for k in range(j):
+            t -= Ls[j, k] * window[head, k]
+        window[head, j] = t / Ls[j, j]
+    ring[4] = (head + 1) % N
+    if ring[3] < N:
+        ring[3] += 1
+    if ring[3] < N:
+        return
+    ebar = np.zeros(m)
+    for r in range(N):
+        for j in range(m):
+            ebar[j] += window[r, j]
+    for j in range(m):
+        ebar[j] /= N
+    ss = 0.0
+    for r in range(N):
+        for j in range(m):
+            t = window[r, j] - ebar[j]
+            ss += t * t
+    xi = ss / (m * (N - 1))
+    e2 = 0.0
+    for j in range(m):
+        e2 += ebar[j] * ebar[j]
+    mu = math.sqrt(N / m * e2 / max(xi, 1e-12))
+    num_d = 0.0
+    num_f = 0.0
+    den = 0.0
+    for i in range(mf_mu.shape[0]):
+        a = _trapezoid(mu, mf_mu[i, 0], mf_mu[i, 1], mf_mu[i, 2], mf_mu[i, 3])
+        if a == 0.0:
+            continue
+        for j in range(mf_xi.shape[0]):
+            w = a * _trapezoid(xi, mf_xi[j, 0], mf_xi[j, 1], mf_xi[j, 2], mf_xi[j, 3])
+            num_d += w * rules_r[i, j]
+            num_f += w * rules_f[i, j]
+            den += w
+    # The sets cover [0, inf), so den > 0 unless mu is NaN (an overflowing innovation).
+    d = num_d / den if den > 0.0 else 0.0
+    f = num_f / den if den > 0.0 else 0.0
+    eta, s_min, s_max, phi_max = params[0], params[1], params[2], params[3]
+    s = adapt[0] * math.exp(eta * d)
+    adapt[0] = min(max(s, s_min), s_max)
+    adapt[1] = 1.0 + f * (phi_max - 1.0)
+    adapt[2] = mu
+    adapt[3] = xi
+
+
+@njit(cache=True)
+def _aukf_frame(z, u, x, x_new, state, model, ints, fuzzy, memory, ring
+                ):  # pragma: no cover - compiled
+    """One AUKF frame: faded predict, R-scaled update, then the Table 2 adaptation."""
+    Ad, Bd, x_trim, u_trim, Q, R, Wm, Wc, c2 = _model_views(model, ints)
+    P, K, S, v, z_pred = _state_views(state, ints)
+    params, mf_mu, mf_xi, rules_r, rules_f = _fuzzy_views(fuzzy, ring)
+    n = x.shape[0]
+    m = z.shape[0]
+    adapt, window = _memory_views(memory, ring, m)
+    x_pred = np.empty(n)
+    P_pred = np.empty((n, n))
+    status = _predict_core(x, P, u, Ad, Bd, x_trim, u_trim, Q, Wm, Wc, c2[0], adapt[1],
+                           x_pred, P_pred)
+    if status != 0:
+        return status
+    P_new = np.empty((n, n))
+    Ls = np.empty((m, m))
+    status = _update_core(x_pred, P_pred, z, R, adapt[0], ints[3:], Wm, Wc, c2[0],
+                          x_new, P_new, K, S, v, z_pred, Ls)
+    if status != 0:
+        return status
+    for i in range(n):
+        for j in range(n):
+            P[i, j] = P_new[i, j]
+    _adapt_core(v, Ls, window, ring, adapt, params, mf_mu, mf_xi, rules_r, rules_f)
+    return 0
+
+
+class AdaptiveUnscentedKalmanFilter(UnscentedKalmanFilter):
+    """Table 2's fuzzy-adaptive UKF (module docstring) on the model of ``UnscentedKalmanFilter``.
+
+    Parameters
+    ----------
+    F, G, dt_s, x_trim, u_trim, P0, Q, R, x0, alpha, beta, kappa, channels, compiled
+        As ``UnscentedKalmanFilter``.
+    adaptation : AdaptationConfig
+        Window, rate and bounds of the adaptation.
+    adaptive : bool
+        False freezes s = phi = 1: the filter is then the plain UKF.
+
+    Attributes
+    ----------
+    adaptive_factor : float
+        s_k, the factor on R applied from the next frame, in [r_scale_min, r_scale_max].
+    fading_factor : float
+        phi_k, the factor on the predicted spread applied from the next frame, in
+        [1, fading_max].
+    dod_mean, dod_covariance : float
+        The last DOD inputs mu and xi (0 and 1 until the window is full).
+    innovation : (m,) ndarray
+        The last innovation v_k = z_k - zhat_k.
+    """
+
+    _VIEWS = UnscentedKalmanFilter._VIEWS + ("_params", "_mf_mu", "_mf_xi", "_rules_r",
+                                             "_rules_f", "_window")
+
+    def __init__(self, F, G, *, dt_s: float, x_trim, u_trim, P0, Q, R, x0=None,
+                 alpha: float = 1.0, beta: float = 2.0, kappa: float = 0.0,
+                 channels: Sequence[str] = DEFAULT_CHANNELS, compiled: bool = True,
+                 adaptation: AdaptationConfig = AdaptationConfig(),
+                 adaptive: bool = True) -> None:
+        if not isinstance(adaptation, AdaptationConfig):
+            raise EstimatorError(f"adaptation must be an AdaptationConfig; got "
+                                 f"{type(adaptation).__name__}")
+        self.adaptation = adaptation
+        self.adaptive = bool(adaptive)
+        a = adaptation
+        n_mu, n_xi = len(MU_SETS), len(XI_SETS)
+        # Packed like the UKF's buffers: the kernel takes few arguments.
+        self._ring = np.array([n_mu, n_xi, a.window_frames, 0, 0], dtype=np.int64)
+        self._fuzzy = np.concatenate([
+            [math.nan, a.r_scale_min, a.r_scale_max, a.fading_max],   # eta set below
+            np.ravel(MU_SETS), np.ravel(XI_SETS), np.ravel(RULES_R), np.ravel(RULES_FADING),
+        ]).astype(np.float64)
+        self._memory = np.zeros(4 + a.window_frames * len(tuple(channels)))
+        self._memory[:4] = [1.0, 1.0, 0.0, 1.0]   # s, phi, mu, xi
+        super().__init__(F, G, dt_s=dt_s, x_trim=x_trim, u_trim=u_trim, P0=P0, Q=Q, R=R,
+                         x0=x0, alpha=alpha, beta=beta, kappa=kappa, channels=channels,
+                         compiled=compiled)
+        self._params[0] = a.rate_per_s * self.dt_s   # eta: the log-rate per frame
+
+    def _bind_views(self) -> None:
+        super()._bind_views()
+        (self._params, self._mf_mu, self._mf_xi, self._rules_r,
+         self._rules_f) = _fuzzy_views(self._fuzzy, self._ring)
+        self._window = _memory_views(self._memory, self._ring, self._m)[1]
+
+    @property
+    def adaptive_factor(self) -> float:
+        return float(self._memory[0])
+
+    @property
+    def fading_factor(self) -> float:
+        return float(self._memory[1])
+
+    @property
+    def dod_mean(self) -> float:
+        return float(self._memory[2])
+
+    @property
+    def dod_covariance(self) -> float:
+        return float(self._memory[3])
+
+    def _fading(self) -> float:
+        return float(self._memory[1])
+
+    def _r_scale(self) -> float:
+        return float(self._memory[0])
+
+    def _save(self) -> tuple:
+        return super()._save() + (self._memory.copy(), self._ring.copy())
+
+    def _restore(self, saved: tuple) -> None:
+        super()._restore(saved[:2])
+        self._memory[:], self._ring[:] = saved[2], saved[3]
+
+    def _adapt(self, v: np.ndarray, Ls: np.ndarray) -> None:
+        """Reference (numpy) Table 2 adaptation after an update: see the module docstring."""
+        if not self.adaptive:
+            return
+        N, m = self._window.shape
+        head = int(self._ring[4])
+        self._window[head] = scipy.linalg.solve_triangular(Ls, v, lower=True)
+        self._ring[4] = (head + 1) % N
+        self._ring[3] = min(int(self._ring[3]) + 1, N)
+        if self._ring[3] < N:
+            return
+        E = self._window
+        ebar = E.sum(axis=0) / N
+        xi = float(((E - ebar) ** 2).sum() / (m * (N - 1)))
+        mu = math.sqrt(N / m * float(ebar @ ebar) / max(xi, 1e-12))
+        d, f = fuzzy_adaptation(mu, xi)
+        eta, s_min, s_max, phi_max = self._params
+        s = self._memory[0] * math.exp(eta * d)
+        self._memory[:4] = [min(max(s, s_min), s_max), 1.0 + f * (phi_max - 1.0), mu, xi]
+
+    def step(self, z, u) -> np.ndarray:
+        """One closed-loop frame: faded predict, R-scaled update, adaptation (Table 2).
+
+        Parameters
+        ----------
+        z : (m,) array_like
+            This frame's sensor outputs.
+        u : (2,) array_like
+            The input applied since the last frame.
+
+        Returns
+        -------
+        x : (5,) ndarray
+            The new estimate (also ``self.x``); never written again by the filter.
+        """
+        if not (self.compiled and self.adaptive):
+            return super().step(z, u)
+        z = np.asarray(z, dtype=np.float64)
+        u = np.asarray(u, dtype=np.float64)
+        if z.shape != (self._m,) or u.shape != (self._p,):
+            self._vector("z", z, self._m)
+            self._vector("u", u, self._p)
+        x_new = np.empty(self._n)
+        status = _aukf_frame(z, u, self._x, x_new, self._state, self._model, self._ints,
+                             self._fuzzy, self._memory, self._ring)
+        if status:
+            self._raise(status, z=z, u=u)
+        self._x = x_new
+        self.frame += 1
+        return x_new

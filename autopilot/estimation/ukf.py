@@ -1,0 +1,951 @@
+"""The unscented Kalman filter of the paper's Table 1 on the linear longitudinal model (eq. 8-9).
+
+State x = [u_fps, w_fps, q_rad_s, theta_rad, h_ft] (n = 5: eq. 7's four states plus the
+altitude), input u = [elevator, throttle] as absolute JSBSim normalised commands. The process
+model is the caller's continuous linear model about a trim, F = M^-1 A (5, 5) and
+G = M^-1 B (5, 2), discretised once by a zero-order hold at the frame period (eq. 8)::
+
+    x_k = x_trim + Ad (x_{k-1} - x_trim) + Bd (u - u_trim)
+
+and the measurement model is the sensors' h (eq. 9, nonlinear for the pitot airspeed
+vt = sqrt(u^2 + w^2); see ``autopilot.estimation.sensors``).
+
+Table 1 is the scaled unscented transform with kappa = 0, beta = 2, 1e-4 <= alpha <= 1,
+lambda = alpha^2 (n + kappa) - n, weights Wm0 = lambda / (n + lambda),
+Wc0 = Wm0 + 1 - alpha^2 + beta, Wi = 1 / (2 (n + lambda)), and sigma points
+x +- the columns of sqrt((n + lambda) P), the lower Cholesky factor (filterpy's choice, so the
+points match it). Table 1 also divides the columns by 2 (n + lambda): that is a typo (it
+would put the points at the wrong spread and break the weights' moment matching), so it is
+not done. The measurement sigma points are redrawn from the predicted (x, P) after the
+prediction, as filterpy 2.0 does, so that Q enters the innovation and cross covariances.
+
+Two choices make the filter numerically sound at any alpha in Table 1's range:
+
+- The transform works on sigma-point *deviations* d_i from the centre point, not on absolute
+  points. With alpha = 1e-4 the weights are about 1e7 while h is about 5000 ft: the
+  textbook form (filterpy's) puts about 2e-5 ft of rounding into the mean at every
+  transform, 3e-3 ft after 600 frames; the deviation form stays below 1e-12 (eq. 8 is
+  linear, so f(x + d) - f(x) = Ad d exactly; h's deviation is computed without
+  cancellation by ``measurement_deviation``).
+- P is re-symmetrised after every step, every covariance is checked by its Cholesky factor,
+  and a failed factorisation raises ``EstimatorError`` instead of producing NaN.
+
+The filter has the textbook attributes (x, P, Q, R, K, S) and the verbs ``predict(u)`` and
+``update(z)`` (plain numpy: the reference), and ``step(z, u)`` for the closed loop: one
+compiled kernel (numba) doing predict + update, tested against the reference to 1e-12.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from collections.abc import Sequence
+
+import numpy as np
+import scipy.linalg
+from numba import njit
+
+from autopilot.errors import EstimatorError
+from autopilot.estimation import sensors as _sensors
+from autopilot.estimation.sensors import (
+    DEFAULT_CHANNELS,
+    _drop_stale_kernel_cache,
+    _h_dev_into,
+    _h_into,
+    channel_codes,
+    ideal_measurement,
+    measurement_deviation,
+)
+
+# The kernels below compile sensors.py's measurement functions in (see the helper).
+_drop_stale_kernel_cache(__file__, [_sensors.__file__])
+
+__all__ = [
+    "ALPHA_RANGE",
+    "sigma_lambda",
+    "sigma_weights",
+    "sigma_points",
+    "sigma_deviations",
+    "unscented_transform",
+    "cross_covariance",
+    "discretise_zoh",
+    "UnscentedKalmanFilter",
+    "benchmark_frame_us",
+]
+
+ALPHA_RANGE: tuple[float, float] = (1e-4, 1.0)
+"""Table 1's range of the sigma-point spread alpha."""
+
+N_STATES = 5
+N_INPUTS = 2
+
+# Kernel status codes (0 is success); _raise_status turns them into messages.
+_OK, _BAD_Z, _BAD_U, _BAD_P, _BAD_P_PRED, _BAD_S = range(6)
+
+
+# --------------------------------------------------------------------------------------
+# Table 1 as pure functions
+# --------------------------------------------------------------------------------------
+
+def _check_alpha(alpha: float) -> float:
+    lo, hi = ALPHA_RANGE
+    if not (isinstance(alpha, (int, float)) and lo <= alpha <= hi):
+        raise EstimatorError(f"alpha must be within [{lo:g}, {hi:g}] (Table 1); got {alpha!r}")
+    return float(alpha)
+
+
+def sigma_lambda(n: int, *, alpha: float, kappa: float = 0.0) -> float:
+    """Table 1's scaling lambda = alpha^2 (n + kappa) - n."""
+    return alpha * alpha * (n + kappa) - n
+
+
+def sigma_weights(n: int, *, alpha: float, beta: float = 2.0, kappa: float = 0.0
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and covariance weights of the 2n + 1 scaled sigma points (Table 1).
+
+    Parameters
+    ----------
+    n : int
+        State dimension.
+    alpha : float
+        Spread, 1e-4 <= alpha <= 1.
+    beta : float
+        Prior-knowledge parameter; 2 is optimal for a Gaussian.
+    kappa : float
+        Secondary scaling; Table 1 takes 0.
+
+    Returns
+    -------
+    Wm, Wc : (2n + 1,) ndarray
+        Wm0 = lambda / (n + lambda), Wc0 = Wm0 + 1 - alpha^2 + beta, and
+        Wm_i = Wc_i = 1 / (2 (n + lambda)) for i = 1 .. 2n.
+    """
+    alpha = _check_alpha(alpha)
+    lam = sigma_lambda(n, alpha=alpha, kappa=kappa)
+    Wm = np.full(2 * n + 1, 1.0 / (2.0 * (n + lam)))
+    Wc = Wm.copy()
+    Wm[0] = lam / (n + lam)
+    Wc[0] = Wm[0] + 1.0 - alpha * alpha + beta
+    return Wm, Wc
+
+
+def sigma_deviations(P: np.ndarray, *, alpha: float, kappa: float = 0.0) -> np.ndarray:
+    """Sigma points minus their centre: 0, then +- the columns of sqrt((n + lambda) P).
+
+    Parameters
+    ----------
+    P : (n, n) array_like
+        Symmetric positive definite covariance.
+    alpha, kappa : float
+        Table 1's scaling parameters.
+
+    Returns
+    -------
+    D : (2n + 1, n) ndarray
+        Row 0 is zero, rows 1 .. n are +L[:, j] and rows n + 1 .. 2n are -L[:, j], with L the
+        lower Cholesky factor of (n + lambda) P (filterpy's order and square root).
+
+    Raises
+    ------
+    EstimatorError
+        If P is not positive definite.
+    """
+    P = np.asarray(P, dtype=np.float64)
+    n = P.shape[0]
+    lam = sigma_lambda(n, alpha=_check_alpha(alpha), kappa=kappa)
+    try:
+        L = np.linalg.cholesky((n + lam) * P)
+    except np.linalg.LinAlgError:
+        raise EstimatorError("P is not positive definite (Cholesky of (n + lambda) P failed)"
+                             ) from None
+    return np.vstack([np.zeros(n), L.T, -L.T])
+
+
+def sigma_points(x: np.ndarray, P: np.ndarray, *, alpha: float, kappa: float = 0.0
+                 ) -> np.ndarray:
+    """Table 1's 2n + 1 sigma points x, x + sqrt((n+lambda)P)_i, x - sqrt((n+lambda)P)_i.
+
+    Parameters
+    ----------
+    x : (n,) array_like
+        Mean.
+    P : (n, n) array_like
+        Symmetric positive definite covariance.
+    alpha, kappa : float
+        Table 1's scaling parameters.
+
+    Returns
+    -------
+    X : (2n + 1, n) ndarray
+        Rows in filterpy's order (centre, the n plus points, the n minus points).
+    """
+    x = np.asarray(x, dtype=np.float64)
+    return x[None, :] + sigma_deviations(P, alpha=alpha, kappa=kappa)
+
+
+def unscented_transform(sigmas: np.ndarray, Wm: np.ndarray, Wc: np.ndarray,
+                        noise_cov: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted mean and covariance of transformed sigma points (Table 1, "Mean", "Covariance").
+
+    ``sigmas`` may be absolute points or deviations from any fixed point: the covariance is
+    the same and the mean shifts by that point. The filter passes deviations.
+
+    Parameters
+    ----------
+    sigmas : (2n + 1, k) array_like
+        Transformed sigma points.
+    Wm, Wc : (2n + 1,) array_like
+        Mean and covariance weights.
+    noise_cov : (k, k) array_like, optional
+        Additive noise covariance (Q or R).
+
+    Returns
+    -------
+    mean : (k,) ndarray
+    cov : (k, k) ndarray
+        sum_i Wc_i (X_i - mean)(X_i - mean)^T + noise_cov.
+    """
+    sigmas = np.asarray(sigmas, dtype=np.float64)
+    mean = Wm @ sigmas
+    dev = sigmas - mean
+    cov = dev.T @ (Wc[:, None] * dev)
+    if noise_cov is not None:
+        cov = cov + noise_cov
+    return mean, cov
+
+
+def cross_covariance(sigmas_x: np.ndarray, mean_x: np.ndarray, sigmas_z: np.ndarray,
+                     mean_z: np.ndarray, Wc: np.ndarray) -> np.ndarray:
+    """Table 1's cross covariance P_xz = sum_i Wc_i (X_i - x)(Z_i - z)^T.
+
+    Parameters
+    ----------
+    sigmas_x : (2n + 1, n) array_like
+    mean_x : (n,) array_like
+    sigmas_z : (2n + 1, m) array_like
+    mean_z : (m,) array_like
+    Wc : (2n + 1,) array_like
+
+    Returns
+    -------
+    Pxz : (n, m) ndarray
+    """
+    dx = np.asarray(sigmas_x, dtype=np.float64) - mean_x
+    dz = np.asarray(sigmas_z, dtype=np.float64) - mean_z
+    return dx.T @ (Wc[:, None] * dz)
+
+
+def discretise_zoh(F: np.ndarray, G: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Zero-order-hold discretisation of x' = F x + G u over one frame (for eq. 8).
+
+    Parameters
+    ----------
+    F : (n, n) array_like
+        Continuous state matrix M^-1 A.
+    G : (n, p) array_like
+        Continuous input matrix M^-1 B.
+    dt_s : float
+        Frame period.
+
+    Returns
+    -------
+    Ad : (n, n) ndarray
+        exp(F dt).
+    Bd : (n, p) ndarray
+        integral_0^dt exp(F s) ds G, from the exponential of the block matrix [[F, G], [0, 0]].
+    """
+    F = np.asarray(F, dtype=np.float64)
+    G = np.asarray(G, dtype=np.float64)
+    n, p = G.shape
+    block = np.zeros((n + p, n + p))
+    block[:n, :n] = F
+    block[:n, n:] = G
+    E = scipy.linalg.expm(block * dt_s)
+    return E[:n, :n].copy(), E[:n, n:].copy()
+
+
+# --------------------------------------------------------------------------------------
+# Input checks
+# --------------------------------------------------------------------------------------
+
+def _as_array(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
+    """Return value as a float64 array of the given shape, or raise naming the mismatch."""
+    try:
+        a = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise EstimatorError(f"{name} must be a numeric array of shape {shape}; got "
+                             f"{type(value).__name__}") from None
+    if a.shape != shape:
+        raise EstimatorError(f"Incompatible dimensions of {name}; expected {shape} but found "
+                             f"{a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise EstimatorError(f"{name} must be finite; got {a.tolist()}")
+    return a
+
+
+def _as_spd(name: str, value, n: int) -> np.ndarray:
+    """Return value as an (n, n) symmetric positive definite matrix, or raise."""
+    a = _as_array(name, value, (n, n))
+    if not np.allclose(a, a.T, rtol=1e-10, atol=1e-14 * max(1.0, np.abs(a).max())):
+        raise EstimatorError(f"{name} must be symmetric; got max |{name} - {name}^T| = "
+                             f"{np.abs(a - a.T).max():.3g}")
+    try:
+        np.linalg.cholesky(a)
+    except np.linalg.LinAlgError:
+        raise EstimatorError(f"{name} must be positive definite; its smallest eigenvalue is "
+                             f"{np.linalg.eigvalsh(a).min():.3g}") from None
+    return 0.5 * (a + a.T)
+
+
+# --------------------------------------------------------------------------------------
+# The compiled per-frame kernel (reference: UnscentedKalmanFilter.predict / update)
+# --------------------------------------------------------------------------------------
+
+@njit(cache=True)
+def _chol_lower(A, L):  # pragma: no cover - compiled
+    """L L^T = A for symmetric A; False (L undefined) if A is not positive definite."""
+    n = A.shape[0]
+    for j in range(n):
+        s = A[j, j]
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        if not s > 0.0:  # also catches NaN
+            return False
+        d = math.sqrt(s)
+        L[j, j] = d
+        for i in range(j + 1, n):
+            t = A[i, j]
+            for k in range(j):
+                t -= L[i, k] * L[j, k]
+            L[i, j] = t / d
+        for i in range(j):
+            L[i, j] = 0.0
+    return True
+
+
+@njit(cache=True)
+def _deviations(c2P, D, L):  # pragma: no cover - compiled
+    """Fill D (2n+1, n) with 0, +L[:, j], -L[:, j] for L = chol(c2P); False if not PD."""
+    n = c2P.shape[0]
+    if not _chol_lower(c2P, L):
+        return False
+    for k in range(n):
+        D[0, k] = 0.0
+    for j in range(n):
+        for k in range(n):
+            D[1 + j, k] = L[k, j]
+            D[1 + n + j, k] = -L[k, j]
+    return True
+
+
+@njit(cache=True)
+def _predict_core(x, P, u, Ad, Bd, x_trim, u_trim, Q, Wm, Wc, c2, phi,
+                  x_pred, P_pred):  # pragma: no cover - compiled
+    """Eq. 8 through Table 1: x_pred, P_pred = phi * spread + Q. Returns a status code."""
+    n = x.shape[0]
+    p = u.shape[0]
+    N = 2 * n + 1
+    for k in range(p):
+        if not math.isfinite(u[k]):
+            return 2
+    A = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            A[i, j] = c2 * P[i, j]
+    L = np.empty((n, n))
+    D = np.empty((N, n))
+    if not _deviations(A, D, L):
+        return 3
+    dx = np.empty(n)
+    du = np.empty(p)
+    for j in range(n):
+        dx[j] = x[j] - x_trim[j]
+    for k in range(p):
+        du[k] = u[k] - u_trim[k]
+    fx = np.empty(n)
+    for i in range(n):
+        s = 0.0
+        for j in range(n):
+            s += Ad[i, j] * dx[j]
+        t = 0.0
+        for k in range(p):
+            t += Bd[i, k] * du[k]
+        fx[i] = x_trim[i] + s + t
+    # Deviations through eq. 8: f(x + d) - f(x) = Ad d.
+    DF = np.empty((N, n))
+    for r in range(N):
+        for i in range(n):
+            s = 0.0
+            for j in range(n):
+                s += Ad[i, j] * D[r, j]
+            DF[r, i] = s
+    mean = np.zeros(n)
+    for r in range(N):
+        for i in range(n):
+            mean[i] += Wm[r] * DF[r, i]
+    for i in range(n):
+        x_pred[i] = fx[i] + mean[i]
+    C = np.zeros((n, n))
+    e = np.empty(n)
+    for r in range(N):
+        for i in range(n):
+            e[i] = DF[r, i] - mean[i]
+        w = Wc[r]
+        for i in range(n):
+            for j in range(n):
+                C[i, j] += w * e[i] * e[j]
+    for i in range(n):
+        for j in range(n):
+            P_pred[i, j] = phi * C[i, j] + Q[i, j]
+    for i in range(n):
+        for j in range(i + 1, n):
+            s = 0.5 * (P_pred[i, j] + P_pred[j, i])
+            P_pred[i, j] = s
+            P_pred[j, i] = s
+    return 0
+
+
+@njit(cache=True)
+def _update_core(x_pred, P_pred, z, R, r_scale, codes, Wm, Wc, c2,
+                 x_new, P_new, K, S, v, z_pred, Ls):  # pragma: no cover - compiled
+    """Table 1's update from redrawn sigma points, R scaled by r_scale. Returns a status."""
+    n = x_pred.shape[0]
+    m = z.shape[0]
+    N = 2 * n + 1
+    for j in range(m):
+        if not math.isfinite(z[j]):
+            return 1
+    A = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            A[i, j] = c2 * P_pred[i, j]
+    L = np.empty((n, n))
+    D = np.empty((N, n))
+    if not _deviations(A, D, L):
+        return 4
+    DZ = np.empty((N, m))
+    row = np.empty(m)
+    for r in range(N):
+        _h_dev_into(x_pred, D[r], codes, row)
+        for j in range(m):
+            DZ[r, j] = row[j]
+    hx = np.empty(m)
+    _h_into(x_pred, codes, hx)
+    mz = np.zeros(m)
+    mx = np.zeros(n)
+    for r in range(N):
+        for j in range(m):
+            mz[j] += Wm[r] * DZ[r, j]
+        for i in range(n):
+            mx[i] += Wm[r] * D[r, i]
+    for j in range(m):
+        z_pred[j] = hx[j] + mz[j]
+    for i in range(m):
+        for j in range(m):
+            S[i, j] = r_scale * R[i, j]
+    Pxz = np.zeros((n, m))
+    ez = np.empty(m)
+    ex = np.empty(n)
+    for r in range(N):
+        w = Wc[r]
+        for j in range(m):
+            ez[j] = DZ[r, j] - mz[j]
+        for i in range(n):
+            ex[i] = D[r, i] - mx[i]
+        for i in range(m):
+            for j in range(m):
+                S[i, j] += w * ez[i] * ez[j]
+        for i in range(n):
+            for j in range(m):
+                Pxz[i, j] += w * ex[i] * ez[j]
+    if not _chol_lower(S, Ls):
+        return 5
+    # K = Pxz S^-1: solve Ls Ls^T K^T = Pxz^T row by row of K.
+    y = np.empty(m)
+    for i in range(n):
+        for j in range(m):
+            t = Pxz[i, j]
+            for k in range(j):
+                t -= Ls[j, k] * y[k]
+            y[j] = t / Ls[j, j]
+        for j in range(m - 1, -1, -1):
+            t = y[j]
+            for k in range(j + 1, m):
+                t -= Ls[k, j] * K[i, k]
+            K[i, j] = t / Ls[j, j]
+    for j in range(m):
+        v[j] = z[j] - z_pred[j]
+    for i in range(n):
+        s = 0.0
+        for j in range(m):
+            s += K[i, j] * v[j]
+        x_new[i] = x_pred[i] + s
+    KS = np.zeros((n, m))
+    for i in range(n):
+        for j in range(m):
+            s = 0.0
+            for k in range(m):
+                s += K[i, k] * S[k, j]
+            KS[i, j] = s
+    for i in range(n):
+        for j in range(n):
+            s = 0.0
+            for k in range(m):
+                s += KS[i, k] * K[j, k]
+            P_new[i, j] = P_pred[i, j] - s
+    for i in range(n):
+        for j in range(i + 1, n):
+            s = 0.5 * (P_new[i, j] + P_new[j, i])
+            P_new[i, j] = s
+            P_new[j, i] = s
+    return 0
+
+
+@njit(cache=True)
+def _model_views(model, ints):  # pragma: no cover - compiled
+    """Views of the packed constant buffer: Ad, Bd, x_trim, u_trim, Q, R, Wm, Wc, c2."""
+    n, p, m = ints[0], ints[1], ints[2]
+    N = 2 * n + 1
+    o = 0
+    Ad = model[o:o + n * n].reshape((n, n))
+    o += n * n
+    Bd = model[o:o + n * p].reshape((n, p))
+    o += n * p
+    x_trim = model[o:o + n]
+    o += n
+    u_trim = model[o:o + p]
+    o += p
+    Q = model[o:o + n * n].reshape((n, n))
+    o += n * n
+    R = model[o:o + m * m].reshape((m, m))
+    o += m * m
+    Wm = model[o:o + N]
+    o += N
+    Wc = model[o:o + N]
+    o += N
+    c2 = model[o:o + 1]
+    return Ad, Bd, x_trim, u_trim, Q, R, Wm, Wc, c2
+
+
+@njit(cache=True)
+def _state_views(state, ints):  # pragma: no cover - compiled
+    """Views of the packed per-frame buffer: P, K, S, innovation, z_pred."""
+    n, m = ints[0], ints[2]
+    o = 0
+    P = state[o:o + n * n].reshape((n, n))
+    o += n * n
+    K = state[o:o + n * m].reshape((n, m))
+    o += n * m
+    S = state[o:o + m * m].reshape((m, m))
+    o += m * m
+    v = state[o:o + m]
+    o += m
+    z_pred = state[o:o + m]
+    return P, K, S, v, z_pred
+
+
+def _model_size(n: int, p: int, m: int) -> int:
+    return n * n + n * p + n + p + n * n + m * m + 2 * (2 * n + 1) + 1
+
+
+def _state_size(n: int, m: int) -> int:
+    return n * n + n * m + m * m + 2 * m
+
+
+@njit(cache=True)
+def _ukf_frame(z, u, x, x_new, state, model, ints):  # pragma: no cover - compiled
+    """One frame: predict with u, update with z; P is overwritten only on success.
+
+    The arguments are packed buffers because a numba call costs about 80 ns per argument.
+    """
+    Ad, Bd, x_trim, u_trim, Q, R, Wm, Wc, c2 = _model_views(model, ints)
+    P, K, S, v, z_pred = _state_views(state, ints)
+    n = x.shape[0]
+    m = z.shape[0]
+    x_pred = np.empty(n)
+    P_pred = np.empty((n, n))
+    status = _predict_core(x, P, u, Ad, Bd, x_trim, u_trim, Q, Wm, Wc, c2[0], 1.0,
+                           x_pred, P_pred)
+    if status != 0:
+        return status
+    P_new = np.empty((n, n))
+    Ls = np.empty((m, m))
+    status = _update_core(x_pred, P_pred, z, R, 1.0, ints[3:], Wm, Wc, c2[0],
+                          x_new, P_new, K, S, v, z_pred, Ls)
+    if status != 0:
+        return status
+    for i in range(n):
+        for j in range(n):
+            P[i, j] = P_new[i, j]
+    return 0
+
+
+# --------------------------------------------------------------------------------------
+# The filter
+# --------------------------------------------------------------------------------------
+
+class UnscentedKalmanFilter:
+    """Table 1's UKF on the linear longitudinal model, with a compiled per-frame step.
+
+    Parameters
+    ----------
+    F : (5, 5) array_like
+        Continuous state matrix M^-1 A about the trim (per second).
+    G : (5, 2) array_like
+        Continuous input matrix M^-1 B (state units per second per normalised command).
+    dt_s : float
+        Frame period; F and G are discretised once by a zero-order hold.
+    x_trim : (5,) array_like
+        Trim state [u_fps, w_fps, q_rad_s, theta_rad, h_ft].
+    u_trim : (2,) array_like
+        Trim input [elevator, throttle] (normalised commands).
+    P0 : (5, 5) array_like
+        Initial state covariance, symmetric positive definite.
+    Q : (5, 5) array_like
+        Process noise covariance per frame (state units squared), SPD.
+    R : (m, m) array_like
+        Measurement noise covariance (sensor units squared), SPD.
+    x0 : (5,) array_like, optional
+        Initial estimate; default x_trim.
+    alpha : float
+        Sigma-point spread, 1e-4 <= alpha <= 1 (Table 1). The default 1 makes every
+        covariance weight positive.
+    beta, kappa : float
+        Table 1's 2 and 0.
+    channels : sequence of str
+        Measured channels, from ``sensors.SENSOR_CHANNELS``; default q, theta, vt, h.
+    compiled : bool
+        ``step`` runs the numba kernel (True) or the numpy reference predict + update.
+
+    Attributes
+    ----------
+    x : (5,) ndarray
+        Current estimate; a fresh array each frame (the old one is never written again).
+    P : (5, 5) ndarray
+        Current covariance, updated in place each frame (copy it to keep it).
+    Q, R : ndarray
+        Noise covariances; assign new SPD matrices of the same shape to retune.
+    K : (5, m) ndarray
+        Last Kalman gain (updated in place).
+    S : (m, m) ndarray
+        Last innovation covariance P_vv of Table 1 (updated in place).
+    innovation : (m,) ndarray
+        Last innovation v = z - z_pred (updated in place).
+    z_pred : (m,) ndarray
+        Last predicted measurement (updated in place).
+    Ad, Bd : ndarray
+        The discretised model of eq. 8.
+    Wm, Wc : (11,) ndarray
+        Table 1's weights.
+    frame : int
+        Updates done so far.
+    """
+
+    def __init__(self, F, G, *, dt_s: float, x_trim, u_trim, P0, Q, R, x0=None,
+                 alpha: float = 1.0, beta: float = 2.0, kappa: float = 0.0,
+                 channels: Sequence[str] = DEFAULT_CHANNELS, compiled: bool = True) -> None:
+        n, p = N_STATES, N_INPUTS
+        self.channels = tuple(channels)
+        codes = channel_codes(self.channels)
+        m = len(self.channels)
+        if not (isinstance(dt_s, (int, float)) and math.isfinite(dt_s) and dt_s > 0):
+            raise EstimatorError(f"dt_s must be a finite number > 0; got {dt_s!r}")
+        F = _as_array("F", F, (n, n))
+        G = _as_array("G", G, (n, p))
+        x_trim = _as_array("x_trim", x_trim, (n,))
+        u_trim = _as_array("u_trim", u_trim, (p,))
+        x = x_trim.copy() if x0 is None else _as_array("x0", x0, (n,))
+        P0 = _as_spd("P0", P0, n)
+        Q = _as_spd("Q", Q, n)
+        R = _as_spd("R", R, m)
+        self.alpha = _check_alpha(alpha)
+        self.beta = float(beta)
+        self.kappa = float(kappa)
+        self.lambda_ = sigma_lambda(n, alpha=self.alpha, kappa=self.kappa)
+        if not n + self.lambda_ > 0:
+            raise EstimatorError(f"n + lambda must be > 0; got {n + self.lambda_!r} "
+                                 f"(alpha={alpha!r}, kappa={kappa!r})")
+        Wm, Wc = sigma_weights(n, alpha=self.alpha, beta=self.beta, kappa=self.kappa)
+        Ad, Bd = discretise_zoh(F, G, dt_s)
+        self.dt_s = float(dt_s)
+        self.F, self.G = F, G
+        self.compiled = bool(compiled)
+        self.frame = 0
+        self._n, self._m, self._p = n, m, p
+        # Everything the kernel reads lives in three buffers; the attributes are views.
+        self._ints = np.concatenate([[n, p, m], codes]).astype(np.int64)
+        self._model = np.zeros(_model_size(n, p, m))
+        self._state = np.zeros(_state_size(n, m))
+        self._bind_views()
+        self.Ad[:], self.Bd[:], self.x_trim[:], self.u_trim[:] = Ad, Bd, x_trim, u_trim
+        self._Q[:], self._R[:], self.Wm[:], self.Wc[:] = Q, R, Wm, Wc
+        self._c2[0] = n + self.lambda_
+        self._P[:] = P0
+        self._x = x
+
+    def _bind_views(self) -> None:
+        (self.Ad, self.Bd, self.x_trim, self.u_trim, self._Q, self._R, self.Wm, self.Wc,
+         self._c2) = _model_views(self._model, self._ints)
+        self._P, self._K, self._S, self._v, self._z_pred = _state_views(self._state,
+                                                                        self._ints)
+
+    # Pickling and deepcopy copy the buffers and rebuild the views onto the copies.
+    _VIEWS = ("Ad", "Bd", "x_trim", "u_trim", "_Q", "_R", "Wm", "Wc", "_c2",
+              "_P", "_K", "_S", "_v", "_z_pred")
+
+    def __getstate__(self) -> dict:
+        return {k: v for k, v in self.__dict__.items() if k not in self._VIEWS}
+
+    def __setstate__(self, d: dict) -> None:
+        self.__dict__.update(d)
+        self._bind_views()
+
+    @property
+    def codes(self) -> np.ndarray:
+        return self._ints[3:]
+
+    @property
+    def x(self) -> np.ndarray:
+        return self._x
+
+    @x.setter
+    def x(self, value) -> None:
+        self._x = _as_array("x", value, (self._n,))
+
+    @property
+    def P(self) -> np.ndarray:
+        return self._P
+
+    @P.setter
+    def P(self, value) -> None:
+        self._P[:] = _as_spd("P", value, self._n)
+
+    # Q and R are properties so that a retune is checked like the constructor's matrices.
+    @property
+    def Q(self) -> np.ndarray:
+        return self._Q
+
+    @Q.setter
+    def Q(self, value) -> None:
+        self._Q[:] = _as_spd("Q", value, self._n)
+
+    @property
+    def R(self) -> np.ndarray:
+        return self._R
+
+    @R.setter
+    def R(self, value) -> None:
+        self._R[:] = _as_spd("R", value, self._m)
+
+    @property
+    def K(self) -> np.ndarray:
+        return self._K
+
+    @property
+    def S(self) -> np.ndarray:
+        return self._S
+
+    @property
+    def innovation(self) -> np.ndarray:
+        return self._v
+
+    @property
+    def z_pred(self) -> np.ndarray:
+        return self._z_pred
+
+    @property
+    def adaptive_factor(self) -> float:
+        """Factor on R (Table 2's softening factor); always 1 for the plain UKF."""
+        return 1.0
+
+    @property
+    def fading_factor(self) -> float:
+        """Factor on the predicted spread (Table 2); always 1 for the plain UKF."""
+        return 1.0
+
+    # Hooks the adaptive filter overrides (Table 2); the plain UKF scales nothing.
+    def _fading(self) -> float:
+        return 1.0
+
+    def _r_scale(self) -> float:
+        return 1.0
+
+    def _adapt(self, v: np.ndarray, Ls: np.ndarray) -> None:
+        return None
+
+    def _save(self) -> tuple:
+        return self._x, self._state.copy()
+
+    def _restore(self, saved: tuple) -> None:
+        self._x, state = saved
+        self._state[:] = state
+
+    def fx(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """The process model of eq. 8, f(x, u) = x_trim + Ad (x - x_trim) + Bd (u - u_trim)."""
+        return self.x_trim + self.Ad @ (x - self.x_trim) + self.Bd @ (u - self.u_trim)
+
+    def hx(self, x: np.ndarray) -> np.ndarray:
+        """The measurement model of eq. 9 for the configured channels."""
+        return ideal_measurement(x, self.channels)
+
+    def _vector(self, name: str, value, size: int) -> np.ndarray:
+        a = np.asarray(value, dtype=np.float64)
+        if a.shape != (size,):
+            raise EstimatorError(f"Incompatible dimensions of {name}; expected ({size},) but "
+                                 f"found {a.shape}")
+        return a
+
+    def predict(self, u) -> None:
+        """Propagate x and P through eq. 8 with input u (Table 1, reference numpy code).
+
+        Parameters
+        ----------
+        u : (2,) array_like
+            Input [elevator, throttle] applied over the frame (absolute normalised commands).
+        """
+        u = self._vector("u", u, self._p)
+        if not np.all(np.isfinite(u)):
+            self._raise(_BAD_U, u=u)
+        try:
+            D = sigma_deviations(self._P, alpha=self.alpha, kappa=self.kappa)
+        except EstimatorError:
+            self._raise(_BAD_P)
+        fx = self.fx(self._x, u)
+        # Eq. 8 is linear, so each sigma point moves by Ad d from f(x).
+        mean, spread = unscented_transform(D @ self.Ad.T, self.Wm, self.Wc)
+        P = self._fading() * spread + self._Q
+        self._x = fx + mean
+        self._P[:] = 0.5 * (P + P.T)
+
+    def update(self, z) -> None:
+        """Correct x and P with the measurement z (Table 1, reference numpy code).
+
+        Parameters
+        ----------
+        z : (m,) array_like
+            Sensor outputs in ``channels`` order.
+        """
+        z = self._vector("z", z, self._m)
+        if not np.all(np.isfinite(z)):
+            self._raise(_BAD_Z, z=z)
+        try:
+            D = sigma_deviations(self._P, alpha=self.alpha, kappa=self.kappa)
+        except EstimatorError:
+            self._raise(_BAD_P_PRED)
+        DZ = measurement_deviation(self._x, D, self.channels)
+        mz, S = unscented_transform(DZ, self.Wm, self.Wc, self._r_scale() * self._R)
+        mx = self.Wm @ D
+        Pxz = cross_covariance(D, mx, DZ, mz, self.Wc)
+        try:
+            Ls = np.linalg.cholesky(S)
+        except np.linalg.LinAlgError:
+            self._raise(_BAD_S)
+        K = scipy.linalg.cho_solve((Ls, True), Pxz.T).T
+        z_pred = self.hx(self._x) + mz
+        v = z - z_pred
+        P = self._P - K @ S @ K.T
+        self._x = self._x + K @ v
+        self._P[:] = 0.5 * (P + P.T)
+        self._K[:], self._S[:], self._v[:], self._z_pred[:] = K, S, v, z_pred
+        self.frame += 1
+        self._adapt(v, Ls)
+
+    def step(self, z, u) -> np.ndarray:
+        """One closed-loop frame: predict with the last input u, then update with z.
+
+        Parameters
+        ----------
+        z : (m,) array_like
+            This frame's sensor outputs.
+        u : (2,) array_like
+            The input applied since the last frame.
+
+        Returns
+        -------
+        x : (5,) ndarray
+            The new estimate (also ``self.x``); never written again by the filter.
+        """
+        if not self.compiled:
+            return self._reference_step(z, u)
+        z = np.asarray(z, dtype=np.float64)
+        u = np.asarray(u, dtype=np.float64)
+        if z.shape != (self._m,) or u.shape != (self._p,):
+            self._vector("z", z, self._m)
+            self._vector("u", u, self._p)
+        x_new = np.empty(self._n)
+        status = _ukf_frame(z, u, self._x, x_new, self._state, self._model, self._ints)
+        if status:
+            self._raise(status, z=z, u=u)
+        self._x = x_new
+        self.frame += 1
+        return x_new
+
+    def _reference_step(self, z, u) -> np.ndarray:
+        # Keep the state as it was if the frame fails, like the compiled kernel.
+        saved = self._save()
+        try:
+            self.predict(u)
+            self.update(z)
+        except EstimatorError:
+            self._restore(saved)
+            raise
+        return self._x
+
+    def _raise(self, status: int, *, z=None, u=None):
+        k = self.frame + 1
+        if status == _BAD_Z:
+            msg = (f"measurement z must be finite; got z={np.asarray(z).tolist()} at frame {k} "
+                   f"(channels {self.channels})")
+        elif status == _BAD_U:
+            msg = f"input u must be finite; got u={np.asarray(u).tolist()} at frame {k}"
+        elif status == _BAD_P:
+            msg = (f"P is not positive definite at frame {k} (Cholesky of (n + lambda) P "
+                   f"failed): the filter has diverged")
+        elif status == _BAD_P_PRED:
+            msg = (f"predicted P is not positive definite at frame {k} (Cholesky of "
+                   f"(n + lambda) P_pred failed): check Q")
+        else:
+            msg = (f"innovation covariance S is not positive definite at frame {k} "
+                   f"(Cholesky failed): check R")
+        raise EstimatorError(msg)
+
+
+def benchmark_frame_us(estimator: UnscentedKalmanFilter, *, frames: int = 2000,
+                       repeats: int = 5, seed: int = 0) -> float:
+    """Microseconds of one ``step`` (predict + update [+ adaptation]) of a copy of a filter.
+
+    The copy is fed the trim measurement plus small seeded noise at the trim input, so the
+    estimator passed in is left untouched. Returns the minimum over ``repeats`` of the mean
+    cost per frame, the figure least disturbed by other processes.
+
+    Parameters
+    ----------
+    estimator : UnscentedKalmanFilter
+        A configured filter (its subclass AdaptiveUnscentedKalmanFilter included).
+    frames : int
+        Frames per repeat.
+    repeats : int
+        Number of timed repeats.
+    seed : int
+        Seed of the measurement noise.
+
+    Returns
+    -------
+    float
+        Microseconds per frame.
+    """
+    f = copy.deepcopy(estimator)
+    rng = np.random.default_rng(seed)
+    z0 = ideal_measurement(f.x_trim, f.channels)
+    scale = np.sqrt(np.diag(f.R))
+    zs = z0 + 0.1 * scale * rng.standard_normal((frames, z0.shape[0]))
+    u = f.u_trim.copy()
+    f.step(zs[0], u)  # compile or load the kernel outside the timing
+    best = math.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for k in range(frames):
+            f.step(zs[k], u)
+        best = min(best, (time.perf_counter() - t0) / frames)
+    return best * 1e6
