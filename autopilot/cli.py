@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from autopilot.errors import AutopilotError
+from autopilot.replay import add_replay_parser
 
 __all__ = ["main"]
 
@@ -130,6 +131,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--plot", help="write a PNG of airspeed, altitude, pitch and commands")
     r.add_argument("--json", action="store_true")
     r.set_defaults(func=_cmd_run)
+
+    add_replay_parser(sub)
 
     b = sub.add_parser("bench", help="raw JSBSim stepping against the closed loop, as a ratio")
     b.add_argument("--seconds", type=_finite_float, default=30.0, help="simulated seconds per measurement")

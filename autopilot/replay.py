@@ -1,0 +1,724 @@
+"""Replaying a run log: metrics, plots and CSV from its frames, and a bit-for-bit re-simulation.
+
+`autopilot replay` reads only the MCAP file: the frames give the same metrics as the run
+printed (same time base, same metric code, command limits from the logged profile and trim
+through the one `command_limits` that the closed loop also calls), `--csv` exports a table,
+`--compare` sets two runs side by side (the paper's Fig. 13-15), and `--resim` flies the
+logged scenario again and compares every message bit for bit.
+
+A log cut short (the writer was killed) is read up to its last complete chunk. The writer
+closes a chunk once it holds `autopilot.log.DEFAULT_CHUNK_SIZE_BYTES` (32 KiB): with the
+17-double ``/frame`` of `autopilot.loop` that is 192 frames (1.6 s at 120 Hz), the most a
+SIGKILL can lose.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import struct
+import sys
+import tempfile
+import time
+import tomllib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from importlib import metadata as _dist
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from autopilot import __version__
+from autopilot.errors import ConfigError, LogError
+from autopilot.log import EVENTS_TOPIC
+from autopilot.logread import RunLog, read_run_log
+from autopilot.metrics import RunMetrics, format_metrics_table, run_metrics
+
+__all__ = [
+    "FRAME_TOPIC",
+    "ReplayResult",
+    "FrameDifference",
+    "ResimResult",
+    "command_limits",
+    "frame_metrics",
+    "logged_command_limits",
+    "frame_columns",
+    "csv_names",
+    "write_csv",
+    "replay_log",
+    "compare_logs",
+    "resimulate",
+    "add_replay_parser",
+]
+
+FRAME_TOPIC = "/frame"
+"""The topic `autopilot.loop` opens every frame with (its FRAME_TOPIC; not imported from
+there because the loop pulls in scipy and JSBSim, a second of start-up that a replay of the
+log alone does not need; a test pins the two equal)."""
+
+
+# --------------------------------------------------------------------------- shared with run
+
+
+def command_limits(
+    elevator_limits: tuple[float, float],
+    throttle_limits: tuple[float, float],
+    trim_elevator: float,
+) -> dict[str, tuple[float, float]]:
+    """Limits of the logged command fields, for the effort metrics of a run and of its replay.
+
+    JSBSim trims through ``fcs/pitch-trim-cmd-norm``, so the logged ``elevator`` is the
+    deviation from the trimmed elevator: its limits are the profile's shifted by the trim.
+    The throttle is logged as the absolute command.
+
+    Parameters
+    ----------
+    elevator_limits, throttle_limits : (float, float)
+        ``(min, max)`` of the normalised commands, from the aircraft profile.
+    trim_elevator : float
+        The trimmed elevator (pitch trim) of the run, ``TrimPoint.elevator``.
+
+    Returns
+    -------
+    dict
+        ``{"elevator": (min, max), "throttle": (min, max)}`` in logged units.
+    """
+    return {
+        "elevator": (elevator_limits[0] - trim_elevator, elevator_limits[1] - trim_elevator),
+        "throttle": (throttle_limits[0], throttle_limits[1]),
+    }
+
+
+def frame_metrics(
+    data: Mapping[str, np.ndarray], *, commands: Mapping[str, tuple[float, float]]
+) -> RunMetrics | None:
+    """The metrics `autopilot run` and `autopilot replay` print: None for under 3 frames.
+
+    Parameters
+    ----------
+    data : Mapping[str, (n,) ndarray]
+        Frame columns by field name with ``"t_s"`` (the frame clock ``k / rate_hz``).
+    commands : Mapping[str, (float, float)]
+        From `command_limits`.
+    """
+    if len(data["t_s"]) <= 2:
+        return None
+    return run_metrics(data, commands=commands)
+
+
+def logged_command_limits(log: RunLog) -> dict[str, tuple[float, float]]:
+    """`command_limits` from a log's ``profile.toml`` and ``trim.json`` attachments.
+
+    Raises
+    ------
+    LogError
+        If an attachment or one of its keys is missing.
+    """
+    profile = log.attachments.get("profile.toml")
+    trim = log.attachments.get("trim.json")
+    if not isinstance(profile, str) or not isinstance(trim, Mapping):
+        raise LogError(
+            f"run log '{log.path}' needs a TOML profile.toml and a JSON trim.json attachment "
+            f"for the effort metrics; it has {sorted(log.attachments)}"
+        )
+    try:
+        c = tomllib.loads(profile)["commands"]
+        limits = {k: float(c[k]) for k in ("elevator_min", "elevator_max",
+                                           "throttle_min", "throttle_max")}
+        trim_elevator = float(trim["elevator"])
+    except (tomllib.TOMLDecodeError, KeyError, TypeError, ValueError) as err:
+        raise LogError(
+            f"run log '{log.path}': profile.toml [commands] elevator_min/max, throttle_min/max "
+            f"and trim.json 'elevator' are needed for the effort metrics ({type(err).__name__}: "
+            f"{err})"
+        ) from None
+    return command_limits((limits["elevator_min"], limits["elevator_max"]),
+                          (limits["throttle_min"], limits["throttle_max"]), trim_elevator)
+
+
+# --------------------------------------------------------------------------- frames
+
+
+def _meta(log: RunLog, key: str) -> str:
+    try:
+        return log.metadata[key]
+    except KeyError:
+        raise LogError(
+            f"run log '{log.path}' has no {key!r} in its metadata; expected the keys "
+            "autopilot.loop writes (scenario_name, seed, controller, rate_hz, ...)"
+        ) from None
+
+
+def _frame_dt(log: RunLog) -> float:
+    text = _meta(log, "rate_hz")
+    try:
+        rate_hz = float(text)
+    except ValueError:
+        rate_hz = math.nan
+    if not (math.isfinite(rate_hz) and rate_hz > 0):
+        raise LogError(f"run log '{log.path}': rate_hz = {text!r}; expected a positive rate in Hz")
+    # The same expression as JSBSimSession.dt_s, so that t_s is the run's to the bit.
+    return 1.0 / rate_hz
+
+
+def _frame_rows(log: RunLog) -> int:
+    """Number of frames; checks the frame topic's sequence numbers are 1, 2, ..., n."""
+    seq = log[FRAME_TOPIC].sequence
+    n = len(seq)
+    if n and not np.array_equal(seq, np.arange(1, n + 1, dtype=seq.dtype)):
+        k = int(np.flatnonzero(seq != np.arange(1, n + 1, dtype=seq.dtype))[0])
+        raise LogError(
+            f"run log '{log.path}': message {k} of {FRAME_TOPIC!r} has sequence {int(seq[k])}; "
+            f"expected frame numbers 1, 2, ... (expected {k + 1})"
+        )
+    return n
+
+
+def frame_columns(log: RunLog) -> dict[str, np.ndarray]:
+    """Every logged field as one column a frame, like `RunResult.data` of the run.
+
+    Parameters
+    ----------
+    log : RunLog
+        With a ``/frame`` topic whose sequence numbers are the frame numbers 1..n.
+
+    Returns
+    -------
+    dict of (n,) ndarray of float64
+        ``"t_s"`` (the frame clock ``k / rate_hz``, as the run computed it, not the log
+        time rounded to the nanosecond), then the ``/frame`` fields under their names, then
+        every field of every other data topic as ``"/topic/field"`` (e.g.
+        ``"/estimate/theta_rad"``, as `autopilot.plot` looks estimates up). A message
+        belongs to the frame of its sequence number; a frame without a message on a topic
+        has NaN there; of several messages in one frame the last is kept.
+    """
+    n = _frame_rows(log)
+    dt = _frame_dt(log)
+    frame = log[FRAME_TOPIC]
+    data: dict[str, np.ndarray] = {"t_s": np.arange(n) * dt}
+    for i, name in enumerate(frame.fields):
+        data[name] = np.array(frame.values[:, i])
+    for topic, td in log.topics.items():
+        if topic == FRAME_TOPIC:
+            continue
+        rows = td.sequence.astype(np.int64) - 1
+        keep = (rows >= 0) & (rows < n)
+        block = np.full((n, len(td.fields)), np.nan)
+        block[rows[keep]] = td.values[keep]   # fancy assignment: the last duplicate wins
+        for i, name in enumerate(td.fields):
+            data[f"{topic}/{name}"] = block[:, i]
+    return data
+
+
+def csv_names(columns: Sequence[str]) -> dict[str, str]:
+    """CSV header of each `frame_columns` key: a field's own name unless topics clash.
+
+    ``/frame`` fields and fields only one topic has keep their names; a field of another
+    topic whose name is taken gets the topic as a dotted prefix: ``/estimate/theta_rad``
+    becomes ``estimate.theta_rad`` (``/a/b/x`` becomes ``a.b.x``).
+    """
+    bare: dict[str, int] = {}
+    for key in columns:
+        bare[key.rsplit("/", 1)[-1]] = bare.get(key.rsplit("/", 1)[-1], 0) + 1
+    out = {}
+    for key in columns:
+        if not key.startswith("/"):
+            out[key] = key
+            continue
+        topic, name = key.rsplit("/", 1)
+        out[key] = name if bare[name] == 1 else topic.strip("/").replace("/", ".") + "." + name
+    return out
+
+
+def write_csv(path: str | os.PathLike, data: Mapping[str, np.ndarray]) -> Path:
+    """Write frame columns as CSV, one row a frame, atomically (a temporary file, renamed).
+
+    Floats are written with ``repr``, which reads back to the same double; an empty cell
+    is a frame without a value on that topic.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The ``.csv`` file; its folder must exist. Replaced whole or not at all.
+    data : Mapping[str, (n,) ndarray]
+        From `frame_columns` (``"t_s"`` first).
+
+    Returns
+    -------
+    pathlib.Path
+    """
+    p = Path(path)
+    if not p.parent.is_dir():
+        raise ConfigError(f"csv path {str(p)!r}: folder {str(p.parent)!r} does not exist")
+    if p.is_dir():
+        raise ConfigError(f"csv path {str(p)!r} is a folder; expected a file name")
+    names = csv_names(list(data))
+    cols = [np.asarray(a, dtype=float).tolist() for a in data.values()]
+    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
+            f.write(",".join(names[k] for k in data) + "\n")
+            f.writelines(
+                ",".join("" if v != v else repr(v) for v in row) + "\n" for row in zip(*cols)
+            )
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, p)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return p
+
+
+# --------------------------------------------------------------------------- replay
+
+
+@dataclass(frozen=True)
+class ReplayResult:
+    """What a log says about its run; `as_dict` has the keys of `RunResult.as_dict`.
+
+    `wall_time_s` is the time this replay took (a log holds no wall-clock time, so that
+    one seed gives one file); `terminated` comes from the ``/events`` topic.
+    """
+
+    scenario: str
+    controller: str
+    estimator: str
+    aircraft: str
+    seed: int
+    frames: int
+    sim_time_s: float
+    terminated: str | None
+    log: str
+    metrics: RunMetrics | None
+    truncated: bool
+    chunks: int
+    last_t_s: float | None
+    duration_s: float
+    wall_time_s: float
+    data: dict = field(repr=False, default_factory=dict)
+    run_log: RunLog | None = field(repr=False, default=None)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"scenario": self.scenario, "controller": self.controller,
+                "estimator": self.estimator, "aircraft": self.aircraft, "seed": self.seed,
+                "frames": self.frames, "sim_time_s": self.sim_time_s,
+                "terminated": self.terminated, "log": self.log,
+                "metrics": self.metrics.to_dict() if self.metrics is not None else None,
+                "wall_time_s": self.wall_time_s, "truncated": self.truncated,
+                "chunks": self.chunks, "last_t_s": self.last_t_s}
+
+    def truncation_note(self) -> str:
+        """One line on how far a truncated log reaches and what a crash can have lost."""
+        per_chunk = self.frames // self.chunks if self.chunks else 0
+        lost = (f"; each chunk holds {per_chunk} frames ({per_chunk * self.sim_time_s / self.frames:.2f} s),"
+                " at most one chunk after that was lost") if per_chunk else ""
+        head = (f"run log '{self.log}' is truncated (no MCAP footer: the writer stopped "
+                f"mid-run): ")
+        if self.last_t_s is None:
+            return head + "no frame recovered, it stopped before its first chunk"
+        return (head + f"{self.frames} frames in {self.chunks} complete "
+                f"chunk{'s' if self.chunks != 1 else ''} recovered, up to "
+                f"t = {self.last_t_s:.3f} s of {self.duration_s:g} s{lost}")
+
+
+def replay_log(path: str | os.PathLike) -> ReplayResult:
+    """Read a run log and compute its run's metrics from the logged frames (no simulation).
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        An MCAP file written by `autopilot run`; a truncated one is read up to its last
+        complete chunk.
+
+    Returns
+    -------
+    ReplayResult
+        Metrics are None under 3 frames, and for a truncated log whose frames cannot be
+        measured (a complete log that cannot be measured raises, as the run would have).
+
+    Raises
+    ------
+    LogError
+        One line: missing, empty, not MCAP, another tool's MCAP, no ``/frame`` topic, no
+        run metadata.
+    """
+    wall0 = time.perf_counter()
+    log = read_run_log(path, required_topics=(FRAME_TOPIC,))
+    data = frame_columns(log)
+    terminated = next((e.detail for e in log.events if e.kind == "terminated"), None)
+    try:
+        metrics = frame_metrics(data, commands=logged_command_limits(log))
+    except (ConfigError, LogError):
+        if not log.truncated:
+            raise
+        metrics = None   # a record cut before it can be measured: say so, keep the rest
+    try:
+        seed = int(_meta(log, "seed"))
+        duration_s = float(_meta(log, "duration_s"))
+    except ValueError as err:
+        raise LogError(f"run log '{log.path}': seed or duration_s is not a number ({err})") from None
+    n = len(data["t_s"])
+    return ReplayResult(
+        scenario=_meta(log, "scenario_name"), controller=_meta(log, "controller"),
+        estimator=_meta(log, "estimator"), aircraft=_meta(log, "aircraft"), seed=seed,
+        frames=n, sim_time_s=n * _frame_dt(log), terminated=terminated, log=str(path),
+        metrics=metrics, truncated=log.truncated, chunks=log.chunks, last_t_s=log.last_t_s,
+        duration_s=duration_s, wall_time_s=time.perf_counter() - wall0, data=data,
+        run_log=log,
+    )
+
+
+# --------------------------------------------------------------------------- re-simulation
+
+
+@dataclass(frozen=True)
+class FrameDifference:
+    """The first place where two logs of one scenario differ.
+
+    Attributes
+    ----------
+    frame : int
+        Frame index, from 0 (the row of ``--csv``); the message sequence number is frame + 1.
+    t_s : float
+        Its time on the frame clock, s.
+    topic : str
+    field : str
+        A schema field, or ``log_time``/``sequence`` (message header), ``(messages)``
+        (one log has more messages on the topic), ``(topic)``/``(fields)`` (the topic or its
+        schema differs), or ``kind``/``detail``/``t_s`` of an event.
+    logged, resimulated : float, int or str
+        The two values.
+    """
+
+    frame: int
+    t_s: float
+    topic: str
+    field: str
+    logged: Any
+    resimulated: Any
+
+    def describe(self) -> str:
+        a, b = _show(self.logged), _show(self.resimulated)
+        if a == b and isinstance(self.logged, float):   # NaN payloads, for instance
+            a = f"{a} (0x{struct.unpack('<Q', struct.pack('<d', self.logged))[0]:016x})"
+            b = f"{b} (0x{struct.unpack('<Q', struct.pack('<d', self.resimulated))[0]:016x})"
+        return (f"differs at frame {self.frame} (t = {self.t_s:.6f} s), topic {self.topic}, "
+                f"field {self.field}: logged {a}, re-simulated {b}")
+
+    def as_dict(self) -> dict[str, Any]:
+        def js(v: Any) -> Any:
+            return repr(v) if isinstance(v, float) and not math.isfinite(v) else v
+        return {"frame": self.frame, "t_s": self.t_s, "topic": self.topic, "field": self.field,
+                "logged": js(self.logged), "resimulated": js(self.resimulated)}
+
+
+def _show(v: Any) -> str:
+    return repr(v) if isinstance(v, float) else str(v)
+
+
+def _first_topic_difference(topic: str, a, b, dt: float, n_frames: int | None
+                            ) -> FrameDifference | None:
+    """First differing message of one topic (a logged, b re-simulated), bit for bit."""
+    if a.fields != b.fields:
+        return FrameDifference(0, 0.0, topic, "(fields)", ",".join(a.fields), ",".join(b.fields))
+    if n_frames is not None:   # a truncated log: compare what it holds
+        a_end = int(np.searchsorted(a.sequence, n_frames, side="right"))
+        b_end = int(np.searchsorted(b.sequence, n_frames, side="right"))
+    else:
+        a_end, b_end = len(a), len(b)
+    m = min(a_end, b_end)
+    va = a.values[:m].view(np.uint64)
+    vb = b.values[:m].view(np.uint64)
+    cells = va != vb
+    rows = cells.any(axis=1) | (a.t_ns[:m] != b.t_ns[:m]) | (a.sequence[:m] != b.sequence[:m])
+    hit = np.flatnonzero(rows)
+    if hit.size:
+        i = int(hit[0])
+        k = int(min(a.sequence[i], b.sequence[i])) - 1
+        if cells[i].any():
+            j = int(np.flatnonzero(cells[i])[0])
+            return FrameDifference(k, k * dt, topic, a.fields[j],
+                                   float(a.values[i, j]), float(b.values[i, j]))
+        if a.sequence[i] != b.sequence[i]:
+            return FrameDifference(k, k * dt, topic, "sequence",
+                                   int(a.sequence[i]), int(b.sequence[i]))
+        return FrameDifference(k, k * dt, topic, "log_time", int(a.t_ns[i]), int(b.t_ns[i]))
+    if a_end != b_end:
+        longer = a if a_end > b_end else b
+        k = int(longer.sequence[m]) - 1
+        return FrameDifference(k, k * dt, topic, "(messages)",
+                               f"{a_end} messages", f"{b_end} messages")
+    return None
+
+
+def compare_logs(logged: RunLog, resim: RunLog) -> FrameDifference | None:
+    """The first frame, topic and field where two run logs differ, or None: bit for bit.
+
+    Every data topic (values as their 64-bit patterns, so -0.0 differs from 0.0 and NaN
+    payloads count; log time and sequence of each message) and the ``/events`` topic are
+    compared. A truncated `logged` is compared over the frames it holds.
+
+    Parameters
+    ----------
+    logged : RunLog
+        The log being checked.
+    resim : RunLog
+        A log of the same scenario and seed flown again.
+
+    Returns
+    -------
+    FrameDifference or None
+        The earliest frame that differs; within a frame, topics in channel order.
+    """
+    dt = _frame_dt(logged)
+    n_frames = logged.frames if logged.truncated else None
+    found: list[tuple[int, int, FrameDifference]] = []
+    topics = list(logged.topics) + [t for t in resim.topics if t not in logged.topics]
+    for order, topic in enumerate(topics):
+        if topic not in logged.topics or topic not in resim.topics:
+            a_has = f"{len(logged.topics[topic])} messages" if topic in logged.topics else "absent"
+            b_has = f"{len(resim.topics[topic])} messages" if topic in resim.topics else "absent"
+            found.append((0, order, FrameDifference(0, 0.0, topic, "(topic)", a_has, b_has)))
+            continue
+        d = _first_topic_difference(topic, logged.topics[topic], resim.topics[topic], dt, n_frames)
+        if d is not None:
+            found.append((d.frame, order, d))
+    last = logged.last_t_s if logged.truncated else None
+    ea = [e for e in logged.events if last is None or e.t_s <= last]
+    eb = [e for e in resim.events if last is None or e.t_s <= last]
+    for i in range(max(len(ea), len(eb))):
+        x = ea[i] if i < len(ea) else None
+        y = eb[i] if i < len(eb) else None
+        if x == y:
+            continue
+        t = (x or y).t_s
+        k = int(round(t / dt))
+        if x is None or y is None:
+            d = FrameDifference(k, t, EVENTS_TOPIC, "(messages)", f"{len(ea)} events",
+                                f"{len(eb)} events")
+        else:
+            name = next(n for n in ("t_s", "kind", "detail") if getattr(x, n) != getattr(y, n))
+            d = FrameDifference(k, t, EVENTS_TOPIC, name, getattr(x, name), getattr(y, name))
+        found.append((k, len(topics), d))
+        break
+    return min(found, key=lambda f: (f[0], f[1]))[2] if found else None
+
+
+@dataclass(frozen=True)
+class ResimResult:
+    """The outcome of `resimulate`.
+
+    Attributes
+    ----------
+    identical : bool
+    difference : FrameDifference or None
+        The first difference when not identical.
+    frames_compared : int
+        Frames of the log compared (all of a truncated log's).
+    topics : tuple of str
+        Data topics compared (``/events`` is compared too).
+    warnings : tuple of str
+        Versions or aircraft profile that differ from the ones the log was written with.
+    """
+
+    identical: bool
+    difference: FrameDifference | None
+    frames_compared: int
+    topics: tuple[str, ...]
+    warnings: tuple[str, ...] = ()
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"identical": self.identical,
+                "difference": self.difference.as_dict() if self.difference else None,
+                "frames_compared": self.frames_compared, "topics": list(self.topics),
+                "warnings": list(self.warnings)}
+
+
+def _version_warnings(log: RunLog) -> list[str]:
+    try:
+        jsbsim_now = _dist.version("jsbsim")
+    except _dist.PackageNotFoundError:
+        jsbsim_now = "unknown"
+    then = (log.metadata.get("autopilot_version", "unknown"),
+            log.metadata.get("jsbsim_version", "unknown"))
+    out = []
+    if then != (__version__, jsbsim_now):
+        out.append(
+            f"'{log.path}' was written by autopilot {then[0]} with jsbsim {then[1]}; "
+            f"re-simulating with autopilot {__version__} with jsbsim {jsbsim_now}: a "
+            "difference may come from the versions"
+        )
+    return out
+
+
+def resimulate(path: str | os.PathLike, *, log: RunLog | None = None) -> ResimResult:
+    """Fly the scenario and seed stored in a run log again and compare every message.
+
+    The scenario is rebuilt from the ``scenario_doc`` metadata (controller and estimator
+    overrides already applied); the new log goes to a temporary folder removed afterwards,
+    never into ``runs/``. Versions and the aircraft profile of this installation are used:
+    where they differ from the log's, the result carries a warning.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The run log.
+    log : RunLog, optional
+        The log already read from `path`.
+
+    Returns
+    -------
+    ResimResult
+    """
+    from autopilot.loop import run_scenario
+    from autopilot.profile import load_profile
+    from autopilot.scenario import scenario_from_dict
+
+    if log is None:
+        log = read_run_log(path, required_topics=(FRAME_TOPIC,))
+    try:
+        doc = json.loads(_meta(log, "scenario_doc"))
+    except ValueError as err:
+        raise LogError(f"run log '{log.path}': scenario_doc metadata is not JSON ({err})") from None
+    s = scenario_from_dict(doc, source=log.metadata.get("scenario_source", str(path)),
+                           text=log.metadata.get("scenario_text", ""))
+    warnings = _version_warnings(log)
+    logged_profile = log.attachments.get("profile.toml")
+    current = load_profile(s.aircraft)
+    if isinstance(logged_profile, str) and logged_profile != current.text:
+        warnings.append(
+            f"the aircraft profile {s.aircraft!r} ({current.path}) differs from the "
+            f"profile.toml stored in '{log.path}': a difference may come from it"
+        )
+    with tempfile.TemporaryDirectory(prefix="autopilot-resim-") as tmp:
+        run_scenario(s, log_path=Path(tmp) / "resim.mcap")
+        again = read_run_log(Path(tmp) / "resim.mcap", required_topics=(FRAME_TOPIC,))
+    diff = compare_logs(log, again)
+    return ResimResult(identical=diff is None, difference=diff, frames_compared=log.frames,
+                       topics=tuple(log.topics), warnings=tuple(warnings))
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def _warn(text: str) -> None:
+    print(f"autopilot: warning: {text}", file=sys.stderr)
+
+
+def _replay_one(a: argparse.Namespace) -> int:
+    r = replay_log(a.log)
+    if r.truncated:
+        _warn(r.truncation_note())
+    if r.metrics is None and r.frames > 2:
+        _warn(f"run log '{r.log}': its {r.frames} frames cannot be measured (metrics null)")
+    title = f"{r.scenario} ({r.controller}, {r.aircraft})"
+    if a.plot:
+        from autopilot.plot import plot_run
+        plot_run(r.data, title=title, path=a.plot)
+    if a.csv:
+        write_csv(a.csv, r.data)
+    if a.json:
+        d = r.as_dict()
+        d["plot"] = a.plot
+        d["csv"] = a.csv
+        print(json.dumps(d, allow_nan=False))
+        return 0
+    print(f"{r.scenario}: {r.controller} on {r.aircraft}, estimator {r.estimator}, seed {r.seed}")
+    end = ("truncated" if r.truncated else
+           "terminated: " + r.terminated if r.terminated else "ran to the end")
+    print(f"  {r.frames} frames, {r.sim_time_s:.2f} s simulated (replayed from the log in "
+          f"{r.wall_time_s:.2f} s); {end}")
+    print(f"  log: {r.log}")
+    if a.csv:
+        print(f"  csv: {a.csv}")
+    if r.metrics is not None:
+        print(format_metrics_table(r.metrics))
+    return 0
+
+
+def _labels(runs: Sequence[ReplayResult]) -> list[str]:
+    labels = [r.controller for r in runs]
+    if len(set(labels)) < len(labels):
+        labels = [Path(r.log).stem for r in runs]
+    if len(set(labels)) < len(labels):
+        labels = [f"{i + 1}:{lbl}" for i, lbl in enumerate(labels)]
+    return labels
+
+
+def _replay_compare(a: argparse.Namespace) -> int:
+    runs = [replay_log(p) for p in a.compare]
+    for r in runs:
+        if r.truncated:
+            _warn(r.truncation_note())
+    labels = _labels(runs)
+    if a.plot:
+        from autopilot.plot import plot_compare
+        scen = " / ".join(dict.fromkeys(r.scenario for r in runs))
+        plot_compare([r.data for r in runs], labels=labels, path=a.plot,
+                     title=f"{scen}: {' vs '.join(labels)}")
+    if a.json:
+        out = {"labels": labels, "runs": [{"label": lbl, **r.as_dict()} for lbl, r in zip(labels, runs)],
+               "plot": a.plot}
+        print(json.dumps(out, allow_nan=False))
+        return 0
+    for lbl, r in zip(labels, runs):
+        end = ("truncated" if r.truncated else
+               "terminated: " + r.terminated if r.terminated else "ran to the end")
+        print(f"{lbl}: {r.scenario}, {r.controller} on {r.aircraft}, seed {r.seed}, "
+              f"{r.frames} frames ({r.sim_time_s:.2f} s), {end}; log {r.log}")
+    measured = {lbl: r.metrics for lbl, r in zip(labels, runs) if r.metrics is not None}
+    if measured:
+        print(format_metrics_table(measured))
+    return 0
+
+
+def _replay_resim(a: argparse.Namespace) -> int:
+    log = read_run_log(a.log, required_topics=(FRAME_TOPIC,))
+    if log.truncated:
+        _warn(f"run log '{a.log}' is truncated: comparing the {log.frames} frames it holds")
+    res = resimulate(a.log, log=log)
+    for w in res.warnings:
+        _warn(w)
+    if a.json:
+        print(json.dumps(res.as_dict(), allow_nan=False))
+    elif res.identical:
+        print(f"identical: {res.frames_compared} frames of {', '.join(res.topics)} and "
+              f"{EVENTS_TOPIC} re-simulated bit for bit")
+    else:
+        print(res.difference.describe())
+    return 0 if res.identical else 1
+
+
+def _cmd_replay(a: argparse.Namespace) -> int:
+    if a.compare:
+        if a.log is not None:
+            raise ConfigError("replay: give one log, or two after --compare, not both")
+        if a.resim or a.csv:
+            raise ConfigError("replay --compare: --resim and --csv take one log, not two")
+        return _replay_compare(a)
+    if a.log is None:
+        raise ConfigError("replay: expected a run log (RUN.mcap) or --compare A.mcap B.mcap")
+    if a.resim:
+        if a.plot or a.csv:
+            raise ConfigError("replay --resim: checks the log only; run --plot/--csv without it")
+        return _replay_resim(a)
+    return _replay_one(a)
+
+
+def add_replay_parser(sub: Any) -> argparse.ArgumentParser:
+    """Add ``autopilot replay`` to the CLI's sub-parsers; returns its parser."""
+    p = sub.add_parser("replay", help="metrics, plot and CSV of an MCAP run log; --resim checks it")
+    p.add_argument("log", nargs="?", help="MCAP run log written by `autopilot run`")
+    p.add_argument("--compare", nargs=2, metavar=("A.mcap", "B.mcap"),
+                   help="two run logs side by side (metrics table, overlay plot)")
+    p.add_argument("--plot", help="write a PNG (one run, or the overlay with --compare)")
+    p.add_argument("--csv", help="write the frames as CSV: a row a frame, t_s first")
+    p.add_argument("--resim", action="store_true",
+                   help="fly the logged scenario and seed again; exit 1 at the first difference")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cmd_replay)
+    return p
