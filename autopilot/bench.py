@@ -49,7 +49,7 @@ def closed_loop_steps_per_s(seconds: float, *, controller: str = "fpid-lqr", est
            "trim": {"altitude_ft": 5000.0, "airspeed_kts": 100.0},
            "reference": [{"signal": "h_ft", "kind": "step", "t_s": 1.0, "change": 100.0}]}
     if estimator != "none":
-        doc["sensors"] = {"noise_std": {"q_rad_s": 0.01, "theta_rad": 0.01, "vt_fps": 1.0, "h_ft": 3.0}}
+        doc["sensors"] = {"noise_std": {"q_rad_s": 0.005, "theta_rad": 0.0135, "vt_fps": 1.0, "h_ft": 2.0}}
     s = scenario_from_dict(doc, source="<bench>")
     profile, t0, model, session = loop.prepare(s)
     with tempfile.TemporaryDirectory() as d:
@@ -71,8 +71,33 @@ def run_bench(*, seconds: float = 30.0, repeats: int = 3) -> int:
     print(f"closed loop fpid-lqr, no logging:        {closed_nolog:10.0f} steps/s "
           f"(ratio {closed_nolog / raw:.3f})")
     closed = max(closed_loop_steps_per_s(seconds, log=True) for _ in range(repeats))
-    print(f"closed loop fpid-lqr, MCAP logging on:   {closed:10.0f} steps/s")
+    print(f"closed loop fpid-lqr, MCAP logging on:   {closed:10.0f} steps/s (ratio {closed / raw:.3f})")
     per_frame_log_us = 1e6 / closed - 1e6 / closed_nolog
     print(f"logging cost per frame:                  {per_frame_log_us:10.2f} us")
+    aukf_us = aukf_frame_us()
+    print(f"one AUKF frame (predict, update, adapt): {aukf_us:10.2f} us "
+          f"({aukf_us * raw / 1e6:.2f} raw steps; goal <= 2)")
+    closed_aukf = max(closed_loop_steps_per_s(seconds, estimator="aukf", log=True) for _ in range(repeats))
+    print(f"closed loop fpid-lqr + sensors + AUKF, logging on: {closed_aukf:10.0f} steps/s "
+          f"(ratio {closed_aukf / raw:.3f})")
     print(f"closed/raw ratio (fpid-lqr, logging on): {closed / raw:.3f}")
     return 0
+
+
+def aukf_frame_us() -> float:
+    """Microseconds of one AUKF frame on the c172p design-point model."""
+    import numpy as np
+
+    from autopilot.estimation.ukf import benchmark_frame_us
+    from autopilot.loop import build_estimation
+    from autopilot.scenario import scenario_from_dict
+
+    doc = {"scenario": {"name": "bench", "estimator": "aukf", "duration_s": 1.0},
+           "trim": {"altitude_ft": 5000.0, "airspeed_kts": 100.0},
+           "sensors": {"noise_std": {"q_rad_s": 0.005, "theta_rad": 0.0135, "vt_fps": 1.0, "h_ft": 2.0}}}
+    s = scenario_from_dict(doc, source="<bench>")
+    with JSBSimSession(load_profile("c172p")) as sess:
+        t = trim(sess, altitude_ft=5000.0, airspeed_kts=100.0)
+        model = linearise(sess, t)
+    _, est = build_estimation(s, model, 1 / 120)
+    return benchmark_frame_us(est)

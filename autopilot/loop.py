@@ -14,7 +14,7 @@ import numpy as np
 
 from autopilot import __version__
 from autopilot.controllers.autopilots import GAIN_FIELDS, JSBSimAltitudeHold, build_autopilot
-from autopilot.errors import ConfigError
+from autopilot.errors import ConfigError, EstimatorError
 from autopilot.log import RunLogWriter
 from autopilot.metrics import RunMetrics
 from autopilot.plant.linearise import LongitudinalModel, linearise
@@ -25,11 +25,23 @@ from autopilot.replay import command_limits, frame_metrics
 from autopilot.scenario import Scenario, check_references_in_envelope
 
 __all__ = ["RunResult", "run_scenario", "FRAME_FIELDS", "FRAME_TOPIC", "reference_schedule",
-           "Termination", "prepare"]
+           "Termination", "prepare", "MEASUREMENT_TOPIC", "ESTIMATE_TOPIC", "MEASUREMENT_FIELDS",
+           "ESTIMATE_FIELDS", "build_estimation"]
 
 FRAME_TOPIC = "/frame"
 TRUTH_FIELDS = ("u_fps", "w_fps", "q_rad_s", "theta_rad", "h_ft", "vt_fps", "alpha_rad")
 FRAME_FIELDS = TRUTH_FIELDS + ("elevator", "throttle", "h_ref_ft", "vt_ref_fps") + GAIN_FIELDS
+MEASUREMENT_TOPIC = "/measurement"
+ESTIMATE_TOPIC = "/estimate"
+MEASUREMENT_FIELDS = ("q_rad_s", "theta_rad", "vt_fps", "h_ft")
+ESTIMATE_FIELDS = ("u_fps", "w_fps", "q_rad_s", "theta_rad", "h_ft", "vt_fps", "adaptive_factor",
+                   "fading_factor", "innovation_q_rad_s", "innovation_theta_rad",
+                   "innovation_vt_fps", "innovation_h_ft")
+# Process noise per frame (variances, states u w q theta h) and the floor of each sensor's
+# standard deviation in the filter's R, used when the scenario gives none: a filter needs a
+# positive-definite R even for a noise-free sensor.
+DEFAULT_PROCESS_NOISE = (0.05 ** 2, 0.05 ** 2, 0.002 ** 2, 1e-4 ** 2, 0.02 ** 2)
+SIGMA_FLOOR = {"q_rad_s": 1e-3, "theta_rad": 1e-3, "vt_fps": 0.1, "h_ft": 0.5}
 _READ = ("velocities/u-fps", "velocities/w-fps", "velocities/q-rad_sec", "attitude/theta-rad",
          "position/h-sl-ft", "velocities/vt-fps", "aero/alpha-rad", "position/h-agl-ft")
 
@@ -119,6 +131,38 @@ def _configure(session: JSBSimSession, s: Scenario) -> None:
         fdm["atmosphere/randomseed"] = int(s.seed) & 0x7FFFFFFF
 
 
+def build_estimation(s: Scenario, model: LongitudinalModel, dt: float):
+    """(SensorModel or None, estimator or None) for the scenario.
+
+    Sensors exist when the scenario has noise or an estimator; with estimator "none" and
+    sensors the autopilot flies on the raw measurements. Randomness: one Generator from the
+    scenario seed (SeedSequence), separate from JSBSim's own stream.
+    """
+    from autopilot.estimation.sensors import NoiseStep, SensorModel
+
+    noisy = any(v > 0 for v in s.noise_std.values()) or any(s.bias.values())
+    if not noisy and s.estimator == "none":
+        return None, None
+    sigma = {c: s.noise_std.get(c, 0.0) for c in MEASUREMENT_FIELDS}
+    rng = np.random.default_rng(np.random.SeedSequence(s.seed))
+    steps = (NoiseStep(s.noise_scale_after_s, s.noise_scale),) if math.isfinite(s.noise_scale_after_s) else ()
+    sensors = SensorModel(sigma=sigma, rng=rng, dt_s=dt, bias=s.bias, noise_steps=steps)
+    if s.estimator == "none":
+        return sensors, None
+    from autopilot.estimation.aukf import AdaptiveUnscentedKalmanFilter
+    from autopilot.estimation.ukf import UnscentedKalmanFilter
+
+    opts = s.estimator_options
+    q = opts.get("process_noise") or DEFAULT_PROCESS_NOISE
+    r = opts.get("measurement_noise") or [max(sigma[c], SIGMA_FLOOR[c]) ** 2 for c in MEASUREMENT_FIELDS]
+    t = model.trim
+    cls = AdaptiveUnscentedKalmanFilter if s.estimator == "aukf" else UnscentedKalmanFilter
+    est = cls(model.F, model.G, dt_s=dt, x_trim=np.array(t.x), u_trim=np.array([0.0, t.throttle]),
+              P0=np.diag([1.0, 1.0, 1e-4, 1e-4, 9.0]), Q=np.diag(q), R=np.diag(r),
+              alpha=opts.get("alpha", 1.0))
+    return sensors, est
+
+
 def prepare(s: Scenario) -> tuple[AircraftProfile, TrimPoint, LongitudinalModel, JSBSimSession]:
     """Load the profile, trim and linearise: the session is left trimmed, ready to fly."""
     profile = load_profile(s.aircraft)
@@ -191,6 +235,9 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0) -> RunResult:
     if base_wind:
         fdm["atmosphere/wind-down-fps"] = base_wind
 
+    sensors, est = build_estimation(s, model, dt)
+    ca, sa = math.cos(t0.alpha_rad), math.sin(t0.alpha_rad)
+
     nodes = [session.node(p) for p in _READ]
     g_u, g_w, g_q, g_th, g_h, g_vt, g_al, g_agl = [nd.get_double_value for nd in nodes]
     set_el = session.node(profile.elevator_cmd).set_double_value
@@ -213,10 +260,19 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0) -> RunResult:
     if log:
         path = Path(log_path) if log_path is not None else default_log_path(s, s.controller)
         path.parent.mkdir(parents=True, exist_ok=True)
-        writer = RunLogWriter(path, topics={FRAME_TOPIC: FRAME_FIELDS},
+        topics = {FRAME_TOPIC: FRAME_FIELDS}
+        if sensors is not None:
+            topics[MEASUREMENT_TOPIC] = MEASUREMENT_FIELDS
+        if est is not None:
+            topics[ESTIMATE_TOPIC] = ESTIMATE_FIELDS
+        writer = RunLogWriter(path, topics=topics,
                               metadata=_metadata(s), attachments=_attachments(s, profile, t0, model, ap))
     terminated = None
     k = 0
+    truth = np.zeros(5)
+    u_applied = np.array([0.0, thr0])
+    meas_rows: list[tuple] = []
+    est_rows: list[tuple] = []
     try:
         write = writer.write if writer is not None else None
         for k in range(n):
@@ -235,7 +291,29 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0) -> RunResult:
                 break
             hr = h_ref[k]
             vr = v_ref[k]
-            el, thr = step(u, w, q, th, h, vt, hr, vr)
+            if sensors is None:
+                el, thr = step(u, w, q, th, h, vt, hr, vr)
+            else:
+                truth[0] = u; truth[1] = w; truth[2] = q; truth[3] = th; truth[4] = h
+                z = sensors.measure(truth)
+                if est is None:
+                    # Raw measurements: u, w from the measured airspeed at the trim's alpha.
+                    zq, zth, zvt, zh = z.tolist()
+                    el, thr = step(zvt * ca, zvt * sa, zq, zth, zh, zvt, hr, vr)
+                    mrow = (zq, zth, zvt, zh)
+                else:
+                    try:
+                        xh = est.step(z, u_applied).tolist()
+                    except EstimatorError as exc:
+                        terminated = f"estimator failure: {exc}"
+                        break
+                    vth = math.hypot(xh[0], xh[1])
+                    el, thr = step(xh[0], xh[1], xh[2], xh[3], xh[4], vth, hr, vr)
+                    mrow = tuple(z.tolist())
+                    inn = est.innovation.tolist()
+                    erow = (xh[0], xh[1], xh[2], xh[3], xh[4], vth, est.adaptive_factor,
+                            est.fading_factor, inn[0], inn[1], inn[2], inn[3])
+                    est_rows.append(erow)
             if el_hold is not None and el_hold[k] == el_hold[k]:
                 el = el_hold[k]
             if thr_hold is not None and thr_hold[k] == thr_hold[k]:
@@ -245,6 +323,10 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0) -> RunResult:
             if el != el or thr != thr:
                 terminated = Termination.NAN_COMMAND
                 break
+            if est is not None:
+                # What the filter knows it applied: the command, not the unknown upset.
+                u_applied[0] = el - (el_pulse[k] if el_pulse is not None else 0.0)
+                u_applied[1] = thr
             set_el(el)
             set_thr(thr)
             if set_wind is not None:
@@ -255,6 +337,12 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0) -> RunResult:
             append(row)
             if write is not None:
                 write(1, t_ns[k], row)
+                if sensors is not None:
+                    write(2, t_ns[k], mrow)
+                    if est is not None:
+                        write(3, t_ns[k], erow)
+            if sensors is not None:
+                meas_rows.append(mrow)
             run()
         else:
             k = n
@@ -265,6 +353,13 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0) -> RunResult:
             writer.finish()
     frames = len(rows)
     data = _columns(rows, dt)
+    # Same-frame measurement and estimate columns, prefixed as the plots and replay expect.
+    for prefix, fields, rws in (("measurement", MEASUREMENT_FIELDS, meas_rows),
+                                ("estimate", ESTIMATE_FIELDS, est_rows)):
+        if rws:
+            arr = np.array(rws[:frames], dtype=float)
+            for i, name in enumerate(fields):
+                data[f"/{prefix}/{name}"] = arr[:, i]
     metrics = frame_metrics(data, commands=command_limits(profile.elevator_limits,
                                                           profile.throttle_limits, t0.elevator))
     return RunResult(scenario=s.name, controller=s.controller, estimator=s.estimator,

@@ -27,7 +27,7 @@ _GAINS = Table({
     "out_min": Field(float, doc="lower output limit"),
     "out_max": Field(float, doc="upper output limit"),
     "rate_limit": Field(float, required=False, default=math.inf, positive=True,
-                        doc="largest rate of change of the output, per second"),
+                        doc="largest rate of change of the loop's demand (reference), per second"),
 })
 
 _SCHEMA = Table({

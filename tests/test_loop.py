@@ -61,7 +61,9 @@ def test_steps_fly_elsewhere_without_retuning(tmp_path, aircraft, altitude_ft, a
     assert h["overshoot_pct"] <= 5.0
     assert alt.metrics.to_dict()["vt_fps"]["max_abs_deviation"] < 3.0
     v = spd.metrics.to_dict()["vt_fps"]
-    assert v["overshoot_pct"] <= 5.0 and abs(v["steady_state_error"]) < 0.5
+    assert v["overshoot_pct"] <= 5.0
+    verr = spd.data["vt_fps"][tail] - spd.data["vt_ref_fps"][tail]
+    assert abs(verr.mean()) < 0.5
     assert spd.metrics.to_dict()["h_ft"]["max_abs_deviation"] < 25.0
     if aircraft == "c172p":
         assert h["settling_time_s"] is not None and h["settling_time_s"] < 25.0

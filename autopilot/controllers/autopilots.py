@@ -4,8 +4,9 @@ Structure of fpid-lqr (written down in the README):
 
     outer  altitude fuzzy-PID:  e_h = h_ref - h,   de_h = -h'        ->  flight-path angle
                                                                          reference d_gamma (rad)
-    outer  airspeed fuzzy-PID:  e_v = vt_ref - vt, de_v filtered      ->  forward-speed reference
+    outer  airspeed fuzzy-PID:  e_v = vt_dem - vt, de_v filtered      ->  forward-speed reference
                                                                          offset du_ref (ft/s)
+                        vt_dem: vt_ref reached at a limited rate (rate_limit in the profile)
     inner  LQR:  [elevator, throttle] = trim + u_ss - K ([u w q theta] - x_ss)
 
 where (x_ss, u_ss) is the equilibrium of the linear [u w q theta] model (u' = w' = q' = 0)
@@ -74,11 +75,8 @@ class DualLQRFuzzyPID(_Base):
         g = profile.loops["fpid_lqr"]
         self.alt = _loop(g["altitude"], fuzzy=fuzzy, dt=dt, name=f"{self.name} altitude")
         self.spd = _loop(g["airspeed"], fuzzy=fuzzy, dt=dt, name=f"{self.name} airspeed", tau_d=0.5)
-        # The forward-speed demand is rate limited (as TECS limits its demands): a stepped
-        # speed reference would otherwise make the LQR dive for speed with the elevator.
-        self._du_step = g["airspeed"].rate_limit * dt
-        self._du = 0.0
-        self._du_hold = 0
+        self._dem_step = g["airspeed"].rate_limit * dt
+        self._vt_dem = model.trim.vt_fps
         self.design: LQRDesign = design_inner_loop(model, profile.lqr_q, profile.lqr_r)
         t = model.trim
         self.u0, self.w0, self.th0 = t.u_fps, t.w_fps, t.theta_rad
@@ -114,19 +112,18 @@ class DualLQRFuzzyPID(_Base):
         """One frame: state (absolute) and references in, elevator (about trim) and throttle out."""
         hdot = u * math.sin(theta) - w * math.cos(theta)
         dga = self.alt.step(h_ref - h, de=-hdot, hold=self._alt_sign * self._el_sat)
-        du_cmd = self.spd.step(vt_ref - vt, hold=self._spd_sign * self._thr_sat or self._du_hold)
-        du = self._du
-        step = self._du_step
-        if du_cmd > du + step:
-            du += step
-            self._du_hold = 1
-        elif du_cmd < du - step:
-            du -= step
-            self._du_hold = -1
+        # The airspeed demand moves toward the reference at a limited rate (TECS limits its
+        # demands the same way): a stepped demand would make the LQR dive for speed.
+        vr = self._vt_dem
+        step = self._dem_step
+        if vt_ref > vr + step:
+            vr += step
+        elif vt_ref < vr - step:
+            vr -= step
         else:
-            du = du_cmd
-            self._du_hold = 0
-        self._du = du
+            vr = vt_ref
+        self._vt_dem = vr
+        du = self.spd.step(vr - vt, hold=self._spd_sign * self._thr_sat)
         k = self._k
         nn = self._n
         x0 = u - self.u0 - du
