@@ -51,7 +51,12 @@ class _LoggingBackend(jsbsim.FGLogger):
         text = "".join(self._parts).strip()
         self._parts = []
         if text:
-            log.log(self._level, "%s", text)
+            level = self._level
+            # The c172x's <output> file is reopened at every run_ic and refused: expected,
+            # since the harness logs to MCAP, so it is not an error worth showing.
+            if "Output to this file is disabled" in text:
+                level = logging.DEBUG
+            log.log(level, "%s", text)
 
 
 def route_jsbsim_logging() -> None:
