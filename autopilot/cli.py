@@ -1,4 +1,4 @@
-"""The `autopilot` command: trim | run | bench (replay and campaign: see the README)."""
+"""The `autopilot` command: trim | run | replay | campaign | bench."""
 
 from __future__ import annotations
 
@@ -153,3 +153,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("autopilot: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # `autopilot trim | head`: the reader left; say nothing more, like any Unix tool.
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
