@@ -76,13 +76,14 @@ RESERVED_METADATA_KEYS = (
 )
 """Keys the writer fills in itself; a caller's metadata may not use them."""
 
-DEFAULT_CHUNK_SIZE_BYTES = 32 * 1024
+DEFAULT_CHUNK_SIZE_BYTES = 16 * 1024
 """A chunk closes at the first frame that starts past this size.
 
-A message of n doubles takes 35 + 8 n bytes. With a 25-double /frame alone (235 bytes
-a frame) a chunk is 140 frames, 1.17 s at 120 Hz; with /frame, a 6-double /measurement
-and a 16-double /estimate (481 bytes) it is 69 frames, 0.57 s. A SIGKILL loses at most
-the chunk in progress, that is at most ceil(chunk_size_bytes / frame bytes) frames.
+A message of n doubles takes 35 + 8 n bytes. With the closed loop's 17-double /frame alone
+(171 bytes a frame) a chunk is 96 frames, 0.8 s at 120 Hz; with the estimator's 4-double
+/measurement and 12-double /estimate as well (369 bytes) it is 45 frames, 0.37 s. A SIGKILL
+loses at most the chunk in progress, that is at most ceil(chunk_size_bytes / frame bytes)
+frames. 16 KiB costs about 0.2 us a frame more than 32 KiB (tools/bench_log.py).
 """
 
 MAGIC = b"\x89MCAP0\r\n"
