@@ -250,7 +250,6 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0) -> RunResult:
     thr0 = t0.throttle
     run = fdm.run
     step = ap.step
-    gains = ap.gains
     rows: list[tuple] = []
     append = rows.append
     t_ns = [int(round(k * 1e9 / s.rate_hz)) for k in range(n)]
@@ -292,14 +291,14 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0) -> RunResult:
             hr = h_ref[k]
             vr = v_ref[k]
             if sensors is None:
-                el, thr = step(u, w, q, th, h, vt, hr, vr)
+                out = step(u, w, q, th, h, vt, hr, vr)
             else:
                 truth[0] = u; truth[1] = w; truth[2] = q; truth[3] = th; truth[4] = h
                 z = sensors.measure(truth)
                 if est is None:
                     # Raw measurements: u, w from the measured airspeed at the trim's alpha.
                     zq, zth, zvt, zh = z.tolist()
-                    el, thr = step(zvt * ca, zvt * sa, zq, zth, zh, zvt, hr, vr)
+                    out = step(zvt * ca, zvt * sa, zq, zth, zh, zvt, hr, vr)
                     mrow = (zq, zth, zvt, zh)
                 else:
                     try:
@@ -308,12 +307,14 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0) -> RunResult:
                         terminated = f"estimator failure: {exc}"
                         break
                     vth = math.hypot(xh[0], xh[1])
-                    el, thr = step(xh[0], xh[1], xh[2], xh[3], xh[4], vth, hr, vr)
+                    out = step(xh[0], xh[1], xh[2], xh[3], xh[4], vth, hr, vr)
                     mrow = tuple(z.tolist())
                     inn = est.innovation.tolist()
                     erow = (xh[0], xh[1], xh[2], xh[3], xh[4], vth, est.adaptive_factor,
                             est.fading_factor, inn[0], inn[1], inn[2], inn[3])
                     est_rows.append(erow)
+            el = out[0]
+            thr = out[1]
             if el_hold is not None and el_hold[k] == el_hold[k]:
                 el = el_hold[k]
             if thr_hold is not None and thr_hold[k] == thr_hold[k]:
@@ -333,7 +334,7 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0) -> RunResult:
                 set_wind(base_wind + gust[k])
             if ap_el is not None:
                 el = ap_el()
-            row = (u, w, q, th, h, vt, al, el, thr, hr, vr) + gains()
+            row = (u, w, q, th, h, vt, al, el, thr, hr, vr, out[2], out[3], out[4], out[5], out[6], out[7])
             append(row)
             if write is not None:
                 write(1, t_ns[k], row)

@@ -34,6 +34,8 @@ import math
 
 import numpy as np
 
+from autopilot.controllers import fast
+from autopilot.controllers.fuzzy import default_surface
 from autopilot.controllers.fuzzy_pid import FuzzyPID
 from autopilot.controllers.lqr import LQRDesign, design_inner_loop
 from autopilot.controllers.pid import PID, PIDGains
@@ -57,13 +59,37 @@ def _loop(g: LoopGains, *, fuzzy: bool, dt: float, name: str, tau_d: float = 0.0
 
 
 class _Base:
+    """An autopilot: step(u, w, q, theta, h, vt, h_ref, vt_ref) -> (elevator, throttle,
+    alt_kp, alt_ki, alt_kd, spd_kp, spd_ki, spd_kd) every frame.
+
+    `step` is the compiled kernel (autopilot.controllers.fast); `step_reference` is the same
+    law on the Python PID objects `alt` and `spd`, the reference it is tested against.
+    """
+
     name = ""
     alt: PID
     spd: PID
+    _kernel = None
 
     def gains(self) -> tuple[float, float, float, float, float, float]:
         a, s = self.alt, self.spd
         return (a.kp, a.ki, a.kd, s.kp, s.ki, s.kd)
+
+    def _compile(self, extra_params: list[float], extra_state: list[float]) -> None:
+        surf = default_surface()
+        self._tab = np.ascontiguousarray(surf.values.reshape(surf.n * surf.n, 3))
+        self._grid_n = surf.n
+        self._inv_h = surf._inv_h
+        pa = fast.loop_params(self.alt) + fast.loop_params(self.spd) + extra_params
+        st = [0.0] * (2 * fast.LOOP_STATE) + extra_state
+        for o, pid in ((0, self.alt), (fast.LOOP_STATE, self.spd)):
+            st[o + 4], st[o + 5], st[o + 6] = pid.kp, pid.ki, pid.kd
+        self._pa = np.array(pa, dtype=float)
+        self._st = np.array(st, dtype=float)
+
+    def step(self, u, w, q, theta, h, vt, h_ref, vt_ref):
+        return self._kernel(self._st, self._pa, self._tab, self._grid_n, self._inv_h, u, w, q, theta,
+                            h, vt, h_ref, vt_ref)
 
 
 class DualLQRFuzzyPID(_Base):
@@ -104,12 +130,19 @@ class DualLQRFuzzyPID(_Base):
         d_thr_d_u = n_[3, 0] + K[1, 0] + K[1, 1] * n_[0, 0] + K[1, 3] * n_[1, 0]
         self._alt_sign = 1 if d_el_d_gamma > 0 else -1
         self._spd_sign = 1 if d_thr_d_u > 0 else -1
+        self._kernel = fast.dual_step
+        self._compile(self._k + self._n + [self.u0, self.w0, self.th0, self.thr0, self.el_min,
+                                           self.el_max, self.thr_min, self.thr_max,
+                                           float(self._alt_sign), float(self._spd_sign),
+                                           self._dem_step],
+                      [self._vt_dem, 0.0, 0.0])
         self._el_sat = 0
         self._thr_sat = 0
 
-    def step(self, u: float, w: float, q: float, theta: float, h: float, vt: float,
-             h_ref: float, vt_ref: float) -> tuple[float, float]:
-        """One frame: state (absolute) and references in, elevator (about trim) and throttle out."""
+    def step_reference(self, u: float, w: float, q: float, theta: float, h: float, vt: float,
+                       h_ref: float, vt_ref: float) -> tuple[float, ...]:
+        """One frame: state (absolute) and references in, elevator (about trim), throttle
+        and the six gains out."""
         hdot = u * math.sin(theta) - w * math.cos(theta)
         dga = self.alt.step(h_ref - h, de=-hdot, hold=self._alt_sign * self._el_sat)
         # The airspeed demand moves toward the reference at a limited rate (TECS limits its
@@ -143,7 +176,7 @@ class DualLQRFuzzyPID(_Base):
             thr, self._thr_sat = self.thr_min, -1
         else:
             self._thr_sat = 0
-        return el, thr
+        return (el, thr) + self.gains()
 
 
 class DirectFuzzyPID(_Base):
@@ -160,15 +193,17 @@ class DirectFuzzyPID(_Base):
         lo, hi = profile.elevator_limits
         self.el_min, self.el_max = lo - t.elevator, hi - t.elevator
         self.thr_min, self.thr_max = profile.throttle_limits
+        self._kernel = fast.direct_step
+        self._compile([self.thr0, self.el_min, self.el_max, self.thr_min, self.thr_max], [])
 
-    def step(self, u, w, q, theta, h, vt, h_ref, vt_ref):
+    def step_reference(self, u, w, q, theta, h, vt, h_ref, vt_ref):
         hdot = u * math.sin(theta) - w * math.cos(theta)
         # The altitude loop's output is nose-up elevator, the negative of JSBSim's command.
         el = -self.alt.step(h_ref - h, de=-hdot)
         thr = self.thr0 + self.spd.step(vt_ref - vt)
         el = min(max(el, self.el_min), self.el_max)
         thr = min(max(thr, self.thr_min), self.thr_max)
-        return el, thr
+        return (el, thr) + self.gains()
 
 
 class JSBSimAltitudeHold(_Base):
@@ -200,7 +235,9 @@ class JSBSimAltitudeHold(_Base):
     def step(self, u, w, q, theta, h, vt, h_ref, vt_ref):
         self.fdm["ap/altitude_setpoint"] = h_ref - self.terrain_ft
         thr = self.thr0 + self.spd.step(vt_ref - vt)
-        return 0.0, min(max(thr, self.thr_min), self.thr_max)
+        return (0.0, min(max(thr, self.thr_min), self.thr_max)) + self.gains()
+
+    step_reference = step
 
 
 def build_autopilot(name: str, profile: AircraftProfile, model: LongitudinalModel, *, dt: float):
