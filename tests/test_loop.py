@@ -220,3 +220,26 @@ def test_cli_bad_input(args, match):
     assert r.returncode == 2
     assert match in r.stderr and "Traceback" not in r.stderr
     assert r.stdout == ""
+
+
+def test_jsbsim_ap_flies_the_c172x(tmp_path):
+    """The stock ap/altitude_hold flies the elevator; the logged elevator is its command."""
+    s = load_scenario(PAPER / "altitude_step.toml").with_options(**{"scenario.aircraft": "c172x"})
+    r = run_scenario(s, controller="jsbsim-ap", log=False)
+    assert r.terminated is None
+    d = r.data
+    assert np.ptp(d["elevator"]) > 0.05          # ap/elevator_cmd moved
+    k25 = 25 * 120
+    assert d["h_ft"][k25] - d["h_ft"][0] > 50.0  # it climbs toward the new setpoint
+    assert np.max(np.abs(d["h_ft"] - d["h_ref_ft"])[k25:]) < 150.0
+
+
+@pytest.mark.parametrize("changes,reason", [
+    ({"override.2.value": 0.6, "scenario.duration_s": 60.0}, "overspeed"),
+    ({"override.2.value": 0.3, "trim.altitude_ft": 400.0, "scenario.duration_s": 60.0}, "ground contact"),
+])
+def test_other_terminations(changes, reason):
+    s = load_scenario(PAPER / "elevator_step_throttle_fixed.toml").with_options(**changes)
+    r = run_scenario(s, log=False)
+    assert r.terminated == reason
+    assert r.frames < s.frames
