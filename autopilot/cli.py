@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from autopilot.campaign import add_campaign_parser
 from autopilot.errors import AutopilotError
 from autopilot.replay import add_replay_parser
 
@@ -133,6 +134,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=_cmd_run)
 
     add_replay_parser(sub)
+    add_campaign_parser(sub)
 
     b = sub.add_parser("bench", help="raw JSBSim stepping against the closed loop, as a ratio")
     b.add_argument("--seconds", type=_finite_float, default=30.0, help="simulated seconds per measurement")

@@ -1,0 +1,686 @@
+"""Campaign files: a base scenario, sweep axes and Monte Carlo draws, expanded into validated runs.
+
+A campaign (TOML, see scenarios/campaigns/) names a base scenario, dotted-key overrides of it,
+sweep axes whose values are crossed into a grid, and Monte Carlo draws: ``count`` draws, each
+with its own seed and its own values of the varied keys (mass, centre of gravity, wind,
+turbulence, ...). Every grid point is flown with every draw, so two controllers see the same
+seeds, masses and winds (common random numbers: their difference is not sampling noise).
+
+Seeds come from the campaign seed alone: ``SeedSequence(campaign.seed).spawn(count)`` gives one
+child per draw; the run's ``scenario.seed`` is the child's first 32-bit word masked to 31 bits
+(JSBSim keeps 31), and the varied keys are drawn from generators on the child's own children,
+one per varied key, so adding a key does not change the others' draws.
+
+Everything is checked before anything flies: each axis value on the base scenario, then every
+run's whole scenario document through ``scenario_from_dict``, and the trim point and altitude
+references against the aircraft profile's envelope. The first problem raises one ConfigError
+line that names the campaign file, where in it (``axis[1]``, ``run 17 (...)``), the key and the
+value.
+
+Each run has an id, a hash of its scenario document (name and description left out), so that
+``autopilot campaign --resume`` recognises the runs already flown.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import hashlib
+import itertools
+import json
+import math
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from autopilot.config import Field, Table, check_table, fail, load_toml
+from autopilot.errors import ConfigError
+from autopilot.scenario import Scenario, apply_overrides, load_scenario, scenario_from_dict
+
+__all__ = ["Axis", "Vary", "CampaignRun", "Campaign", "load_campaign", "campaign_from_dict",
+           "run_id", "draw_seeds", "scenario_toml", "STANDARD_COLUMNS", "RUN_COLUMNS",
+           "OUTCOME_COLUMNS", "add_campaign_parser"]
+
+#: Scenario keys every results row carries, swept or not (the summary groups by controller),
+#: and the Scenario attributes they are read from.
+_STANDARD = {"scenario.aircraft": "aircraft", "scenario.controller": "controller",
+             "scenario.estimator": "estimator", "trim.altitude_ft": "altitude_ft",
+             "trim.airspeed_kts": "airspeed_kts"}
+STANDARD_COLUMNS: tuple[str, ...] = tuple(_STANDARD)
+#: results.csv columns before the parameters, and between the parameters and the metrics.
+RUN_COLUMNS: tuple[str, ...] = ("run_id", "index", "draw", "seed", "status", "terminated", "error",
+                                "attempts")
+OUTCOME_COLUMNS: tuple[str, ...] = ("frames", "sim_time_s", "wall_time_s", "worker", "log",
+                                    "scenario_file")
+
+_SEED_MASK = 0x7FFF_FFFF      # JSBSim's simulation/randomseed keeps 31 bits
+_DISTRIBUTIONS = ("uniform", "normal", "integers", "choice")
+_IDENTITY_FREE = ("name", "description")   # scenario keys that do not change the flight
+
+_AXIS = Table({
+    "key": Field(str, required=False, doc="one dotted scenario key"),
+    "keys": Field(list, required=False, item=str, doc="dotted keys that move together"),
+    # Values are scalars (or, with keys, lists of scalars); the scenario schema checks them.
+    "values": Field(list, item=object),
+    "name": Field(str, required=False, doc="column name of the axis (required with labels)"),
+    "labels": Field(list, required=False, item=str, doc="one label per value"),
+})
+_VARY = Table({
+    "key": Field(str),
+    "uniform": Field(list, required=False, item=float, length=2, doc="[low, high)"),
+    "normal": Field(list, required=False, item=float, length=2, doc="[mean, standard deviation]"),
+    "integers": Field(list, required=False, item=int, length=2, doc="[low, high], both included"),
+    "choice": Field(list, required=False, item=object, doc="values drawn with equal probability"),
+    "clip": Field(list, required=False, item=float, length=2, doc="[low, high] applied after the draw"),
+})
+_SCHEMA = Table({
+    "campaign": Table({
+        "name": Field(str),
+        "description": Field(str, required=False, default=""),
+        "base": Field(str, doc="the base scenario file, relative to the campaign file"),
+        "seed": Field(int, required=False, default=0, lo=0, hi=2**63 - 1),
+    }),
+    "override": Table({}, required=False, open=True),
+    "axis": Field(list, required=False, default=[], item=dict),
+    "monte_carlo": Table({
+        "count": Field(int, lo=1, hi=1_000_000, doc="draws (seeds) per grid point"),
+        "vary": Field(list, required=False, default=[], item=dict),
+    }, required=False),
+    "summary": Table({
+        "by": Field(list, required=False, default=[], item=str),
+        "metrics": Field(list, required=False, item=str),
+        "map_metric": Field(str, required=False, default="h_ft.settling_time_s"),
+    }, required=False),
+})
+
+_DEFAULT_SCREEN_METRICS = ("h_ft.settling_time_s", "h_ft.overshoot_pct", "vt_fps.settling_time_s",
+                           "vt_fps.overshoot_pct", "h_ft.max_abs_deviation")
+
+
+@dataclass(frozen=True)
+class Axis:
+    """One sweep axis: ``keys`` move together through ``values`` (one tuple per point)."""
+
+    keys: tuple[str, ...]
+    values: tuple[tuple[Any, ...], ...]
+    name: str
+    labels: tuple[str, ...] | None = None
+
+
+@dataclass(frozen=True)
+class Vary:
+    """One Monte Carlo variable: ``key`` drawn from ``distribution(*args)``, then clipped."""
+
+    key: str
+    distribution: str
+    args: tuple
+    clip: tuple[float, float] | None = None
+
+    def draw(self, rng: np.random.Generator) -> Any:
+        """One value, as a plain Python scalar (it goes into TOML and JSON)."""
+        if self.distribution == "uniform":
+            v = float(rng.uniform(*self.args))
+        elif self.distribution == "normal":
+            v = float(rng.normal(*self.args))
+        elif self.distribution == "integers":
+            v = int(rng.integers(self.args[0], self.args[1], endpoint=True))
+        else:
+            v = self.args[int(rng.integers(len(self.args)))]
+        if self.clip is not None:
+            v = type(v)(min(max(v, self.clip[0]), self.clip[1]))
+        return v
+
+
+@dataclass(frozen=True)
+class CampaignRun:
+    """One run of a campaign: its identity, its parameters and its whole scenario.
+
+    Attributes
+    ----------
+    index : int
+        Position in the campaign (draw-major: every grid point of draw 0, then draw 1, ...).
+    run_id : str
+        16 hex digits of the SHA-256 of the scenario document (see ``run_id``).
+    draw : int
+        Monte Carlo draw, 0 .. count - 1.
+    seed : int
+        The run's ``scenario.seed``, from the draw's ``SeedSequence`` child.
+    params : dict
+        Column -> value of every swept and drawn key (and axis labels).
+    toml : str
+        The scenario document as TOML: what ``runs/<run_id>.toml`` holds.
+    scenario : Scenario
+        The validated scenario.
+    """
+
+    index: int
+    run_id: str
+    draw: int
+    seed: int
+    params: dict
+    toml: str
+    scenario: Scenario
+
+    @property
+    def doc(self) -> dict:
+        return self.scenario.doc
+
+
+@dataclass(frozen=True)
+class Campaign:
+    """A validated campaign with its runs expanded."""
+
+    source: str
+    text: str
+    name: str
+    description: str
+    base: Path
+    seed: int
+    overrides: dict
+    axes: tuple[Axis, ...]
+    count: int
+    vary: tuple[Vary, ...]
+    summary_by: tuple[str, ...]
+    summary_metrics: tuple[str, ...]
+    map_metric: str
+    runs: tuple[CampaignRun, ...]
+
+    @property
+    def param_columns(self) -> tuple[str, ...]:
+        """Result columns of the swept and drawn keys, in file order, then the standard ones."""
+        cols: list[str] = []
+        for a in self.axes:
+            cols.extend(a.keys)
+            if a.labels is not None:
+                cols.append(a.name)
+        cols.extend(v.key for v in self.vary)
+        cols.extend(c for c in STANDARD_COLUMNS if c not in cols)
+        return tuple(dict.fromkeys(cols))
+
+    @property
+    def grid_points(self) -> int:
+        return math.prod(len(a.values) for a in self.axes)
+
+
+# ------------------------------------------------------------------------------ identities
+
+def run_id(doc: Mapping[str, Any]) -> str:
+    """The run's identity: SHA-256 of its canonical JSON, scenario name and description left out.
+
+    Two documents that fly the same way (same keys and values) share an id whatever their key
+    order; renaming the base scenario does not make ``--resume`` fly everything again.
+    """
+    d = copy.deepcopy(dict(doc))
+    sc = d.get("scenario")
+    if isinstance(sc, dict):
+        for k in _IDENTITY_FREE:
+            sc.pop(k, None)
+    text = json.dumps(d, sort_keys=True, separators=(",", ":"), allow_nan=True, default=str)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
+
+
+def draw_seeds(campaign_seed: int, count: int) -> list[int]:
+    """The scenario seed of each draw: ``SeedSequence(seed).spawn(count)[i]``, first word, 31 bits."""
+    return [int(c.generate_state(1)[0]) & _SEED_MASK
+            for c in np.random.SeedSequence(campaign_seed).spawn(count)]
+
+
+def _draw_values(campaign_seed: int, count: int, vary: Sequence[Vary]) -> list[tuple[int, dict]]:
+    out = []
+    for child in np.random.SeedSequence(campaign_seed).spawn(count):
+        seed = int(child.generate_state(1)[0]) & _SEED_MASK
+        # One generator per varied key, on its own grandchild: keys do not share a stream.
+        rngs = [np.random.default_rng(g) for g in child.spawn(len(vary))]
+        out.append((seed, {v.key: v.draw(r) for v, r in zip(vary, rngs)}))
+    return out
+
+
+# ------------------------------------------------------------------------------ TOML out
+
+_BARE_KEY = re.compile(r"^[A-Za-z0-9_-]+$")
+
+
+def _toml_key(k: str) -> str:
+    return k if _BARE_KEY.match(k) else json.dumps(k)
+
+
+def _toml_value(v: Any, where: str) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if math.isnan(v):
+            return "nan"
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return repr(v)      # shortest repr: reads back to the same double
+    if isinstance(v, str):
+        return json.dumps(v)   # a JSON string is a TOML basic string (\uXXXX escapes)
+    if isinstance(v, list) and not any(isinstance(x, dict) for x in v):
+        return "[" + ", ".join(_toml_value(x, where) for x in v) + "]"
+    raise ConfigError(f"{where} = {v!r}: expected a number, string, boolean or list of them")
+
+
+def _toml_table(lines: list[str], path: list[str], table: Mapping[str, Any]) -> None:
+    scalars = [(k, v) for k, v in table.items() if not isinstance(v, dict) and not _is_table_list(v)]
+    if path and (scalars or not table):
+        lines.append("[" + ".".join(_toml_key(p) for p in path) + "]")
+    for k, v in scalars:
+        lines.append(f"{_toml_key(k)} = {_toml_value(v, '.'.join(path + [k]))}")
+    if scalars:
+        lines.append("")
+    for k, v in table.items():
+        if isinstance(v, dict):
+            _toml_table(lines, path + [k], v)
+        elif _is_table_list(v):
+            for item in v:
+                lines.append("[[" + ".".join(_toml_key(p) for p in path + [k]) + "]]")
+                for ik, iv in item.items():
+                    lines.append(f"{_toml_key(ik)} = {_toml_value(iv, '.'.join(path + [k, ik]))}")
+                lines.append("")
+
+
+def _is_table_list(v: Any) -> bool:
+    return isinstance(v, list) and bool(v) and all(isinstance(x, dict) for x in v)
+
+
+def scenario_toml(doc: Mapping[str, Any], *, header: str = "") -> str:
+    """A scenario document as TOML that ``tomllib`` reads back to the same document.
+
+    Tables and arrays of tables of scalars and scalar lists (what a scenario holds); floats
+    are written with their shortest round-trip repr, so a re-flown run is bit-identical.
+    """
+    lines = [f"# {line}" if line else "#" for line in header.splitlines()]
+    if lines:
+        lines.append("")
+    _toml_table(lines, [], doc)
+    return "\n".join(lines).rstrip("\n") + "\n"
+
+
+# ------------------------------------------------------------------------------ loading
+
+def load_campaign(path: str | Path) -> Campaign:
+    """Read, validate and expand a campaign file; ConfigError names the file, key and value."""
+    doc, text = load_toml(path)
+    return campaign_from_dict(doc, source=str(path), text=text, root=Path(path).parent)
+
+
+def _flatten(prefix: str, node: Mapping[str, Any]) -> dict[str, Any]:
+    """{"trim": {"altitude_ft": 1}, "reference.0.change": 5} -> dotted keys."""
+    out: dict[str, Any] = {}
+    for k, v in node.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, Mapping):
+            out.update(_flatten(key + ".", v))
+        else:
+            out[key] = v
+    return out
+
+
+def _apply(doc: dict, changes: Mapping[str, Any], where: str) -> dict:
+    try:
+        return apply_overrides(doc, changes)
+    except ConfigError as exc:
+        raise ConfigError(f"{where}: {exc}") from None
+
+
+class _ProfileView:
+    """check_operating_point reads only ``.profile``: the envelope is checked without JSBSim."""
+
+    def __init__(self, profile) -> None:
+        self.profile = profile
+
+
+def _check_envelope(s: Scenario, where: str, profiles: dict) -> None:
+    """The trim point and the altitude references against the profile, before any JSBSim."""
+    from autopilot.plant.trim import check_operating_point
+    from autopilot.profile import load_profile
+
+    try:
+        if s.aircraft not in profiles:
+            profiles[s.aircraft] = load_profile(s.aircraft)
+    except ConfigError as exc:
+        raise ConfigError(f"{where}: scenario.aircraft = {s.aircraft!r}: {exc}") from None
+    p = profiles[s.aircraft]
+    try:
+        check_operating_point(_ProfileView(p), altitude_ft=s.altitude_ft,
+                              airspeed_kts=s.airspeed_kts, gamma_deg=s.gamma_deg, source=where)
+    except ConfigError as exc:
+        # Its keys are the trim table's ("airspeed_kts = ..."): name them as the file does.
+        msg = str(exc)
+        if msg.startswith(f"{where}: "):
+            msg = f"{where}: trim." + msg[len(where) + 2:]
+        raise ConfigError(msg) from None
+    # The airspeed references need the trim's TAS/CAS ratio and are checked when the run
+    # trims (autopilot.scenario.check_references_in_envelope); altitude needs nothing.
+    h = s.altitude_ft
+    for i, r in enumerate(s.references):
+        if r.signal == "h_ft":
+            h += r.change
+            if not p.h_min_agl_ft < h <= p.altitude_max_ft:
+                raise ConfigError(f"{where}: reference[{i}].change = {r.change!r}: the altitude "
+                                  f"reference {h:g} ft leaves the {p.name} envelope "
+                                  f"({p.h_min_agl_ft:g} to {p.altitude_max_ft:g} ft)")
+
+
+def _scenario(doc: dict, where: str, profiles: dict) -> Scenario:
+    s = scenario_from_dict(doc, source=where)
+    _check_envelope(s, where, profiles)
+    return s
+
+
+def _fmt_params(params: Mapping[str, Any]) -> str:
+    return ", ".join(f"{k}={v!r}" for k, v in params.items())
+
+
+def _axes(source: str, entries: list) -> tuple[Axis, ...]:
+    axes: list[Axis] = []
+    seen: dict[str, int] = {}
+    for i, raw in enumerate(entries):
+        where = f"{source}: axis[{i}]"
+        a = check_table(source, raw, _AXIS, f"axis[{i}].")
+        if ("key" in a) == ("keys" in a):
+            raise ConfigError(f"{where}: expected exactly one of key (one scenario key) or keys "
+                              f"(keys that move together)")
+        keys = (a["key"],) if "key" in a else tuple(a["keys"])
+        if not keys:
+            raise fail(source, f"axis[{i}].keys", [], "at least one dotted scenario key")
+        values = a["values"]
+        if not values:
+            raise fail(source, f"axis[{i}].values", values, "at least one value")
+        points: list[tuple] = []
+        for j, v in enumerate(values):
+            if "keys" in a:
+                if not isinstance(v, list) or len(v) != len(keys):
+                    raise fail(source, f"axis[{i}].values[{j}]", v,
+                               f"a list of {len(keys)} values, one for each of {', '.join(keys)}")
+                points.append(tuple(v))
+            else:
+                points.append((v,))
+        for j, p in enumerate(points):
+            if p in points[:j]:
+                raise fail(source, f"axis[{i}].values[{j}]", p[0] if len(p) == 1 else list(p),
+                           "values listed once each (this one is listed twice)")
+        for k in keys:
+            _check_free_key(source, f"axis[{i}]", k)
+            if k in seen:
+                raise ConfigError(f"{where}: key {k!r} is already swept by axis[{seen[k]}]")
+            seen[k] = i
+        labels = tuple(a["labels"]) if "labels" in a else None
+        if labels is not None:
+            if "name" not in a:
+                raise ConfigError(f"{where}: labels need a name (the column the labels go into)")
+            if len(labels) != len(points):
+                raise fail(source, f"axis[{i}].labels", list(labels),
+                           f"{len(points)} labels, one per value")
+        name = a.get("name", keys[0] if len(keys) == 1 else "+".join(keys))
+        if labels is not None and (name in RUN_COLUMNS or name in OUTCOME_COLUMNS or "." in name):
+            raise fail(source, f"axis[{i}].name", name, "a column name without dots that is not "
+                       "one of results.csv's own (" + ", ".join(RUN_COLUMNS + OUTCOME_COLUMNS) + ")")
+        axes.append(Axis(keys=keys, values=tuple(points), name=name, labels=labels))
+    return tuple(axes)
+
+
+def _blame_run0(source: str, base: dict, axes: Sequence[Axis], draw: tuple[int, dict],
+                profiles: dict) -> None:
+    """Raise the error of the first layer of run 0 that makes it invalid."""
+    layers: list[tuple[str, dict]] = [("override", {}),
+                                      ("monte_carlo draw 0", {"scenario.seed": draw[0], **draw[1]})]
+    layers += [(f"axis[{i}]", dict(zip(a.keys, a.values[0]))) for i, a in enumerate(axes)]
+    changes: dict[str, Any] = {}
+    for label, ch in layers:
+        changes.update(ch)
+        doc = _apply(copy.deepcopy(base), changes, f"{source}: {label}")
+        _scenario(doc, f"{source}: {label}", profiles)
+
+
+def _check_axis_values(source: str, axes: Sequence[Axis], base: dict, first_draw: Mapping[str, Any],
+                       profiles: dict) -> None:
+    """Each value of each axis, the other axes at their first value, draw 0: all real runs,
+    so an error found here is one the campaign would meet, and it is blamed on its axis."""
+    first = {k: v for a in axes for k, v in zip(a.keys, a.values[0])}
+    for i, a in enumerate(axes):
+        for j, p in enumerate(a.values):
+            changes = {**first, **first_draw, **dict(zip(a.keys, p))}
+            doc = _apply(copy.deepcopy(base), changes, f"{source}: axis[{i}].values[{j}]")
+            _scenario(doc, f"{source}: axis[{i}]", profiles)
+
+
+def _check_free_key(source: str, where: str, key: str) -> None:
+    if key == "scenario.seed":
+        raise ConfigError(f"{source}: {where}: key 'scenario.seed' is drawn from campaign.seed "
+                          f"(SeedSequence.spawn): set campaign.seed and monte_carlo.count instead")
+    if not key or any(not part for part in key.split(".")):
+        raise ConfigError(f"{source}: {where}: key {key!r}: expected a dotted scenario key "
+                          f"such as 'trim.altitude_ft'")
+
+
+def _vary(source: str, entries: list, swept: set[str]) -> tuple[Vary, ...]:
+    out: list[Vary] = []
+    for j, raw in enumerate(entries):
+        where = f"monte_carlo.vary[{j}]"
+        v = check_table(source, raw, _VARY, where + ".")
+        given = [d for d in _DISTRIBUTIONS if d in v]
+        if len(given) != 1:
+            raise ConfigError(f"{source}: {where}: expected exactly one distribution of "
+                              f"{', '.join(_DISTRIBUTIONS)} (found {', '.join(given) or 'none'})")
+        kind = given[0]
+        args = tuple(v[kind])
+        key = v["key"]
+        _check_free_key(source, where, key)
+        if key in swept:
+            raise ConfigError(f"{source}: {where}: key {key!r} is also a sweep axis: "
+                              f"a key is either swept or drawn")
+        if key in (o.key for o in out):
+            raise ConfigError(f"{source}: {where}: key {key!r} is drawn twice")
+        if kind == "uniform" and not args[0] < args[1]:
+            raise fail(source, f"{where}.uniform", list(args), "[low, high] with low < high")
+        if kind == "normal" and not args[1] > 0:
+            raise fail(source, f"{where}.normal", list(args), "[mean, standard deviation > 0]")
+        if kind == "integers" and not args[0] <= args[1]:
+            raise fail(source, f"{where}.integers", list(args), "[low, high] with low <= high")
+        if kind == "choice" and not args:
+            raise fail(source, f"{where}.choice", [], "at least one value")
+        clip = tuple(v["clip"]) if "clip" in v else None
+        if clip is not None and not clip[0] <= clip[1]:
+            raise fail(source, f"{where}.clip", list(clip), "[low, high] with low <= high")
+        out.append(Vary(key=key, distribution=kind, args=args, clip=clip))
+    return tuple(out)
+
+
+def campaign_from_dict(doc: Mapping[str, Any], *, source: str, text: str = "",
+                       root: str | Path = ".") -> Campaign:
+    """Validate a campaign document and expand it into runs (nothing flies).
+
+    Parameters
+    ----------
+    doc : Mapping
+        The parsed TOML.
+    source : str
+        Named in every error (the campaign file).
+    root : path
+        Folder the base scenario path is relative to (the campaign file's folder).
+    """
+    from autopilot.campaign_worker import METRIC_COLUMNS
+
+    d = check_table(source, doc, _SCHEMA)
+    c = d["campaign"]
+    base_path = Path(root) / c["base"]
+    if not base_path.is_file():
+        raise fail(source, "campaign.base", c["base"], f"a scenario file ({base_path} does not exist)")
+    base_scenario = load_scenario(base_path)
+    base = copy.deepcopy(base_scenario.doc)
+    profiles: dict = {}
+    overrides = _flatten("", d.get("override", {}))
+    for k in overrides:
+        _check_free_key(source, "override", k)
+    _apply(base, overrides, f"{source}: override")
+
+    axes = _axes(source, d["axis"])
+    swept = {k for a in axes for k in a.keys}
+    mc = d.get("monte_carlo", {"count": 1, "vary": []})
+    vary = _vary(source, mc["vary"], swept)
+    count = mc["count"]
+    draws = _draw_values(c["seed"], count, vary)
+    grid = list(itertools.product(*(range(len(a.values)) for a in axes)))
+
+    # Blame the first layer that breaks a real run: run 0 is built up layer by layer
+    # (override, draw 0, then each axis at its first value), then every value of every axis
+    # is tried with the others at their first value; the loop below checks every run.
+    try:
+        _, doc0 = _run_doc(base, axes, grid[0], draws[0], source, 0)
+        _scenario(doc0, f"{source}: run 0", profiles)
+    except ConfigError:
+        _blame_run0(source, base, axes, draws[0], profiles)
+        raise
+    _check_axis_values(source, axes, base, {"scenario.seed": draws[0][0], **draws[0][1]}, profiles)
+
+    columns_known = set(STANDARD_COLUMNS) | swept | {v.key for v in vary} | \
+        {a.name for a in axes if a.labels is not None}
+    sm = d.get("summary", {})
+    by = tuple(sm.get("by", []))
+    for i, k in enumerate(by):
+        if k not in columns_known:
+            raise fail(source, f"summary.by[{i}]", k,
+                       "a swept or drawn key, an axis name or one of " + ", ".join(STANDARD_COLUMNS))
+    metrics = tuple(sm.get("metrics", _DEFAULT_SCREEN_METRICS))
+    for i, m in enumerate(metrics):
+        if m not in METRIC_COLUMNS:
+            raise fail(source, f"summary.metrics[{i}]", m, "a metric column such as 'h_ft.settling_time_s'")
+    map_metric = sm.get("map_metric", "h_ft.settling_time_s")
+    if map_metric not in METRIC_COLUMNS:
+        raise fail(source, "summary.map_metric", map_metric, "a metric column such as 'h_ft.settling_time_s'")
+
+    runs: list[CampaignRun] = []
+    ids: dict[str, int] = {}
+    header = f"campaign {c['name']!r} ({source}), run {{index}}, draw {{draw}}: re-fly with\n" \
+             f"autopilot run <this file>"
+    for draw, (seed, drawn) in enumerate(draws):
+        for point in grid:
+            index = len(runs)
+            params, rdoc = _run_doc(base, axes, point, (seed, drawn), source, index)
+            where = f"{source}: run {index} (draw {draw}, {_fmt_params(params)})"
+            s = _scenario(rdoc, where, profiles)
+            rid = run_id(rdoc)
+            if rid in ids:
+                raise ConfigError(f"{where}: flies exactly as run {ids[rid]}: "
+                                  f"two axis values or draws give the same scenario")
+            ids[rid] = index
+            toml = scenario_toml(rdoc, header=header.format(index=index, draw=draw))
+            runs.append(CampaignRun(index=index, run_id=rid, draw=draw, seed=seed,
+                                    params={**params, **{k: getattr(s, a) for k, a in _STANDARD.items()
+                                                         if k not in params}},
+                                    toml=toml, scenario=s))
+    return Campaign(source=source, text=text, name=c["name"], description=c["description"],
+                    base=base_path, seed=c["seed"], overrides=overrides, axes=axes, count=count,
+                    vary=vary, summary_by=by, summary_metrics=metrics, map_metric=map_metric,
+                    runs=tuple(runs))
+
+
+def _run_doc(base: dict, axes: Sequence[Axis], point: Sequence[int], draw: tuple[int, dict],
+             source: str, index: int) -> tuple[dict[str, Any], dict]:
+    """(params, scenario document) of the run at grid ``point`` with ``draw`` = (seed, values)."""
+    seed, drawn = draw
+    params: dict[str, Any] = {}
+    changes: dict[str, Any] = {}
+    for a, j in zip(axes, point):
+        params.update(zip(a.keys, a.values[j]))
+        changes.update(zip(a.keys, a.values[j]))
+        if a.labels is not None:
+            params[a.name] = a.labels[j]
+    params.update(drawn)
+    changes.update(drawn)
+    changes["scenario.seed"] = seed
+    doc = _apply(copy.deepcopy(base), changes, f"{source}: run {index} ({_fmt_params(params)})")
+    return params, doc
+
+
+# ------------------------------------------------------------------------------ command line
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected at least 1 worker")
+    return v
+
+
+def add_campaign_parser(sub) -> argparse.ArgumentParser:
+    """Add `autopilot campaign` to the sub-parsers of the `autopilot` command."""
+    c = sub.add_parser("campaign", help="fly a campaign of sweeps and Monte Carlo draws in parallel",
+                       description="Fly every run of a campaign file on a local pool of worker "
+                                   "processes (default) or a Dask cluster; write DIR/results.csv, "
+                                   "DIR/runs/<id>.mcap and .toml, DIR/summary.json and plots.")
+    c.add_argument("campaign", help="campaign TOML file (see scenarios/campaigns/)")
+    c.add_argument("--workers", type=_positive_int,
+                   help="local worker processes (default: the cores this process may use)")
+    c.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                   help="run on this Dask scheduler's workers instead of a local pool")
+    c.add_argument("--out", metavar="DIR", help="output folder (default runs/<campaign file stem>)")
+    c.add_argument("--resume", action="store_true",
+                   help="finish the campaign in DIR: fly only the runs not yet in results.csv")
+    c.add_argument("--retry-failed", action="store_true",
+                   help="with --resume, fly again the runs recorded as failed")
+    c.add_argument("--no-log", action="store_true", help="no MCAP per run (metrics only)")
+    c.add_argument("--check", action="store_true",
+                   help="validate and expand the campaign, print what would fly, fly nothing")
+    c.add_argument("--json", action="store_true", help="print the summary as JSON instead of a table")
+    c.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    c.set_defaults(func=_cmd_campaign)
+    return c
+
+
+def _cmd_campaign(a) -> int:
+    import signal
+    import sys
+
+    camp = load_campaign(a.campaign)
+    if a.check:
+        info = {"campaign": camp.name, "source": camp.source, "runs": len(camp.runs),
+                "grid_points": camp.grid_points, "draws": camp.count,
+                "axes": {ax.name: len(ax.values) for ax in camp.axes},
+                "vary": [v.key for v in camp.vary]}
+        if a.json:
+            print(json.dumps(info))
+        else:
+            axes = " x ".join(f"{ax.name} ({len(ax.values)})" for ax in camp.axes) or "no axes"
+            print(f"{camp.source}: {len(camp.runs)} runs = {camp.grid_points} grid points "
+                  f"[{axes}] x {camp.count} draws"
+                  + (f" [{', '.join(info['vary'])}]" if camp.vary else ""))
+        return 0
+    if a.workers is not None and a.scheduler is not None:
+        raise ConfigError("--workers sets the size of the local pool; with --scheduler the "
+                          "cluster's workers fly the runs: give one of them")
+    if a.retry_failed and not a.resume:
+        raise ConfigError("--retry-failed goes with --resume")
+    from autopilot.campaign_exec import run_campaign
+    from autopilot.campaign_summary import format_summary
+
+    out = Path(a.out) if a.out else Path("runs") / Path(a.campaign).stem
+
+    def _terminate(signum, frame):   # a batch system's SIGTERM stops like Ctrl-C
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGTERM, _terminate)
+    try:
+        report = run_campaign(camp, out=out, workers=a.workers, scheduler=a.scheduler,
+                              resume=a.resume, retry_failed=a.retry_failed, log=not a.no_log,
+                              progress=not a.quiet)
+    finally:
+        signal.signal(signal.SIGTERM, old)
+    if report.interrupted:
+        print(f"autopilot: interrupted: {report.done} of {report.total} runs are in "
+              f"{out / 'results.csv'}; finish with: autopilot campaign {a.campaign} --out {out} "
+              f"--resume", file=sys.stderr)
+        return 130
+    if a.json:
+        print(json.dumps(report.summary, allow_nan=False))
+    else:
+        print(format_summary(report.summary))
+    return 0

@@ -1,0 +1,154 @@
+"""One campaign run on a worker: fly it from its TOML, write its MCAP, return its results row.
+
+``fly`` is what the executor runs, in a local worker process or on a Dask worker anywhere:
+it takes a ``RunTask`` (the run's TOML text and where its files go) and returns a
+``RunOutcome``, a few hundred bytes, never the frames. A run that raises (an untrimmable
+point, a bad profile) or terminates (ground, stall, non-finite state) comes back as a failed
+outcome with its reason: only the death of the worker itself reaches the campaign as an
+exception.
+
+``dask_setup`` is the local pool's worker preload: the workers of the pool share the
+terminal's process group, so a Ctrl-C meant for the campaign would reach them too and kill
+them mid-run (the nanny then hangs restarting them); they ignore SIGINT and the campaign
+process stops them itself. Their stdout goes to stderr, so that nothing a worker prints
+reaches the campaign's stdout. It also imports the loop, so that workers start warm.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import sys
+import time
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+from autopilot.metrics import SIGNAL_METRIC_KEYS, EffortMetrics
+
+__all__ = ["RunTask", "RunOutcome", "fly", "dask_setup", "METRIC_COLUMNS", "SIGNALS", "COMMANDS"]
+
+#: Tracked signals and commands of the loop (autopilot.loop: run_metrics' defaults).
+SIGNALS: tuple[str, ...] = ("h_ft", "vt_fps")
+COMMANDS: tuple[str, ...] = ("elevator", "throttle")
+
+#: Every metric column of results.csv: ``<signal>.stepped``, ``<signal>.<metric>``,
+#: ``<command>.<effort metric>``.
+METRIC_COLUMNS: tuple[str, ...] = tuple(
+    [f"{s}.stepped" for s in SIGNALS]
+    + [f"{s}.{k}" for s in SIGNALS for k in SIGNAL_METRIC_KEYS]
+    + [f"{c}.{f.name}" for c in COMMANDS for f in fields(EffortMetrics)]
+)
+
+
+@dataclass(frozen=True)
+class RunTask:
+    """What a worker needs to fly one run.
+
+    Attributes
+    ----------
+    run_id : str
+        The run's id (campaign.run_id).
+    scenario_path : str
+        Absolute path of ``runs/<run_id>.toml``: the source the log names.
+    scenario_text : str
+        That file's text; the worker flies this text, so the run is exactly what
+        ``autopilot run <scenario_path>`` flies.
+    log_path : str or None
+        Absolute path of the run's MCAP, or None for no log.
+    """
+
+    run_id: str
+    scenario_path: str
+    scenario_text: str
+    log_path: str | None = None
+
+
+@dataclass(frozen=True)
+class RunOutcome:
+    """One run's result as the campaign records it.
+
+    Attributes
+    ----------
+    status : str
+        ``"ok"`` (flew its whole duration) or ``"failed"`` (terminated or raised).
+    terminated : str
+        The termination reason (``autopilot.loop.Termination``), "" if none.
+    error : str
+        ``"<ExceptionType>: <message>"`` of a run that raised, "" if none.
+    metrics : dict
+        ``METRIC_COLUMNS`` -> float, bool or None (not reached / not measured).
+    """
+
+    run_id: str
+    status: str
+    terminated: str = ""
+    error: str = ""
+    frames: int = 0
+    sim_time_s: float = 0.0
+    wall_time_s: float = 0.0
+    worker: str = ""
+    metrics: dict = field(default_factory=dict)
+
+
+def _flat_metrics(result) -> dict[str, Any]:
+    out: dict[str, Any] = dict.fromkeys(METRIC_COLUMNS)
+    m = result.metrics
+    if m is None:
+        return out
+    for name, sig in m.signals.items():
+        out[f"{name}.stepped"] = bool(sig.stepped)
+    d = m.to_dict()
+    for name, values in d.items():
+        if name == "effort":
+            for cmd, ev in values.items():
+                for k, v in ev.items():
+                    out[f"{cmd}.{k}"] = v
+        else:
+            for k, v in values.items():
+                out[f"{name}.{k}"] = v
+    return out
+
+
+def fly(task: RunTask) -> RunOutcome:
+    """Fly one run; never raises for a problem of the run itself (it is in the outcome)."""
+    from autopilot.loop import run_scenario
+    from autopilot.scenario import scenario_from_dict
+
+    t0 = time.perf_counter()
+    worker = f"{socket.gethostname()}:{os.getpid()}"
+    part = Path(task.log_path + ".part") if task.log_path else None
+    try:
+        doc = tomllib.loads(task.scenario_text)
+        s = scenario_from_dict(doc, source=task.scenario_path, text=task.scenario_text)
+        r = run_scenario(s, log_path=part, log=part is not None)
+        if part is not None:
+            # The MCAP appears under its name only when complete: a run cut short (worker
+            # killed, campaign interrupted) leaves a .part that --resume overwrites.
+            os.replace(part, task.log_path)
+    except Exception as exc:   # noqa: BLE001 - every failure of a run is recorded, not raised
+        if part is not None:
+            part.unlink(missing_ok=True)
+        msg = " ".join(str(exc).split()) or repr(exc)
+        return RunOutcome(run_id=task.run_id, status="failed", error=f"{type(exc).__name__}: {msg}",
+                          wall_time_s=time.perf_counter() - t0, worker=worker,
+                          metrics=dict.fromkeys(METRIC_COLUMNS))
+    return RunOutcome(run_id=task.run_id, status="failed" if r.terminated else "ok",
+                      terminated=r.terminated or "", frames=r.frames, sim_time_s=r.sim_time_s,
+                      wall_time_s=time.perf_counter() - t0, worker=worker, metrics=_flat_metrics(r))
+
+
+def dask_setup(worker: Any = None) -> None:
+    """Preload of the local pool's workers: ignore Ctrl-C, keep stdout clean (see module doc)."""
+    import signal
+
+    try:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+    except ValueError:   # not the main thread: the preload ran elsewhere, nothing to shield
+        pass
+    sys.stdout.flush()
+    os.dup2(2, 1)
+    # The loop's imports (python-control, the compiled kernels) take a second or so: pay
+    # them while the pool starts, not inside the first run of each worker.
+    import autopilot.loop  # noqa: F401
