@@ -428,6 +428,8 @@ def run_campaign(campaign: Campaign, *, out: str | Path, workers: int | None = N
         if todo:
             with open_pool(workers=workers, scheduler=scheduler) as pool:
                 desc = pool.description
+                if log:
+                    _check_visible(pool, runs_dir)
                 bar.update(done=skipped, failed=failed_before, force=True)
                 t_fly = time.perf_counter()
                 flown, retried, _, interrupted = _fly_all(
@@ -450,6 +452,15 @@ def run_campaign(campaign: Campaign, *, out: str | Path, workers: int | None = N
                           skipped=skipped, ok=ok, failed=len(final) - ok, retried=retried,
                           interrupted=interrupted, wall_time_s=time.perf_counter() - wall0,
                           fly_time_s=fly_time_s, pool=desc, summary=summary)
+
+
+def _check_visible(pool: Pool, runs_dir: Path) -> None:
+    """Workers write the MCAPs into DIR themselves: each must see it at the same path."""
+    blind = [addr for addr, seen in pool.client.run(os.path.isdir, str(runs_dir)).items() if not seen]
+    if blind:
+        raise CampaignError(f"{pool.description}: worker {blind[0]} cannot see {runs_dir}: give "
+                            f"--out a folder every worker sees at the same path (a shared file "
+                            f"system), or fly with --no-log")
 
 
 def _fly_all(pool: Pool, todo: list[CampaignRun], runs_dir: Path, results: ResultsFile,
