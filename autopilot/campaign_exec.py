@@ -170,7 +170,10 @@ def open_pool(*, workers: int | None = None, scheduler: str | None = None) -> It
             n = workers or len(os.sched_getaffinity(0))
             scratch = stack.enter_context(tempfile.TemporaryDirectory(prefix="autopilot-dask-"))
             try:
-                with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
+                # The worker's statistical profiler samples the flying thread every 10 ms:
+                # 4 % of a run here, for a profile nobody reads.
+                with dask.config.set({"distributed.scheduler.allowed-failures": 0,
+                                      "distributed.worker.profile.enabled": False}):
                     # Dask serves HTTP whatever the dashboard setting (on 8787 by default):
                     # any free port, so that campaigns side by side do not collide.
                     cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,

@@ -134,50 +134,61 @@ class _RssSampler(threading.Thread):
                     pass
 
 
-def _fly_serially(args: tuple[int, float, str]) -> float:
-    n, seconds, folder = args
-    from autopilot.loop import run_scenario
-    from autopilot.scenario import load_scenario
+def _fly_serially(tasks: list) -> float:
+    """Fly campaign tasks one after the other in this process, as a worker would, without Dask."""
+    from autopilot.campaign_worker import fly
 
-    s = load_scenario(REPO / "scenarios" / "paper" / "altitude_step.toml").with_options(
-        **{"scenario.duration_s": seconds})
-    log = Path(folder) / f"serial-{os.getpid()}.mcap"
-    run_scenario(s, log_path=log)          # warm: imports, compiled kernels
+    fly(tasks[0])                          # warm: imports, compiled kernels
     t0 = time.perf_counter()
-    for _ in range(n):
-        run_scenario(s, log_path=log)
+    for t in tasks:
+        assert fly(t).status == "ok"
     return time.perf_counter() - t0
 
 
+def _ratio_stats(t1: list[float], t2: list[float]) -> dict:
+    pairs = [a / b for a, b in zip(t1, t2)]
+    return {"best_1": min(t1), "best_2": min(t2), "speedup_of_bests": min(t1) / min(t2),
+            "median_pair_speedup": float(np.median(pairs)), "pair_speedups": pairs}
+
+
 def machine_ceiling(folder: Path, *, runs: int, seconds: float, repeats: int) -> dict:
-    """What the machine gives without any campaign machinery: the same runs flown in a loop
-    by 1 bare process, then by 2 side by side (each its share); best of ``repeats``."""
+    """What the machine gives without any campaign machinery: the speed-up campaign's runs
+    flown in a loop by 1 bare process, then by 2 side by side (half each), with the worker
+    function itself; interleaved, ``repeats`` pairs."""
     import multiprocessing as mp
 
-    folder.mkdir(parents=True, exist_ok=True)
+    from autopilot.campaign_worker import RunTask
+
+    camp = load_campaign(_write_campaign(folder, runs=runs, seconds=seconds))
+    tasks = [RunTask(run_id=r.run_id, scenario_path=str(folder / f"{r.run_id}.toml"),
+                     scenario_text=r.toml, log_path=str(folder / f"{r.run_id}.mcap"))
+             for r in camp.runs]
+    # One BLAS thread per process, as Dask's nanny sets for its workers: OpenBLAS otherwise
+    # spins a thread per core in the trim and the LQR design, and one "process" uses two cores.
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = "1"
     ctx = mp.get_context("spawn")
-    t1 = t2 = math.inf
+    t1: list[float] = []
+    t2: list[float] = []
     for _ in range(repeats):
         with ctx.Pool(1) as pool:
-            t1 = min(t1, pool.map(_fly_serially, [(runs, seconds, str(folder))])[0])
+            t1.append(pool.map(_fly_serially, [tasks])[0])
         with ctx.Pool(2) as pool:
-            t2 = min(t2, max(pool.map(_fly_serially, [(runs // 2, seconds, str(folder))] * 2)))
-    return {"runs": runs, "s_1_process": t1, "s_2_processes": t2, "speedup": t1 / t2}
+            t2.append(max(pool.map(_fly_serially, [tasks[0::2], tasks[1::2]], chunksize=1)))
+    return {"runs": len(tasks), **_ratio_stats(t1, t2)}
 
 
 def speedup(folder: Path, *, runs: int, seconds: float, repeats: int) -> dict:
+    """Fly time of the same campaign on 1 and on 2 local workers, interleaved, ``repeats`` pairs."""
     path = _write_campaign(folder, runs=runs, seconds=seconds)
     camp = load_campaign(path)
-    best = {}
-    for workers in (1, 2):
-        times = []
-        for k in range(repeats):
+    times: dict[int, list[float]] = {1: [], 2: []}
+    for k in range(repeats):
+        for workers in (1, 2):
             r = run_campaign(camp, out=folder / f"speed-{workers}-{k}", workers=workers, progress=False)
             assert r.done == r.total
-            times.append(r.fly_time_s)
-        best[workers] = min(times)
-    return {"runs": len(camp.runs), "sim_s_per_run": seconds, "fly_s_1_worker": best[1],
-            "fly_s_2_workers": best[2], "speedup": best[1] / best[2]}
+            times[workers].append(r.fly_time_s)
+    return {"runs": len(camp.runs), "sim_s_per_run": seconds, **_ratio_stats(times[1], times[2])}
 
 
 def long_campaign(folder: Path, *, runs: int, seconds: float, workers: int) -> dict:
@@ -260,11 +271,12 @@ def _print(res: dict, a) -> int:
           f"frame loop runs at {P['loop_vs_raw_jsbsim']:.2f} of raw JSBSim speed")
     if "speedup" in res:
         C, S = res["ceiling"], res["speedup"]
-        print(f"machine ceiling, {C['runs']} runs in a bare loop, best of {a.repeats}: 1 process "
-              f"{C['s_1_process']:.2f} s, 2 processes {C['s_2_processes']:.2f} s -> {C['speedup']:.2f}x")
-        print(f"campaign speed-up, {S['runs']} runs x {S['sim_s_per_run']:g} s, best of {a.repeats}: "
-              f"1 worker {S['fly_s_1_worker']:.2f} s, 2 workers {S['fly_s_2_workers']:.2f} s "
-              f"-> {S['speedup']:.2f}x")
+        for label, X, one, two in (("machine ceiling (bare loop, no campaign)", C, "process", "processes"),
+                                   ("campaign", S, "worker", "workers")):
+            print(f"{label}, {X['runs']} runs x {a.seconds:g} s, {a.repeats} interleaved pairs: "
+                  f"best 1 {one} {X['best_1']:.2f} s, best 2 {two} {X['best_2']:.2f} s -> "
+                  f"{X['speedup_of_bests']:.2f}x (median of pairs {X['median_pair_speedup']:.2f}x; "
+                  f"pairs {' '.join(f'{p:.2f}' for p in X['pair_speedups'])})")
     if "long" not in res:
         return 0
     L = res["long"]
