@@ -118,13 +118,24 @@ def _disturbance_schedule(s: Scenario, kind: str, n: int, dt: float) -> list[flo
 
 
 def _configure(session: JSBSimSession, s: Scenario) -> None:
-    """Mass and atmosphere variations (campaign Monte Carlo) before the trim."""
+    """Mass variations (campaign Monte Carlo), before the trim.
+
+    ``mass.pointmass_lbs`` replaces the weight of the model's point mass 0 (the pilot's seat:
+    180 lbs on the c172p, 190 on the c172x) and ``pointmass_x_in`` moves it along x from where
+    the model puts it; 0 lbs leaves the model as it is.
+    """
     fdm = session.fdm
     if s.mass.get("pointmass_lbs", 0.0) > 0.0:
         fdm["inertia/pointmass-weight-lbs"] = s.mass["pointmass_lbs"]
         fdm["inertia/pointmass-location-X-inches"] = s.mass.get("pointmass_x_in", 0.0) + \
             fdm["inertia/pointmass-location-X-inches"]
+
+
+def _turbulence(session: JSBSimSession, s: Scenario) -> None:
+    """Turbulence, switched on only once trimmed and linearised: a random atmosphere during
+    the finite differences would make the derivatives, and the LQR designed on them, noise."""
     if s.atmosphere.get("turbulence_severity", 0):
+        fdm = session.fdm
         fdm["atmosphere/turb-type"] = 3   # Milspec Tustin
         fdm["atmosphere/turbulence/milspec/severity"] = s.atmosphere["turbulence_severity"]
         fdm["atmosphere/turbulence/milspec/windspeed_at_20ft_AGL-fps"] = 15.0
@@ -172,6 +183,7 @@ def prepare(s: Scenario) -> tuple[AircraftProfile, TrimPoint, LongitudinalModel,
         t0 = trim(session, altitude_ft=s.altitude_ft, airspeed_kts=s.airspeed_kts, gamma_deg=s.gamma_deg)
         check_references_in_envelope(s, profile, t0)
         model = linearise(session, t0)
+        _turbulence(session, s)
     except BaseException:
         session.close()
         raise

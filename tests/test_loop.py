@@ -243,3 +243,20 @@ def test_other_terminations(changes, reason):
     r = run_scenario(s, log=False)
     assert r.terminated == reason
     assert r.frames < s.frames
+
+
+@pytest.mark.parametrize("estimator", ["none", "aukf"])
+def test_turbulence_does_not_corrupt_the_design(estimator):
+    """Regression (found by the disturbance campaign): turbulence switched on before the
+    linearisation made the finite differences noise, and the LQR on them dived the aircraft
+    into an overspeed within 10 s. It is switched on once the design is done."""
+    over = {"atmosphere.turbulence_severity": 2, "scenario.estimator": estimator}
+    if estimator == "aukf":
+        noise = load_scenario(PAPER / "noise_aukf.toml")
+        over.update({"sensors": {"noise_std": dict(noise.noise_std)}, "estimator": dict(noise.estimator_options)})
+    s = load_scenario(PAPER / "altitude_step.toml").with_options(**over)
+    r = run_scenario(s, log=False)
+    assert r.terminated is None
+    assert abs(r.data["h_ft"][-1] - r.data["h_ref_ft"][-1]) < 20.0
+    calm = run_scenario(load_scenario(PAPER / "altitude_step.toml"), log=False)
+    assert not np.array_equal(r.data["q_rad_s"], calm.data["q_rad_s"])   # the air did move
