@@ -86,7 +86,6 @@ def run_bench(*, seconds: float = 30.0, repeats: int = 3) -> int:
 
 def aukf_frame_us() -> float:
     """Microseconds of one AUKF frame on the c172p design-point model."""
-    import numpy as np
 
     from autopilot.estimation.ukf import benchmark_frame_us
     from autopilot.loop import build_estimation

@@ -24,7 +24,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from autopilot.campaign import Campaign
-from autopilot.campaign_worker import COMMANDS, METRIC_COLUMNS, SIGNALS
+from autopilot.campaign_worker import METRIC_COLUMNS, SIGNALS
 
 __all__ = ["summarize", "group_stats", "format_summary", "SUMMARY_METRICS", "BOX_PLOT",
            "map_plot_name"]

@@ -7,7 +7,6 @@ import json
 import logging
 import math
 import sys
-from pathlib import Path
 
 import numpy as np
 

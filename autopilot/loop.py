@@ -9,12 +9,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import jsbsim
 import numpy as np
 
-from autopilot import __version__
 from autopilot.controllers.autopilots import GAIN_FIELDS, JSBSimAltitudeHold, build_autopilot
-from autopilot.errors import ConfigError, EstimatorError
+from autopilot.errors import EstimatorError
 from autopilot.log import RunLogWriter
 from autopilot.metrics import RunMetrics
 from autopilot.plant.linearise import LongitudinalModel, linearise
