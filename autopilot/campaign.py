@@ -38,7 +38,8 @@ import numpy as np
 
 from autopilot.config import Field, Table, check_table, fail, load_toml
 from autopilot.errors import ConfigError
-from autopilot.scenario import Scenario, apply_overrides, load_scenario, scenario_from_dict
+from autopilot.scenario import (Scenario, apply_overrides, check_altitude_references, load_scenario,
+                                scenario_from_dict)
 
 __all__ = ["Axis", "Vary", "CampaignRun", "Campaign", "load_campaign", "campaign_from_dict",
            "run_id", "draw_seeds", "scenario_toml", "STANDARD_COLUMNS", "RUN_COLUMNS",
@@ -328,15 +329,12 @@ def _apply(doc: dict, changes: Mapping[str, Any], where: str) -> dict:
         raise ConfigError(f"{where}: {exc}") from None
 
 
-class _ProfileView:
-    """check_operating_point reads only ``.profile``: the envelope is checked without JSBSim."""
-
-    def __init__(self, profile) -> None:
-        self.profile = profile
-
-
 def _check_envelope(s: Scenario, where: str, profiles: dict) -> None:
-    """The trim point and the altitude references against the profile, before any JSBSim."""
+    """The trim point and the altitude references against the profile, before any JSBSim.
+
+    The airspeed references need the trim's TAS/CAS ratio: they are checked when the run
+    trims (autopilot.scenario.check_references_in_envelope).
+    """
     from autopilot.plant.trim import check_operating_point
     from autopilot.profile import load_profile
 
@@ -346,25 +344,9 @@ def _check_envelope(s: Scenario, where: str, profiles: dict) -> None:
     except ConfigError as exc:
         raise ConfigError(f"{where}: scenario.aircraft = {s.aircraft!r}: {exc}") from None
     p = profiles[s.aircraft]
-    try:
-        check_operating_point(_ProfileView(p), altitude_ft=s.altitude_ft,
-                              airspeed_kts=s.airspeed_kts, gamma_deg=s.gamma_deg, source=where)
-    except ConfigError as exc:
-        # Its keys are the trim table's ("airspeed_kts = ..."): name them as the file does.
-        msg = str(exc)
-        if msg.startswith(f"{where}: "):
-            msg = f"{where}: trim." + msg[len(where) + 2:]
-        raise ConfigError(msg) from None
-    # The airspeed references need the trim's TAS/CAS ratio and are checked when the run
-    # trims (autopilot.scenario.check_references_in_envelope); altitude needs nothing.
-    h = s.altitude_ft
-    for i, r in enumerate(s.references):
-        if r.signal == "h_ft":
-            h += r.change
-            if not p.h_min_agl_ft < h <= p.altitude_max_ft:
-                raise ConfigError(f"{where}: reference[{i}].change = {r.change!r}: the altitude "
-                                  f"reference {h:g} ft leaves the {p.name} envelope "
-                                  f"({p.h_min_agl_ft:g} to {p.altitude_max_ft:g} ft)")
+    check_operating_point(p, altitude_ft=s.altitude_ft, airspeed_kts=s.airspeed_kts,
+                          gamma_deg=s.gamma_deg, source=where, prefix="trim.")
+    check_altitude_references(s, p, source=where)
 
 
 def _scenario(doc: dict, where: str, profiles: dict) -> Scenario:

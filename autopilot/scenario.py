@@ -19,7 +19,8 @@ from autopilot.config import Field, Table, check_table, load_toml
 from autopilot.errors import ConfigError
 
 __all__ = ["Scenario", "Reference", "Override", "Disturbance", "load_scenario", "scenario_from_dict",
-           "CONTROLLERS", "ESTIMATORS", "apply_overrides"]
+           "CONTROLLERS", "ESTIMATORS", "apply_overrides", "check_altitude_references",
+           "check_references_in_envelope"]
 
 CONTROLLERS = ("fpid-lqr", "pid-lqr", "fpid", "pid", "jsbsim-ap")
 ESTIMATORS = ("none", "ukf", "aukf")
@@ -233,20 +234,28 @@ def scenario_from_dict(doc: Mapping[str, Any], *, source: str, text: str = "") -
     )
 
 
-def check_references_in_envelope(s: Scenario, profile, trim) -> None:
-    """Refuse references that would leave the trimmable envelope (checked once trimmed)."""
-    h, vt = trim.h_ft, trim.vt_fps
-    # True/calibrated airspeed ratio at the trim altitude, to compare with the KCAS limits.
-    tas_per_kcas = trim.vt_fps / trim.airspeed_kts
-    vt_lo, vt_hi = profile.airspeed_min_kts * tas_per_kcas, profile.airspeed_max_kts * tas_per_kcas
+def check_altitude_references(s: Scenario, profile, *, source: str | None = None) -> None:
+    """Refuse altitude references that would leave the profile's envelope (needs no trim)."""
+    where = s.source if source is None else source
+    h = s.altitude_ft
     for i, r in enumerate(s.references):
         if r.signal == "h_ft":
             h += r.change
             if not profile.h_min_agl_ft < h <= profile.altitude_max_ft:
-                raise ConfigError(f"{s.source}: reference[{i}].change = {r.change!r}: the altitude "
+                raise ConfigError(f"{where}: reference[{i}].change = {r.change!r}: the altitude "
                                   f"reference {h:g} ft leaves the {profile.name} envelope "
                                   f"({profile.h_min_agl_ft:g} to {profile.altitude_max_ft:g} ft)")
-        else:
+
+
+def check_references_in_envelope(s: Scenario, profile, trim) -> None:
+    """Refuse references that would leave the trimmable envelope (checked once trimmed: the
+    airspeed limits are KCAS, the references TAS, and the ratio comes from the trim)."""
+    check_altitude_references(s, profile)
+    vt = trim.vt_fps
+    tas_per_kcas = trim.vt_fps / trim.airspeed_kts
+    vt_lo, vt_hi = profile.airspeed_min_kts * tas_per_kcas, profile.airspeed_max_kts * tas_per_kcas
+    for i, r in enumerate(s.references):
+        if r.signal == "vt_fps":
             vt += r.change
             if not vt_lo <= vt <= vt_hi:
                 raise ConfigError(f"{s.source}: reference[{i}].change = {r.change!r}: the airspeed "

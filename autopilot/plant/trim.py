@@ -10,10 +10,10 @@ import jsbsim
 
 from autopilot.errors import ConfigError, TrimError
 from autopilot.plant.session import JSBSimSession, native_stdout_to_log
+from autopilot.profile import AircraftProfile
 
-__all__ = ["TrimPoint", "trim", "KTS_TO_FPS", "check_operating_point", "set_state"]
+__all__ = ["TrimPoint", "trim", "check_operating_point", "set_state"]
 
-KTS_TO_FPS = 1.6878098571011957
 # Largest residual accelerations accepted as a trim: JSBSim's own trim converges far below.
 _UDOT_TOL = 0.05    # ft/s^2
 _WDOT_TOL = 0.05    # ft/s^2
@@ -55,25 +55,29 @@ class TrimPoint:
         return asdict(self)
 
 
-def check_operating_point(session: JSBSimSession, *, altitude_ft: float, airspeed_kts: float,
-                          gamma_deg: float, source: str = "operating point") -> None:
-    """Refuse, before asking JSBSim, a point outside the profile's declared envelope."""
-    p = session.profile
+def check_operating_point(profile: AircraftProfile, *, altitude_ft: float, airspeed_kts: float,
+                          gamma_deg: float, source: str = "operating point",
+                          prefix: str = "") -> None:
+    """Refuse, before asking JSBSim, a point outside the profile's declared envelope.
+
+    prefix goes before the key names in messages (a scenario's "trim.").
+    """
+    p = profile
     if not math.isfinite(altitude_ft) or altitude_ft < 0:
-        raise ConfigError(f"{source}: altitude_ft = {altitude_ft!r}: expected a finite altitude >= 0 ft")
+        raise ConfigError(f"{source}: {prefix}altitude_ft = {altitude_ft!r}: expected a finite altitude >= 0 ft")
     if altitude_ft > p.altitude_max_ft:
-        raise ConfigError(f"{source}: altitude_ft = {altitude_ft!r}: above the {p.name} envelope "
+        raise ConfigError(f"{source}: {prefix}altitude_ft = {altitude_ft!r}: above the {p.name} envelope "
                           f"(altitude_max_ft = {p.altitude_max_ft:g})")
     if not math.isfinite(airspeed_kts) or airspeed_kts <= 0:
-        raise ConfigError(f"{source}: airspeed_kts = {airspeed_kts!r}: expected a finite airspeed > 0 KCAS")
+        raise ConfigError(f"{source}: {prefix}airspeed_kts = {airspeed_kts!r}: expected a finite airspeed > 0 KCAS")
     if airspeed_kts < p.airspeed_min_kts:
-        raise ConfigError(f"{source}: airspeed_kts = {airspeed_kts!r}: too slow for the {p.name} "
+        raise ConfigError(f"{source}: {prefix}airspeed_kts = {airspeed_kts!r}: too slow for the {p.name} "
                           f"envelope (airspeed_min_kts = {p.airspeed_min_kts:g} KCAS)")
     if airspeed_kts > p.airspeed_max_kts:
-        raise ConfigError(f"{source}: airspeed_kts = {airspeed_kts!r}: too fast for the {p.name} "
+        raise ConfigError(f"{source}: {prefix}airspeed_kts = {airspeed_kts!r}: too fast for the {p.name} "
                           f"envelope (airspeed_max_kts = {p.airspeed_max_kts:g} KCAS)")
     if not math.isfinite(gamma_deg) or abs(gamma_deg) > 10:
-        raise ConfigError(f"{source}: gamma_deg = {gamma_deg!r}: expected a flight-path angle within +/-10 deg")
+        raise ConfigError(f"{source}: {prefix}gamma_deg = {gamma_deg!r}: expected a flight-path angle within +/-10 deg")
 
 
 def set_state(fdm, x, *, phi_rad: float = 0.0, psi_rad: float = 0.0) -> None:
@@ -112,7 +116,7 @@ def trim(session: JSBSimSession, *, altitude_ft: float, airspeed_kts: float,
     TrimError
         JSBSim cannot trim there; the message says which side of the envelope it fell off.
     """
-    check_operating_point(session, altitude_ft=altitude_ft, airspeed_kts=airspeed_kts,
+    check_operating_point(session.profile, altitude_ft=altitude_ft, airspeed_kts=airspeed_kts,
                           gamma_deg=gamma_deg)
     fdm = session.fdm
     p = session.profile
