@@ -76,8 +76,16 @@ class StepBasis(enum.Enum):
     FINAL = "final"
 
 
+class _JsonFields:
+    """Mixin of the flat metric records: every field, NaN as None, ready for JSON."""
+
+    def to_dict(self) -> dict[str, float | None]:
+        """Return the fields as a JSON-ready dict, with ``None`` for NaN."""
+        return {f.name: _json_float(getattr(self, f.name)) for f in fields(self)}
+
+
 @dataclass(frozen=True)
-class StepMetrics:
+class StepMetrics(_JsonFields):
     """Step-response characteristics of one signal, measured on the change ``y - y0``.
 
     Times are seconds from the step time. NaN means "not reached".
@@ -124,13 +132,9 @@ class StepMetrics:
     y_final: float
     y_target: float
 
-    def to_dict(self) -> dict[str, float | None]:
-        """Return the fields as a JSON-ready dict, with ``None`` for NaN."""
-        return {f.name: _json_float(getattr(self, f.name)) for f in fields(self)}
-
 
 @dataclass(frozen=True)
-class HoldMetrics:
+class HoldMetrics(_JsonFields):
     """How well a signal was held on a constant reference.
 
     Attributes
@@ -156,13 +160,9 @@ class HoldMetrics:
     y_ref: float
     t_from_s: float
 
-    def to_dict(self) -> dict[str, float | None]:
-        """Return the fields as a JSON-ready dict, with ``None`` for NaN."""
-        return {f.name: _json_float(getattr(self, f.name)) for f in fields(self)}
-
 
 @dataclass(frozen=True)
-class EffortMetrics:
+class EffortMetrics(_JsonFields):
     """Control effort of one command channel (normalised JSBSim command units).
 
     Attributes
@@ -181,10 +181,6 @@ class EffortMetrics:
     rms_deviation: float
     saturation_time_s: float
     u_trim: float
-
-    def to_dict(self) -> dict[str, float | None]:
-        """Return the fields as a JSON-ready dict, with ``None`` for NaN."""
-        return {f.name: _json_float(getattr(self, f.name)) for f in fields(self)}
 
 
 @dataclass(frozen=True)
