@@ -458,33 +458,9 @@ class AdaptiveUnscentedKalmanFilter(UnscentedKalmanFilter):
         s = self._memory[0] * math.exp(eta * d)
         self._memory[:4] = [min(max(s, s_min), s_max), 1.0 + f * (phi_max - 1.0), mu, xi]
 
-    def step(self, z, u) -> np.ndarray:
-        """One closed-loop frame: faded predict, R-scaled update, adaptation (Table 2).
-
-        Parameters
-        ----------
-        z : (m,) array_like
-            This frame's sensor outputs.
-        u : (2,) array_like
-            The input applied since the last frame.
-
-        Returns
-        -------
-        x : (5,) ndarray
-            The new estimate (also ``self.x``); never written again by the filter.
-        """
-        if not (self.compiled and self.adaptive):
-            return super().step(z, u)
-        z = np.asarray(z, dtype=np.float64)
-        u = np.asarray(u, dtype=np.float64)
-        if z.shape != (self._m,) or u.shape != (self._p,):
-            self._vector("z", z, self._m)
-            self._vector("u", u, self._p)
-        x_new = np.empty(self._n)
-        status = _aukf_frame(z, u, self._x, x_new, self._state, self._model, self._ints,
-                             self._fuzzy, self._memory, self._ring)
-        if status:
-            self._raise(status, z=z, u=u)
-        self._x = x_new
-        self.frame += 1
-        return x_new
+    def _frame(self, z: np.ndarray, u: np.ndarray, x_new: np.ndarray) -> int:
+        """One frame of Table 2: faded predict, R-scaled update, adaptation (see `step`)."""
+        if not self.adaptive:
+            return super()._frame(z, u, x_new)
+        return _aukf_frame(z, u, self._x, x_new, self._state, self._model, self._ints,
+                           self._fuzzy, self._memory, self._ring)

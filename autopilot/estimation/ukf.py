@@ -874,12 +874,16 @@ class UnscentedKalmanFilter:
             self._vector("z", z, self._m)
             self._vector("u", u, self._p)
         x_new = np.empty(self._n)
-        status = _ukf_frame(z, u, self._x, x_new, self._state, self._model, self._ints)
+        status = self._frame(z, u, x_new)
         if status:
             self._raise(status, z=z, u=u)
         self._x = x_new
         self.frame += 1
         return x_new
+
+    def _frame(self, z: np.ndarray, u: np.ndarray, x_new: np.ndarray) -> int:
+        """The compiled frame into x_new; a non-zero status names what was wrong."""
+        return _ukf_frame(z, u, self._x, x_new, self._state, self._model, self._ints)
 
     def _reference_step(self, z, u) -> np.ndarray:
         # Keep the state as it was if the frame fails, like the compiled kernel.
