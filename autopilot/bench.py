@@ -7,6 +7,7 @@ figure that matters is the ratio closed/raw measured in the same run.
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 from autopilot.plant.linearise import linearise
 from autopilot.plant.session import JSBSimSession
@@ -49,7 +50,7 @@ def closed_loop_steps_per_s(seconds: float, *, controller: str = "fpid-lqr", est
            "trim": {"altitude_ft": 5000.0, "airspeed_kts": 100.0},
            "reference": [{"signal": "h_ft", "kind": "step", "t_s": 1.0, "change": 100.0}]}
     if estimator != "none":
-        doc["sensors"] = {"noise_std": {"q_rad_s": 0.005, "theta_rad": 0.0135, "vt_fps": 1.0, "h_ft": 2.0}}
+        doc.update(_paper_noise())
     s = scenario_from_dict(doc, source="<bench>")
     profile, t0, model, session = loop.prepare(s)
     with tempfile.TemporaryDirectory() as d:
@@ -60,6 +61,14 @@ def closed_loop_steps_per_s(seconds: float, *, controller: str = "fpid-lqr", est
         finally:
             session.close()
     return r.frames / elapsed
+
+
+def _paper_noise() -> dict:
+    """The sensors and AUKF tuning of the paper's noise experiment (scenarios/paper/noise_aukf.toml)."""
+    from autopilot.scenario import load_scenario
+
+    s = load_scenario(Path(__file__).resolve().parent.parent / "scenarios" / "paper" / "noise_aukf.toml")
+    return {"sensors": {"noise_std": dict(s.noise_std)}, "estimator": dict(s.estimator_options)}
 
 
 def run_bench(*, seconds: float = 30.0, repeats: int = 3) -> int:
@@ -92,8 +101,7 @@ def aukf_frame_us() -> float:
     from autopilot.scenario import scenario_from_dict
 
     doc = {"scenario": {"name": "bench", "estimator": "aukf", "duration_s": 1.0},
-           "trim": {"altitude_ft": 5000.0, "airspeed_kts": 100.0},
-           "sensors": {"noise_std": {"q_rad_s": 0.005, "theta_rad": 0.0135, "vt_fps": 1.0, "h_ft": 2.0}}}
+           "trim": {"altitude_ft": 5000.0, "airspeed_kts": 100.0}, **_paper_noise()}
     s = scenario_from_dict(doc, source="<bench>")
     with JSBSimSession(load_profile("c172p")) as sess:
         t = trim(sess, altitude_ft=5000.0, airspeed_kts=100.0)
