@@ -37,8 +37,8 @@ def test_aukf_halves_the_pitch_error_of_raw_measurements():
     e_raw, e_aukf = _pitch_error(raw, "none"), _pitch_error(aukf, "aukf")
     assert np.sqrt(np.mean(e_aukf ** 2)) <= 0.5 * np.sqrt(np.mean(e_raw ** 2))
     assert np.max(np.abs(e_aukf)) <= 0.5 * np.max(np.abs(e_raw))
-    # The raw error is the sensor's own noise (sigma 0.01352 rad): the test measures that.
-    np.testing.assert_allclose(np.std(e_raw), 0.01352, rtol=0.05)
+    # The raw error is the attitude sensor's own noise: the test measures that.
+    np.testing.assert_allclose(np.std(e_raw), load_scenario(NOISE).noise_std["theta_rad"], rtol=0.05)
 
 
 def test_aukf_beats_ukf_when_the_noise_doubles_mid_run():
