@@ -10,7 +10,8 @@ crossing times (rise, settling) are interpolated linearly between samples, where
 sample period.
 
 A value that is not reached (never rises to 90 %, never settles inside the band) is NaN in
-the dataclasses and ``None`` in ``to_dict()``.
+the dataclasses and ``None`` in ``to_dict()``; every ``to_dict()`` maps any non-finite float
+(NaN, +/-inf) to ``None``, so its output is strict JSON.
 """
 
 from __future__ import annotations
@@ -80,7 +81,7 @@ class _JsonFields:
     """Mixin of the flat metric records: every field, NaN as None, ready for JSON."""
 
     def to_dict(self) -> dict[str, float | None]:
-        """Return the fields as a JSON-ready dict, with ``None`` for NaN."""
+        """Return the fields as a JSON-ready dict, with ``None`` for NaN and +/-inf."""
         return {f.name: _json_float(getattr(self, f.name)) for f in fields(self)}
 
 
@@ -210,7 +211,7 @@ class SignalMetrics:
     max_abs_deviation: float = _NAN
 
     def to_dict(self) -> dict[str, float | None]:
-        """Return ``SIGNAL_METRIC_KEYS`` as a JSON-ready dict, with ``None`` for NaN."""
+        """Return ``SIGNAL_METRIC_KEYS`` as a JSON-ready dict, with ``None`` for NaN and +/-inf."""
         return {k: _json_float(getattr(self, k)) for k in SIGNAL_METRIC_KEYS}
 
 
@@ -245,8 +246,9 @@ class RunMetrics:
 
 
 def _json_float(v: float) -> float | None:
+    """``v`` as a float, or ``None`` if it is not finite (JSON has no NaN or infinity)."""
     v = float(v)
-    return None if math.isnan(v) else v
+    return v if math.isfinite(v) else None
 
 
 def _series(t_s: ArrayLike, y: ArrayLike, *, name: str = "y") -> tuple[NDArray, NDArray]:

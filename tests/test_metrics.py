@@ -11,7 +11,9 @@ import pytest
 from autopilot.errors import ConfigError, LogError
 from autopilot.metrics import (
     SIGNAL_METRIC_KEYS,
+    EffortMetrics,
     RunMetrics,
+    SignalMetrics,
     StepBasis,
     effort_metrics,
     format_metrics_table,
@@ -343,3 +345,16 @@ def test_table_single_and_side_by_side():
     with pytest.raises(ConfigError, match=r"at least one run"):
         format_metrics_table({})
     assert isinstance(a, RunMetrics)
+
+
+def test_to_dict_maps_every_non_finite_float_to_none():
+    # JSON has no NaN or infinity: +/-inf must become None as NaN does, so that
+    # json.dumps(..., allow_nan=False) (strict JSON) never fails on a metric record.
+    e = EffortMetrics(total_variation=math.inf, rms_deviation=-math.inf,
+                      saturation_time_s=math.nan, u_trim=0.25)
+    assert e.to_dict() == {"total_variation": None, "rms_deviation": None,
+                           "saturation_time_s": None, "u_trim": 0.25}
+    s = SignalMetrics(stepped=True, t_step_s=5.0, rise_time_s=math.inf, iae=-math.inf)
+    d = s.to_dict()
+    assert d["rise_time_s"] is None and d["iae"] is None
+    json.dumps(RunMetrics(signals={"h_ft": s}, effort={"throttle": e}).to_dict(), allow_nan=False)
