@@ -32,7 +32,11 @@ __all__ = [
     "HoldMetrics",
     "EffortMetrics",
     "SignalMetrics",
+    "SegmentMetrics",
     "RunMetrics",
+    "HandlingMetrics",
+    "FlownEnvelope",
+    "FlightWarning",
     "SIGNAL_METRIC_KEYS",
     "step_metrics",
     "max_abs_deviation",
@@ -42,6 +46,9 @@ __all__ = [
     "time_in_saturation",
     "effort_metrics",
     "run_metrics",
+    "handling_metrics",
+    "envelope_flown",
+    "flight_warnings",
     "format_metrics_table",
 ]
 
@@ -185,6 +192,81 @@ class EffortMetrics(_JsonFields):
 
 
 @dataclass(frozen=True)
+class HandlingMetrics(_JsonFields):
+    """Handling-quality figures of a run (issue 9): what a pilot or passenger would feel.
+
+    Attributes
+    ----------
+    nz_max_g, nz_min_g : float
+        Largest and smallest normal load factor, g (1 in level flight).
+    dnz_max_g : float
+        Largest ``|nz - 1|``, g: the largest departure from level-flight load.
+    q_max_deg_s : float
+        Largest ``|q|``, deg/s.
+    hdot_max_fpm : float
+        Largest ``|hdot|``, ft/min.
+    elevator_rate_max_per_s, throttle_rate_max_per_s : float
+        Largest ``|du/dt|`` of the logged command, normalised command units per s, from
+        first differences over the frame time.
+    """
+
+    nz_max_g: float
+    nz_min_g: float
+    dnz_max_g: float
+    q_max_deg_s: float
+    hdot_max_fpm: float
+    elevator_rate_max_per_s: float
+    throttle_rate_max_per_s: float
+
+
+@dataclass(frozen=True)
+class FlownEnvelope(_JsonFields):
+    """The envelope as flown (issue 9): the extremes the aircraft reached.
+
+    Attributes
+    ----------
+    bank_max_deg : float
+        Largest ``|phi|``, deg.
+    nz_max_g, nz_min_g : float
+        Largest and smallest normal load factor, g.
+    alpha_max_deg : float
+        Largest angle of attack (signed), deg.
+    vc_min_kts, vc_max_kts : float
+        Smallest and largest calibrated airspeed, kts; NaN if the log has no ``vc_kts``.
+    """
+
+    bank_max_deg: float
+    nz_max_g: float
+    nz_min_g: float
+    alpha_max_deg: float
+    vc_min_kts: float
+    vc_max_kts: float
+
+
+@dataclass(frozen=True)
+class FlightWarning:
+    """Something in a flight worth a look, at the time it became one.
+
+    Attributes
+    ----------
+    t_s : float
+        When it became a warning, s (see ``flight_warnings``).
+    kind : str
+        ``"saturation"`` or ``"bank"``.
+    detail : str
+        One line: what, which limit, how long or how far.
+    """
+
+    t_s: float
+    kind: str
+    detail: str
+
+    def to_dict(self) -> dict:
+        """Return ``{"t_s", "kind", "detail"}``, ``t_s`` None if not finite."""
+        return {"t_s": _json_float(self.t_s), "kind": self.kind, "detail": self.detail}
+
+
+@dataclass(frozen=True)
 class SignalMetrics:
     """The metrics of one tracked signal of a run, keyed as ``SIGNAL_METRIC_KEYS``.
 
@@ -216,6 +298,53 @@ class SignalMetrics:
 
 
 @dataclass(frozen=True)
+class SegmentMetrics:
+    """One change of a tracked reference, measured up to the next change of any of them.
+
+    Attributes
+    ----------
+    signal : str
+        The stepped signal's field name, e.g. ``"h_ft"``.
+    t_s : float
+        Start of the segment: the first sample at which the reference differs, s.
+    t_end_s : float
+        The last sample of the window measured, s (the sample before the next change of
+        any tracked reference, or the end of the record).
+    change : float
+        The reference change, ``r(after) - r(before)``, in the signal's units; for a ramp,
+        from the sample before its first change to its last changed sample.
+    metrics : SignalMetrics
+        The stepped signal's step metrics over the window (NaN ``max_abs_deviation``).
+    held_max_abs_deviation : Mapping[str, float]
+        For each other tracked signal, ``max |y - y_ref|`` over the same window, in its
+        units.
+    """
+
+    signal: str
+    t_s: float
+    t_end_s: float
+    change: float
+    metrics: SignalMetrics
+    held_max_abs_deviation: Mapping[str, float] = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        """Return ``{"signal", "t_s", "t_end_s", "change", "metrics", "held_max_abs_deviation"}``.
+
+        ``"metrics"`` has the ``SIGNAL_METRIC_KEYS``; non-finite floats are ``None``.
+        """
+        return {
+            "signal": self.signal,
+            "t_s": _json_float(self.t_s),
+            "t_end_s": _json_float(self.t_end_s),
+            "change": _json_float(self.change),
+            "metrics": self.metrics.to_dict(),
+            "held_max_abs_deviation": {
+                k: _json_float(v) for k, v in self.held_max_abs_deviation.items()
+            },
+        }
+
+
+@dataclass(frozen=True)
 class RunMetrics:
     """The metrics of one run: one ``SignalMetrics`` per tracked signal, effort per command.
 
@@ -225,20 +354,32 @@ class RunMetrics:
         Keyed by signal field name, e.g. ``"h_ft"``, ``"vt_fps"``.
     effort : Mapping[str, EffortMetrics]
         Keyed by command field name, e.g. ``"elevator"``, ``"throttle"``; may be empty.
+    segments : tuple of SegmentMetrics
+        Every reference change of every tracked signal, in time order (issue 12).
+    handling : HandlingMetrics or None
+        Load factor, pitch rate, climb rate and command rates (issue 9); None when the log
+        has no ``nz_g`` / ``hdot_fps`` columns (logs from before they were logged).
     """
 
     signals: Mapping[str, SignalMetrics]
     effort: Mapping[str, EffortMetrics] = field(default_factory=dict)
+    segments: tuple[SegmentMetrics, ...] = ()
+    handling: HandlingMetrics | None = None
 
-    def to_dict(self) -> dict[str, dict]:
-        """Return ``{signal: {key: value}}`` plus ``"effort": {command: {...}}``, NaN as None.
+    def to_dict(self) -> dict:
+        """Return ``{signal: {key: value}}`` plus the effort, segments and handling, NaN as None.
 
-        The top-level keys are the signal names (``"h_ft"``, ``"vt_fps"``), each with the
-        ``SIGNAL_METRIC_KEYS``; the ``"effort"`` key is present only when effort was measured.
+        The signal names (``"h_ft"``, ``"vt_fps"``) map to the ``SIGNAL_METRIC_KEYS``;
+        ``"effort"`` (``{command: {...}}``) is present only when effort was measured,
+        ``"handling"`` only when handling was; ``"segments"`` is always there, a list of
+        ``SegmentMetrics.to_dict()`` in time order.
         """
-        out: dict[str, dict] = {name: m.to_dict() for name, m in self.signals.items()}
+        out: dict = {name: m.to_dict() for name, m in self.signals.items()}
         if self.effort:
             out["effort"] = {name: e.to_dict() for name, e in self.effort.items()}
+        out["segments"] = [g.to_dict() for g in self.segments]
+        if self.handling is not None:
+            out["handling"] = self.handling.to_dict()
         return out
 
 
@@ -664,6 +805,76 @@ def _field(frames: Mapping[str, ArrayLike], name: str, n: int | None) -> NDArray
     return a
 
 
+def _reference_changes(r: NDArray) -> tuple[NDArray, NDArray]:
+    """First and last sample index of each change of a reference.
+
+    Consecutive changed samples are one change (a ramp, from its first changed sample until
+    it stops changing); a step is a change whose first and last index are equal.
+    """
+    c = _change_indices(r)
+    if c.size == 0:
+        return c, c
+    brk = np.flatnonzero(np.diff(c) > 1)
+    return c[np.r_[0, brk + 1]], c[np.r_[brk, c.size - 1]]
+
+
+def _window_step(
+    t: NDArray,
+    y: NDArray,
+    r: NDArray,
+    *,
+    k: int,
+    k_end: int,
+    ramp: bool,
+    settling_band: float,
+    final_window_s: float,
+    basis: StepBasis,
+) -> SignalMetrics:
+    """Step metrics of ``y`` on the samples ``k .. k_end - 1``, the reference changing at ``k``.
+
+    ``y0 = y[k - 1]`` and ``y_target = r[k_end - 1]``. A ramp's IAE and ITAE are of the
+    tracking error ``r(t) - y`` (for a step the two are the same). A window of one sample or
+    a zero change cannot be measured: NaN, but still the integrals.
+    """
+    t_step = float(t[k])
+    y0 = float(y[k - 1])
+    y_target = float(r[k_end - 1])
+    iae, itae = _abs_error_integrals(t[k:k_end] - t_step, r[k:k_end] - y[k:k_end])
+    unmeasurable = SignalMetrics(stepped=True, t_step_s=t_step, iae=iae, itae=itae)
+    if k_end - k < 2:
+        return unmeasurable
+    if basis is StepBasis.FINAL:
+        end = _final_mean(t[k:k_end], y[k:k_end], t_from_s=t_step, window_s=final_window_s)
+    else:
+        end = y_target
+    if end == y0:
+        return unmeasurable
+    # From k - 1: y_before is given, so the samples before it change nothing.
+    s = step_metrics(
+        t[k - 1 : k_end],
+        y[k - 1 : k_end],
+        t_step_s=t_step,
+        y_target=y_target,
+        y_before=y0,
+        settling_band=settling_band,
+        final_window_s=final_window_s,
+        basis=basis,
+    )
+    if not ramp:
+        iae, itae = s.iae, s.itae
+    return SignalMetrics(
+        stepped=True,
+        t_step_s=t_step,
+        rise_time_s=s.rise_time_s,
+        settling_time_s=s.settling_time_s,
+        overshoot_pct=s.overshoot_pct,
+        peak_time_s=s.peak_time_s,
+        steady_state_error=s.steady_state_error,
+        iae=iae,
+        itae=itae,
+    )
+
+
 def run_metrics(
     frames: Mapping[str, ArrayLike],
     *,
@@ -675,14 +886,21 @@ def run_metrics(
 ) -> RunMetrics:
     """Metrics of a logged run: each tracked signal against its reference, effort per command.
 
-    A signal whose reference changes during the run is *stepped*; the step is the first
-    change of the reference and ``y0`` the signal on the sample before it:
+    **Segments** (issue 12). Each change of a tracked reference is one segment: a step, or a
+    ramp from its first changed sample until it stops changing. A segment is measured from
+    its start up to the start of the next segment of *any* tracked signal, or to the end of
+    the record, with ``y0`` the signal on the sample before it and ``y_target`` the
+    reference on the last sample of the window (``_window_step``); the other signals'
+    largest deviation from their references over the same window is recorded beside it.
 
-    - piecewise-constant reference (the next change, if any, comes at least
-      ``final_window_s`` later): the step is measured up to the next change (a doublet's
-      first step, or the whole record for a single step), ``y_target`` the new value;
-    - otherwise (a ramp, a fast schedule): over the whole record with ``y_target`` the last
-      reference value, and IAE and ITAE are of the tracking error ``r(t) - y``.
+    **Whole-run figures.** A signal whose reference changes is *stepped*; its figures are
+    those of its first segment, so the step ends at the next change of either signal
+    (before issue 12 it ran to the next change of its own reference: an airspeed step at
+    40 s polluted the settling of an altitude step at 5 s). If that leaves less than
+    ``final_window_s``, the first step cannot be read alone and the pre-issue-12 reading
+    stands: up to the signal's own next change if that is at least ``final_window_s``
+    later, else (a fast schedule) over the whole record with ``y_target`` the last
+    reference value and IAE, ITAE of the tracking error ``r(t) - y``.
 
     A signal whose reference is constant is *held*: it is measured with ``hold_metrics``
     from the first step of any tracked signal (or the start), against its reference value.
@@ -691,7 +909,9 @@ def run_metrics(
     ----------
     frames : Mapping[str, (n,) array_like]
         Logged fields by name, with ``"t_s"`` and, for each tracked signal and command,
-        its field.
+        its field. With ``"nz_g"`` and ``"hdot_fps"`` present, the handling figures are
+        measured too (``handling_metrics``, which also reads ``"q_rad_s"``, ``"elevator"``
+        and ``"throttle"``).
     signals : Mapping[str, str], optional
         ``{signal field: reference field}``; default
         ``{"h_ft": "h_ref_ft", "vt_fps": "vt_ref_fps"}``.
@@ -713,14 +933,39 @@ def run_metrics(
         name: (_field(frames, name, n), _field(frames, ref, n)) for name, ref in signals.items()
     }
 
-    changes = {name: _change_indices(r) for name, (_, r) in data.items()}
-    first_steps = [t[c[0]] for c in changes.values() if c.size]
+    changes = {name: _reference_changes(r) for name, (_, r) in data.items()}
+    # Every segment start of any signal, sorted: a window ends at the next one.
+    bounds = np.unique(np.concatenate([first for first, _ in changes.values()] + [[n]]))
+
+    def window_end(k: int) -> int:
+        return int(bounds[np.searchsorted(bounds, k, side="right")])
+
+    segments: list[SegmentMetrics] = []
+    for name, (y, r) in data.items():
+        for k, last in zip(*changes[name]):
+            k, last = int(k), int(last)
+            k_end = window_end(k)
+            m = _window_step(t, y, r, k=k, k_end=k_end, ramp=last > k,
+                             settling_band=settling_band, final_window_s=final_window_s,
+                             basis=basis)
+            held = {
+                other: float(np.max(np.abs(yo[k:k_end] - ro[k:k_end])))
+                for other, (yo, ro) in data.items() if other != name
+            }
+            segments.append(SegmentMetrics(
+                signal=name, t_s=float(t[k]), t_end_s=float(t[k_end - 1]),
+                change=float(r[last] - r[k - 1]), metrics=m, held_max_abs_deviation=held,
+            ))
+    order = list(data)
+    segments.sort(key=lambda g: (g.t_s, order.index(g.signal)))
+
+    first_steps = [t[first[0]] for first, _ in changes.values() if first.size]
     t_event = min(first_steps) if first_steps else None
 
     out: dict[str, SignalMetrics] = {}
     for name, (y, r) in data.items():
-        c = changes[name]
-        if c.size == 0:
+        first, last = changes[name]
+        if first.size == 0:
             h = hold_metrics(
                 t, y, reference=float(r[0]), t_from_s=t_event, final_window_s=final_window_s
             )
@@ -733,41 +978,24 @@ def run_metrics(
                 max_abs_deviation=h.max_abs_deviation,
             )
             continue
-        k = int(c[0])
-        k_end = int(c[1]) if c.size > 1 else t.size
-        piecewise = t[k_end - 1] - t[k] >= final_window_s
-        if not piecewise:
-            k_end = t.size
-        s = step_metrics(
-            t[:k_end],
-            y[:k_end],
-            t_step_s=float(t[k]),
-            y_target=float(r[k_end - 1]),
-            y_before=float(y[k - 1]),
-            settling_band=settling_band,
-            final_window_s=final_window_s,
-            basis=basis,
-        )
-        iae, itae = s.iae, s.itae
-        if not piecewise:
-            iae, itae = _abs_error_integrals(t[k:] - t[k], r[k:] - y[k:])
-        out[name] = SignalMetrics(
-            stepped=True,
-            t_step_s=float(t[k]),
-            rise_time_s=s.rise_time_s,
-            settling_time_s=s.settling_time_s,
-            overshoot_pct=s.overshoot_pct,
-            peak_time_s=s.peak_time_s,
-            steady_state_error=s.steady_state_error,
-            iae=iae,
-            itae=itae,
-        )
+        k = int(first[0])
+        ramp = int(last[0]) > k
+        k_end = window_end(k)
+        if t[k_end - 1] - t[k] < final_window_s:
+            # Too short to read alone: the pre-issue-12 reading (see the docstring).
+            c = _change_indices(r)
+            k_end = int(c[1]) if c.size > 1 else n
+            if t[k_end - 1] - t[k] < final_window_s:
+                k_end, ramp = n, True
+        out[name] = _window_step(t, y, r, k=k, k_end=k_end, ramp=ramp,
+                                 settling_band=settling_band, final_window_s=final_window_s,
+                                 basis=basis)
 
     effort = {
         name: effort_metrics(t, _field(frames, name, n), u_min=lim[0], u_max=lim[1])
         for name, lim in (commands or {}).items()
     }
-    return RunMetrics(signals=out, effort=effort)
+    return RunMetrics(signals=out, effort=effort, segments=tuple(segments))
 
 
 # --------------------------------------------------------------------------- tables

@@ -283,7 +283,10 @@ def test_run_metrics_steps_one_signal_and_holds_the_other():
     assert rm.effort["elevator"].saturation_time_s > 0.0
 
     d = rm.to_dict()
-    assert set(d) == {"h_ft", "vt_fps", "effort"}
+    assert set(d) == {"h_ft", "vt_fps", "effort", "segments"}
+    # One segment, the altitude step, and its figures are the whole-run ones.
+    assert [(g["signal"], g["t_s"], g["change"]) for g in d["segments"]] == [("h_ft", 5.0, 100.0)]
+    assert d["segments"][0]["metrics"] == d["h_ft"]
     assert tuple(d["h_ft"]) == SIGNAL_METRIC_KEYS
     assert d["h_ft"]["max_abs_deviation"] is None
     assert d["vt_fps"]["rise_time_s"] is None
