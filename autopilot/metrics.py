@@ -38,6 +38,7 @@ __all__ = [
     "FlownEnvelope",
     "FlightWarning",
     "SIGNAL_METRIC_KEYS",
+    "SATURATION_TOL",
     "step_metrics",
     "max_abs_deviation",
     "hold_metrics",
@@ -65,6 +66,10 @@ SIGNAL_METRIC_KEYS: tuple[str, ...] = (
 )
 
 _NAN = math.nan
+
+#: Tolerance on the command limits, command units: a command within this of a limit is
+#: at it (``time_in_saturation`` and the saturation warnings of ``flight_warnings``).
+SATURATION_TOL: float = 1e-9
 
 
 class StepBasis(enum.Enum):
@@ -722,7 +727,7 @@ def time_in_saturation(
     *,
     u_min: float,
     u_max: float,
-    tol: float = 1e-9,
+    tol: float = SATURATION_TOL,
 ) -> float:
     """Seconds the command spent at or beyond a limit.
 
@@ -777,6 +782,203 @@ def effort_metrics(
         saturation_time_s=time_in_saturation(t, v, u_min=u_min, u_max=u_max),
         u_trim=ref,
     )
+
+
+# --------------------------------------------------------------------------- handling, envelope
+
+
+_FT_PER_MIN_PER_FPS = 60.0
+
+
+def _columns(frames: Mapping[str, ArrayLike], names: tuple[str, ...]) -> tuple[NDArray, ...]:
+    """``t_s`` and the named columns, each checked as a finite series on ``t_s``."""
+    t = _field(frames, "t_s", None)
+    out = [t]
+    for name in names:
+        out.append(_series(t, _field(frames, name, t.size), name=name)[1])
+    if not names:
+        _series(t, t, name="t_s")
+    return tuple(out)
+
+
+def _max_rate_per_s(t: NDArray, u: NDArray) -> float:
+    """Largest ``|du/dt|`` from first differences over the frame time, per s."""
+    return float(np.max(np.abs(np.diff(u) / np.diff(t))))
+
+
+def handling_metrics(frames: Mapping[str, ArrayLike]) -> HandlingMetrics:
+    """Load factor, pitch rate, climb rate and command rates of a run (issue 9).
+
+    Parameters
+    ----------
+    frames : Mapping[str, (n,) array_like]
+        Frame columns with ``"t_s"`` (s), ``"nz_g"`` (normal load factor, g),
+        ``"q_rad_s"`` (pitch rate), ``"hdot_fps"`` (climb rate), ``"elevator"`` and
+        ``"throttle"`` (the logged commands, normalised); at least 2 frames.
+
+    Returns
+    -------
+    HandlingMetrics
+
+    Raises
+    ------
+    LogError
+        If a column is missing, of another length than ``t_s``, or not finite, or ``t_s``
+        is not increasing.
+    """
+    t, nz, q, hdot, de, dt = _columns(
+        frames, ("nz_g", "q_rad_s", "hdot_fps", "elevator", "throttle")
+    )
+    return HandlingMetrics(
+        nz_max_g=float(np.max(nz)),
+        nz_min_g=float(np.min(nz)),
+        dnz_max_g=float(np.max(np.abs(nz - 1.0))),
+        q_max_deg_s=math.degrees(float(np.max(np.abs(q)))),
+        hdot_max_fpm=_FT_PER_MIN_PER_FPS * float(np.max(np.abs(hdot))),
+        elevator_rate_max_per_s=_max_rate_per_s(t, de),
+        throttle_rate_max_per_s=_max_rate_per_s(t, dt),
+    )
+
+
+def envelope_flown(frames: Mapping[str, ArrayLike]) -> FlownEnvelope:
+    """The extremes of bank, load factor, angle of attack and airspeed reached (issue 9).
+
+    Parameters
+    ----------
+    frames : Mapping[str, (n,) array_like]
+        Frame columns with ``"t_s"``, ``"phi_rad"`` (bank), ``"nz_g"``, ``"alpha_rad"`` and,
+        optionally, ``"vc_kts"`` (calibrated airspeed); at least 2 frames.
+
+    Returns
+    -------
+    FlownEnvelope
+        ``vc_min_kts`` and ``vc_max_kts`` NaN without a ``vc_kts`` column.
+
+    Raises
+    ------
+    LogError
+        As ``handling_metrics``.
+    """
+    t, phi, nz, alpha = _columns(frames, ("phi_rad", "nz_g", "alpha_rad"))
+    vc_min = vc_max = _NAN
+    if "vc_kts" in frames:
+        (_, vc) = _columns(frames, ("vc_kts",))
+        vc_min, vc_max = float(np.min(vc)), float(np.max(vc))
+    return FlownEnvelope(
+        bank_max_deg=math.degrees(float(np.max(np.abs(phi)))),
+        nz_max_g=float(np.max(nz)),
+        nz_min_g=float(np.min(nz)),
+        alpha_max_deg=math.degrees(float(np.max(alpha))),
+        vc_min_kts=vc_min,
+        vc_max_kts=vc_max,
+    )
+
+
+# --------------------------------------------------------------------------- warnings
+
+
+def _stretches(mask: NDArray) -> tuple[NDArray, NDArray]:
+    """First and last index of each run of True in a boolean array."""
+    d = np.diff(np.concatenate(([0], mask.astype(np.int8), [0])))
+    return np.flatnonzero(d == 1), np.flatnonzero(d == -1) - 1
+
+
+def flight_warnings(
+    frames: Mapping[str, ArrayLike],
+    *,
+    commands: Mapping[str, tuple[float, float]],
+    saturation_warn_s: float,
+    bank_warn_deg: float = 10.0,
+    lateral_hold: bool = True,
+) -> tuple[FlightWarning, ...]:
+    """Stretches of a flight worth a look: a command stuck at a limit, a wing down (issue 9).
+
+    ``"saturation"``: a command at one of its limits (within ``SATURATION_TOL``, as
+    ``time_in_saturation``) for more than ``saturation_warn_s`` seconds in a row. As in
+    ``time_in_saturation`` each sample's command is held until the next sample, so a stretch
+    of saturated samples ``a .. b`` lasts ``t[b + 1] - t[a]`` (the last sample counts
+    nothing); the warning's ``t_s`` is ``t[a] + saturation_warn_s``, when it became one. The
+    two limits are separate stretches.
+
+    ``"bank"``, only with ``lateral_hold`` (wings held level): a stretch of frames with
+    ``|phi| > bank_warn_deg``; ``t_s`` is its first frame, the detail gives its peak bank.
+
+    Parameters
+    ----------
+    frames : Mapping[str, (n,) array_like]
+        Frame columns with ``"t_s"``, each command of ``commands`` and, with
+        ``lateral_hold``, ``"phi_rad"``.
+    commands : Mapping[str, (float, float)]
+        ``{command field: (u_min, u_max)}`` in logged units, as for ``run_metrics``.
+    saturation_warn_s : float
+        Longest stretch at a limit that is not a warning, s; positive.
+    bank_warn_deg : float
+        Largest bank that is not a warning, deg; positive.
+    lateral_hold : bool
+        Whether the wings were to be held level; False: no bank warnings.
+
+    Returns
+    -------
+    tuple of FlightWarning
+        Sorted by ``t_s``, then kind and detail: the same frames give the same tuple.
+
+    Raises
+    ------
+    ConfigError
+        If ``saturation_warn_s`` or ``bank_warn_deg`` is not positive or a command's limits
+        are not ``u_min < u_max``.
+    LogError
+        If a column is missing or not a finite series on ``t_s``.
+    """
+    if not saturation_warn_s > 0.0:
+        raise ConfigError(
+            f"saturation_warn_s = {saturation_warn_s!r}; expected a positive duration in s"
+        )
+    if not bank_warn_deg > 0.0:
+        raise ConfigError(f"bank_warn_deg = {bank_warn_deg!r}; expected a positive angle in deg")
+    t = _columns(frames, ())[0]
+    out: list[FlightWarning] = []
+    for name, (u_min, u_max) in commands.items():
+        if not u_min < u_max:
+            raise ConfigError(
+                f"command limits of {name!r} ({u_min!r}, {u_max!r}); expected u_min < u_max"
+            )
+        u = _columns(frames, (name,))[1][:-1]  # the last sample is held for no time
+        for which, limit, at in (
+            ("lower", u_min, u <= u_min + SATURATION_TOL),
+            ("upper", u_max, u >= u_max - SATURATION_TOL),
+        ):
+            a, b = _stretches(at)
+            lasted = t[b + 1] - t[a]
+            long = lasted > saturation_warn_s
+            out += [
+                FlightWarning(
+                    t_s=float(t0 + saturation_warn_s),
+                    kind="saturation",
+                    detail=(f"{name} at its {which} limit {limit:g} for {d:.3g} s "
+                            f"from t = {t0:.3f} s (warn after {saturation_warn_s:g} s)"),
+                )
+                for t0, d in zip(t[a[long]], lasted[long])
+            ]
+    if lateral_hold:
+        phi_deg = np.degrees(np.abs(_columns(frames, ("phi_rad",))[1]))
+        above = phi_deg > bank_warn_deg
+        a, b = _stretches(above)
+        if a.size:
+            # Frames not above the threshold are -inf, so each reduceat from a stretch's
+            # first frame to the next stretch's first frame takes that stretch's peak.
+            peak = np.maximum.reduceat(np.where(above, phi_deg, -np.inf), a)
+            out += [
+                FlightWarning(
+                    t_s=float(t[i]),
+                    kind="bank",
+                    detail=(f"bank up to {p:.3g} deg from t = {t[i]:.3f} s to {t[j]:.3f} s "
+                            f"(warn above {bank_warn_deg:g} deg)"),
+                )
+                for i, j, p in zip(a, b, peak)
+            ]
+    out.sort(key=lambda w: (w.t_s, w.kind, w.detail))
+    return tuple(out)
 
 
 # --------------------------------------------------------------------------- a whole run
@@ -995,7 +1197,11 @@ def run_metrics(
         name: effort_metrics(t, _field(frames, name, n), u_min=lim[0], u_max=lim[1])
         for name, lim in (commands or {}).items()
     }
-    return RunMetrics(signals=out, effort=effort, segments=tuple(segments))
+    # Logs from before nz_g and hdot_fps were logged still replay, without handling figures.
+    handling = (
+        handling_metrics(frames) if "nz_g" in frames and "hdot_fps" in frames else None
+    )
+    return RunMetrics(signals=out, effort=effort, segments=tuple(segments), handling=handling)
 
 
 # --------------------------------------------------------------------------- tables

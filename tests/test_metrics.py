@@ -11,9 +11,14 @@ import pytest
 from autopilot.errors import ConfigError, LogError
 from autopilot.metrics import (
     SIGNAL_METRIC_KEYS,
+    SATURATION_TOL,
     EffortMetrics,
+    FlightWarning,
     RunMetrics,
     SignalMetrics,
+    envelope_flown,
+    flight_warnings,
+    handling_metrics,
     StepBasis,
     effort_metrics,
     format_metrics_table,
@@ -361,3 +366,175 @@ def test_to_dict_maps_every_non_finite_float_to_none():
     d = s.to_dict()
     assert d["rise_time_s"] is None and d["iae"] is None
     json.dumps(RunMetrics(signals={"h_ft": s}, effort={"throttle": e}).to_dict(), allow_nan=False)
+
+
+# --------------------------------------------------------------------------- issue 9
+
+
+def _handling_frames():
+    t = np.arange(2001) * DT  # 0 .. 20 s
+    de = np.clip(0.2 * (t - 5.0), 0.0, 0.2)  # 0.2 /s from 5 s to 6 s
+    th = np.where(t >= 8.0, 0.7, 0.6)  # a 0.1 jump in one frame: 0.1 / DT = 10 /s
+    return {
+        "t_s": t,
+        # Peaks on samples: 1.8 g at 3 s, 0.7 g at 12 s (the other bump's tail is e^-81).
+        "nz_g": 1.0 + 0.8 * np.exp(-((t - 3.0) ** 2)) - 0.3 * np.exp(-((t - 12.0) ** 2)),
+        "q_rad_s": -0.1 * np.exp(-((t - 5.0) ** 2)),
+        "hdot_fps": -8.0 * np.exp(-((t - 4.0) ** 2)),
+        "elevator": de,
+        "throttle": th,
+        "h_ft": np.full(t.size, 5000.0),
+        "h_ref_ft": np.full(t.size, 5000.0),
+        "vt_fps": np.full(t.size, 170.0),
+        "vt_ref_fps": np.full(t.size, 170.0),
+    }
+
+
+def test_handling_metrics_by_hand():
+    hm = handling_metrics(_handling_frames())
+    np.testing.assert_allclose(hm.nz_max_g, 1.8, rtol=1e-12)
+    np.testing.assert_allclose(hm.nz_min_g, 0.7, rtol=1e-12)
+    np.testing.assert_allclose(hm.dnz_max_g, 0.8, rtol=1e-12)
+    np.testing.assert_allclose(hm.q_max_deg_s, 0.1 * 180.0 / math.pi, rtol=1e-12)
+    np.testing.assert_allclose(hm.hdot_max_fpm, 8.0 * 60.0, rtol=1e-12)
+    # First differences of a linear ramp and of a one-frame jump: exact up to rounding.
+    np.testing.assert_allclose(hm.elevator_rate_max_per_s, 0.2, rtol=1e-9)
+    np.testing.assert_allclose(hm.throttle_rate_max_per_s, 0.1 / DT, rtol=1e-9)
+
+
+def test_handling_needs_every_column_and_finite_values():
+    f = _handling_frames()
+    del f["q_rad_s"]
+    with pytest.raises(LogError, match=r"frames have no field 'q_rad_s'"):
+        handling_metrics(f)
+    f = _handling_frames()
+    f["nz_g"][7] = np.nan
+    with pytest.raises(LogError, match=r"nz_g has 1 non-finite samples \(first at t = 0.07 s\)"):
+        handling_metrics(f)
+
+
+def test_run_metrics_handling_only_with_the_columns():
+    f = _handling_frames()
+    rm = run_metrics(f)
+    assert rm.handling == handling_metrics(f)
+    d = rm.to_dict()
+    assert d["handling"] == rm.handling.to_dict()
+    assert d["handling"]["nz_max_g"] == pytest.approx(1.8, rel=1e-12)
+    json.dumps(d, allow_nan=False)
+    # A log from before nz_g / hdot_fps were logged still gives its metrics.
+    for old in ("nz_g", "hdot_fps"):
+        g = _handling_frames()
+        del g[old]
+        rm = run_metrics(g)
+        assert rm.handling is None and "handling" not in rm.to_dict()
+
+
+def test_envelope_flown_by_hand():
+    t = np.arange(2001) * DT
+    f = {
+        "t_s": t,
+        "phi_rad": -math.radians(25.0) * np.exp(-((t - 8.0) ** 2)),
+        "nz_g": 1.0 + 0.4 * np.exp(-((t - 3.0) ** 2)) - 0.2 * np.exp(-((t - 12.0) ** 2)),
+        # +10 deg at 9 s and -11 deg at 15 s: the largest alpha is +10 deg, not |alpha|.
+        "alpha_rad": np.radians(4.0 + 6.0 * np.exp(-((t - 9.0) ** 2))
+                                - 15.0 * np.exp(-((t - 15.0) ** 2))),
+        "vc_kts": 100.0 + 5.0 * np.sin(2.0 * np.pi * t / 8.0),  # 105 at 2 s, 95 at 6 s
+    }
+    e = envelope_flown(f)
+    np.testing.assert_allclose(e.bank_max_deg, 25.0, rtol=1e-12)
+    np.testing.assert_allclose(e.nz_max_g, 1.4, rtol=1e-12)
+    np.testing.assert_allclose(e.nz_min_g, 0.8, rtol=1e-12)
+    np.testing.assert_allclose(e.alpha_max_deg, 10.0, rtol=1e-6)  # exp(-36) of the other
+    np.testing.assert_allclose(e.vc_min_kts, 95.0, rtol=1e-12)
+    np.testing.assert_allclose(e.vc_max_kts, 105.0, rtol=1e-12)
+    del f["vc_kts"]
+    e = envelope_flown(f)
+    assert math.isnan(e.vc_min_kts) and math.isnan(e.vc_max_kts)
+    d = e.to_dict()
+    assert d["vc_min_kts"] is None and d["vc_max_kts"] is None
+    assert d["bank_max_deg"] == pytest.approx(25.0, rel=1e-12)
+    json.dumps(d, allow_nan=False)
+    del f["alpha_rad"]
+    with pytest.raises(LogError, match=r"frames have no field 'alpha_rad'"):
+        envelope_flown(f)
+
+
+def _warning_frames():
+    t = np.arange(6001) * DT  # 0 .. 60 s
+    de = np.zeros(t.size)
+    de[(t >= 10.0 - 1e-9) & (t < 14.5 - 1e-9)] = 0.3  # upper limit, 10 .. 14.5 s: 4.5 s
+    de[(t >= 20.0 - 1e-9) & (t < 21.0 - 1e-9)] = -0.3  # lower limit for 1 s: no warning
+    de[(t >= 25.0 - 1e-9) & (t < 29.0 - 1e-9)] = 0.3 - SATURATION_TOL / 10  # at it, within tol
+    de[(t >= 35.0 - 1e-9) & (t < 45.0 - 1e-9)] = 0.3 - 1e-6  # just short of it: not at it
+    th = np.full(t.size, 0.6)
+    th[t >= 55.0 - 1e-9] = 1.0  # upper limit to the end of the record: 5 s
+    phi_deg = 20.0 * np.exp(-((t - 20.0) ** 2) / 2.0) - 15.0 * np.exp(-((t - 40.0) ** 2) / 2.0)
+    return {"t_s": t, "elevator": de, "throttle": th, "phi_rad": np.radians(phi_deg)}
+
+
+LIMITS = {"elevator": (-0.3, 0.3), "throttle": (0.0, 1.0)}
+
+
+def test_flight_warnings_saturation_and_bank():
+    f = _warning_frames()
+    w = flight_warnings(f, commands=LIMITS, saturation_warn_s=3.0)
+    assert all(isinstance(x, FlightWarning) for x in w)
+    assert [x.kind for x in w] == ["saturation", "bank", "saturation", "bank", "saturation"]
+    sat = [x for x in w if x.kind == "saturation"]
+    # Warned saturation_warn_s after each stretch began: 10 + 3, 25 + 3, 55 + 3 s.
+    np.testing.assert_allclose([x.t_s for x in sat], [13.0, 28.0, 58.0], atol=1e-9)
+    assert sat[0].detail.startswith("elevator at its upper limit 0.3 for 4.5 s from t = 10.000 s")
+    assert sat[1].detail.startswith("elevator at its upper limit 0.3 for 4 s from t = 25.000 s")
+    assert sat[2].detail.startswith("throttle at its upper limit 1 for 5 s from t = 55.000 s")
+    # The same tolerance and hold as time_in_saturation, which counts the three elevator
+    # stretches, warned or not: 4.5 s, the 1 s at the lower limit, 4 s within the tolerance.
+    total = time_in_saturation(f["t_s"], f["elevator"], u_min=-0.3, u_max=0.3)
+    np.testing.assert_allclose(total, 4.5 + 1.0 + 4.0, atol=1e-9)
+
+    bank = [x for x in w if x.kind == "bank"]
+    # |phi| > 10 deg where 20 exp(-x^2 / 2) > 10, |x| < sqrt(2 ln 2) = 1.1774 s: first
+    # frame at 18.83 s; 15 exp(-x^2 / 2) > 10, |x| < sqrt(2 ln 1.5) = 0.9005 s: 39.10 s.
+    np.testing.assert_allclose([x.t_s for x in bank], [18.83, 39.10], atol=1e-9)
+    assert bank[0].detail == "bank up to 20 deg from t = 18.830 s to 21.170 s (warn above 10 deg)"
+    assert bank[1].detail.startswith("bank up to 15 deg from t = 39.100 s to 40.900 s")
+
+    # Deterministic, and no bank warnings when the wings were not held (no phi needed).
+    assert flight_warnings(f, commands=LIMITS, saturation_warn_s=3.0) == w
+    del f["phi_rad"]
+    w2 = flight_warnings(f, commands=LIMITS, saturation_warn_s=3.0, lateral_hold=False)
+    assert w2 == tuple(sat)
+    # A longer allowance keeps only the 5 s throttle stretch; a wider bank limit, none.
+    f = _warning_frames()
+    w3 = flight_warnings(f, commands=LIMITS, saturation_warn_s=4.75, bank_warn_deg=25.0)
+    assert [(x.kind, x.t_s) for x in w3] == [("saturation", pytest.approx(59.75))]
+
+
+def test_flight_warnings_on_a_long_record():
+    # 250,000 frames (35 min at 120 Hz) of a command chattering on and off its upper
+    # limit: 1,000 warned stretches of 0.5 s and 1,000 of 10 frames that are not warned.
+    n = 250_000
+    t = np.arange(n) / 120.0
+    u = np.full(n, 0.5)
+    period = n // 1000
+    k = np.arange(n) % period
+    u[k < 60] = 1.0  # 60 frames = 0.5 s at the limit
+    u[(k >= 100) & (k < 110)] = 1.0  # 10 frames: not long enough
+    w = flight_warnings({"t_s": t, "throttle": u}, commands={"throttle": (0.0, 1.0)},
+                        saturation_warn_s=0.25, lateral_hold=False)
+    assert len(w) == 1000
+    np.testing.assert_allclose([x.t_s for x in w], t[::period] + 0.25, atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"saturation_warn_s": 0.0}, r"saturation_warn_s = 0.0; expected a positive"),
+        ({"saturation_warn_s": 1.0, "bank_warn_deg": -5.0}, r"bank_warn_deg = -5.0"),
+        ({"saturation_warn_s": 1.0, "commands": {"throttle": (1.0, 0.0)}},
+         r"command limits of 'throttle' \(1.0, 0.0\)"),
+    ],
+)
+def test_flight_warnings_bad_options(kwargs, match):
+    kwargs = {"commands": LIMITS, **kwargs}
+    with pytest.raises(ConfigError, match=match):
+        flight_warnings(_warning_frames(), **kwargs)
