@@ -1220,6 +1220,15 @@ _SIGNAL_ROWS: tuple[tuple[str, str, str], ...] = (
     ("itae", "ITAE", "{up}*s^2"),
     ("max_abs_deviation", "max |deviation|", "{u}"),
 )
+_HANDLING_ROWS: tuple[tuple[str, str, str], ...] = (
+    ("nz_max_g", "max nz", "g"),
+    ("nz_min_g", "min nz", "g"),
+    ("dnz_max_g", "max |nz - 1|", "g"),
+    ("q_max_deg_s", "max |q|", "deg/s"),
+    ("hdot_max_fpm", "max |hdot|", "ft/min"),
+    ("elevator_rate_max_per_s", "max |d elevator/dt|", "1/s"),
+    ("throttle_rate_max_per_s", "max |d throttle/dt|", "1/s"),
+)
 _EFFORT_ROWS: tuple[tuple[str, str, str], ...] = (
     ("total_variation", "total variation", "-"),
     ("rms_deviation", "RMS from trim", "-"),
@@ -1235,8 +1244,8 @@ def _unit_of(name: str) -> str:
     return "-"
 
 
-def _fmt(v: float) -> str:
-    if v is None or math.isnan(v):
+def _fmt(v: float | None) -> str:
+    if v is None or not math.isfinite(v):
         return "-"
     return f"{v:.4g}"
 
@@ -1246,7 +1255,12 @@ def format_metrics_table(
     *,
     width: int = 11,
 ) -> str:
-    """Render metrics as a fixed-width text table: one row per (signal, metric), a column per run.
+    """Render metrics as a fixed-width text table: one row per (block, metric), a column per run.
+
+    The blocks: each tracked signal's whole-run figures, each command's effort, the
+    handling figures (when a run has them) and then one block per reference segment,
+    named ``"<signal> @ <t> s"``, with the change, its step metrics and the other signals'
+    largest deviation from their references over the segment.
 
     Parameters
     ----------
@@ -1259,9 +1273,9 @@ def format_metrics_table(
     Returns
     -------
     str
-        Lines of equal width; units in brackets after each metric; NaN shown as "-".
-        Signals and commands appear in the order of the first run, with those only some
-        runs have appended.
+        Lines of equal width; units in brackets after each metric; NaN and +/-inf shown as
+        "-". Signals, commands and segments appear in the order of the first run, with
+        those only some runs have appended; a run without one shows "-" in its rows.
     """
     if isinstance(runs, RunMetrics):
         runs = {"value": runs}
@@ -1270,25 +1284,62 @@ def format_metrics_table(
     labels = list(runs)
     signal_names: list[str] = []
     effort_names: list[str] = []
+    segment_keys: list[tuple[str, float]] = []
     for m in runs.values():
         signal_names += [s for s in m.signals if s not in signal_names]
         effort_names += [c for c in m.effort if c not in effort_names]
+        segment_keys += [
+            (g.signal, g.t_s) for g in m.segments if (g.signal, g.t_s) not in segment_keys
+        ]
+    # Runs of one scenario have the same segments; others are matched by signal and time.
+    segments = [{(g.signal, g.t_s): g for g in m.segments} for m in runs.values()]
 
     rows: list[tuple[str, str, list[str]]] = []
+
+    def block(name: str, specs, get) -> None:
+        """One row per (key, label, unit) spec; get(run index, key) -> float or None."""
+        for i, (key, label, unit) in enumerate(specs):
+            vals = [_fmt(get(j, key)) for j in range(len(labels))]
+            rows.append((name if i == 0 else "", f"{label} [{unit}]", vals))
+
+    def units(name: str) -> dict[str, str]:
+        u = _unit_of(name)
+        return {"u": u, "up": f"({u})" if "/" in u else u}  # (ft/s)*s, not ft/s*s
+
+    ms = list(runs.values())
     for s in signal_names:
-        u = _unit_of(s)
-        up = f"({u})" if "/" in u else u  # (ft/s)*s, not ft/s*s
-        for i, (key, label, unit) in enumerate(_SIGNAL_ROWS):
-            vals = [
-                _fmt(getattr(m.signals[s], key)) if s in m.signals else "-" for m in runs.values()
-            ]
-            rows.append((s if i == 0 else "", f"{label} [{unit.format(u=u, up=up)}]", vals))
+        specs = [(k, lbl, unit.format(**units(s))) for k, lbl, unit in _SIGNAL_ROWS]
+        block(s, specs,
+              lambda j, k, s=s: getattr(ms[j].signals[s], k) if s in ms[j].signals else None)
     for c in effort_names:
-        for i, (key, label, unit) in enumerate(_EFFORT_ROWS):
-            vals = [
-                _fmt(getattr(m.effort[c], key)) if c in m.effort else "-" for m in runs.values()
-            ]
-            rows.append((c if i == 0 else "", f"{label} [{unit}]", vals))
+        block(c, _EFFORT_ROWS,
+              lambda j, k, c=c: getattr(ms[j].effort[c], k) if c in ms[j].effort else None)
+    if any(m.handling is not None for m in ms):
+        block("handling", _HANDLING_ROWS,
+              lambda j, k: getattr(ms[j].handling, k) if ms[j].handling is not None else None)
+    for key in segment_keys:
+        sig, t_s = key
+        held: list[str] = []
+        for seg in segments:
+            if key in seg:
+                held += [h for h in seg[key].held_max_abs_deviation if h not in held]
+        uu = units(sig)
+        specs = [("change", "change", uu["u"])] + [
+            (k, lbl, unit.format(**uu)) for k, lbl, unit in _SIGNAL_ROWS
+            if k != "max_abs_deviation"
+        ] + [(h, f"max |{h} - ref|", _unit_of(h)) for h in held]
+
+        def get(j: int, k: str, key=key, held=held) -> float | None:
+            g = segments[j].get(key)
+            if g is None:
+                return None
+            if k == "change":
+                return g.change
+            if k in held:
+                return g.held_max_abs_deviation.get(k)
+            return getattr(g.metrics, k)
+
+        block(f"{sig} @ {t_s:g} s", specs, get)
 
     w_name = max([len("signal")] + [len(r[0]) for r in rows])
     w_metric = max([len("metric")] + [len(r[1]) for r in rows])

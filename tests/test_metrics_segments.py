@@ -198,3 +198,32 @@ def test_no_reference_change_no_segments():
     rm = run_metrics(f)
     assert rm.segments == ()
     assert rm.to_dict()["segments"] == []
+
+
+def test_table_has_one_block_per_segment_and_the_handling_block():
+    from autopilot.metrics import format_metrics_table
+    from tests.test_metrics import _handling_frames
+
+    a = run_metrics(_two_steps())
+    b = run_metrics(_handling_frames())  # no reference change, handling columns
+    one = format_metrics_table(a)
+    lines = one.splitlines()
+    assert len({len(s) for s in lines}) == 1  # fixed width
+    assert "handling" not in one  # a has no nz_g
+    starts = [s.split("  ")[0] for s in lines if s.startswith(("h_ft @", "vt_fps @"))]
+    assert starts == ["h_ft @ 5 s", "vt_fps @ 40 s"]
+    block = lines[lines.index(next(s for s in lines if s.startswith("h_ft @ 5 s"))):][:10]
+    assert block[0].split()[-1] == "100" and "change [ft]" in block[0]
+    settle = next(s for s in block if "settling time [s]" in s)
+    assert settle.split()[-1] == f"{a.segments[0].metrics.settling_time_s:.4g}"
+    held = next(s for s in block if "max |vt_fps - ref| [ft/s]" in s)
+    assert held.split()[-1] == "2"
+
+    two = format_metrics_table({"steps": a, "hold": b})
+    assert len({len(s) for s in two.splitlines()}) == 1
+    nz = next(s for s in two.splitlines() if s.startswith("handling"))
+    assert "max nz [g]" in nz and nz.split()[-2:] == ["-", "1.8"]
+    rates = [s for s in two.splitlines() if "/dt| [1/s]" in s]
+    assert [r.split()[-1] for r in rates] == ["0.2", "10"]
+    seg = next(s for s in two.splitlines() if "change [ft/s]" in s)
+    assert seg.split()[-2:] == ["15", "-"]  # b has no segments
