@@ -1,4 +1,9 @@
-"""Step-response, hold and control-effort metrics of a logged run (paper section 5, Fig. 7-16).
+"""Step-response, hold, effort and handling metrics of a logged run (paper section 5, Fig. 7-16).
+
+All are pure functions of the frame columns (numpy arrays keyed by field name, ``"t_s"`` the
+frame clock in s). ``run_metrics`` measures each reference change as a segment up to the next
+change of any tracked reference (issue 12); ``handling_metrics``, ``envelope_flown`` and
+``flight_warnings`` read the load factor, rates, bank and command limits (issue 9).
 
 Every step metric is measured on the *change* from the value just before the step,
 ``y - y0``, normalised by the size of the change, so that a -100 ft altitude step and a
@@ -298,7 +303,7 @@ class SignalMetrics:
     max_abs_deviation: float = _NAN
 
     def to_dict(self) -> dict[str, float | None]:
-        """Return ``SIGNAL_METRIC_KEYS`` as a JSON-ready dict, with ``None`` for NaN and +/-inf."""
+        """Return ``SIGNAL_METRIC_KEYS`` as a JSON-ready dict, ``None`` for NaN and +/-inf."""
         return {k: _json_float(getattr(self, k)) for k in SIGNAL_METRIC_KEYS}
 
 
@@ -792,13 +797,8 @@ _FT_PER_MIN_PER_FPS = 60.0
 
 def _columns(frames: Mapping[str, ArrayLike], names: tuple[str, ...]) -> tuple[NDArray, ...]:
     """``t_s`` and the named columns, each checked as a finite series on ``t_s``."""
-    t = _field(frames, "t_s", None)
-    out = [t]
-    for name in names:
-        out.append(_series(t, _field(frames, name, t.size), name=name)[1])
-    if not names:
-        _series(t, t, name="t_s")
-    return tuple(out)
+    t = _series(*(2 * [_field(frames, "t_s", None)]), name="t_s")[0]
+    return (t, *(_series(t, _field(frames, name, t.size), name=name)[1] for name in names))
 
 
 def _max_rate_per_s(t: NDArray, u: NDArray) -> float:

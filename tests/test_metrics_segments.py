@@ -16,7 +16,8 @@ TAU_V = 3.0  # s, airspeed response time constant
 
 def _first_order(t, *, t_step, y0, dy, tau):
     """y0, then y0 + dy (1 - exp(-(t - t_step) / tau)) from t_step on."""
-    return y0 + dy * np.where(t >= t_step, 1.0 - np.exp(-np.clip(t - t_step, 0.0, None) / tau), 0.0)
+    x = np.clip(t - t_step, 0.0, None)
+    return y0 + dy * np.where(t >= t_step, 1.0 - np.exp(-x / tau), 0.0)
 
 
 def _two_steps(*, t_end=80.0, bump_ft=10.0):
