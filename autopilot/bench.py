@@ -52,11 +52,12 @@ def closed_loop_steps_per_s(seconds: float, *, controller: str = "fpid-lqr", est
     if estimator != "none":
         doc.update(_paper_noise())
     s = scenario_from_dict(doc, source="<bench>")
-    profile, t0, model, session = loop.prepare(s)
+    profile, t0, model, lateral, session = loop.prepare(s)
     with tempfile.TemporaryDirectory() as d:
         try:
             start = time.perf_counter()
-            r = loop._fly(s, profile, t0, model, session, log_path=Path(d) / "bench.mcap", log=log, wall0=start)
+            r = loop._fly(s, profile, t0, model, session, log_path=Path(d) / "bench.mcap", log=log, wall0=start,
+                          lateral=lateral)
             elapsed = time.perf_counter() - start
         finally:
             session.close()

@@ -25,20 +25,24 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-from autopilot.metrics import SIGNAL_METRIC_KEYS, EffortMetrics
+from autopilot.metrics import SIGNAL_METRIC_KEYS, EffortMetrics, FlownEnvelope, HandlingMetrics
 
 __all__ = ["RunTask", "RunOutcome", "fly", "dask_setup", "METRIC_COLUMNS", "SIGNALS", "COMMANDS"]
 
 #: Tracked signals and commands of the loop (autopilot.loop: run_metrics' defaults).
 SIGNALS: tuple[str, ...] = ("h_ft", "vt_fps")
-COMMANDS: tuple[str, ...] = ("elevator", "throttle")
+COMMANDS: tuple[str, ...] = ("elevator", "throttle", "aileron", "rudder")
 
 #: Every metric column of results.csv: ``<signal>.stepped``, ``<signal>.<metric>``,
-#: ``<command>.<effort metric>``.
+#: ``<command>.<effort metric>``, ``handling.<figure>``, ``envelope.<extreme>`` (as flown)
+#: and ``warnings`` (how many the run logged).
 METRIC_COLUMNS: tuple[str, ...] = tuple(
     [f"{s}.stepped" for s in SIGNALS]
     + [f"{s}.{k}" for s in SIGNALS for k in SIGNAL_METRIC_KEYS]
     + [f"{c}.{f.name}" for c in COMMANDS for f in fields(EffortMetrics)]
+    + [f"handling.{f.name}" for f in fields(HandlingMetrics)]
+    + [f"envelope.{f.name}" for f in fields(FlownEnvelope)]
+    + ["warnings"]
 )
 
 
@@ -99,15 +103,21 @@ def _flat_metrics(result) -> dict[str, Any]:
         return out
     for name, sig in m.signals.items():
         out[f"{name}.stepped"] = bool(sig.stepped)
+    # Only the whole-run signal and effort figures are columns: to_dict() also has
+    # "segments" (a list) and, with nz_g / hdot_fps logged, "handling".
     d = m.to_dict()
-    for name, values in d.items():
-        if name == "effort":
-            for cmd, ev in values.items():
-                for k, v in ev.items():
-                    out[f"{cmd}.{k}"] = v
-        else:
-            for k, v in values.items():
-                out[f"{name}.{k}"] = v
+    for name in m.signals:
+        for k, v in d[name].items():
+            out[f"{name}.{k}"] = v
+    for cmd, ev in d.get("effort", {}).items():
+        for k, v in ev.items():
+            out[f"{cmd}.{k}"] = v
+    for k, v in (d.get("handling") or {}).items():
+        out[f"handling.{k}"] = v
+    if getattr(result, "envelope", None) is not None:
+        for k, v in result.envelope.to_dict().items():
+            out[f"envelope.{k}"] = v
+    out["warnings"] = len(getattr(result, "warnings", ()))
     return out
 
 

@@ -82,7 +82,7 @@ def _cmd_trim(a) -> int:
 
 def _cmd_run(a) -> int:
     from autopilot.loop import run_scenario
-    from autopilot.metrics import format_metrics_table
+    from autopilot.metrics import format_flight_lines, format_metrics_table
     from autopilot.scenario import load_scenario
 
     s = load_scenario(a.scenario)
@@ -99,6 +99,8 @@ def _cmd_run(a) -> int:
     print(f"  {r.frames} frames, {r.sim_time_s:.2f} s simulated in {r.wall_time_s:.2f} s; "
           f"{'terminated: ' + r.terminated if r.terminated else 'ran to the end'}")
     print(f"  log: {r.log}")
+    for line in format_flight_lines(r.envelope, r.warnings, lateral_mode=r.lateral_mode):
+        print(line)
     if r.metrics is not None:
         print(format_metrics_table(r.metrics))
     return 0

@@ -12,14 +12,16 @@ from typing import Any
 import numpy as np
 
 from autopilot.controllers.autopilots import GAIN_FIELDS, JSBSimAltitudeHold, build_autopilot
+from autopilot.controllers.lateral import LateralHold
 from autopilot.errors import EstimatorError
 from autopilot.log import RunLogWriter
-from autopilot.metrics import RunMetrics
+from autopilot.metrics import FlightWarning, FlownEnvelope, RunMetrics, envelope_flown
+from autopilot.plant.lateral import LateralModel, linearise_lateral
 from autopilot.plant.linearise import LongitudinalModel, linearise
 from autopilot.plant.session import JSBSimSession
 from autopilot.plant.trim import TrimPoint, set_state, trim
 from autopilot.profile import AircraftProfile, load_profile
-from autopilot.replay import command_limits, frame_metrics
+from autopilot.replay import command_limits, frame_metrics, frame_warnings
 from autopilot.scenario import Scenario, check_references_in_envelope
 
 __all__ = ["RunResult", "run_scenario", "FRAME_FIELDS", "FRAME_TOPIC", "reference_schedule",
@@ -28,7 +30,13 @@ __all__ = ["RunResult", "run_scenario", "FRAME_FIELDS", "FRAME_TOPIC", "referenc
 
 FRAME_TOPIC = "/frame"
 TRUTH_FIELDS = ("u_fps", "w_fps", "q_rad_s", "theta_rad", "h_ft", "vt_fps", "alpha_rad")
-FRAME_FIELDS = TRUTH_FIELDS + ("elevator", "throttle", "h_ref_ft", "vt_ref_fps") + GAIN_FIELDS
+# The whole aircraft (issue 9): the lateral-directional state, the normal load factor
+# (accelerations/Nz, 1.0 in level flight), the vertical speed (up positive), the lateral
+# hold's commands about their trim and its bank demand, and the calibrated airspeed.
+LATERAL_FIELDS = ("phi_rad", "psi_rad", "beta_rad", "p_rad_s", "r_rad_s", "nz_g", "hdot_fps",
+                  "aileron", "rudder", "phi_ref_rad", "vc_kts")
+FRAME_FIELDS = (TRUTH_FIELDS + ("elevator", "throttle", "h_ref_ft", "vt_ref_fps") + GAIN_FIELDS
+                + LATERAL_FIELDS)
 MEASUREMENT_TOPIC = "/measurement"
 ESTIMATE_TOPIC = "/estimate"
 MEASUREMENT_FIELDS = ("q_rad_s", "theta_rad", "vt_fps", "h_ft")
@@ -41,7 +49,10 @@ ESTIMATE_FIELDS = ("u_fps", "w_fps", "q_rad_s", "theta_rad", "h_ft", "vt_fps", "
 DEFAULT_PROCESS_NOISE = (0.05 ** 2, 0.05 ** 2, 0.002 ** 2, 1e-4 ** 2, 0.02 ** 2)
 SIGMA_FLOOR = {"q_rad_s": 1e-3, "theta_rad": 1e-3, "vt_fps": 0.1, "h_ft": 0.5}
 _READ = ("velocities/u-fps", "velocities/w-fps", "velocities/q-rad_sec", "attitude/theta-rad",
-         "position/h-sl-ft", "velocities/vt-fps", "aero/alpha-rad", "position/h-agl-ft")
+         "position/h-sl-ft", "velocities/vt-fps", "aero/alpha-rad", "position/h-agl-ft",
+         "velocities/v-fps", "velocities/p-rad_sec", "velocities/r-rad_sec", "attitude/phi-rad",
+         "attitude/psi-rad", "aero/beta-rad", "accelerations/Nz", "velocities/h-dot-fps",
+         "velocities/vc-kts")
 
 
 class Termination:
@@ -50,6 +61,8 @@ class Termination:
     NAN = "non-finite state"
     NAN_COMMAND = "non-finite command"
     OVERSPEED = "overspeed"
+    BANK = "bank limit"
+    LOAD = "load limit"
 
 
 @dataclass(frozen=True)
@@ -69,13 +82,19 @@ class RunResult:
     trim: TrimPoint
     wall_time_s: float
     data: dict = field(repr=False, default_factory=dict)
+    warnings: tuple[FlightWarning, ...] = ()
+    envelope: FlownEnvelope | None = None
+    lateral_mode: str = "hold"
 
     def as_dict(self) -> dict[str, Any]:
         return {"scenario": self.scenario, "controller": self.controller,
                 "estimator": self.estimator, "aircraft": self.aircraft, "seed": self.seed,
                 "frames": self.frames, "sim_time_s": self.sim_time_s,
                 "terminated": self.terminated, "log": self.log,
-                "metrics": self.metrics.to_dict(), "wall_time_s": self.wall_time_s}
+                "metrics": self.metrics.to_dict() if self.metrics is not None else None,
+                "envelope": self.envelope.to_dict() if self.envelope is not None else None,
+                "warnings": [w.to_dict() for w in self.warnings],
+                "lateral": self.lateral_mode, "wall_time_s": self.wall_time_s}
 
 
 def reference_schedule(s: Scenario, t0: TrimPoint, n: int, dt: float) -> tuple[list[float], list[float]]:
@@ -136,7 +155,8 @@ def _turbulence(session: JSBSimSession, s: Scenario) -> None:
         fdm = session.fdm
         fdm["atmosphere/turb-type"] = 3   # Milspec Tustin
         fdm["atmosphere/turbulence/milspec/severity"] = s.atmosphere["turbulence_severity"]
-        fdm["atmosphere/turbulence/milspec/windspeed_at_20ft_AGL-fps"] = 15.0
+        fdm["atmosphere/turbulence/milspec/windspeed_at_20ft_AGL-fps"] = \
+            s.atmosphere.get("windspeed_20ft_fps", 15.0)
         fdm["atmosphere/randomseed"] = int(s.seed) & 0x7FFFFFFF
 
 
@@ -172,20 +192,23 @@ def build_estimation(s: Scenario, model: LongitudinalModel, dt: float):
     return sensors, est
 
 
-def prepare(s: Scenario) -> tuple[AircraftProfile, TrimPoint, LongitudinalModel, JSBSimSession]:
-    """Load the profile, trim and linearise: the session is left trimmed, ready to fly."""
+def prepare(s: Scenario) -> tuple[AircraftProfile, TrimPoint, LongitudinalModel, LateralModel,
+                                   JSBSimSession]:
+    """Load the profile, trim and linearise both axes: the session is left trimmed, ready to fly."""
     profile = load_profile(s.aircraft)
     session = JSBSimSession(profile, rate_hz=s.rate_hz, seed=s.seed)
     try:
         _configure(session, s)
         t0 = trim(session, altitude_ft=s.altitude_ft, airspeed_kts=s.airspeed_kts, gamma_deg=s.gamma_deg)
         check_references_in_envelope(s, profile, t0)
+        # Lateral first: the longitudinal linearisation re-trims at the end.
+        lateral = linearise_lateral(session, t0)
         model = linearise(session, t0)
         _turbulence(session, s)
     except BaseException:
         session.close()
         raise
-    return profile, t0, model, session
+    return profile, t0, model, lateral, session
 
 
 def default_log_path(s: Scenario, controller: str) -> Path:
@@ -214,14 +237,15 @@ def run_scenario(s: Scenario, *, controller: str | None = None, estimator: str |
         if estimator is not None:
             changes["scenario.estimator"] = estimator
         s = s.with_options(**changes)
-    profile, t0, model, session = prepare(s)
+    profile, t0, model, lateral, session = prepare(s)
     try:
-        return _fly(s, profile, t0, model, session, log_path=log_path, log=log, wall0=wall0)
+        return _fly(s, profile, t0, model, session, log_path=log_path, log=log, wall0=wall0,
+                    lateral=lateral)
     finally:
         session.close()
 
 
-def _fly(s, profile, t0, model, session, *, log_path, log, wall0) -> RunResult:
+def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None) -> RunResult:
     fdm = session.fdm
     dt = session.dt_s
     n = s.frames
@@ -229,12 +253,18 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0) -> RunResult:
     if isinstance(ap, JSBSimAltitudeHold):
         session.check_properties(ap.PROPERTIES, source=f"{profile.path}: jsbsim-ap")
         ap.attach(fdm)
+    hold = None
+    if s.lateral_mode == "hold":
+        if lateral is None:
+            raise ValueError("_fly: the lateral hold needs the lateral model from prepare()")
+        heading = t0.psi_rad if s.heading_deg is None else math.radians(s.heading_deg)
+        hold = LateralHold(profile, lateral, dt=dt, heading_rad=heading)
     if s.initial:
         x = list(t0.x)
         x[0] += s.initial.get("du_fps", 0.0)
         x[2] += s.initial.get("dq_rad_s", 0.0)
         x[3] += s.initial.get("dtheta_rad", 0.0)
-        set_state(fdm, x)
+        set_state(fdm, x, psi_rad=t0.psi_rad)
         fdm.run_ic()
     h_ref, v_ref = reference_schedule(s, t0, n, dt)
     el_hold = _input_schedule(s, "elevator", n, dt)
@@ -249,14 +279,22 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0) -> RunResult:
     ca, sa = math.cos(t0.alpha_rad), math.sin(t0.alpha_rad)
 
     nodes = [session.node(p) for p in _READ]
-    g_u, g_w, g_q, g_th, g_h, g_vt, g_al, g_agl = [nd.get_double_value for nd in nodes]
+    (g_u, g_w, g_q, g_th, g_h, g_vt, g_al, g_agl, g_v, g_p, g_r, g_phi, g_psi, g_beta, g_nz,
+     g_hdot, g_vc) = [nd.get_double_value for nd in nodes]
     set_el = session.node(profile.elevator_cmd).set_double_value
     set_thr = session.node(profile.throttle_cmd).set_double_value
+    set_ail = session.node(profile.aileron_cmd).set_double_value
+    set_rud = session.node(profile.rudder_cmd).set_double_value
+    lat_step = hold.step if hold is not None else None
+    ail = t0.aileron
+    rud = t0.rudder
     ap_el = session.node("ap/elevator_cmd").get_double_value if isinstance(ap, JSBSimAltitudeHold) else None
     set_wind = session.node("atmosphere/wind-down-fps").set_double_value if gust else None
     alpha_max = math.radians(profile.alpha_max_deg)
     vt_max = profile.vt_max_fps
     h_min = profile.h_min_agl_ft
+    phi_max = math.radians(profile.bank_max_deg)
+    nz_lo, nz_hi = profile.nz_limits_g
     thr0 = t0.throttle
     run = fdm.run
     step = ap.step
@@ -274,8 +312,8 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0) -> RunResult:
             topics[MEASUREMENT_TOPIC] = MEASUREMENT_FIELDS
         if est is not None:
             topics[ESTIMATE_TOPIC] = ESTIMATE_FIELDS
-        writer = RunLogWriter(path, topics=topics,
-                              metadata=_metadata(s), attachments=_attachments(s, profile, t0, model, ap))
+        writer = RunLogWriter(path, topics=topics, metadata=_metadata(s),
+                              attachments=_attachments(s, profile, t0, model, ap, hold, lateral))
     terminated = None
     k = 0
     truth = np.zeros(5)
@@ -286,7 +324,8 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0) -> RunResult:
         write = writer.write if writer is not None else None
         for k in range(n):
             u = g_u(); w = g_w(); q = g_q(); th = g_th(); h = g_h(); vt = g_vt(); al = g_al()
-            if u != u or w != w or q != q or th != th or h != h:
+            v = g_v(); p = g_p(); r = g_r(); phi = g_phi(); psi = g_psi(); nz = g_nz()
+            if u != u or w != w or q != q or th != th or h != h or phi != phi or nz != nz:
                 terminated = Termination.NAN
                 break
             if g_agl() < h_min:
@@ -297,6 +336,12 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0) -> RunResult:
                 break
             if vt > vt_max:
                 terminated = Termination.OVERSPEED
+                break
+            if phi > phi_max or phi < -phi_max:
+                terminated = Termination.BANK
+                break
+            if nz > nz_hi or nz < nz_lo:
+                terminated = Termination.LOAD
                 break
             hr = h_ref[k]
             vr = v_ref[k]
@@ -331,7 +376,13 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0) -> RunResult:
                 thr = thr0 + thr_hold[k]
             if el_pulse is not None:
                 el += el_pulse[k]
-            if el != el or thr != thr:
+            if lat_step is not None:
+                # The harness's lateral hold flies on the true lateral state (the estimator
+                # is longitudinal, like the paper's).
+                ail, rud, phr = lat_step(v, p, r, phi, psi)
+            else:
+                phr = 0.0
+            if el != el or thr != thr or ail != ail or rud != rud:
                 terminated = Termination.NAN_COMMAND
                 break
             if est is not None:
@@ -340,11 +391,16 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0) -> RunResult:
                 u_applied[1] = thr
             set_el(el)
             set_thr(thr)
+            if lat_step is not None:
+                set_ail(ail)
+                set_rud(rud)
             if set_wind is not None:
                 set_wind(base_wind + gust[k])
             if ap_el is not None:
                 el = ap_el()
-            row = (u, w, q, th, h, vt, al, el, thr, hr, vr, out[2], out[3], out[4], out[5], out[6], out[7])
+            row = (u, w, q, th, h, vt, al, el, thr, hr, vr, out[2], out[3], out[4], out[5], out[6],
+                   out[7], phi, psi, g_beta(), p, r, nz, g_hdot(), ail - t0.aileron,
+                   rud - t0.rudder, phr, g_vc())
             append(row)
             if write is not None:
                 write(1, t_ns[k], row)
@@ -357,13 +413,19 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0) -> RunResult:
             run()
         else:
             k = n
-        if writer is not None and terminated is not None:
-            writer.event(t_ns[min(k, n - 1)], "terminated", terminated)
+        frames = len(rows)
+        data = _columns(rows, dt)
+        limits = _command_limits(profile, t0, True)
+        warnings = frame_warnings(data, commands=limits, saturation_warn_s=profile.saturation_warn_s,
+                                  lateral_hold=hold is not None)
+        if writer is not None:
+            for wng in warnings:
+                writer.event(int(round(wng.t_s * 1e9)), "warning", f"{wng.kind}: {wng.detail}")
+            if terminated is not None:
+                writer.event(t_ns[min(k, n - 1)], "terminated", terminated)
     finally:
         if writer is not None:
             writer.finish()
-    frames = len(rows)
-    data = _columns(rows, dt)
     # Same-frame measurement and estimate columns, prefixed as the plots and replay expect.
     for prefix, fields, rws in (("measurement", MEASUREMENT_FIELDS, meas_rows),
                                 ("estimate", ESTIMATE_FIELDS, est_rows)):
@@ -371,12 +433,13 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0) -> RunResult:
             arr = np.array(rws[:frames], dtype=float)
             for i, name in enumerate(fields):
                 data[f"/{prefix}/{name}"] = arr[:, i]
-    metrics = frame_metrics(data, commands=command_limits(profile.elevator_limits,
-                                                          profile.throttle_limits, t0.elevator))
+    metrics = frame_metrics(data, commands=limits)
     return RunResult(scenario=s.name, controller=s.controller, estimator=s.estimator,
                      aircraft=s.aircraft, seed=s.seed, frames=frames, sim_time_s=frames * dt,
                      terminated=terminated, log=str(path) if path else None, metrics=metrics,
-                     trim=t0, wall_time_s=time.perf_counter() - wall0, data=data)
+                     trim=t0, wall_time_s=time.perf_counter() - wall0, data=data,
+                     warnings=tuple(warnings), envelope=envelope_flown(data),
+                     lateral_mode="hold" if hold is not None else "free")
 
 
 def _columns(rows: list[tuple], dt: float) -> dict[str, np.ndarray]:
@@ -394,10 +457,24 @@ def _metadata(s: Scenario) -> dict[str, str]:
             "scenario_doc": json.dumps(s.doc, sort_keys=True, default=str)}
 
 
-def _attachments(s, profile, t0, model, ap) -> dict[str, Any]:
+def _attachments(s, profile, t0, model, ap, hold, lateral) -> dict[str, Any]:
     out = {"scenario.toml": s.text, "profile.toml": profile.text, "trim.json": t0.as_dict(),
            "model.json": model.as_dict()}
     design = getattr(ap, "design", None)
     if design is not None:
         out["lqr.json"] = design.as_dict()
+    if lateral is not None:
+        out["lateral_model.json"] = lateral.as_dict()
+    if hold is not None:
+        out["lateral.json"] = {**hold.design.as_dict(), "heading_rad": hold.heading_rad,
+                               "heading_kp": profile.lateral.heading_kp,
+                               "heading_ki": profile.lateral.heading_ki,
+                               "bank_demand_max_deg": profile.lateral.bank_demand_max_deg}
     return out
+
+
+def _command_limits(profile: AircraftProfile, t0: TrimPoint, lateral: bool) -> dict:
+    return command_limits(profile.elevator_limits, profile.throttle_limits, t0.elevator,
+                          aileron_limits=profile.aileron_limits if lateral else None,
+                          rudder_limits=profile.rudder_limits if lateral else None,
+                          trim_aileron=t0.aileron, trim_rudder=t0.rudder)

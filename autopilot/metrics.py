@@ -56,6 +56,7 @@ __all__ = [
     "envelope_flown",
     "flight_warnings",
     "format_metrics_table",
+    "format_flight_lines",
 ]
 
 #: The keys of one tracked signal's metrics, in the order tables and JSON show them.
@@ -1353,3 +1354,22 @@ def format_metrics_table(
             f"{name:<{w_name}}  {metric:<{w_metric}}" + "".join(f"  {v:>{w_val}}" for v in vals)
         )
     return "\n".join(lines)
+
+
+def format_flight_lines(
+    envelope: FlownEnvelope | None,
+    warnings: tuple[FlightWarning, ...] | list[FlightWarning] = (),
+    *,
+    lateral_mode: str = "hold",
+) -> list[str]:
+    """The lines `run` and `replay` print under the run's header: the envelope as flown and
+    the warnings, so that a flight that left the envelope says so before any metric."""
+    lines = []
+    if envelope is not None:
+        e = envelope
+        lines.append(f"  envelope as flown: bank {_fmt(e.bank_max_deg)} deg max, nz "
+                     f"{_fmt(e.nz_min_g)} to {_fmt(e.nz_max_g)} g, alpha {_fmt(e.alpha_max_deg)} deg "
+                     f"max, {_fmt(e.vc_min_kts)} to {_fmt(e.vc_max_kts)} KCAS; lateral {lateral_mode}")
+    for w in warnings:
+        lines.append(f"  warning at {w.t_s:.2f} s: {w.kind}: {w.detail}")
+    return lines

@@ -100,6 +100,15 @@ _PANELS: tuple[_Panel, ...] = (
     ),
     _Panel("elevator [-]", (_Line("elevator", "elevator"),)),
     _Panel("throttle [-]", (_Line("throttle", "throttle"),)),
+    # The whole aircraft (issue 9): optional, so that logs from before it still plot.
+    _Panel(
+        "bank angle [deg]",
+        (
+            _Line("phi_rad", "phi", scale=_DEG, optional=True),
+            _Line("phi_ref_rad", "phi demand", scale=_DEG, style="--", optional=True),
+        ),
+    ),
+    _Panel("load factor [g]", (_Line("nz_g", "nz", optional=True),)),
 )
 
 #: Fields a frame mapping must carry to be plotted.
@@ -157,7 +166,7 @@ def run_figure(
     frames: Mapping[str, ArrayLike],
     *,
     title: str,
-    figsize_in: tuple[float, float] = (8.0, 10.0),
+    figsize_in: tuple[float, float] = (8.0, 13.0),
     dpi: float = 100.0,
 ) -> Figure:
     """Draw one run as stacked panels: airspeed, altitude, pitch, elevator, throttle.
@@ -214,7 +223,7 @@ def compare_figure(
     *,
     labels: Sequence[str],
     title: str = "controller comparison",
-    figsize_in: tuple[float, float] = (8.0, 10.0),
+    figsize_in: tuple[float, float] = (8.0, 13.0),
     dpi: float = 100.0,
 ) -> Figure:
     """Overlay several runs on the same panels, as the paper's Fig. 13-15 compare controllers.
@@ -301,7 +310,7 @@ def plot_run(
     *,
     title: str,
     path: str | os.PathLike,
-    figsize_in: tuple[float, float] = (8.0, 10.0),
+    figsize_in: tuple[float, float] = (8.0, 13.0),
     dpi: float = 100.0,
 ) -> Path:
     """Draw one run (see ``run_figure``) and write it as a PNG.
@@ -331,7 +340,7 @@ def plot_compare(
     labels: Sequence[str],
     path: str | os.PathLike,
     title: str = "controller comparison",
-    figsize_in: tuple[float, float] = (8.0, 10.0),
+    figsize_in: tuple[float, float] = (8.0, 13.0),
     dpi: float = 100.0,
 ) -> Path:
     """Overlay several runs (see ``compare_figure``) and write the figure as a PNG.

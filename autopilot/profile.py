@@ -10,7 +10,7 @@ from typing import Any
 from autopilot.config import Field, Table, check_table, load_toml
 from autopilot.errors import ConfigError
 
-__all__ = ["AircraftProfile", "LoopGains", "load_profile", "profile_path", "AIRCRAFT_DIR",
+__all__ = ["AircraftProfile", "LoopGains", "LateralGains", "load_profile", "profile_path", "AIRCRAFT_DIR",
            "available_profiles"]
 
 AIRCRAFT_DIR = Path(__file__).resolve().parent.parent / "aircraft"
@@ -38,6 +38,12 @@ _SCHEMA = Table({
         "elevator": Field(str), "throttle": Field(str), "pitch_trim": Field(str),
         "elevator_min": Field(float, lo=-1.0, hi=0.0), "elevator_max": Field(float, lo=0.0, hi=1.0),
         "throttle_min": Field(float, lo=0.0, hi=1.0), "throttle_max": Field(float, lo=0.0, hi=1.0),
+        "aileron": Field(str, required=False, default="fcs/aileron-cmd-norm"),
+        "rudder": Field(str, required=False, default="fcs/rudder-cmd-norm"),
+        "aileron_min": Field(float, required=False, default=-1.0, lo=-1.0, hi=0.0),
+        "aileron_max": Field(float, required=False, default=1.0, lo=0.0, hi=1.0),
+        "rudder_min": Field(float, required=False, default=-1.0, lo=-1.0, hi=0.0),
+        "rudder_max": Field(float, required=False, default=1.0, lo=0.0, hi=1.0),
     }),
     "design_point": Table({
         "altitude_ft": Field(float, lo=0.0), "airspeed_kts": Field(float, positive=True),
@@ -47,11 +53,32 @@ _SCHEMA = Table({
         "airspeed_min_kts": Field(float, positive=True), "airspeed_max_kts": Field(float, positive=True),
         "altitude_max_ft": Field(float, positive=True), "alpha_max_deg": Field(float, positive=True),
         "vt_max_fps": Field(float, positive=True), "h_min_agl_ft": Field(float, lo=0.0),
+        "bank_max_deg": Field(float, required=False, default=45.0, positive=True, hi=90.0,
+                              doc="past this |bank| the run terminates as a bank limit"),
+        "nz_max_g": Field(float, required=False, default=3.8,
+                          doc="normal load factor above which the run terminates (load limit)"),
+        "nz_min_g": Field(float, required=False, default=-1.52,
+                          doc="normal load factor below which the run terminates (load limit)"),
+        "saturation_warn_s": Field(float, required=False, default=3.0, positive=True,
+                                   doc="an actuator at a limit this long in a row is a warning"),
     }),
     "lqr": Table({
         "q": Field(list, item=float, length=4, lo=0.0, doc="diagonal state weights on [u w q theta]"),
         "r": Field(list, item=float, length=2, positive=True, doc="diagonal input weights on [elevator throttle]"),
     }),
+    "lateral": Table({
+        "q": Field(list, item=float, length=4, lo=0.0, required=False,
+                   default=[0.04, 25.0, 100.0, 400.0],
+                   doc="LQR state weights on [v p r phi] (ft/s, rad/s, rad/s, rad)"),
+        "r": Field(list, item=float, length=2, positive=True, required=False,
+                   default=[25.0, 25.0], doc="LQR input weights on [aileron rudder] (norm)"),
+        "heading_kp": Field(float, required=False, default=1.0, lo=0.0,
+                            doc="bank demand per heading error, rad/rad"),
+        "heading_ki": Field(float, required=False, default=0.02, lo=0.0,
+                            doc="bank demand per integrated heading error, rad/(rad s)"),
+        "bank_demand_max_deg": Field(float, required=False, default=20.0, positive=True, hi=60.0,
+                                     doc="the heading hold's bank demand limit"),
+    }, required=False),
     "fpid_lqr": Table({"altitude": _GAINS, "airspeed": _GAINS}),
     "fpid": Table({"altitude": _GAINS, "airspeed": _GAINS}),
     "jsbsim_ap": Table({"airspeed": _GAINS}, required=False),
@@ -73,6 +100,18 @@ class LoopGains:
     out_min: float
     out_max: float
     rate_limit: float = math.inf
+
+
+@dataclass(frozen=True)
+class LateralGains:
+    """The lateral-directional hold: LQR weights on [v p r phi], [aileron rudder], and the
+    heading loop that gives it a limited bank demand."""
+
+    q: tuple[float, float, float, float]
+    r: tuple[float, float]
+    heading_kp: float
+    heading_ki: float
+    bank_demand_max_deg: float
 
 
 @dataclass(frozen=True)
@@ -101,6 +140,14 @@ class AircraftProfile:
     lqr_q: tuple[float, ...]
     lqr_r: tuple[float, ...]
     loops: dict[str, dict[str, LoopGains]]
+    aileron_cmd: str = "fcs/aileron-cmd-norm"
+    rudder_cmd: str = "fcs/rudder-cmd-norm"
+    aileron_limits: tuple[float, float] = (-1.0, 1.0)
+    rudder_limits: tuple[float, float] = (-1.0, 1.0)
+    bank_max_deg: float = 45.0
+    nz_limits_g: tuple[float, float] = (-1.52, 3.8)
+    saturation_warn_s: float = 3.0
+    lateral: LateralGains = LateralGains((0.04, 25.0, 100.0, 400.0), (25.0, 25.0), 1.0, 0.02, 20.0)
 
 
 def profile_path(name_or_path: str | Path) -> Path:
@@ -124,12 +171,18 @@ def load_profile(name_or_path: str | Path) -> AircraftProfile:
     doc, text = load_toml(path)
     d = check_table(str(path), doc, _SCHEMA)
     c, e = d["commands"], d["envelope"]
-    for lo, hi in (("elevator_min", "elevator_max"), ("throttle_min", "throttle_max")):
+    for lo, hi in (("elevator_min", "elevator_max"), ("throttle_min", "throttle_max"),
+                   ("aileron_min", "aileron_max"), ("rudder_min", "rudder_max")):
         if c[lo] >= c[hi]:
             raise ConfigError(f"{path}: commands.{lo} = {c[lo]!r} must be below commands.{hi} = {c[hi]!r}")
     if e["airspeed_min_kts"] >= e["airspeed_max_kts"]:
         raise ConfigError(f"{path}: envelope.airspeed_min_kts = {e['airspeed_min_kts']!r} must be below "
                           f"envelope.airspeed_max_kts = {e['airspeed_max_kts']!r}")
+    if not e["nz_min_g"] < 1.0 < e["nz_max_g"]:
+        raise ConfigError(f"{path}: envelope.nz_min_g = {e['nz_min_g']!r}, envelope.nz_max_g = "
+                          f"{e['nz_max_g']!r}: expected load limits that bracket 1 g "
+                          f"(nz_min_g < 1 < nz_max_g)")
+    la = d.get("lateral") or check_table(str(path), {}, _SCHEMA.fields["lateral"], "lateral.")
     loops: dict[str, dict[str, LoopGains]] = {}
     for ctrl in ("fpid_lqr", "fpid", "jsbsim_ap"):
         if ctrl not in d:
@@ -153,6 +206,14 @@ def load_profile(name_or_path: str | Path) -> AircraftProfile:
         altitude_max_ft=e["altitude_max_ft"], alpha_max_deg=e["alpha_max_deg"],
         vt_max_fps=e["vt_max_fps"], h_min_agl_ft=e["h_min_agl_ft"],
         lqr_q=tuple(d["lqr"]["q"]), lqr_r=tuple(d["lqr"]["r"]), loops=loops,
+        aileron_cmd=c["aileron"], rudder_cmd=c["rudder"],
+        aileron_limits=(c["aileron_min"], c["aileron_max"]),
+        rudder_limits=(c["rudder_min"], c["rudder_max"]),
+        bank_max_deg=e["bank_max_deg"], nz_limits_g=(e["nz_min_g"], e["nz_max_g"]),
+        saturation_warn_s=e["saturation_warn_s"],
+        lateral=LateralGains(q=tuple(la["q"]), r=tuple(la["r"]), heading_kp=la["heading_kp"],
+                             heading_ki=la["heading_ki"],
+                             bank_demand_max_deg=la["bank_demand_max_deg"]),
     )
 
 

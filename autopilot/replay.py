@@ -36,7 +36,9 @@ from autopilot import __version__
 from autopilot.errors import ConfigError, LogError
 from autopilot.log import EVENTS_TOPIC
 from autopilot.logread import RunLog, read_run_log
-from autopilot.metrics import RunMetrics, format_metrics_table, run_metrics
+from autopilot.metrics import (FlightWarning, FlownEnvelope, RunMetrics, envelope_flown,
+                               flight_warnings, format_flight_lines, format_metrics_table,
+                               run_metrics)
 
 __all__ = [
     "FRAME_TOPIC",
@@ -68,11 +70,17 @@ def command_limits(
     elevator_limits: tuple[float, float],
     throttle_limits: tuple[float, float],
     trim_elevator: float,
+    *,
+    aileron_limits: tuple[float, float] | None = None,
+    rudder_limits: tuple[float, float] | None = None,
+    trim_aileron: float = 0.0,
+    trim_rudder: float = 0.0,
 ) -> dict[str, tuple[float, float]]:
     """Limits of the logged command fields, for the effort metrics of a run and of its replay.
 
     JSBSim trims through ``fcs/pitch-trim-cmd-norm``, so the logged ``elevator`` is the
     deviation from the trimmed elevator: its limits are the profile's shifted by the trim.
+    The lateral hold's ``aileron`` and ``rudder`` are logged about their trim values too.
     The throttle is logged as the absolute command.
 
     Parameters
@@ -81,16 +89,24 @@ def command_limits(
         ``(min, max)`` of the normalised commands, from the aircraft profile.
     trim_elevator : float
         The trimmed elevator (pitch trim) of the run, ``TrimPoint.elevator``.
+    aileron_limits, rudder_limits : (float, float), optional
+        With ``trim_aileron``, ``trim_rudder``: the lateral commands, when the run logged them.
 
     Returns
     -------
     dict
-        ``{"elevator": (min, max), "throttle": (min, max)}`` in logged units.
+        ``{"elevator": (min, max), "throttle": (min, max)}`` in logged units, plus
+        ``"aileron"`` and ``"rudder"`` when their limits are given.
     """
-    return {
+    out = {
         "elevator": (elevator_limits[0] - trim_elevator, elevator_limits[1] - trim_elevator),
         "throttle": (throttle_limits[0], throttle_limits[1]),
     }
+    if aileron_limits is not None:
+        out["aileron"] = (aileron_limits[0] - trim_aileron, aileron_limits[1] - trim_aileron)
+    if rudder_limits is not None:
+        out["rudder"] = (rudder_limits[0] - trim_rudder, rudder_limits[1] - trim_rudder)
+    return out
 
 
 def frame_metrics(
@@ -110,8 +126,21 @@ def frame_metrics(
     return run_metrics(data, commands=commands)
 
 
+def frame_warnings(
+    data: Mapping[str, np.ndarray], *, commands: Mapping[str, tuple[float, float]],
+    saturation_warn_s: float, lateral_hold: bool,
+) -> tuple[FlightWarning, ...]:
+    """The warnings `autopilot run` logs and `autopilot replay` shows (none under 2 frames)."""
+    if len(data["t_s"]) < 2:
+        return ()
+    return tuple(flight_warnings(data, commands=commands, saturation_warn_s=saturation_warn_s,
+                                 lateral_hold=lateral_hold))
+
+
 def logged_command_limits(log: RunLog) -> dict[str, tuple[float, float]]:
     """`command_limits` from a log's ``profile.toml`` and ``trim.json`` attachments.
+
+    The aileron and rudder are included when the log's frames have them (logs of format 2).
 
     Raises
     ------
@@ -129,15 +158,35 @@ def logged_command_limits(log: RunLog) -> dict[str, tuple[float, float]]:
         c = tomllib.loads(profile)["commands"]
         limits = {k: float(c[k]) for k in ("elevator_min", "elevator_max",
                                            "throttle_min", "throttle_max")}
+        lateral = {k: float(c.get(k, -1.0 if k.endswith("min") else 1.0))
+                   for k in ("aileron_min", "aileron_max", "rudder_min", "rudder_max")}
         trim_elevator = float(trim["elevator"])
-    except (tomllib.TOMLDecodeError, KeyError, TypeError, ValueError) as err:
+        trim_aileron = float(trim.get("aileron", 0.0))
+        trim_rudder = float(trim.get("rudder", 0.0))
+    except (tomllib.TOMLDecodeError, KeyError, TypeError, ValueError, AttributeError) as err:
         raise LogError(
             f"run log '{log.path}': profile.toml [commands] elevator_min/max, throttle_min/max "
             f"and trim.json 'elevator' are needed for the effort metrics ({type(err).__name__}: "
             f"{err})"
         ) from None
+    has_lateral = FRAME_TOPIC in log.topics and "aileron" in log[FRAME_TOPIC].fields
     return command_limits((limits["elevator_min"], limits["elevator_max"]),
-                          (limits["throttle_min"], limits["throttle_max"]), trim_elevator)
+                          (limits["throttle_min"], limits["throttle_max"]), trim_elevator,
+                          aileron_limits=((lateral["aileron_min"], lateral["aileron_max"])
+                                          if has_lateral else None),
+                          rudder_limits=((lateral["rudder_min"], lateral["rudder_max"])
+                                         if has_lateral else None),
+                          trim_aileron=trim_aileron, trim_rudder=trim_rudder)
+
+
+def logged_saturation_warn_s(log: RunLog) -> float:
+    """The profile's ``envelope.saturation_warn_s`` from the log's ``profile.toml`` (3 s if absent)."""
+    try:
+        v = float(tomllib.loads(log.attachments.get("profile.toml", ""))
+                  .get("envelope", {}).get("saturation_warn_s", 3.0))
+    except (tomllib.TOMLDecodeError, TypeError, ValueError, AttributeError):
+        v = 3.0
+    return v if math.isfinite(v) and v > 0 else 3.0
 
 
 # --------------------------------------------------------------------------- frames
@@ -302,6 +351,9 @@ class ReplayResult:
     wall_time_s: float
     data: dict = field(repr=False, default_factory=dict)
     run_log: RunLog | None = field(repr=False, default=None)
+    warnings: tuple[FlightWarning, ...] = ()
+    envelope: FlownEnvelope | None = None
+    lateral_mode: str = "hold"
 
     def as_dict(self) -> dict[str, Any]:
         return {"scenario": self.scenario, "controller": self.controller,
@@ -309,6 +361,9 @@ class ReplayResult:
                 "frames": self.frames, "sim_time_s": self.sim_time_s,
                 "terminated": self.terminated, "log": self.log,
                 "metrics": self.metrics.to_dict() if self.metrics is not None else None,
+                "envelope": self.envelope.to_dict() if self.envelope is not None else None,
+                "warnings": [w.to_dict() for w in self.warnings],
+                "lateral": self.lateral_mode,
                 "wall_time_s": self.wall_time_s, "truncated": self.truncated,
                 "chunks": self.chunks, "last_t_s": self.last_t_s}
 
@@ -351,12 +406,24 @@ def replay_log(path: str | os.PathLike) -> ReplayResult:
     log = read_run_log(path, required_topics=(FRAME_TOPIC,))
     data = frame_columns(log)
     terminated = next((e.detail for e in log.events if e.kind == "terminated"), None)
+    limits = logged_command_limits(log)
     try:
-        metrics = frame_metrics(data, commands=logged_command_limits(log))
+        metrics = frame_metrics(data, commands=limits)
     except (ConfigError, LogError):
         if not log.truncated:
             raise
         metrics = None   # a record cut before it can be measured: say so, keep the rest
+    # The whole aircraft (issue 9), from logs that have it: recomputed from the frames with the
+    # run's own function and limits, so that replay and run agree to the bit.
+    lateral_hold = "lateral.json" in log.attachments
+    has_lateral = "phi_rad" in data
+    warnings: tuple[FlightWarning, ...] = ()
+    envelope = None
+    if has_lateral:
+        warnings = frame_warnings(data, commands=limits,
+                                  saturation_warn_s=logged_saturation_warn_s(log),
+                                  lateral_hold=lateral_hold)
+        envelope = envelope_flown(data)
     try:
         seed = int(_meta(log, "seed"))
         duration_s = float(_meta(log, "duration_s"))
@@ -369,7 +436,8 @@ def replay_log(path: str | os.PathLike) -> ReplayResult:
         frames=n, sim_time_s=n * _frame_dt(log), terminated=terminated, log=str(path),
         metrics=metrics, truncated=log.truncated, chunks=log.chunks, last_t_s=log.last_t_s,
         duration_s=duration_s, wall_time_s=time.perf_counter() - wall0, data=data,
-        run_log=log,
+        run_log=log, warnings=warnings, envelope=envelope,
+        lateral_mode="hold" if lateral_hold else "free",
     )
 
 
@@ -636,6 +704,8 @@ def _replay_one(a: argparse.Namespace) -> int:
     print(f"  log: {r.log}")
     if a.csv:
         print(f"  csv: {a.csv}")
+    for line in format_flight_lines(r.envelope, r.warnings, lateral_mode=r.lateral_mode):
+        print(line)
     if r.metrics is not None:
         print(format_metrics_table(r.metrics))
     return 0

@@ -93,9 +93,17 @@ _SCHEMA = Table({
         "pointmass_lbs": Field(float, required=False, default=0.0, lo=0.0, hi=1000.0),
         "pointmass_x_in": Field(float, required=False, default=0.0, lo=-200.0, hi=200.0),
     }, required=False),
+    "lateral": Table({
+        "mode": Field(str, required=False, default="hold", choices=("hold", "free"),
+                      doc="hold: the harness holds wings level and heading; free: hands off"),
+        "heading_deg": Field(float, required=False, lo=0.0,
+                             doc="heading to hold, deg true in [0, 360) (default: at trim)"),
+    }, required=False),
     "atmosphere": Table({
         "wind_down_fps": Field(float, required=False, default=0.0, lo=-50, hi=50),
         "turbulence_severity": Field(int, required=False, default=0, lo=0, hi=7),
+        "windspeed_20ft_fps": Field(float, required=False, default=15.0, positive=True, hi=200.0,
+                                    doc="Milspec turbulence: the wind speed at 20 ft AGL, ft/s"),
     }, required=False),
 })
 
@@ -154,6 +162,8 @@ class Scenario:
     initial: dict = field(default_factory=dict)
     mass: dict = field(default_factory=dict)
     atmosphere: dict = field(default_factory=dict)
+    lateral_mode: str = "hold"
+    heading_deg: float | None = None
 
     @property
     def frames(self) -> int:
@@ -219,6 +229,11 @@ def scenario_from_dict(doc: Mapping[str, Any], *, source: str, text: str = "") -
         raise ConfigError(f"{source}: scenario.controller = 'jsbsim-ap': JSBSim's stock altitude "
                           f"hold exists only on the c172x, not on {sc['aircraft']!r}")
     sensors = d.get("sensors", {})
+    lat = d.get("lateral", {})
+    heading = lat.get("heading_deg")
+    if heading is not None and not 0.0 <= heading < 360.0:
+        raise ConfigError(f"{source}: lateral.heading_deg = {heading!r}: expected a heading in "
+                          f"[0, 360) deg")
     tr = d["trim"]
     return Scenario(
         source=source, text=text, doc=copy.deepcopy(dict(doc)), name=sc["name"],
@@ -231,6 +246,7 @@ def scenario_from_dict(doc: Mapping[str, Any], *, source: str, text: str = "") -
         noise_scale=sensors.get("noise_scale", 1.0),
         estimator_options=dict(d.get("estimator", {})), initial=dict(d.get("initial", {})),
         mass=dict(d.get("mass", {})), atmosphere=dict(d.get("atmosphere", {})),
+        lateral_mode=lat.get("mode", "hold"), heading_deg=heading,
     )
 
 

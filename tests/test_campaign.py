@@ -19,7 +19,7 @@ import pytest
 
 from autopilot.campaign import load_campaign, run_id
 from autopilot.campaign_exec import read_results, results_columns, run_campaign
-from autopilot.campaign_worker import METRIC_COLUMNS
+from autopilot.campaign_worker import METRIC_COLUMNS, SIGNALS
 from autopilot.errors import CampaignError, ConfigError
 from tests.conftest import REPO, run_cli
 
@@ -146,8 +146,11 @@ def _check_reflown(out: Path, row: dict[str, str], tmp_path: Path) -> None:
     assert done.returncode == 0, done.stderr
     again = json.loads(done.stdout)
     assert again["seed"] == int(row["seed"])
-    flat = {f"{sig}.{k}": v for sig, m in again["metrics"].items() if sig != "effort" for k, v in m.items()}
+    flat = {f"{sig}.{k}": v for sig, m in again["metrics"].items() if sig in SIGNALS for k, v in m.items()}
     flat.update({f"{c}.{k}": v for c, m in again["metrics"]["effort"].items() for k, v in m.items()})
+    flat.update({f"handling.{k}": v for k, v in again["metrics"]["handling"].items()})
+    flat.update({f"envelope.{k}": v for k, v in again["envelope"].items()})
+    flat["warnings"] = len(again["warnings"])
     for col in METRIC_COLUMNS:
         if not col.endswith(".stepped"):
             assert row[col] == ("" if flat[col] is None else repr(flat[col])), col

@@ -137,10 +137,14 @@ def test_log_holds_the_frames(tmp_path):
 
 
 def test_stall_terminates(tmp_path):
-    s = load_scenario(PAPER / "elevator_step_throttle_fixed.toml").with_options(**{"override.2.value": -0.6})
+    # -0.3 of nose-up elevator held at 100 KCAS zooms the c172p to 53 deg of pitch and stalls
+    # it, wings level (issue 9: before the lateral hold this test held -0.6, which pulls 3.3 g,
+    # loops through the vertical and stalled on its back; see test_lateral.py for that run).
+    s = load_scenario(PAPER / "elevator_step_throttle_fixed.toml").with_options(**{"override.2.value": -0.3})
     r = run_scenario(s, log_path=tmp_path / "stall.mcap")
     assert r.terminated == "stall"
     assert r.frames < s.frames
+    assert np.max(np.abs(r.data["phi_rad"])) < np.radians(5.0)
     assert any(e.kind == "terminated" and e.detail == "stall" for e in read_run_log(r.log).events)
 
 

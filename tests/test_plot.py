@@ -96,7 +96,7 @@ def test_plot_compare_overlays_runs(tmp_path):
     p = plot_compare([a, b], labels=["LQR + fuzzy-PID", "fuzzy-PID"],
                      path=tmp_path / "cmp.png", dpi=40)
     img = _read(p)
-    assert img.shape[:2] == (400, 320)
+    assert img.shape[:2] == (520, 320)   # 8 x 13 in at 40 dpi: seven panels since issue 9
     assert img[..., :3].var() > 1e-3
     fig = compare_figure([a, b], labels=["A", "B"])
     alt = fig.axes[1]

@@ -194,7 +194,7 @@ def test_sigkilled_run_is_replayed_up_to_its_last_chunk(flown, tmp_path):
 
     log = read_run_log(out)
     per_chunk = _frames_per_chunk()
-    assert per_chunk == 96   # 16 KiB chunks of 171-byte frames
+    assert per_chunk == 64   # 16 KiB chunks of 259-byte frames (28 fields since issue 9)
     assert log.truncated and log.chunks >= 6
     assert log.frames == log.chunks * per_chunk < 72000
 
@@ -364,7 +364,8 @@ def test_terminated_run_replays_its_reason_and_resimulates(tmp_path, capsys):
     from autopilot.scenario import load_scenario
 
     s = load_scenario(REPO / "scenarios" / "paper" / "elevator_step_throttle_fixed.toml")
-    r = run_scenario(s.with_options(**{"override.2.value": -0.6}), log_path=tmp_path / "stall.mcap")
+    # -0.3 nose-up stalls the c172p wings level (test_loop.test_stall_terminates).
+    r = run_scenario(s.with_options(**{"override.2.value": -0.3}), log_path=tmp_path / "stall.mcap")
     assert r.terminated == "stall" and r.frames < s.frames
     x = replay_log(r.log)
     ran, replayed = r.as_dict(), x.as_dict()

@@ -143,7 +143,8 @@ class JSBSimSession:
         if seed is not None:
             fdm["simulation/randomseed"] = int(seed) & 0x7FFFFFFF
         self.fdm = fdm
-        self.check_properties([profile.elevator_cmd, profile.throttle_cmd, profile.pitch_trim_cmd],
+        self.check_properties([profile.elevator_cmd, profile.throttle_cmd, profile.pitch_trim_cmd,
+                               profile.aileron_cmd, profile.rudder_cmd],
                               source=f"{profile.path}: commands")
 
     def check_properties(self, names: Iterable[str], *, source: str) -> None:

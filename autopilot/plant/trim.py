@@ -25,7 +25,10 @@ class TrimPoint:
     """A trimmed operating point (all values read back from JSBSim after do_trim).
 
     elevator is fcs/pitch-trim-cmd-norm: JSBSim trims through the pitch trim, so the
-    elevator command the autopilot writes is a deviation from it (zero at trim).
+    elevator command the autopilot writes is a deviation from it (zero at trim). aileron and
+    rudder are the commands JSBSim's full trim leaves in the aileron and rudder command
+    properties (they balance the propeller's torque and slipstream): the lateral hold's
+    commands are deviations from them. psi_rad is the heading at trim.
     """
 
     aircraft: str
@@ -45,6 +48,9 @@ class TrimPoint:
     udot_ft_s2: float
     wdot_ft_s2: float
     qdot_rad_s2: float
+    aileron: float = 0.0
+    rudder: float = 0.0
+    psi_rad: float = 0.0
 
     @property
     def x(self) -> tuple[float, float, float, float, float]:
@@ -80,8 +86,10 @@ def check_operating_point(profile: AircraftProfile, *, altitude_ft: float, airsp
         raise ConfigError(f"{source}: {prefix}gamma_deg = {gamma_deg!r}: expected a flight-path angle within +/-10 deg")
 
 
-def set_state(fdm, x, *, phi_rad: float = 0.0, psi_rad: float = 0.0) -> None:
-    """Write the initial conditions for state x = [u w q theta h] (wings level)."""
+def set_state(fdm, x, *, phi_rad: float = 0.0, psi_rad: float = 0.0, v_fps: float = 0.0,
+              p_rad_s: float = 0.0, r_rad_s: float = 0.0) -> None:
+    """Write the initial conditions for state x = [u w q theta h] (wings level unless the
+    lateral-directional state v, p, r, phi, psi is given)."""
     u, w, q, theta, h = x
     # Attitude first, then body velocities: the IC keeps body u, w when they come last.
     fdm["ic/phi-rad"] = phi_rad
@@ -89,11 +97,11 @@ def set_state(fdm, x, *, phi_rad: float = 0.0, psi_rad: float = 0.0) -> None:
     fdm["ic/psi-true-rad"] = psi_rad
     fdm["ic/h-sl-ft"] = h
     fdm["ic/u-fps"] = u
-    fdm["ic/v-fps"] = 0.0
+    fdm["ic/v-fps"] = v_fps
     fdm["ic/w-fps"] = w
-    fdm["ic/p-rad_sec"] = 0.0
+    fdm["ic/p-rad_sec"] = p_rad_s
     fdm["ic/q-rad_sec"] = q
-    fdm["ic/r-rad_sec"] = 0.0
+    fdm["ic/r-rad_sec"] = r_rad_s
 
 
 def trim(session: JSBSimSession, *, altitude_ft: float, airspeed_kts: float,
@@ -144,6 +152,8 @@ def trim(session: JSBSimSession, *, altitude_ft: float, airspeed_kts: float,
         vt_fps=fdm["velocities/vt-fps"], rpm=fdm["propulsion/engine/engine-rpm"],
         udot_ft_s2=fdm["accelerations/udot-ft_sec2"], wdot_ft_s2=fdm["accelerations/wdot-ft_sec2"],
         qdot_rad_s2=fdm["accelerations/qdot-rad_sec2"],
+        aileron=fdm[p.aileron_cmd], rudder=fdm[p.rudder_cmd],
+        psi_rad=math.remainder(fdm["attitude/psi-rad"], 2 * math.pi) % (2 * math.pi),
     )
     # A trim is only as good as its residuals: never hand on a silent bad trim.
     if (abs(t.udot_ft_s2) > _UDOT_TOL or abs(t.wdot_ft_s2) > _WDOT_TOL
