@@ -1,4 +1,4 @@
-"""The `autopilot` command: trim | run | replay | campaign | bench."""
+"""The `autopilot` command: trim | design | run | replay | campaign | bench."""
 
 from __future__ import annotations
 
@@ -80,6 +80,63 @@ def _cmd_trim(a) -> int:
     return 0
 
 
+def _fmt_margin(v: float, unit: str, digits: int, w_rad_s: float) -> str:
+    if math.isinf(v):
+        return "inf (no crossing)"
+    at = f" at {w_rad_s:.3g} rad/s" if math.isfinite(w_rad_s) else ""
+    return f"{v:.{digits}f} {unit}{at}"
+
+
+def _cmd_design(a) -> int:
+    from autopilot.design import check_linearisable, design_report
+    from autopilot.plant.linearise import linearise
+    from autopilot.plant.session import JSBSimSession
+    from autopilot.plant.trim import trim
+    from autopilot.profile import load_profile
+
+    check_linearisable(a.controller)
+    profile = load_profile(a.aircraft)
+    altitude_ft = profile.design_altitude_ft if a.altitude_ft is None else a.altitude_ft
+    airspeed_kts = profile.design_airspeed_kts if a.airspeed_kts is None else a.airspeed_kts
+    with JSBSimSession(profile) as s:
+        t = trim(s, altitude_ft=altitude_ft, airspeed_kts=airspeed_kts,
+                 gamma_deg=profile.design_gamma_deg)
+        m = linearise(s, t)
+        dt = s.dt_s
+    r = design_report(profile, m, a.controller, dt=dt)
+    if a.json:
+        print(json.dumps(r.as_dict(), allow_nan=False))
+        return 0
+    law = r.law
+    print(f"{r.controller} on {profile.name} trimmed at {altitude_ft:g} ft, {airspeed_kts:g} KCAS "
+          f"({t.vt_fps:.1f} ft/s TAS), linearised about zero error")
+    if law.K is not None:
+        print("\ninner-loop LQR gain K (rows elevator, throttle; columns u w q theta):")
+        for row in law.K:
+            print("  " + "  ".join(f"{v:+.5e}" for v in row))
+        print("feedforward N (rows w theta elevator throttle; columns du_ref d_gamma):")
+        for row in law.N:
+            print("  " + "  ".join(f"{v:+.5e}" for v in row))
+    else:
+        print("\nno LQR: altitude PID -> elevator (nose-up, negated), airspeed PID -> throttle")
+    for name, g in (("altitude", law.altitude), ("airspeed", law.airspeed)):
+        print(f"{name:8s} loop at zero error: kp {g.kp:.6g}  ki {g.ki:.6g}  kd {g.kd:.6g}")
+    print(f"\nclosed-loop eigenvalues (states {' '.join(r.states)}):")
+    for e in r.closed_loop_eigenvalues:
+        print(f"  {e.real:+.5f} {e.imag:+.5f}j")
+    print("closed-loop modes (short period: the fastest pair dominated by w and q):")
+    for name, md in r.modes.items():
+        print(f"  {name:22s} wn {md.wn_rad_s:8.4f} rad/s  zeta {md.zeta:+.4f}  (most: {md.dominant})")
+    print("\nloop-at-a-time margins (broken at the actuator, the other loop closed; "
+          "L = -T, 1 + L = 0):")
+    for act, mg in r.margins.items():
+        gm = _fmt_margin(mg.gain_margin_db, "dB", 2, mg.phase_crossover_rad_s)
+        pm = _fmt_margin(mg.phase_margin_deg, "deg", 1, mg.gain_crossover_rad_s)
+        dm = _fmt_margin(mg.delay_margin_s, "s", 3, math.nan)
+        print(f"  {act:9s} GM {gm:24s} PM {pm:24s} DM {dm}")
+    return 0
+
+
 def _cmd_run(a) -> int:
     from autopilot.loop import run_scenario
     from autopilot.metrics import format_metrics_table
@@ -122,6 +179,17 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--gamma-deg", type=_finite_float, default=0.0, help="flight-path angle")
     t.add_argument("--json", action="store_true")
     t.set_defaults(func=_cmd_trim)
+
+    d = sub.add_parser("design", help="closed-loop eigenvalues, modes and margins of a controller")
+    d.add_argument("--aircraft", default="c172p", help="profile name in aircraft/ or a TOML path (default c172p)")
+    d.add_argument("--altitude-ft", type=_finite_float, default=None,
+                   help="trim altitude (default: the profile's design_point, 5000 ft)")
+    d.add_argument("--airspeed-kts", type=_finite_float, default=None,
+                   help="calibrated airspeed, knots (default: the profile's design_point, 100 KCAS)")
+    d.add_argument("--controller", default="fpid-lqr",
+                   choices=("fpid-lqr", "pid-lqr", "fpid", "pid", "jsbsim-ap"))
+    d.add_argument("--json", action="store_true")
+    d.set_defaults(func=_cmd_design)
 
     r = sub.add_parser("run", help="fly one scenario")
     r.add_argument("scenario", help="scenario TOML file")

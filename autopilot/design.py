@@ -63,7 +63,7 @@ from autopilot.profile import AircraftProfile
 
 __all__ = ["LinearLaw", "LoopMargins", "ClosedLoopMode", "DesignReport", "linear_law",
            "plant_system", "controller_system", "closed_loop", "broken_loop", "loop_margins",
-           "closed_loop_modes", "design_report", "ACTUATORS", "LINEARISABLE"]
+           "closed_loop_modes", "check_linearisable", "design_report", "ACTUATORS", "LINEARISABLE"]
 
 ACTUATORS = ("elevator", "throttle")
 LINEARISABLE = ("fpid-lqr", "pid-lqr", "fpid", "pid")
@@ -471,6 +471,16 @@ def _real_mode(name: str, ev: float, dominant: str) -> ClosedLoopMode:
                           dominant=dominant)
 
 
+def check_linearisable(controller: str) -> None:
+    """Raise ConfigError unless `controller` names an autopilot with a linear law here."""
+    if controller == "jsbsim-ap":
+        raise ConfigError("controller 'jsbsim-ap': JSBSim's stock altitude hold is XML inside "
+                          "JSBSim and cannot be linearised here; expected one of "
+                          f"{', '.join(LINEARISABLE)}")
+    if controller not in LINEARISABLE:
+        raise ConfigError(f"controller {controller!r}: expected one of {', '.join(LINEARISABLE)}")
+
+
 def design_report(profile: AircraftProfile, model: LongitudinalModel, controller, *,
                   dt: float) -> DesignReport:
     """The design figures of `controller` (a name, or an autopilot from `build_autopilot`)
@@ -482,10 +492,7 @@ def design_report(profile: AircraftProfile, model: LongitudinalModel, controller
         For an unknown controller or one without a linear law (jsbsim-ap).
     """
     if isinstance(controller, str):
-        if controller == "jsbsim-ap":
-            raise ConfigError("controller 'jsbsim-ap': JSBSim's stock altitude hold is XML inside "
-                              "JSBSim and cannot be linearised here; expected one of "
-                              f"{', '.join(LINEARISABLE)}")
+        check_linearisable(controller)
         ap = build_autopilot(controller, profile, model, dt=dt)
     else:
         ap = controller
