@@ -103,13 +103,15 @@ def _cmd_design(a) -> int:
                  gamma_deg=profile.design_gamma_deg)
         m = linearise(s, t)
         dt = s.dt_s
-    r = design_report(profile, m, a.controller, dt=dt)
+    r = design_report(profile, m, a.controller, dt=dt, elevator_lag_rad_s=a.elevator_lag_rad_s)
     if a.json:
         print(json.dumps(r.as_dict(), allow_nan=False))
         return 0
     law = r.law
+    lag = ("" if r.elevator_lag_rad_s is None
+           else f", elevator actuator {r.elevator_lag_rad_s:g} rad/s added")
     print(f"{r.controller} on {profile.name} trimmed at {altitude_ft:g} ft, {airspeed_kts:g} KCAS "
-          f"({t.vt_fps:.1f} ft/s TAS), linearised about zero error")
+          f"({t.vt_fps:.1f} ft/s TAS), linearised about zero error{lag}")
     if law.K is not None:
         print("\ninner-loop LQR gain K (rows elevator, throttle; columns u w q theta):")
         for row in law.K:
@@ -188,6 +190,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="calibrated airspeed, knots (default: the profile's design_point, 100 KCAS)")
     d.add_argument("--controller", default="fpid-lqr",
                    choices=("fpid-lqr", "pid-lqr", "fpid", "pid", "jsbsim-ap"))
+    d.add_argument("--elevator-lag-rad-s", type=_finite_float, default=None,
+                   help="add a first-order elevator actuator a/(s+a) (the c172x's is 60 rad/s); default none")
     d.add_argument("--json", action="store_true")
     d.set_defaults(func=_cmd_design)
 

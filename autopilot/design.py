@@ -180,6 +180,8 @@ class DesignReport:
         "short_period" first (if found), then the others by decreasing wn.
     margins : dict of str to LoopMargins
         Keyed by actuator (elevator, throttle).
+    elevator_lag_rad_s : float or None
+        The elevator actuator added to the plant, if any.
     """
 
     controller: str
@@ -191,6 +193,7 @@ class DesignReport:
     closed_loop_eigenvalues: np.ndarray
     modes: dict[str, ClosedLoopMode]
     margins: dict[str, LoopMargins]
+    elevator_lag_rad_s: float | None = None
 
     @property
     def short_period(self) -> ClosedLoopMode | None:
@@ -207,6 +210,7 @@ class DesignReport:
             "controller": self.controller, "aircraft": self.aircraft,
             "operating_point": {"altitude_ft": self.altitude_ft, "airspeed_kts": self.airspeed_kts,
                                 "airspeed_unit": "KCAS"},
+            "elevator_lag_rad_s": self.elevator_lag_rad_s,
             "K": None if law.K is None else law.K.tolist(),
             "N": None if law.N is None else law.N.tolist(),
             "K_states": ["u", "w", "q", "theta"], "K_inputs": list(ACTUATORS),
@@ -264,11 +268,20 @@ def linear_law(autopilot) -> LinearLaw:
                      airspeed_tau_d_s=float(autopilot.spd.tau_d), K=K, N=N)
 
 
-def plant_system(model: LongitudinalModel) -> control.StateSpace:
+def plant_system(model: LongitudinalModel, *,
+                 elevator_lag_rad_s: float | None = None) -> control.StateSpace:
     """The trimmed plant x' = F x + G v with outputs [u w q theta h hdot vt] (deviations).
 
     hdot = u sin(theta) - w cos(theta) and vt = sqrt(u^2 + w^2) linearised about trim: what
     the controllers compute and read, not JSBSim's h-dot row of F (the tests compare the two).
+
+    Parameters
+    ----------
+    model : LongitudinalModel
+    elevator_lag_rad_s : float, optional
+        Adds a first-order elevator actuator a / (s + a) as a sixth state
+        ("elevator_actuator"): the c172x's <lag> 60 </lag>, which the linearisation passes
+        through (its hysteresis of 0.05 rad is not linear and stays out).
     """
     t = model.trim
     n = len(STATES)
@@ -277,9 +290,20 @@ def plant_system(model: LongitudinalModel) -> control.StateSpace:
     st, ct = math.sin(t.theta_rad), math.cos(t.theta_rad)
     C[n] = [st, -ct, 0.0, t.u_fps * ct + t.w_fps * st, 0.0]
     C[n + 1] = model.C[model.outputs.index("vt")]
-    return control.ss(model.F, model.G, C, np.zeros((n + 2, 2)), name="plant",
-                      states=list(STATES), inputs=list(ACTUATORS),
-                      outputs=list(_PLANT_OUTPUTS))
+    A, B, states = model.F, model.G, list(STATES)
+    if elevator_lag_rad_s is not None:
+        a = float(elevator_lag_rad_s)
+        if not (math.isfinite(a) and a > 0.0):
+            raise ConfigError(f"elevator_lag_rad_s = {elevator_lag_rad_s!r}; expected a finite "
+                              f"number > 0 (rad/s)")
+        A = np.block([[model.F, model.G[:, :1]], [np.zeros((1, n)), -a * np.ones((1, 1))]])
+        B = np.zeros((n + 1, 2))
+        B[:n, 1] = model.G[:, 1]
+        B[n, 0] = a
+        C = np.hstack([C, np.zeros((n + 2, 1))])
+        states.append("elevator_actuator")
+    return control.ss(A, B, C, np.zeros((n + 2, 2)), name="plant", states=states,
+                      inputs=list(ACTUATORS), outputs=list(_PLANT_OUTPUTS))
 
 
 def controller_system(law: LinearLaw) -> control.StateSpace:
@@ -339,8 +363,9 @@ def controller_system(law: LinearLaw) -> control.StateSpace:
                       outputs=[f"{n}_cmd" for n in ACTUATORS])
 
 
-def _interconnect(model: LongitudinalModel, law: LinearLaw, *, open_at: str | None):
-    P = plant_system(model)
+def _interconnect(model: LongitudinalModel, law: LinearLaw, *, open_at: str | None,
+                  elevator_lag_rad_s: float | None):
+    P = plant_system(model, elevator_lag_rad_s=elevator_lag_rad_s)
     Cs = controller_system(law)
     conns = [[f"ctrl.{y}", f"plant.{y}"] for y in _PLANT_OUTPUTS]
     for act in ACTUATORS:
@@ -362,26 +387,34 @@ def _interconnect(model: LongitudinalModel, law: LinearLaw, *, open_at: str | No
                                 name="closed_loop" if open_at is None else f"T_{open_at}")
 
 
-def closed_loop(model: LongitudinalModel, law: LinearLaw) -> control.StateSpace:
+def closed_loop(model: LongitudinalModel, law: LinearLaw, *,
+                elevator_lag_rad_s: float | None = None) -> control.StateSpace:
     """The whole linear loop: inputs [h_ref vt_ref], outputs [u w q theta h hdot vt
     elevator_cmd throttle_cmd] (deviations from trim); states the plant's then the
-    controller's."""
-    return _interconnect(model, law, open_at=None)
+    controller's. `elevator_lag_rad_s` as in `plant_system`."""
+    return _interconnect(model, law, open_at=None, elevator_lag_rad_s=elevator_lag_rad_s)
 
 
-def broken_loop(model: LongitudinalModel, law: LinearLaw, actuator: str) -> control.StateSpace:
+def broken_loop(model: LongitudinalModel, law: LinearLaw, actuator: str, *,
+                elevator_lag_rad_s: float | None = None) -> control.StateSpace:
     """L(s) broken at `actuator` with the other loop closed, negative-feedback convention.
 
     L = -(plant input `actuator` -> the controller's command for it): the loop closes as
     v = v_cmd, i.e. 1 + L = 0, so `control.feedback(L, 1)` has the closed loop's poles.
+    An actuator lag (`elevator_lag_rad_s`, see `plant_system`) is on the plant's side.
     """
     if actuator not in ACTUATORS:
         raise ConfigError(f"actuator = {actuator!r}; expected one of {', '.join(ACTUATORS)}")
-    return -_interconnect(model, law, open_at=actuator)
+    return -_interconnect(model, law, open_at=actuator, elevator_lag_rad_s=elevator_lag_rad_s)
 
 
-def loop_margins(L, *, epsw_rad_s: float = STATIC_BELOW_RAD_S) -> LoopMargins:
+def loop_margins(L, *, epsw_rad_s: float = STATIC_BELOW_RAD_S,
+                 w_max_rad_s: float = math.inf) -> LoopMargins:
     """Gain (dB), phase (deg) and delay (s) margins of a SISO loop L(s), 1 + L = 0.
+
+    The crossings are python-control's (`stability_margins(L, returnall=True)`); of those
+    inside (epsw_rad_s, w_max_rad_s) the reported gain margin is the one nearest to 0 dB
+    and the phase margin the smallest in magnitude, as `stability_margins` picks them.
 
     Parameters
     ----------
@@ -391,17 +424,31 @@ def loop_margins(L, *, epsw_rad_s: float = STATIC_BELOW_RAD_S) -> LoopMargins:
         Crossings below this frequency are taken as static gain (`stability_margins`'
         epsw): the loops here hold a free integrator, whose phase at s = 0 makes the
         polynomial method report spurious crossings at w = 0.
+    w_max_rad_s : float
+        Crossings above this frequency are dropped (`design_report` passes the frame's
+        Nyquist frequency pi / dt): a lag that takes the phase to -180 deg only as w -> inf
+        gives root-finding crossings near 1e9 rad/s with |L| ~ 1e-15.
     """
-    gm, pm, sm, wpc, wgc, _ = control.stability_margins(L, epsw=epsw_rad_s)
-    _, pms, _, _, wgcs, _ = control.stability_margins(L, returnall=True, epsw=epsw_rad_s)
-    pms, wgcs = np.atleast_1d(pms), np.atleast_1d(wgcs)
-    dms = [float(np.radians(p) / w) for p, w in zip(pms, wgcs) if w > 0 and np.isfinite(p)]
-    gm = float(gm)
-    gm_db = 20.0 * math.log10(gm) if math.isfinite(gm) and gm > 0 else math.inf
-    return LoopMargins(gain_margin_db=gm_db, phase_margin_deg=float(pm),
-                       delay_margin_s=min(dms) if dms else math.inf,
-                       phase_crossover_rad_s=float(wpc), gain_crossover_rad_s=float(wgc),
-                       stability_margin=float(sm))
+    gms, pms, sms, wpcs, wgcs, _ = (np.atleast_1d(np.asarray(v, dtype=float)) for v in
+                                    control.stability_margins(L, returnall=True, epsw=epsw_rad_s))
+    inside_g = (wpcs > epsw_rad_s) & (wpcs < w_max_rad_s) & (gms > 0)
+    gms, wpcs = gms[inside_g], wpcs[inside_g]
+    inside_p = (wgcs > epsw_rad_s) & (wgcs < w_max_rad_s)
+    pms, wgcs = pms[inside_p], wgcs[inside_p]
+    if gms.size:
+        k = int(np.argmin(np.abs(np.log(gms))))
+        gm_db, wpc = 20.0 * math.log10(gms[k]), float(wpcs[k])
+    else:
+        gm_db, wpc = math.inf, math.nan
+    if pms.size:
+        k = int(np.argmin(np.abs(pms)))
+        pm, wgc = float(pms[k]), float(wgcs[k])
+        dm = float(np.min(np.radians(pms) / wgcs))
+    else:
+        pm, wgc, dm = math.inf, math.nan, math.inf
+    return LoopMargins(gain_margin_db=gm_db, phase_margin_deg=pm, delay_margin_s=dm,
+                       phase_crossover_rad_s=wpc, gain_crossover_rad_s=wgc,
+                       stability_margin=float(np.min(sms)) if sms.size else math.inf)
 
 
 def _participation(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -482,29 +529,36 @@ def check_linearisable(controller: str) -> None:
 
 
 def design_report(profile: AircraftProfile, model: LongitudinalModel, controller, *,
-                  dt: float) -> DesignReport:
+                  dt: float, elevator_lag_rad_s: float | None = None) -> DesignReport:
     """The design figures of `controller` (a name, or an autopilot from `build_autopilot`)
     on the trimmed `model`, built with frame period `dt` (s).
+
+    Crossings above the frame's Nyquist frequency pi / dt are not margins of a loop sampled
+    at dt (`loop_margins`). `elevator_lag_rad_s` adds an elevator actuator (`plant_system`).
 
     Raises
     ------
     ConfigError
         For an unknown controller or one without a linear law (jsbsim-ap).
     """
+    if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
+        raise ConfigError(f"dt = {dt!r}; expected a frame period > 0 (s)")
     if isinstance(controller, str):
         check_linearisable(controller)
         ap = build_autopilot(controller, profile, model, dt=dt)
     else:
         ap = controller
     law = linear_law(ap)
-    T = closed_loop(model, law)
+    T = closed_loop(model, law, elevator_lag_rad_s=elevator_lag_rad_s)
     states = tuple(T.state_labels)
     lam = np.linalg.eigvals(T.A)
     lam = lam[np.lexsort((lam.imag, -np.abs(lam)))]
     modes = closed_loop_modes(T.A, states)
-    margins = {act: loop_margins(broken_loop(model, law, act)) for act in ACTUATORS}
+    w_max = math.pi / dt
+    margins = {act: loop_margins(broken_loop(model, law, act, elevator_lag_rad_s=elevator_lag_rad_s),
+                                 w_max_rad_s=w_max) for act in ACTUATORS}
     t = model.trim
     return DesignReport(controller=law.controller, aircraft=profile.name,
                         altitude_ft=float(t.altitude_ft), airspeed_kts=float(t.airspeed_kts),
                         law=law, states=states, closed_loop_eigenvalues=lam, modes=modes,
-                        margins=margins)
+                        margins=margins, elevator_lag_rad_s=elevator_lag_rad_s)

@@ -334,3 +334,42 @@ def test_cli_design_text_and_errors():
     assert bad.stderr.count("\n") == 1 and "cannot be linearised" in bad.stderr
     low = run_cli("design", "--airspeed-kts", "20")
     assert low.returncode == 2 and low.stderr.count("\n") == 1 and "airspeed_kts = 20.0" in low.stderr
+
+
+# --------------------------------------------------------------------------- c172x actuator
+
+C172X_LAG_RAD_S = 60.0           # c172x.xml: fcs/elevator-actuator <lag> 60 </lag>
+
+
+def test_elevator_lag_is_in_series_with_the_elevator_loop():
+    """Oracle: the loop without the actuator times a / (s + a), on a frequency grid."""
+    _, model, ap = _setup("c172x", 5000.0, 100.0, "fpid")
+    law = linear_law(ap)
+    w = np.logspace(-3, 2.5, 40)
+    with_lag = broken_loop(model, law, "elevator", elevator_lag_rad_s=C172X_LAG_RAD_S)(1j * w)
+    bare = broken_loop(model, law, "elevator")(1j * w)
+    np.testing.assert_allclose(with_lag, bare * C172X_LAG_RAD_S / (1j * w + C172X_LAG_RAD_S),
+                               rtol=1e-7)
+    with pytest.raises(ConfigError, match="elevator_lag_rad_s = 0.0"):
+        closed_loop(model, law, elevator_lag_rad_s=0.0)
+
+
+@pytest.mark.parametrize("point", POINTS[3:])
+def test_c172x_with_its_elevator_actuator(point):
+    """The lag costs fpid-lqr 8-9 deg of elevator PM (still >= 96 deg) and fpid about 3 deg:
+    45.0 deg at the design point, on the goal's edge; Level 1 damping as without it."""
+    profile = load_profile("c172x")
+    _, model = trimmed_model(*point)
+    r = design_report(profile, model, "fpid-lqr", dt=DT, elevator_lag_rad_s=C172X_LAG_RAD_S)
+    assert r.stable and "elevator_actuator" in r.states
+    assert LEVEL1_ZETA[0] <= r.short_period.zeta <= LEVEL1_ZETA[1]
+    assert r.margins["elevator"].phase_margin_deg > 90.0
+    assert math.isinf(r.margins["elevator"].gain_margin_db)   # the 1e9 rad/s crossing is dropped
+    f = design_report(profile, model, "fpid", dt=DT, elevator_lag_rad_s=C172X_LAG_RAD_S)
+    bare = design_report(profile, model, "fpid", dt=DT)
+    loss = bare.margins["elevator"].phase_margin_deg - f.margins["elevator"].phase_margin_deg
+    wgc = f.margins["elevator"].gain_crossover_rad_s
+    # The lag's phase at the crossover, atan(wgc / a), within the crossover's own shift.
+    np.testing.assert_allclose(loss, math.degrees(math.atan(wgc / C172X_LAG_RAD_S)), atol=0.5)
+    if point == ("c172x", 5000.0, 100.0):
+        np.testing.assert_allclose(f.margins["elevator"].phase_margin_deg, 45.0, atol=0.2)
