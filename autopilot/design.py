@@ -22,8 +22,16 @@ throttle] as deviations from trim). The controller is the autopilot that flies, 
 Left out of the linear analysis, by construction: the output clips, the conditional
 integration (anti-windup), the airspeed demand's rate limit (the reference reaches the
 loop unlimited here), the fuzzy gain changes away from zero error, the 120 Hz sample and
-hold (about dt / 2 of delay, compare with the delay margins) and, on the c172x, the
-elevator actuator's lag (60 rad/s) and hysteresis, which the linearisation passes through.
+hold (about dt / 2 = 4 ms of delay, against delay margins of 0.2 s and more) and, on the
+c172x, the elevator actuator's hysteresis (0.05 rad). Its lag (60 rad/s), which the
+linearisation passes through, can be put back (`elevator_lag_rad_s`).
+
+Measured consequences (tests/test_design.py): the autopilots' own frame code flown on the
+linear plant follows `closed_loop` to about 2 % of each state's peak; on JSBSim, pid follows
+the linear altitude step within 2 %, while pid-lqr rises 2 x slower on the paper's +100 ft
+step (the d_gamma clip of 0.06 rad caps the climb rate) and, on a 10 ft step no clip
+touches, rises within 9 % but overshoots 10 % against 4 %: a plant difference, likely the
+engine the linearisation takes as quasi-steady (fpid-lqr moves the throttle with d_gamma).
 
 The closed loop is a python-control interconnection of the plant and the controller
 (`closed_loop`); its eigenvalues are those of its A. Modes are named by their participation
@@ -41,9 +49,10 @@ to the plant with every other loop closed, T(s) = (plant input v_i -> controller
 v_i cmd), and L(s) = -T(s) so that the closed loop is the negative feedback 1 + L = 0
 (`broken_loop`). Gain and phase margins and their crossovers are python-control's
 `stability_margins(L)` (the gain margin nearest to 0 dB, which is below 0 dB when it is a
-lower margin, i.e. when a gain reduction destabilises); the delay margin is the smallest
-PM_i / wgc_i over the gain crossovers. Margins that do not exist (no crossing) are
-infinite, reported as None in `as_dict`.
+lower margin, i.e. when a gain reduction destabilises), from the crossings between
+1e-4 rad/s and the frame's Nyquist frequency; the delay margin is the smallest PM_i / wgc_i
+over the gain crossovers. Margins that do not exist (no crossing) are infinite, reported
+as None in `as_dict`.
 """
 
 from __future__ import annotations
@@ -364,12 +373,12 @@ def controller_system(law: LinearLaw) -> control.StateSpace:
 
 
 def _interconnect(model: LongitudinalModel, law: LinearLaw, *, open_at: str | None,
-                  elevator_lag_rad_s: float | None):
+                  elevator_lag_rad_s: float | None, held: tuple[str, ...] = ()):
     P = plant_system(model, elevator_lag_rad_s=elevator_lag_rad_s)
     Cs = controller_system(law)
     conns = [[f"ctrl.{y}", f"plant.{y}"] for y in _PLANT_OUTPUTS]
     for act in ACTUATORS:
-        if act != open_at:
+        if act != open_at and act not in held:
             conns.append([f"plant.{act}", f"ctrl.{act}_cmd"])
     if open_at is None:
         inplist = [f"ctrl.{r}" for r in _REFERENCES]
@@ -388,11 +397,24 @@ def _interconnect(model: LongitudinalModel, law: LinearLaw, *, open_at: str | No
 
 
 def closed_loop(model: LongitudinalModel, law: LinearLaw, *,
-                elevator_lag_rad_s: float | None = None) -> control.StateSpace:
+                elevator_lag_rad_s: float | None = None,
+                held: tuple[str, ...] = ()) -> control.StateSpace:
     """The whole linear loop: inputs [h_ref vt_ref], outputs [u w q theta h hdot vt
     elevator_cmd throttle_cmd] (deviations from trim); states the plant's then the
-    controller's. `elevator_lag_rad_s` as in `plant_system`."""
-    return _interconnect(model, law, open_at=None, elevator_lag_rad_s=elevator_lag_rad_s)
+    controller's.
+
+    Parameters
+    ----------
+    elevator_lag_rad_s : float, optional
+        As in `plant_system`.
+    held : tuple of str
+        Actuators held at trim (their loop left open, as a scenario's [[override]] does).
+    """
+    for act in held:
+        if act not in ACTUATORS:
+            raise ConfigError(f"held = {held!r}: {act!r} is not one of {', '.join(ACTUATORS)}")
+    return _interconnect(model, law, open_at=None, elevator_lag_rad_s=elevator_lag_rad_s,
+                         held=tuple(held))
 
 
 def broken_loop(model: LongitudinalModel, law: LinearLaw, actuator: str, *,

@@ -262,14 +262,22 @@ def test_jsbsim_ap_is_refused():
 # --------------------------------------------------------------------------- against JSBSim
 
 
-def _fly(tmp_path: Path, controller: str, change_ft: float):
+def _fly_data(tmp_path: Path, controller: str, change_ft: float, *, throttle_held: bool = False):
     from autopilot.loop import run_scenario
     from autopilot.scenario import load_scenario
 
     src = (REPO / "scenarios/paper/altitude_step.toml").read_text()
-    path = tmp_path / f"altitude_step_{change_ft:g}.toml"
-    path.write_text(src.replace("change = 100.0", f"change = {change_ft!r}"))
-    d = run_scenario(load_scenario(path), controller=controller, log=False).data
+    assert "change = 100.0" in src
+    path = tmp_path / f"altitude_step_{change_ft:g}_{throttle_held}.toml"
+    text = src.replace("change = 100.0", f"change = {change_ft!r}")
+    if throttle_held:
+        text += '\n[[override]]\ninput = "throttle"\nt_s = 0.0\nvalue = 0.0\n'
+    path.write_text(text)
+    return run_scenario(load_scenario(path), controller=controller, log=False).data
+
+
+def _fly(tmp_path: Path, controller: str, change_ft: float):
+    d = _fly_data(tmp_path, controller, change_ft)
     return step_metrics(d["t_s"], d["h_ft"], t_step_s=5.0, y_target=d["h_ft"][0] + change_ft)
 
 
@@ -289,7 +297,7 @@ def test_altitude_step_linear_against_jsbsim(tmp_path):
     clip touches, rises in 4.1 s (+9 %) but overshoots 10.4 % (2.4 x): the plant, not the
     law (test_closed_loop_is_the_controller_code_on_the_linear_plant), differs; the
     quasi-steady engine of the linearisation is the likely cause.
-    pid (no LQR, no clip reached): within 1 % of the linear rise time and overshoot.
+    pid (no LQR, no clip reached): within 0.3 % of the linear rise time, 2 % of its overshoot.
     """
     lin = _linear_step("pid-lqr")
     big = _fly(tmp_path, "pid-lqr", 100.0)
@@ -304,6 +312,28 @@ def test_altitude_step_linear_against_jsbsim(tmp_path):
     direct = _fly(tmp_path, "pid", 100.0)
     np.testing.assert_allclose(direct.rise_time_s, lin["RiseTime"], rtol=0.03)
     np.testing.assert_allclose(direct.overshoot_pct, lin["Overshoot"], rtol=0.05)
+
+
+def test_with_the_throttle_held_the_linear_loop_is_jsbsims(tmp_path):
+    """The cause of pid-lqr's extra overshoot: with the throttle held at trim (elevator loop
+    alone) JSBSim follows the linear loop within 1 % of a 10 ft step over 30 s; the throttle
+    channel (the engine, quasi-steady in the linearisation) is where they part."""
+    _, model, ap = _setup("c172p", 5000.0, 100.0, "pid-lqr")
+    T = closed_loop(model, linear_law(ap), held=("throttle",))
+    G = T[T.output_labels.index("h"), T.input_labels.index("h_ref")]
+    t = np.arange(0.0, 30.0, DT)
+    lin = control.step_response(G, T=t).outputs.squeeze()
+    d = _fly_data(tmp_path, "pid-lqr", 10.0, throttle_held=True)
+    k0 = int(round(5.0 / DT))
+    assert np.all(d["throttle"] == d["throttle"][0])
+    nonlin = (d["h_ft"][k0:k0 + t.size] - d["h_ft"][0]) / 10.0
+    np.testing.assert_allclose(nonlin, lin, atol=0.01)
+    # The same step with the throttle in the loop: the two part by 10 % of the step.
+    closed = closed_loop(model, linear_law(ap))
+    lin_c = control.step_response(closed[closed.output_labels.index("h"), 0], T=t).outputs.squeeze()
+    d = _fly_data(tmp_path, "pid-lqr", 10.0)
+    nonlin_c = (d["h_ft"][k0:k0 + t.size] - d["h_ft"][0]) / 10.0
+    assert 0.07 < np.max(np.abs(nonlin_c - lin_c)) < 0.15
 
 
 # --------------------------------------------------------------------------- the command
