@@ -30,8 +30,10 @@ Measured consequences (tests/test_design.py): the autopilots' own frame code flo
 linear plant follows `closed_loop` to about 2 % of each state's peak; on JSBSim, pid follows
 the linear altitude step within 2 %, while pid-lqr rises 2 x slower on the paper's +100 ft
 step (the d_gamma clip of 0.06 rad caps the climb rate) and, on a 10 ft step no clip
-touches, rises within 9 % but overshoots 10 % against 4 %: a plant difference, likely the
-engine the linearisation takes as quasi-steady (fpid-lqr moves the throttle with d_gamma).
+touches, rises within 9 % but overshoots 10 % against 4 %. The law is not the cause (its
+frame code follows the linear loop); with the throttle held at trim JSBSim follows the
+linear loop within 1 %: the gap is the throttle channel, whose engine the linearisation
+takes as quasi-steady, while the LQR moves the throttle with d_gamma (N: 1.85 per rad).
 
 The closed loop is a python-control interconnection of the plant and the controller
 (`closed_loop`); its eigenvalues are those of its A. Modes are named by their participation
@@ -124,7 +126,7 @@ class LoopMargins:
         20 log10 GM of the margin nearest to 0 dB; negative for a lower gain margin; inf if
         the phase never crosses -180 deg.
     phase_margin_deg : float
-        Phase margin at the gain crossover python-control reports; inf if |L| never crosses 1.
+        The smallest in magnitude over the gain crossovers; inf if |L| never crosses 1.
     delay_margin_s : float
         Smallest PM_i / wgc_i over the gain crossovers (negative if a PM_i is negative); inf
         without a gain crossover.
