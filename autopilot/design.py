@@ -133,7 +133,7 @@ class LoopMargins:
     phase_crossover_rad_s, gain_crossover_rad_s : float
         The frequencies of the gain and the phase margin (NaN where there is none).
     stability_margin : float
-        The smallest distance of the Nyquist curve from -1 (1 / max |S|).
+        The smallest distance of the Nyquist curve from -1 (1 / max |S|) in the band.
     """
 
     gain_margin_db: float
@@ -470,9 +470,14 @@ def loop_margins(L, *, epsw_rad_s: float = STATIC_BELOW_RAD_S,
         dm = float(np.min(np.radians(pms) / wgcs))
     else:
         pm, wgc, dm = math.inf, math.nan, math.inf
+    # python-control reports no stability margin when |1 + L| is least at an end of the
+    # axis; a grid over the band gives it then (and bounds it always).
+    w = np.logspace(math.log10(epsw_rad_s), math.log10(min(w_max_rad_s, 1e4)), 2000)
+    sm = float(np.min(np.abs(1.0 + np.asarray(L(1j * w)).ravel())))
+    if sms.size:
+        sm = min(sm, float(np.min(sms)))
     return LoopMargins(gain_margin_db=gm_db, phase_margin_deg=pm, delay_margin_s=dm,
-                       phase_crossover_rad_s=wpc, gain_crossover_rad_s=wgc,
-                       stability_margin=float(np.min(sms)) if sms.size else math.inf)
+                       phase_crossover_rad_s=wpc, gain_crossover_rad_s=wgc, stability_margin=sm)
 
 
 def _participation(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

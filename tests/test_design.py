@@ -403,3 +403,13 @@ def test_c172x_with_its_elevator_actuator(point):
     np.testing.assert_allclose(loss, math.degrees(math.atan(wgc / C172X_LAG_RAD_S)), atol=0.5)
     if point == ("c172x", 5000.0, 100.0):
         np.testing.assert_allclose(f.margins["elevator"].phase_margin_deg, 45.0, atol=0.2)
+
+
+def test_stability_margin_is_the_least_distance_from_minus_one():
+    """Oracle: |1 + L| on a dense grid; 2 / (s + 1)^3 has 1 + L = 0 nowhere near, and 1 / s
+    is nearest to -1 as w -> inf (|1 + L| -> 1), where python-control reports none."""
+    s = control.tf("s")
+    w = np.logspace(-3, 3, 200001)
+    for L in (2 / (s + 1) ** 3, 1 / s):
+        ref = np.min(np.abs(1 + L(1j * w)))
+        np.testing.assert_allclose(loop_margins(L).stability_margin, ref, rtol=1e-3)
