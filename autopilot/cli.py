@@ -125,7 +125,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("run", help="fly one scenario")
     r.add_argument("scenario", help="scenario TOML file")
-    r.add_argument("--controller", choices=("fpid-lqr", "pid-lqr", "fpid", "pid", "jsbsim-ap"))
+    r.add_argument("--controller", choices=("fpid-lqr", "pid-lqr", "fpid", "pid", "jsbsim-ap", "tecs",
+                                           "cascade-pid"))
     r.add_argument("--estimator", choices=("none", "ukf", "aukf"))
     r.add_argument("--out", help="MCAP log path (default runs/<scenario>-<controller>-seed<seed>.mcap)")
     r.add_argument("--plot", help="write a PNG of airspeed, altitude, pitch and commands")

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +30,35 @@ _GAINS = Table({
                         doc="largest rate of change of the loop's demand (reference), per second"),
 })
 
+def _numbers(*keys: str, **bounds: dict) -> Table:
+    """An optional table of required numbers (the baselines' parameter tables)."""
+    return Table({k: Field(float, **bounds.get(k, {})) for k in keys}, required=False)
+
+
+# tecs (autopilot/controllers/tecs.py): units in the key names; origins in the profiles.
+_TECS = _numbers(
+    "alt_tc_s", "tas_tc_s", "hrate_ff", "climb_max_fpm", "sink_max_fpm", "ste_rate_max_fps",
+    "ste_rate_min_fps", "ste_rate_tc_s", "thr_damp", "thr_integ_gain_per_s", "pitch_damp",
+    "pitch_integ_gain_per_s", "seb_rate_ff", "spd_weight", "vert_acc_fps2", "pitch_min_deg",
+    "pitch_max_deg", "airspeed_min_kcas", "airspeed_max_kcas", "hgt_dem_tc_s", "spd_omega_rad_s",
+    "k_theta_per_rad", "k_q_s_per_rad", "underspeed_hold_s",
+    **{k: {"positive": True} for k in ("alt_tc_s", "tas_tc_s", "climb_max_fpm", "sink_max_fpm",
+                                         "ste_rate_max_fps", "ste_rate_tc_s", "vert_acc_fps2",
+                                         "airspeed_min_kcas", "airspeed_max_kcas", "hgt_dem_tc_s",
+                                         "spd_omega_rad_s")},
+    **{k: {"lo": 0.0} for k in ("hrate_ff", "thr_damp", "thr_integ_gain_per_s", "pitch_damp",
+                                  "pitch_integ_gain_per_s", "seb_rate_ff", "k_theta_per_rad",
+                                  "k_q_s_per_rad", "underspeed_hold_s")},
+    spd_weight={"lo": 0.0, "hi": 2.0}, ste_rate_min_fps={"hi": 0.0})
+# cascade-pid (autopilot/controllers/cascade.py).
+_CASCADE = _numbers(
+    "h_kp_per_s", "vs_max_fps", "vs_kp_rad_s_per_ft", "vs_ki_rad_per_ft", "pitch_min_deg",
+    "pitch_max_deg", "k_theta_per_rad", "k_q_s_per_rad", "spd_kp_per_fps", "spd_ki_per_ft",
+    **{k: {"lo": 0.0} for k in ("h_kp_per_s", "vs_kp_rad_s_per_ft", "vs_ki_rad_per_ft",
+                                  "k_theta_per_rad", "k_q_s_per_rad", "spd_kp_per_fps",
+                                  "spd_ki_per_ft")},
+    vs_max_fps={"positive": True})
+
 _SCHEMA = Table({
     "aircraft": Table({
         "name": Field(str), "model": Field(str), "description": Field(str, required=False, default=""),
@@ -55,6 +84,8 @@ _SCHEMA = Table({
     "fpid_lqr": Table({"altitude": _GAINS, "airspeed": _GAINS}),
     "fpid": Table({"altitude": _GAINS, "airspeed": _GAINS}),
     "jsbsim_ap": Table({"airspeed": _GAINS}, required=False),
+    "tecs": _TECS,
+    "cascade_pid": _CASCADE,
 })
 
 
@@ -101,6 +132,8 @@ class AircraftProfile:
     lqr_q: tuple[float, ...]
     lqr_r: tuple[float, ...]
     loops: dict[str, dict[str, LoopGains]]
+    # The baselines' parameter tables by name ("tecs", "cascade_pid"), as validated numbers.
+    baselines: dict[str, dict[str, float]] = field(default_factory=dict)
 
 
 def profile_path(name_or_path: str | Path) -> Path:
@@ -153,6 +186,7 @@ def load_profile(name_or_path: str | Path) -> AircraftProfile:
         altitude_max_ft=e["altitude_max_ft"], alpha_max_deg=e["alpha_max_deg"],
         vt_max_fps=e["vt_max_fps"], h_min_agl_ft=e["h_min_agl_ft"],
         lqr_q=tuple(d["lqr"]["q"]), lqr_r=tuple(d["lqr"]["r"]), loops=loops,
+        baselines={k: dict(d[k]) for k in ("tecs", "cascade_pid") if k in d},
     )
 
 

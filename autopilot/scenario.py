@@ -22,7 +22,7 @@ __all__ = ["Scenario", "Reference", "Override", "Disturbance", "load_scenario", 
            "CONTROLLERS", "ESTIMATORS", "apply_overrides", "check_altitude_references",
            "check_references_in_envelope"]
 
-CONTROLLERS = ("fpid-lqr", "pid-lqr", "fpid", "pid", "jsbsim-ap")
+CONTROLLERS = ("fpid-lqr", "pid-lqr", "fpid", "pid", "jsbsim-ap", "tecs", "cascade-pid")
 ESTIMATORS = ("none", "ukf", "aukf")
 _SIGNALS = ("h_ft", "vt_fps")
 _INPUTS = ("elevator", "throttle")

@@ -255,4 +255,11 @@ def build_autopilot(name: str, profile: AircraftProfile, model: LongitudinalMode
             raise ConfigError(f"controller 'jsbsim-ap': JSBSim's stock altitude hold exists only "
                               f"on the c172x, not on {profile.name!r}")
         return JSBSimAltitudeHold(profile, model, dt=dt)
-    raise ConfigError(f"controller {name!r}: expected one of fpid-lqr, pid-lqr, fpid, pid, jsbsim-ap")
+    if name == "tecs":
+        from autopilot.controllers.tecs import TECS
+        return TECS(profile, model, dt=dt)
+    if name == "cascade-pid":
+        from autopilot.controllers.cascade import CascadePID
+        return CascadePID(profile, model, dt=dt)
+    raise ConfigError(f"controller {name!r}: expected one of fpid-lqr, pid-lqr, fpid, pid, jsbsim-ap, "
+                      f"tecs, cascade-pid")
