@@ -16,8 +16,7 @@ One frame:
    acceleration to the vertical-acceleration limit); the climb limit is wound down while
    the aircraft cannot follow (pitch or throttle saturated in the climbing direction) and
    back up otherwise, as AP_TECS's climb/sink scalers do. The airspeed demand is clipped
-   to [TASmin, TASmax] and rate-limited to half the total energy rate available (AP_TECS),
-   to TASmin in underspeed.
+   to [TASmin, TASmax] (TASmin in underspeed).
 2. **Rate set points** (PX4): hdot_sp = (h_dem - h) / alt_tc + ff hdot_dem, clipped to the
    climb and sink limits; Vdot_sp = (V_dem - V) / tas_tc, clipped to +/- half the total
    energy rate over V.
@@ -139,19 +138,14 @@ def tecs_step(st, pa, u, w, q, theta, h, vt, h_ref, vt_ref):
         us = 0.0
     st[UNDERSPEED] = us
 
-    # Speed demand: clipped, rate-limited to half the available energy rate (AP_TECS).
-    v_cmd = tas_min if us != 0.0 else vt_ref
-    v_cmd = _clip(v_cmd, tas_min, pa[TAS_MAX])
-    up = 0.5 * ste_max * G_FPS2 / v * dt
-    dn = 0.5 * ste_min * G_FPS2 / v * dt
-    vd = st[VT_DEM]
-    if v_cmd - vd > up:
-        vd += up
-    elif v_cmd - vd < dn:
-        vd += dn
-    else:
-        vd = v_cmd
+    # Speed demand: clipped to [TASmin, TASmax], TASmin in underspeed. Not rate-limited: the
+    # acceleration set point below is clipped instead (PX4); AP_TECS's extra rate limit on
+    # the demand made the speed recovery lag the climb.
+    vd = _clip(tas_min if us != 0.0 else vt_ref, tas_min, pa[TAS_MAX])
     st[VT_DEM] = vd
+    # Acceleration limits: half the total energy rate available, over V (AP_TECS and PX4).
+    up = 0.5 * ste_max * G_FPS2 / v
+    dn = 0.5 * ste_min * G_FPS2 / v
 
     # Height reference: second order, rate and acceleration limited; the climb (sink) limit
     # winds down while the aircraft cannot follow (AP_TECS's climb and sink scalers).
@@ -177,7 +171,7 @@ def tecs_step(st, pa, u, w, q, theta, h, vt, h_ref, vt_ref):
 
     # Rate set points (PX4): height and speed errors through their time constants.
     hdot_sp = _clip((st[H_DEM] - h) * pa[ALT_GAIN] + pa[ALT_FF] * hd_dem, -pa[SINK_MAX], pa[CLIMB_MAX])
-    vdot_sp = _clip((vd - vt) * pa[TAS_GAIN], dn / dt, up / dt)
+    vdot_sp = _clip((vd - vt) * pa[TAS_GAIN], dn, up)
 
     spe_sp = hdot_sp
     ske_sp = v * vdot_sp / G_FPS2
