@@ -16,10 +16,13 @@ One frame:
    acceleration to the vertical-acceleration limit); the climb limit is wound down while
    the aircraft cannot follow (pitch or throttle saturated in the climbing direction) and
    back up otherwise, as AP_TECS's climb/sink scalers do. The airspeed demand is clipped
-   to [TASmin, TASmax] (TASmin in underspeed).
+   to [TASmin, TASmax] (TASmin in underspeed) and, as in PX4, not rate-limited: AP_TECS
+   also rate-limits it, and with both limits the speed recovery from 15 kt slow lagged the
+   climb (flown: the climb began with the speed still 14 ft/s short).
 2. **Rate set points** (PX4): hdot_sp = (h_dem - h) / alt_tc + ff hdot_dem, clipped to the
-   climb and sink limits; Vdot_sp = (V_dem - V) / tas_tc, clipped to +/- half the total
-   energy rate over V.
+   climb and sink limits; Vdot_sp = (V_dem - V) / tas_tc, clipped to half the total energy
+   rate limits (ste_rate_min_fps, ste_rate_max_fps) times g / V. PX4's form without
+   AP_TECS's high-pass on Vdot (which removes an accelerometer bias we do not have).
 3. **Throttle** from the STE rate: error = clip(STE_sp) - STE (the estimate low-passed with
    ste_rate_tc_s); throttle = trim feedforward (PX4's piecewise map: trim at zero, full at
    ste_rate_max_fps, idle at ste_rate_min_fps) + thr_damp * error / range + integrator
@@ -35,7 +38,8 @@ One frame:
 5. **Pitch attitude** (the attitude controller of PX4 and ArduPilot, written simply here):
    elevator = k_theta (theta - theta_dem) + k_q q about JSBSim's pitch trim (the
    feedforward). JSBSim's positive elevator command is trailing edge down, nose down,
-   hence the signs. The elevator integrator freeze above is the anti-windup of this loop.
+   hence the signs. The pitch integrator's freeze on a saturated elevator (4.) is this
+   loop's anti-windup.
 
 Vdot: the interface gives no accelerometer, so Vdot is the rate state of a second-order
 filter on the true airspeed alone (AP_TECS's speed complementary filter with the
@@ -70,8 +74,8 @@ N_PARAMS = 32
 
 # State slots.
 (INIT, VT_F, VDOT, STE_F, H_DEM, HDOT_DEM, VT_DEM, THR_I, PITCH_I, PITCH_DEM, PITCH_UNC,
- THR_CMD, THR_SAT, EL_SAT, UNDERSPEED, US_TIME, CLIMB_SCALE, SINK_SCALE, H_CMD_PREV) = range(19)
-N_STATE = 19
+ THR_CMD, THR_SAT, EL_SAT, UNDERSPEED, US_TIME, CLIMB_SCALE, SINK_SCALE) = range(18)
+N_STATE = 18
 
 
 @njit(cache=True)
@@ -109,7 +113,6 @@ def tecs_step(st, pa, u, w, q, theta, h, vt, h_ref, vt_ref):
         st[THR_CMD] = pa[THR0]
         st[CLIMB_SCALE] = 1.0
         st[SINK_SCALE] = 1.0
-        st[H_CMD_PREV] = h_ref
 
     # Airspeed and its rate: second-order filter on vt (no accelerometer in the interface).
     om = pa[SPD_OMEGA]
@@ -167,7 +170,6 @@ def tecs_step(st, pa, u, w, q, theta, h, vt, h_ref, vt_ref):
     hd_dem = _clip(st[HDOT_DEM] + acc * dt, -sink_lim, climb_lim)
     st[HDOT_DEM] = hd_dem
     st[H_DEM] += hd_dem * dt
-    st[H_CMD_PREV] = h_ref
 
     # Rate set points (PX4): height and speed errors through their time constants.
     hdot_sp = _clip((st[H_DEM] - h) * pa[ALT_GAIN] + pa[ALT_FF] * hd_dem, -pa[SINK_MAX], pa[CLIMB_MAX])
