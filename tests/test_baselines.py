@@ -321,3 +321,18 @@ def test_unseen_trim_points_without_retuning(monkeypatch, controller, change, ai
     r, _ = _fly(doc, monkeypatch)
     assert r.terminated is None
     assert r.metrics.to_dict()["h_ft"]["overshoot_pct"] <= 10.0
+
+
+@pytest.mark.parametrize("controller", CONTROLLERS)
+def test_cli_runs_the_baselines(tmp_path, controller):
+    import json
+
+    from tests.conftest import run_cli
+
+    out = tmp_path / "run.mcap"
+    r = run_cli("run", str(REPO / "scenarios" / "paper" / "altitude_step.toml"), "--controller", controller,
+                "--json", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    d = json.loads(r.stdout)
+    assert d["controller"] == controller and d["terminated"] is None and out.exists()
+    assert d["metrics"]["h_ft"]["overshoot_pct"] <= 5.0
