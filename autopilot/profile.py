@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +29,35 @@ _GAINS = Table({
     "rate_limit": Field(float, required=False, default=math.inf, positive=True,
                         doc="largest rate of change of the loop's demand (reference), per second"),
 })
+
+def _numbers(*keys: str, **bounds: dict) -> Table:
+    """An optional table of required numbers (the baselines' parameter tables)."""
+    return Table({k: Field(float, **bounds.get(k, {})) for k in keys}, required=False)
+
+
+# tecs (autopilot/controllers/tecs.py): units in the key names; origins in the profiles.
+_TECS = _numbers(
+    "alt_tc_s", "tas_tc_s", "hrate_ff", "climb_max_fpm", "sink_max_fpm", "ste_rate_max_fps",
+    "ste_rate_min_fps", "ste_rate_tc_s", "thr_damp", "thr_integ_gain_per_s", "pitch_damp",
+    "pitch_integ_gain_per_s", "seb_rate_ff", "spd_weight", "vert_acc_fps2", "pitch_min_deg",
+    "pitch_max_deg", "airspeed_min_kcas", "airspeed_max_kcas", "hgt_dem_tc_s", "spd_omega_rad_s",
+    "k_theta_per_rad", "k_q_s_per_rad", "underspeed_hold_s",
+    **{k: {"positive": True} for k in ("alt_tc_s", "tas_tc_s", "climb_max_fpm", "sink_max_fpm",
+                                         "ste_rate_max_fps", "ste_rate_tc_s", "vert_acc_fps2",
+                                         "airspeed_min_kcas", "airspeed_max_kcas", "hgt_dem_tc_s",
+                                         "spd_omega_rad_s")},
+    **{k: {"lo": 0.0} for k in ("hrate_ff", "thr_damp", "thr_integ_gain_per_s", "pitch_damp",
+                                  "pitch_integ_gain_per_s", "seb_rate_ff", "k_theta_per_rad",
+                                  "k_q_s_per_rad", "underspeed_hold_s")},
+    spd_weight={"lo": 0.0, "hi": 2.0}, ste_rate_min_fps={"hi": 0.0})
+# cascade-pid (autopilot/controllers/cascade.py).
+_CASCADE = _numbers(
+    "h_kp_per_s", "vs_max_fps", "vs_kp_rad_s_per_ft", "vs_ki_rad_per_ft", "pitch_min_deg",
+    "pitch_max_deg", "k_theta_per_rad", "k_q_s_per_rad", "spd_kp_per_fps", "spd_ki_per_ft",
+    **{k: {"lo": 0.0} for k in ("h_kp_per_s", "vs_kp_rad_s_per_ft", "vs_ki_rad_per_ft",
+                                  "k_theta_per_rad", "k_q_s_per_rad", "spd_kp_per_fps",
+                                  "spd_ki_per_ft")},
+    vs_max_fps={"positive": True})
 
 _SCHEMA = Table({
     "aircraft": Table({
@@ -82,6 +111,8 @@ _SCHEMA = Table({
     "fpid_lqr": Table({"altitude": _GAINS, "airspeed": _GAINS}),
     "fpid": Table({"altitude": _GAINS, "airspeed": _GAINS}),
     "jsbsim_ap": Table({"airspeed": _GAINS}, required=False),
+    "tecs": _TECS,
+    "cascade_pid": _CASCADE,
 })
 
 
@@ -148,6 +179,8 @@ class AircraftProfile:
     nz_limits_g: tuple[float, float] = (-1.52, 3.8)
     saturation_warn_s: float = 3.0
     lateral: LateralGains = LateralGains((0.04, 25.0, 100.0, 400.0), (25.0, 25.0), 1.0, 0.02, 20.0)
+    # The baselines' parameter tables by name ("tecs", "cascade_pid"), as validated numbers.
+    baselines: dict[str, dict[str, float]] = field(default_factory=dict)
 
 
 def profile_path(name_or_path: str | Path) -> Path:
@@ -214,6 +247,7 @@ def load_profile(name_or_path: str | Path) -> AircraftProfile:
         lateral=LateralGains(q=tuple(la["q"]), r=tuple(la["r"]), heading_kp=la["heading_kp"],
                              heading_ki=la["heading_ki"],
                              bank_demand_max_deg=la["bank_demand_max_deg"]),
+        baselines={k: dict(d[k]) for k in ("tecs", "cascade_pid") if k in d},
     )
 
 
