@@ -2,12 +2,9 @@
 the anti-windup and underspeed logic frame by frame, the profile tables, and real JSBSim
 flights against the issue's goals.
 
-The lateral axes are free in today's loop, and a long climb at climb power spirals: on the
-c172p at 5000 ft / 100 KCAS the bank grows about 0.5 deg/s once the throttle is up (20 deg
-about 40 s into a 700 fpm climb, 80 deg and a stall at 80 s). So the c172p climbs are flown
-only as long as the bank stays physical (the bank is read from JSBSim by wrapping the
-autopilot's step; it is not logged yet), and the full +/-1000 ft captures are flown on the
-c172x with its stock wing leveler (ap/attitude_hold) holding the wings level.
+Every flight has the harness's lateral hold (issue 9), so the full +/-1000 ft captures are
+flown on both C172s; before it, the c172p's climb spiralled past 20 deg of bank 47 s into a
+700 fpm climb and these tests had to stop there. The bank is logged and asserted physical.
 """
 
 from __future__ import annotations
@@ -41,32 +38,10 @@ def _doc(controller, *, change=0.0, duration_s=60.0, t_s=5.0, aircraft="c172p", 
     return doc
 
 
-def _fly(doc, monkeypatch, *, wing_leveler=False):
+def _fly(doc, monkeypatch=None):
     """Fly a scenario document; returns (RunResult, |bank| in deg per frame)."""
-    s = scenario_from_dict(doc, source="test_baselines")
-    profile, t0, model, session = loop.prepare(s)
-    bank = []
-    real_build = loop.build_autopilot
-
-    def build(name, profile, model, *, dt):
-        ap = real_build(name, profile, model, dt=dt)
-        inner, phi = ap.step, session.node("attitude/phi-rad").get_double_value
-
-        def step(*x):
-            bank.append(phi())
-            return inner(*x)
-        ap.step = step
-        return ap
-
-    monkeypatch.setattr(loop, "build_autopilot", build)
-    try:
-        if wing_leveler:
-            session.check_properties(("ap/attitude_hold",), source="c172x wing leveler")
-            session.fdm["ap/attitude_hold"] = 1.0
-        r = loop._fly(s, profile, t0, model, session, log_path=None, log=False, wall0=0.0)
-    finally:
-        session.close()
-    return r, np.degrees(np.abs(np.array(bank[:r.frames])))
+    r = loop.run_scenario(scenario_from_dict(doc, source="test_baselines"), log=False)
+    return r, np.degrees(np.abs(r.data["phi_rad"]))
 
 
 def _capture_overshoot_ft(r, t_s):
@@ -247,27 +222,21 @@ def test_tecs_1000_ft_descent_c172p(monkeypatch):
     assert bank.max() < 20.0
 
 
-def test_tecs_1000_ft_climb_c172p_while_the_bank_is_physical(monkeypatch):
-    """+1000 ft on the c172p, flown only 45 s (the climb spirals past 20 deg of bank at about
-    47 s): airspeed within 5 kt, climbing at the 700 fpm limit."""
-    r, bank = _fly(_doc("tecs", change=1000.0, duration_s=45.0), monkeypatch)
-    assert r.terminated is None and bank.max() < 20.0
+@pytest.mark.parametrize("aircraft", ["c172p", "c172x"])
+@pytest.mark.parametrize("change", [1000.0, -1000.0])
+def test_tecs_1000_ft_steps(aircraft, change):
+    """+/-1000 ft: airspeed within 5 kt, capture overshoot <= 30 ft, climbing at the 700 fpm
+    limit, wings level."""
+    r, bank = _fly(_doc("tecs", change=change, duration_s=150.0, aircraft=aircraft))
+    assert r.terminated is None and bank.max() < 2.0
     d = r.data
     assert np.max(np.abs(d["vt_fps"] - d["vt_ref_fps"])) < 5.0 * KT_FPS
-    k20, k45 = 20 * 120, r.frames - 1
-    climb_fpm = (d["h_ft"][k45] - d["h_ft"][k20]) / (d["t_s"][k45] - d["t_s"][k20]) * 60.0
-    assert 600.0 < climb_fpm <= 720.0
-
-
-@pytest.mark.parametrize("change", [1000.0, -1000.0])
-def test_tecs_1000_ft_steps_c172x_wings_held(monkeypatch, change):
-    """+/-1000 ft with the c172x's stock wing leveler: airspeed within 5 kt, capture
-    overshoot <= 30 ft."""
-    r, bank = _fly(_doc("tecs", change=change, duration_s=150.0, aircraft="c172x"), monkeypatch,
-                   wing_leveler=True)
-    assert r.terminated is None and bank.max() < 5.0
-    assert np.max(np.abs(r.data["vt_fps"] - r.data["vt_ref_fps"])) < 5.0 * KT_FPS
     assert _capture_overshoot_ft(r, 5.0) <= 30.0
+    assert abs(d["h_ft"][-1] - d["h_ref_ft"][-1]) < 5.0
+    if change > 0:
+        k20, k45 = 20 * 120, 45 * 120
+        climb_fpm = (d["h_ft"][k45] - d["h_ft"][k20]) / (d["t_s"][k45] - d["t_s"][k20]) * 60.0
+        assert 600.0 < climb_fpm <= 720.0
 
 
 def _recovers_speed_first(r, change):
@@ -281,22 +250,18 @@ def _recovers_speed_first(r, change):
     return d["t_s"][k]
 
 
-def test_tecs_recovers_airspeed_before_climbing(monkeypatch):
+@pytest.mark.parametrize("aircraft", ["c172p", "c172x"])
+def test_tecs_recovers_airspeed_before_climbing_then_captures(aircraft):
     """Started 25 ft/s (15 kt) below trim with +500 ft demanded at 0.5 s: airspeed comes back
-    first and nothing stalls or terminates (c172p flown 25 s, while the bank is physical)."""
-    doc = _doc("tecs", change=500.0, duration_s=25.0, t_s=0.5, initial={"du_fps": -25.0})
-    r, bank = _fly(doc, monkeypatch)
-    assert r.terminated is None and bank.max() < 25.0
-    assert _recovers_speed_first(r, 500.0) < 8.0
+    first, nothing stalls or terminates, and the climb is captured."""
+    doc = _doc("tecs", change=500.0, duration_s=90.0, t_s=0.5, aircraft=aircraft,
+               initial={"du_fps": -25.0})
+    r, bank = _fly(doc)
+    assert r.terminated is None and bank.max() < 5.0
+    t_back = _recovers_speed_first(r, 500.0)
+    if aircraft == "c172p":
+        assert t_back < 8.0          # measured 5.1 s (12.1 s on the c172x, its lag and hysteresis)
     assert np.degrees(r.data["alpha_rad"].max()) < 5.0
-    assert r.data["h_ft"][-1] - r.data["h_ft"][0] > 150.0        # and then it climbs
-
-
-def test_tecs_recovers_airspeed_then_captures_c172x_wings_held(monkeypatch):
-    doc = _doc("tecs", change=500.0, duration_s=90.0, t_s=0.5, aircraft="c172x", initial={"du_fps": -25.0})
-    r, _ = _fly(doc, monkeypatch, wing_leveler=True)
-    assert r.terminated is None
-    _recovers_speed_first(r, 500.0)
     assert _capture_overshoot_ft(r, 0.5) <= 30.0
     assert abs(r.data["h_ft"][-1] - r.data["h_ref_ft"][-1]) < 5.0
 
