@@ -13,6 +13,7 @@ import numpy as np
 
 from autopilot.controllers.autopilots import GAIN_FIELDS, JSBSimAltitudeHold, build_autopilot
 from autopilot.controllers.lateral import LateralHold
+from autopilot.design import LINEARISABLE, design_report
 from autopilot.errors import EstimatorError
 from autopilot.log import RunLogWriter
 from autopilot.metrics import FlightWarning, FlownEnvelope, RunMetrics, envelope_flown
@@ -463,6 +464,9 @@ def _attachments(s, profile, t0, model, ap, hold, lateral) -> dict[str, Any]:
     design = getattr(ap, "design", None)
     if design is not None:
         out["lqr.json"] = design.as_dict()
+    if ap.name in LINEARISABLE:
+        # The closed-loop design figures of `autopilot design` for this run's own trim.
+        out["design.json"] = design_report(profile, model, ap, dt=1.0 / s.rate_hz).as_dict()
     if lateral is not None:
         out["lateral_model.json"] = lateral.as_dict()
     if hold is not None:
