@@ -271,7 +271,11 @@ def _fly_data(tmp_path: Path, controller: str, change_ft: float, *, throttle_hel
     path = tmp_path / f"altitude_step_{change_ft:g}_{throttle_held}.toml"
     text = src.replace("change = 100.0", f"change = {change_ft!r}")
     if throttle_held:
+        # The pure longitudinal comparison: the linear loop has no lateral axes, so the
+        # harness's lateral hold (issue 9; its aileron and rudder add 1 % of a 10 ft step's
+        # drift over 30 s) is off, as it was when this was measured.
         text += '\n[[override]]\ninput = "throttle"\nt_s = 0.0\nvalue = 0.0\n'
+        text += '\n[lateral]\nmode = "free"\n'
     path.write_text(text)
     return run_scenario(load_scenario(path), controller=controller, log=False).data
 
