@@ -13,6 +13,7 @@ import numpy as np
 
 from autopilot.controllers.autopilots import GAIN_FIELDS, JSBSimAltitudeHold, build_autopilot
 from autopilot.controllers.lateral import LateralHold
+from autopilot.controllers.shaping import Mode, Shaper
 from autopilot.design import LINEARISABLE, design_report
 from autopilot.errors import EstimatorError
 from autopilot.log import RunLogWriter
@@ -36,8 +37,12 @@ TRUTH_FIELDS = ("u_fps", "w_fps", "q_rad_s", "theta_rad", "h_ft", "vt_fps", "alp
 # hold's commands about their trim and its bank demand, and the calibrated airspeed.
 LATERAL_FIELDS = ("phi_rad", "psi_rad", "beta_rad", "p_rad_s", "r_rad_s", "nz_g", "hdot_fps",
                   "aileron", "rudder", "phi_ref_rad", "vc_kts")
+# Command shaping (issue 10): h_ref_ft and vt_ref_fps stay the targets the scenario sets (the
+# metrics measure against them); the controller flies the shaped references, in `mode`
+# (autopilot.controllers.shaping.Mode; NONE when shaping is off and they equal the targets).
+SHAPING_FIELDS = ("h_shaped_ft", "hdot_ref_fps", "vt_shaped_fps", "mode")
 FRAME_FIELDS = (TRUTH_FIELDS + ("elevator", "throttle", "h_ref_ft", "vt_ref_fps") + GAIN_FIELDS
-                + LATERAL_FIELDS)
+                + LATERAL_FIELDS + SHAPING_FIELDS)
 MEASUREMENT_TOPIC = "/measurement"
 ESTIMATE_TOPIC = "/estimate"
 MEASUREMENT_FIELDS = ("q_rad_s", "theta_rad", "vt_fps", "h_ft")
@@ -110,6 +115,17 @@ def reference_schedule(s: Scenario, t0: TrimPoint, n: int, dt: float) -> tuple[l
         else:
             target += r.change * np.clip((t - r.t_s) / r.ramp_s, 0.0, 1.0)
     return h.tolist(), v.tolist()
+
+
+def vs_schedule(s: Scenario, profile: AircraftProfile, n: int, dt: float) -> list[float]:
+    """Per-frame selected vertical speed (ft/s) of the altitude change in progress: the
+    reference's ``vs_fpm``, or the profile's ``shaping.vs_default_fpm``."""
+    t = np.arange(n) * dt
+    vs = np.full(n, profile.shaping.vs_default_fpm / 60.0)
+    for r in s.references:
+        if r.signal == "h_ft":
+            vs[t >= r.t_s] = (r.vs_fpm or profile.shaping.vs_default_fpm) / 60.0
+    return vs.tolist()
 
 
 def _input_schedule(s: Scenario, name: str, n: int, dt: float) -> list[float] | None:
@@ -268,6 +284,17 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None) 
         set_state(fdm, x, psi_rad=t0.psi_rad)
         fdm.run_ic()
     h_ref, v_ref = reference_schedule(s, t0, n, dt)
+    shaper = None
+    if s.shaping == "autopilot":
+        vs_sel = vs_schedule(s, profile, n, dt)
+        shaper = Shaper(profile, dt=dt, h_ft=fdm["position/h-sl-ft"],
+                        hdot_fps=fdm["velocities/h-dot-fps"], vt_fps=fdm["velocities/vt-fps"],
+                        elevator=0.0, throttle=t0.throttle)
+        shape = shaper.shape
+        limit = shaper.limit
+    mode = float(Mode.NONE)
+    hds = 0.0
+    mode_changes: list[tuple[int, float]] = []
     el_hold = _input_schedule(s, "elevator", n, dt)
     thr_hold = _input_schedule(s, "throttle", n, dt)
     el_pulse = _disturbance_schedule(s, "elevator_pulse", n, dt)
@@ -346,6 +373,12 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None) 
                 break
             hr = h_ref[k]
             vr = v_ref[k]
+            vc = g_vc()
+            if shaper is not None:
+                m = mode
+                hr, hds, vr, mode = shape(hr, vs_sel[k], vr, vc, h)
+                if mode != m:
+                    mode_changes.append((k, mode))
             if sensors is None:
                 out = step(u, w, q, th, h, vt, hr, vr)
             else:
@@ -371,6 +404,8 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None) 
                     est_rows.append(erow)
             el = out[0]
             thr = out[1]
+            if shaper is not None:
+                el, thr = limit(el, thr)
             if el_hold is not None and el_hold[k] == el_hold[k]:
                 el = el_hold[k]
             if thr_hold is not None and thr_hold[k] == thr_hold[k]:
@@ -399,9 +434,9 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None) 
                 set_wind(base_wind + gust[k])
             if ap_el is not None:
                 el = ap_el()
-            row = (u, w, q, th, h, vt, al, el, thr, hr, vr, out[2], out[3], out[4], out[5], out[6],
-                   out[7], phi, psi, g_beta(), p, r, nz, g_hdot(), ail - t0.aileron,
-                   rud - t0.rudder, phr, g_vc())
+            row = (u, w, q, th, h, vt, al, el, thr, h_ref[k], v_ref[k], out[2], out[3], out[4],
+                   out[5], out[6], out[7], phi, psi, g_beta(), p, r, nz, g_hdot(), ail - t0.aileron,
+                   rud - t0.rudder, phr, vc, hr, hds, vr, mode)
             append(row)
             if write is not None:
                 write(1, t_ns[k], row)
@@ -420,6 +455,8 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None) 
         warnings = frame_warnings(data, commands=limits, saturation_warn_s=profile.saturation_warn_s,
                                   lateral_hold=hold is not None)
         if writer is not None:
+            for kc, mc in mode_changes:
+                writer.event(t_ns[kc], "mode", Mode(int(mc)).name.lower())
             for wng in warnings:
                 writer.event(int(round(wng.t_s * 1e9)), "warning", f"{wng.kind}: {wng.detail}")
             if terminated is not None:

@@ -57,6 +57,7 @@ __all__ = [
     "flight_warnings",
     "format_metrics_table",
     "format_flight_lines",
+    "protection_warnings",
 ]
 
 #: The keys of one tracked signal's metrics, in the order tables and JSON show them.
@@ -878,10 +879,21 @@ def envelope_flown(frames: Mapping[str, ArrayLike]) -> FlownEnvelope:
 # --------------------------------------------------------------------------- warnings
 
 
-def _stretches(mask: NDArray) -> tuple[NDArray, NDArray]:
-    """First and last index of each run of True in a boolean array."""
+#: Stretches of one warning closer than this (s) are one stretch: a command that leaves its
+#: limit for a few frames, or a wing that dips under the threshold and back, is one event.
+WARNING_GAP_S = 1.0
+
+
+def _stretches(mask: NDArray, t: NDArray | None = None) -> tuple[NDArray, NDArray]:
+    """First and last index of each run of True in a boolean array; with the sample times
+    ``t``, runs less than ``WARNING_GAP_S`` apart are merged."""
     d = np.diff(np.concatenate(([0], mask.astype(np.int8), [0])))
-    return np.flatnonzero(d == 1), np.flatnonzero(d == -1) - 1
+    a, b = np.flatnonzero(d == 1), np.flatnonzero(d == -1) - 1
+    if t is not None and a.size > 1:
+        keep = t[a[1:]] - t[b[:-1]] >= WARNING_GAP_S   # gap before each later run
+        a = a[np.concatenate(([True], keep))]
+        b = b[np.concatenate((keep, [True]))]
+    return a, b
 
 
 def flight_warnings(
@@ -949,7 +961,7 @@ def flight_warnings(
             ("lower", u_min, u <= u_min + SATURATION_TOL),
             ("upper", u_max, u >= u_max - SATURATION_TOL),
         ):
-            a, b = _stretches(at)
+            a, b = _stretches(at, t)
             lasted = t[b + 1] - t[a]
             long = lasted > saturation_warn_s
             out += [
@@ -964,7 +976,7 @@ def flight_warnings(
     if lateral_hold:
         phi_deg = np.degrees(np.abs(_columns(frames, ("phi_rad",))[1]))
         above = phi_deg > bank_warn_deg
-        a, b = _stretches(above)
+        a, b = _stretches(above, t)
         if a.size:
             # Frames not above the threshold are -inf, so each reduceat from a stretch's
             # first frame to the next stretch's first frame takes that stretch's peak.
@@ -1373,3 +1385,34 @@ def format_flight_lines(
     for w in warnings:
         lines.append(f"  warning at {w.t_s:.2f} s: {w.kind}: {w.detail}")
     return lines
+
+
+def protection_warnings(frames: Mapping[str, ArrayLike], *, warn_s: float,
+                        speed_mode: float = 5.0) -> tuple[FlightWarning, ...]:
+    """A "power" warning for each stretch longer than ``warn_s`` in which the shaping layer's
+    speed protection held the vertical speed back (``mode`` = SPEED): the climb or descent
+    the scenario asked for cannot be flown at a protected airspeed, for lack of power (or
+    of drag). Detail: how long, the vertical speed flown and how far from the target it ended."""
+    if "mode" not in frames:
+        return ()
+    t = np.asarray(frames["t_s"], dtype=float)
+    m = np.asarray(frames["mode"], dtype=float) == speed_mode
+    if not m.any():
+        return ()
+    starts, last = _stretches(m, t)
+    ends = last + 1
+    out = []
+    h = np.asarray(frames["h_ft"], dtype=float)
+    href = np.asarray(frames["h_ref_ft"], dtype=float)
+    hd = np.asarray(frames["hdot_fps"], dtype=float)
+    for a, b in zip(starts, ends):
+        t_end = t[b] if b < t.size else t[-1] + (t[-1] - t[-2] if t.size > 1 else 0.0)
+        if t_end - t[a] <= warn_s:
+            continue
+        k = b - 1
+        out.append(FlightWarning(
+            t_s=float(t[a] + warn_s), kind="power",
+            detail=(f"the speed protection held the vertical speed back for {t_end - t[a]:.1f} s "
+                    f"(mean {60 * np.mean(hd[a:b]):.0f} ft/min); {abs(href[k] - h[k]):.0f} ft from "
+                    f"the target at {t[k]:.1f} s")))
+    return tuple(out)

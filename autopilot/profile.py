@@ -10,7 +10,7 @@ from typing import Any
 from autopilot.config import Field, Table, check_table, load_toml
 from autopilot.errors import ConfigError
 
-__all__ = ["AircraftProfile", "LoopGains", "LateralGains", "load_profile", "profile_path", "AIRCRAFT_DIR",
+__all__ = ["AircraftProfile", "LoopGains", "LateralGains", "ShapingLimits", "load_profile", "profile_path", "AIRCRAFT_DIR",
            "available_profiles"]
 
 AIRCRAFT_DIR = Path(__file__).resolve().parent.parent / "aircraft"
@@ -108,6 +108,24 @@ _SCHEMA = Table({
         "bank_demand_max_deg": Field(float, required=False, default=20.0, positive=True, hi=60.0,
                                      doc="the heading hold's bank demand limit"),
     }, required=False),
+    "shaping": Table({
+        "vs_default_fpm": Field(float, required=False, default=500.0, positive=True,
+                                doc="vertical speed of an altitude change without vs_fpm"),
+        "climb_max_fpm": Field(float, required=False, default=1000.0, positive=True),
+        "sink_max_fpm": Field(float, required=False, default=1000.0, positive=True),
+        "nz_increment_max_g": Field(float, required=False, default=0.1, positive=True, hi=1.0,
+                                    doc="largest |nz - 1| the shaped references ask for"),
+        "airspeed_accel_max_fps2": Field(float, required=False, default=2.5, positive=True),
+        "elevator_rate_max_per_s": Field(float, required=False, default=0.5, positive=True),
+        "throttle_rate_max_per_s": Field(float, required=False, default=0.5, positive=True),
+        "vc_min_kts": Field(float, required=False, default=70.0, positive=True,
+                            doc="speed protection: climbs give way above this KCAS"),
+        "vc_max_kts": Field(float, required=False, default=125.0, positive=True,
+                            doc="speed protection: descents give way below this KCAS"),
+        "protection_band_kts": Field(float, required=False, default=5.0, positive=True),
+        "lead_max_ft": Field(float, required=False, default=100.0, positive=True,
+                             doc="power-limited: the shaped altitude waits this far ahead"),
+    }, required=False),
     "fpid_lqr": Table({"altitude": _GAINS, "airspeed": _GAINS}),
     "fpid": Table({"altitude": _GAINS, "airspeed": _GAINS}),
     "jsbsim_ap": Table({"airspeed": _GAINS}, required=False),
@@ -146,6 +164,23 @@ class LateralGains:
 
 
 @dataclass(frozen=True)
+class ShapingLimits:
+    """The command-shaping layer's limits (autopilot/controllers/shaping.py), units in names."""
+
+    vs_default_fpm: float = 500.0
+    climb_max_fpm: float = 1000.0
+    sink_max_fpm: float = 1000.0
+    nz_increment_max_g: float = 0.1
+    airspeed_accel_max_fps2: float = 2.5
+    elevator_rate_max_per_s: float = 0.5
+    throttle_rate_max_per_s: float = 0.5
+    vc_min_kts: float = 70.0
+    vc_max_kts: float = 125.0
+    protection_band_kts: float = 5.0
+    lead_max_ft: float = 100.0
+
+
+@dataclass(frozen=True)
 class AircraftProfile:
     """A validated aircraft profile (see aircraft/c172p.toml for the meaning of each key)."""
 
@@ -179,6 +214,7 @@ class AircraftProfile:
     nz_limits_g: tuple[float, float] = (-1.52, 3.8)
     saturation_warn_s: float = 3.0
     lateral: LateralGains = LateralGains((0.04, 25.0, 100.0, 400.0), (25.0, 25.0), 1.0, 0.02, 20.0)
+    shaping: ShapingLimits = ShapingLimits()
     # The baselines' parameter tables by name ("tecs", "cascade_pid"), as validated numbers.
     baselines: dict[str, dict[str, float]] = field(default_factory=dict)
 
@@ -216,6 +252,13 @@ def load_profile(name_or_path: str | Path) -> AircraftProfile:
                           f"{e['nz_max_g']!r}: expected load limits that bracket 1 g "
                           f"(nz_min_g < 1 < nz_max_g)")
     la = d.get("lateral") or check_table(str(path), {}, _SCHEMA.fields["lateral"], "lateral.")
+    sh = d.get("shaping") or check_table(str(path), {}, _SCHEMA.fields["shaping"], "shaping.")
+    if sh["vs_default_fpm"] > min(sh["climb_max_fpm"], sh["sink_max_fpm"]):
+        raise ConfigError(f"{path}: shaping.vs_default_fpm = {sh['vs_default_fpm']!r}: expected at "
+                          f"most shaping.climb_max_fpm and shaping.sink_max_fpm")
+    if sh["vc_min_kts"] >= sh["vc_max_kts"]:
+        raise ConfigError(f"{path}: shaping.vc_min_kts = {sh['vc_min_kts']!r} must be below "
+                          f"shaping.vc_max_kts = {sh['vc_max_kts']!r}")
     loops: dict[str, dict[str, LoopGains]] = {}
     for ctrl in ("fpid_lqr", "fpid", "jsbsim_ap"):
         if ctrl not in d:
@@ -248,6 +291,7 @@ def load_profile(name_or_path: str | Path) -> AircraftProfile:
                              heading_ki=la["heading_ki"],
                              bank_demand_max_deg=la["bank_demand_max_deg"]),
         baselines={k: dict(d[k]) for k in ("tecs", "cascade_pid") if k in d},
+        shaping=ShapingLimits(**sh),
     )
 
 

@@ -38,6 +38,7 @@ from autopilot.log import EVENTS_TOPIC
 from autopilot.logread import RunLog, read_run_log
 from autopilot.metrics import (FlightWarning, FlownEnvelope, RunMetrics, envelope_flown,
                                flight_warnings, format_flight_lines, format_metrics_table,
+                               protection_warnings,
                                run_metrics)
 
 __all__ = [
@@ -133,8 +134,10 @@ def frame_warnings(
     """The warnings `autopilot run` logs and `autopilot replay` shows (none under 2 frames)."""
     if len(data["t_s"]) < 2:
         return ()
-    return tuple(flight_warnings(data, commands=commands, saturation_warn_s=saturation_warn_s,
-                                 lateral_hold=lateral_hold))
+    out = flight_warnings(data, commands=commands, saturation_warn_s=saturation_warn_s,
+                          lateral_hold=lateral_hold)
+    out += protection_warnings(data, warn_s=saturation_warn_s)
+    return tuple(sorted(out, key=lambda w: (w.t_s, w.kind, w.detail)))
 
 
 def logged_command_limits(log: RunLog) -> dict[str, tuple[float, float]]:

@@ -18,12 +18,13 @@ from typing import Any, Mapping
 from autopilot.config import Field, Table, check_table, load_toml
 from autopilot.errors import ConfigError
 
-__all__ = ["Scenario", "Reference", "Override", "Disturbance", "load_scenario", "scenario_from_dict",
+__all__ = ["SHAPINGS", "Scenario", "Reference", "Override", "Disturbance", "load_scenario", "scenario_from_dict",
            "CONTROLLERS", "ESTIMATORS", "apply_overrides", "check_altitude_references",
            "check_references_in_envelope"]
 
 CONTROLLERS = ("fpid-lqr", "pid-lqr", "fpid", "pid", "jsbsim-ap", "tecs", "cascade-pid")
 ESTIMATORS = ("none", "ukf", "aukf")
+SHAPINGS = ("autopilot", "none")
 _SIGNALS = ("h_ft", "vt_fps")
 _INPUTS = ("elevator", "throttle")
 _DISTURBANCES = ("elevator_pulse", "vertical_gust")
@@ -34,6 +35,8 @@ _REFERENCE = Table({
     "t_s": Field(float, lo=0.0, doc="when it starts"),
     "change": Field(float, doc="change from the value before it (ft or ft/s)"),
     "ramp_s": Field(float, required=False, default=0.0, lo=0.0, doc="ramp duration"),
+    "vs_fpm": Field(float, required=False, positive=True,
+                    doc="with shaping: the vertical speed of this altitude change, ft/min"),
 })
 _OVERRIDE = Table({
     "input": Field(str, choices=_INPUTS),
@@ -60,6 +63,9 @@ _SCHEMA = Table({
         "aircraft": Field(str, required=False, default="c172p"),
         "controller": Field(str, required=False, default="fpid-lqr", choices=CONTROLLERS),
         "estimator": Field(str, required=False, default="none", choices=ESTIMATORS),
+        "shaping": Field(str, required=False, default="autopilot", choices=SHAPINGS,
+                         doc="autopilot: altitude preselect, capture, speed protection and "
+                             "rate limits in front of the controller; none: the raw reference"),
         "duration_s": Field(float, positive=True, hi=3600.0),
         "rate_hz": Field(float, required=False, default=120.0, lo=10.0, hi=1000.0),
         "seed": Field(int, required=False, default=0, lo=0, hi=2**63 - 1),
@@ -115,6 +121,7 @@ class Reference:
     t_s: float
     change: float
     ramp_s: float = 0.0
+    vs_fpm: float | None = None
 
 
 @dataclass(frozen=True)
@@ -164,6 +171,7 @@ class Scenario:
     atmosphere: dict = field(default_factory=dict)
     lateral_mode: str = "hold"
     heading_deg: float | None = None
+    shaping: str = "autopilot"
 
     @property
     def frames(self) -> int:
@@ -246,7 +254,7 @@ def scenario_from_dict(doc: Mapping[str, Any], *, source: str, text: str = "") -
         noise_scale=sensors.get("noise_scale", 1.0),
         estimator_options=dict(d.get("estimator", {})), initial=dict(d.get("initial", {})),
         mass=dict(d.get("mass", {})), atmosphere=dict(d.get("atmosphere", {})),
-        lateral_mode=lat.get("mode", "hold"), heading_deg=heading,
+        lateral_mode=lat.get("mode", "hold"), heading_deg=heading, shaping=sc["shaping"],
     )
 
 
@@ -254,7 +262,17 @@ def check_altitude_references(s: Scenario, profile, *, source: str | None = None
     """Refuse altitude references that would leave the profile's envelope (needs no trim)."""
     where = s.source if source is None else source
     h = s.altitude_ft
+    sh = profile.shaping
     for i, r in enumerate(s.references):
+        if r.vs_fpm is not None:
+            if r.signal != "h_ft":
+                raise ConfigError(f"{where}: reference[{i}].vs_fpm = {r.vs_fpm!r}: a vertical speed "
+                                  f"belongs to an altitude change (signal = 'h_ft'), not {r.signal!r}")
+            lim, name = ((sh.climb_max_fpm, "climb_max_fpm") if r.change >= 0
+                         else (sh.sink_max_fpm, "sink_max_fpm"))
+            if r.vs_fpm > lim:
+                raise ConfigError(f"{where}: reference[{i}].vs_fpm = {r.vs_fpm!r}: expected at most "
+                                  f"the {profile.name} profile's shaping.{name} = {lim:g} ft/min")
         if r.signal == "h_ft":
             h += r.change
             if not profile.h_min_agl_ft < h <= profile.altitude_max_ft:

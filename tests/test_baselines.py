@@ -29,8 +29,10 @@ CONTROLLERS = ("tecs", "cascade-pid")
 
 def _doc(controller, *, change=0.0, duration_s=60.0, t_s=5.0, aircraft="c172p", altitude_ft=5000.0,
          airspeed_kts=100.0, initial=None):
+    # The controllers' own laws on the raw reference (issue 11's goals); the same steps
+    # behind the command-shaping layer are tested in test_shaping.py.
     doc = {"scenario": {"name": f"{controller}-step", "aircraft": aircraft, "controller": controller,
-                        "duration_s": duration_s, "seed": 1},
+                        "duration_s": duration_s, "seed": 1, "shaping": "none"},
            "trim": {"altitude_ft": altitude_ft, "airspeed_kts": airspeed_kts},
            "reference": [{"signal": "h_ft", "kind": "step", "t_s": t_s, "change": change}] if change else []}
     if initial:

@@ -237,7 +237,7 @@ def test_ctrl_c_leaves_a_folder_that_resume_finishes_with_only_the_missing_runs(
     proc = subprocess.Popen([sys.executable, "-m", "autopilot", "campaign", str(path), "--out",
                              str(out), "--workers", "2"], cwd=tmp_path, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, start_new_session=True)
-    deadline = time.monotonic() + 60
+    deadline = time.monotonic() + 180     # a bound on the wait on a loaded machine, not a figure
     while len(_rows(out)) < 2:
         assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
         time.sleep(0.02)

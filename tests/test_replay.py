@@ -194,7 +194,7 @@ def test_sigkilled_run_is_replayed_up_to_its_last_chunk(flown, tmp_path):
 
     log = read_run_log(out)
     per_chunk = _frames_per_chunk()
-    assert per_chunk == 64   # 16 KiB chunks of 259-byte frames (28 fields since issue 9)
+    assert per_chunk == 57   # 16 KiB chunks of 291-byte frames (32 fields since issues 9-10: 0.48 s)
     assert log.truncated and log.chunks >= 6
     assert log.frames == log.chunks * per_chunk < 72000
 

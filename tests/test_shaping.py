@@ -1,0 +1,182 @@
+"""Command shaping (issue 10): the reference profile, the speed protection and the command
+rate limits, kernel against its Python source, then real JSBSim flights against the goals."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from autopilot.controllers.shaping import (ACCEL, CAPTURE_FRACTION, G_FPS2, Mode, Shaper,
+                                           limit_step, shape_step)
+from autopilot.errors import ConfigError
+from autopilot.loop import run_scenario
+from autopilot.profile import load_profile
+from autopilot.scenario import load_scenario, scenario_from_dict
+from tests.conftest import REPO, run_cli
+
+DT = 1 / 120
+PROFILE = load_profile("c172p")
+
+
+def _shaper(h=5000.0, hdot=0.0, vt=180.0, thr=0.7):
+    return Shaper(PROFILE, dt=DT, h_ft=h, hdot_fps=hdot, vt_fps=vt, elevator=0.0, throttle=thr)
+
+
+def _profile(target, seconds, *, vs=500 / 60, vc=100.0, h_of=None, sh=None):
+    sh = sh or _shaper()
+    out = []
+    for k in range(int(seconds / DT)):
+        h = sh.state[0] if h_of is None else h_of(k)
+        out.append(sh.shape(target, vs, 180.0, vc, h))
+    return sh, np.array(out)
+
+
+@pytest.mark.parametrize("change", [100.0, 1000.0, -1000.0, 7.0])
+def test_reference_climbs_at_the_selected_speed_and_captures_at_the_acceleration_limit(change):
+    sh, x = _profile(5000.0 + change, 200.0)
+    h, hd, _, mode = x.T
+    a = CAPTURE_FRACTION * PROFILE.shaping.nz_increment_max_g * G_FPS2
+    assert sh.params[ACCEL] == pytest.approx(a)
+    assert h[-1] == 5000.0 + change and hd[-1] == 0.0 and mode[-1] == Mode.HOLD
+    assert np.max(np.abs(hd)) <= 500 / 60 + 1e-12
+    assert np.max(np.abs(np.diff(hd))) <= a * DT * (1 + 1e-9)
+    # The reference never passes its target (but by the discretisation of a short step
+    # whose rate is not on the grid of a dt: measured 8e-6 ft on the 7 ft step).
+    assert np.max(np.sign(change) * (h - 5000.0 - change)) <= 1e-4
+    seen = [Mode(int(m)) for m in mode[np.r_[True, np.diff(mode) != 0]]]
+    if abs(change) >= 100:
+        assert seen == [Mode.CLIMB if change > 0 else Mode.DESCENT, Mode.CAPTURE, Mode.HOLD]
+        # Time-optimal: accelerate, cruise, decelerate: |change| / vs + vs / a in all.
+        t_on = np.flatnonzero(mode == Mode.HOLD)[0] * DT
+        assert t_on == pytest.approx(abs(change) / (500 / 60) + (500 / 60) / a, abs=0.05)
+
+
+def test_speed_protection_gives_way_in_vertical_speed():
+    """Throttle at its limit in a climb: the climb rate shrinks to zero as the airspeed falls
+    through [vc_min, vc_min + band]; nothing of it at idle in a climb or above the band."""
+    g = PROFILE.shaping
+    rates = []
+    for vc in (g.vc_min_kts + 10, g.vc_min_kts + 2.5, g.vc_min_kts - 1):
+        sh = _shaper(thr=PROFILE.throttle_limits[1])
+        _, x = _profile(6000.0, 30.0, vc=vc, sh=sh)
+        rates.append(x[-1, 1])
+        assert (x[-1, 3] == Mode.SPEED) == (vc < g.vc_min_kts + g.protection_band_kts)
+    assert rates[0] == pytest.approx(500 / 60)
+    assert rates[1] == pytest.approx(0.5 * 500 / 60, rel=1e-6)
+    assert rates[2] == 0.0
+    # A reference that runs ahead of an aircraft that cannot climb waits for it.
+    sh = _shaper(thr=PROFILE.throttle_limits[1])
+    _, x = _profile(6000.0, 60.0, h_of=lambda k: 5000.0, sh=sh)
+    assert x[-1, 0] - 5000.0 <= g.lead_max_ft + 1e-6
+
+
+def test_command_rate_limits():
+    sh = _shaper(thr=0.7)
+    el = [sh.limit(-0.3, 1.0) for _ in range(240)]
+    e, t = np.array(el).T
+    g = PROFILE.shaping
+    np.testing.assert_allclose(np.diff(np.r_[0.0, e])[:10], -g.elevator_rate_max_per_s * DT)
+    np.testing.assert_allclose(np.diff(np.r_[0.7, t])[:10], g.throttle_rate_max_per_s * DT)
+    assert e[-1] == -0.3 and t[-1] == 1.0
+    assert math.isnan(sh.limit(math.nan, 0.5)[0])
+
+
+def test_kernels_equal_their_python_source_bit_for_bit():
+    rng = np.random.default_rng(11)
+    a, b = _shaper(), _shaper()
+    for k in range(20000):
+        target = 5000.0 + 500.0 * math.floor(k / 3000) * (-1) ** (k // 6000)
+        vc = 60.0 + 70.0 * rng.random()
+        h = 5000.0 + 300.0 * rng.standard_normal()
+        if k % 4000 == 0:
+            a.state[5] = b.state[5] = PROFILE.throttle_limits[k // 4000 % 2]
+        got = shape_step(a.state, a.params, target, 8.0, 170.0 + k % 50, vc, h)
+        ref = shape_step.py_func(b.state, b.params, target, 8.0, 170.0 + k % 50, vc, h)
+        assert got == ref, k
+        el, thr = rng.normal(0, 0.3), rng.random()
+        assert limit_step(a.state, a.params, el, thr) == limit_step.py_func(b.state, b.params, el, thr)
+    assert np.array_equal(a.state, b.state)
+
+
+def _doc(change, *, controller="fpid-lqr", duration_s=60.0, aircraft="c172p", altitude_ft=5000.0,
+         airspeed_kts=100.0, **extra):
+    doc = {"scenario": {"name": "shaped", "aircraft": aircraft, "controller": controller,
+                        "duration_s": duration_s, "seed": 1},
+           "trim": {"altitude_ft": altitude_ft, "airspeed_kts": airspeed_kts},
+           "reference": [{"signal": "h_ft", "kind": "step", "t_s": 5.0, "change": change, **extra}]}
+    return doc
+
+
+def test_paper_scenarios_keep_the_raw_reference():
+    for path in (REPO / "scenarios" / "paper").glob("*.toml"):
+        assert load_scenario(path).shaping == "none", path.name
+    s = scenario_from_dict(_doc(100.0), source="<new>")
+    assert s.shaping == "autopilot"
+
+
+def test_shaped_step_logs_its_modes(tmp_path):
+    from autopilot.logread import read_run_log
+
+    r = run_scenario(scenario_from_dict(_doc(300.0, duration_s=70.0), source="<t>"),
+                     log_path=tmp_path / "s.mcap")
+    d = r.data
+    assert np.all(d["h_ref_ft"][d["t_s"] >= 5.0] == r.trim.h_ft + 300.0)   # the target
+    assert np.max(np.abs(np.diff(d["h_shaped_ft"]))) <= 500 / 60 * DT + 1e-9
+    modes = [e.detail for e in read_run_log(r.log).events if e.kind == "mode"]
+    assert modes == ["hold", "climb", "capture", "hold"]
+
+
+BAD = [
+    ({"vs_fpm": 0.0}, r"reference\[0\]\.vs_fpm = 0\.0: expected a number greater than 0"),
+    ({"vs_fpm": -300.0}, r"reference\[0\]\.vs_fpm = -300\.0: expected a number greater than 0"),
+    ({"vs_fpm": 1500.0}, r"reference\[0\]\.vs_fpm = 1500\.0: expected at most the c172p profile's "
+                         r"shaping\.climb_max_fpm = 1000"),
+]
+
+
+@pytest.mark.parametrize("extra,message", BAD)
+def test_bad_vertical_speed_is_one_line_and_exit_2(tmp_path, extra, message):
+    import tomllib  # noqa: F401 - the file is written by hand below
+
+    f = tmp_path / "bad.toml"
+    key, value = next(iter(extra.items()))
+    f.write_text("[scenario]\nname = 'x'\nduration_s = 20.0\n[trim]\naltitude_ft = 5000.0\n"
+                 "airspeed_kts = 100.0\n[[reference]]\nsignal = 'h_ft'\nkind = 'step'\n"
+                 f"t_s = 5.0\nchange = 100.0\n{key} = {value!r}\n")
+    p = run_cli("run", str(f), "--out", str(tmp_path / "x.mcap"))
+    assert p.returncode == 2, p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1
+    import re
+
+    assert re.search(message, p.stderr), p.stderr
+    assert not (tmp_path / "x.mcap").exists()
+
+
+PROFILE_BAD = [
+    ("[shaping]\nnz_increment_max_g = 0.0\n", r"shaping\.nz_increment_max_g = 0\.0: expected a number greater than 0"),
+    ("[shaping]\nnz_increment_max_g = 1.5\n", r"shaping\.nz_increment_max_g = 1\.5: expected a number <= 1"),
+    ("[shaping]\nelevator_rate_max_per_s = 0.0\n", r"shaping\.elevator_rate_max_per_s = 0\.0"),
+    ("[shaping]\nthrottle_rate_max_per_s = -1.0\n", r"shaping\.throttle_rate_max_per_s = -1\.0"),
+]
+
+
+@pytest.mark.parametrize("table,message", PROFILE_BAD)
+def test_bad_shaping_limits_are_one_line(tmp_path, table, message):
+    text = (REPO / "aircraft" / "c172p.toml").read_text()
+    start = text.index("[shaping]")
+    end = text.index("\n[", start + 1)
+    prof = tmp_path / "c172p-bad.toml"
+    prof.write_text(text[:start] + table + text[end:])
+    with pytest.raises(ConfigError, match=message):
+        load_profile(prof)
+
+
+def test_unknown_shaping_is_one_line(tmp_path):
+    f = tmp_path / "bad.toml"
+    f.write_text("[scenario]\nname = 'x'\nduration_s = 20.0\nshaping = 'smooth'\n[trim]\n"
+                 "altitude_ft = 5000.0\nairspeed_kts = 100.0\n")
+    p = run_cli("run", str(f))
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1
+    assert "scenario.shaping = 'smooth': expected one of 'autopilot', 'none'" in p.stderr
