@@ -6,12 +6,14 @@ import argparse
 import json
 import logging
 import math
+import signal
 import sys
+import threading
 
 import numpy as np
 
 from autopilot.campaign import add_campaign_parser
-from autopilot.errors import AutopilotError
+from autopilot.errors import AutopilotError, Terminated, interruption
 from autopilot.replay import add_replay_parser
 
 __all__ = ["main"]
@@ -142,18 +144,27 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _raise_terminated(signum, frame) -> None:
+    # A SIGTERM (batch system, `kill`) unwinds like a Ctrl-C: the run logs how it ended,
+    # the writer finishes the log and the temporary JSBSim folders are removed.
+    raise Terminated
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.ERROR + 10,
                         format="%(name)s: %(message)s", stream=sys.stderr)
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _raise_terminated)
     try:
         return args.func(args)
     except AutopilotError as exc:
         print(f"autopilot: error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("autopilot: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        name = interruption(exc)
+        print(f"autopilot: interrupted ({name})", file=sys.stderr)
+        return 128 + getattr(signal, name)
     except BrokenPipeError:
         # `autopilot trim | head`: the reader left; say nothing more, like any Unix tool.
         import os

@@ -7,6 +7,8 @@ __all__ = [
     "EstimatorError",
     "LogError",
     "CampaignError",
+    "Terminated",
+    "interruption",
 ]
 
 
@@ -35,3 +37,15 @@ class LogError(AutopilotError, ValueError):
 
 class CampaignError(AutopilotError, RuntimeError):
     """A campaign cannot run (bad directory, cluster unreachable)."""
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised by the command line's handler so that a run stops like a Ctrl-C:
+    the frame loop logs how it ended and the writer finishes the log."""
+
+    signal_name = "SIGTERM"
+
+
+def interruption(exc: BaseException) -> str:
+    """The signal behind a KeyboardInterrupt: ``"SIGTERM"`` for `Terminated`, else ``"SIGINT"``."""
+    return getattr(exc, "signal_name", "SIGINT")

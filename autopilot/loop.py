@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from autopilot.controllers.autopilots import GAIN_FIELDS, JSBSimAltitudeHold, build_autopilot
-from autopilot.errors import EstimatorError
+from autopilot.errors import EstimatorError, interruption
 from autopilot.log import RunLogWriter
 from autopilot.metrics import RunMetrics
 from autopilot.plant.linearise import LongitudinalModel, linearise
@@ -359,6 +359,10 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0) -> RunResult:
             k = n
         if writer is not None and terminated is not None:
             writer.event(t_ns[min(k, n - 1)], "terminated", terminated)
+    except KeyboardInterrupt as exc:   # Ctrl-C, or SIGTERM through the CLI's handler
+        if writer is not None:
+            writer.event(t_ns[min(k, n - 1)] if n else 0, "interrupted", interruption(exc))
+        raise
     finally:
         if writer is not None:
             writer.finish()

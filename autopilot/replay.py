@@ -44,6 +44,8 @@ __all__ = [
     "FrameDifference",
     "ResimResult",
     "command_limits",
+    "log_termination",
+    "interrupted_frame",
     "frame_metrics",
     "logged_command_limits",
     "frame_columns",
@@ -141,6 +143,25 @@ def logged_command_limits(log: RunLog) -> dict[str, tuple[float, float]]:
 
 
 # --------------------------------------------------------------------------- frames
+
+
+def log_termination(log: RunLog) -> str | None:
+    """How the logged run ended early: a ``terminated`` event's reason, or
+    ``"interrupted (SIGINT)"`` for a run stopped by a signal; None when it ran to the end."""
+    for e in log.events:
+        if e.kind == "terminated":
+            return e.detail
+        if e.kind == "interrupted":
+            return f"interrupted ({e.detail})"
+    return None
+
+
+def interrupted_frame(log: RunLog) -> int | None:
+    """Frame index at which the run was interrupted (its ``interrupted`` event), or None."""
+    for e in log.events:
+        if e.kind == "interrupted":
+            return int(round(e.t_s / _frame_dt(log)))
+    return None
 
 
 def _meta(log: RunLog, key: str) -> str:
@@ -350,7 +371,7 @@ def replay_log(path: str | os.PathLike) -> ReplayResult:
     wall0 = time.perf_counter()
     log = read_run_log(path, required_topics=(FRAME_TOPIC,))
     data = frame_columns(log)
-    terminated = next((e.detail for e in log.events if e.kind == "terminated"), None)
+    terminated = log_termination(log)
     try:
         metrics = frame_metrics(data, commands=logged_command_limits(log))
     except (ConfigError, LogError):
@@ -477,6 +498,11 @@ def compare_logs(logged: RunLog, resim: RunLog) -> FrameDifference | None:
     """
     dt = _frame_dt(logged)
     n_frames = logged.frames if logged.truncated else None
+    stop = interrupted_frame(logged)
+    if stop is not None:
+        # Frames before the one the signal landed in are whole; that one may be half logged,
+        # and the re-simulation flies on past it: compare up to the interruption.
+        n_frames = stop if n_frames is None else min(n_frames, stop)
     found: list[tuple[int, int, FrameDifference]] = []
     topics = list(logged.topics) + [t for t in resim.topics if t not in logged.topics]
     for order, topic in enumerate(topics):
@@ -489,8 +515,13 @@ def compare_logs(logged: RunLog, resim: RunLog) -> FrameDifference | None:
         if d is not None:
             found.append((d.frame, order, d))
     last = logged.last_t_s if logged.truncated else None
-    ea = [e for e in logged.events if last is None or e.t_s <= last]
-    eb = [e for e in resim.events if last is None or e.t_s <= last]
+
+    def kept(e) -> bool:
+        return ((last is None or e.t_s <= last) and e.kind != "interrupted"
+                and (stop is None or int(round(e.t_s / dt)) < n_frames))
+
+    ea = [e for e in logged.events if kept(e)]
+    eb = [e for e in resim.events if kept(e)]
     for i in range(max(len(ea), len(eb))):
         x = ea[i] if i < len(ea) else None
         y = eb[i] if i < len(eb) else None
@@ -531,12 +562,18 @@ class ResimResult:
     frames_compared: int
     topics: tuple[str, ...]
     warnings: tuple[str, ...] = ()
+    interrupted: str | None = None
+    """``"interrupted (SIGINT)"`` when the logged run was stopped by a signal: the frames
+    before the interruption were compared, the rest was never logged."""
 
     def as_dict(self) -> dict[str, Any]:
-        return {"identical": self.identical,
-                "difference": self.difference.as_dict() if self.difference else None,
-                "frames_compared": self.frames_compared, "topics": list(self.topics),
-                "warnings": list(self.warnings)}
+        d = {"identical": self.identical,
+             "difference": self.difference.as_dict() if self.difference else None,
+             "frames_compared": self.frames_compared, "topics": list(self.topics),
+             "warnings": list(self.warnings)}
+        if self.interrupted is not None:
+            d["interrupted"] = self.interrupted
+        return d
 
 
 def _version_warnings(log: RunLog) -> list[str]:
@@ -599,8 +636,11 @@ def resimulate(path: str | os.PathLike, *, log: RunLog | None = None) -> ResimRe
         run_scenario(s, log_path=Path(tmp) / "resim.mcap")
         again = read_run_log(Path(tmp) / "resim.mcap", required_topics=(FRAME_TOPIC,))
     diff = compare_logs(log, again)
-    return ResimResult(identical=diff is None, difference=diff, frames_compared=log.frames,
-                       topics=tuple(log.topics), warnings=tuple(warnings))
+    stop = interrupted_frame(log)
+    frames = log.frames if stop is None else min(log.frames, stop)
+    return ResimResult(identical=diff is None, difference=diff, frames_compared=frames,
+                       topics=tuple(log.topics), warnings=tuple(warnings),
+                       interrupted=log_termination(log) if stop is not None else None)
 
 
 # --------------------------------------------------------------------------- command line
@@ -681,14 +721,20 @@ def _replay_resim(a: argparse.Namespace) -> int:
     log = read_run_log(a.log, required_topics=(FRAME_TOPIC,))
     if log.truncated:
         _warn(f"run log '{a.log}' is truncated: comparing the {log.frames} frames it holds")
+    stop = interrupted_frame(log)
+    if stop is not None:
+        _warn(f"run log '{a.log}' records a run {log_termination(log)} at frame {stop}: "
+              f"comparing the {min(stop, log.frames)} frames before the interruption")
     res = resimulate(a.log, log=log)
     for w in res.warnings:
         _warn(w)
     if a.json:
         print(json.dumps(res.as_dict(), allow_nan=False))
     elif res.identical:
+        upto = (f" (up to the interruption: the run was {res.interrupted})"
+                if res.interrupted else "")
         print(f"identical: {res.frames_compared} frames of {', '.join(res.topics)} and "
-              f"{EVENTS_TOPIC} re-simulated bit for bit")
+              f"{EVENTS_TOPIC} re-simulated bit for bit{upto}")
     else:
         print(res.difference.describe())
     return 0 if res.identical else 1

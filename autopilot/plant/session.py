@@ -122,6 +122,13 @@ class JSBSimSession:
         self.rate_hz = float(rate_hz)
         self.dt_s = 1.0 / self.rate_hz
         self.workdir = tempfile.mkdtemp(prefix="autopilot-jsbsim-")
+        try:
+            self._load(profile, seed)
+        except BaseException:   # a Ctrl-C or SIGTERM while JSBSim loads: no folder left behind
+            shutil.rmtree(self.workdir, ignore_errors=True)
+            raise
+
+    def _load(self, profile: AircraftProfile, seed: int | None) -> None:
         fdm = jsbsim.FGFDMExec(None)
         fdm.set_debug_level(0)
         fdm.set_output_path(self.workdir)
@@ -135,7 +142,6 @@ class JSBSimSession:
         finally:
             os.chdir(cwd)
         if not ok:
-            shutil.rmtree(self.workdir, ignore_errors=True)
             raise ConfigError(f"{profile.path}: aircraft.model = {profile.model!r}: "
                               f"JSBSim has no such aircraft in {jsbsim.get_default_root_dir()}")
         fdm.disable_output()
