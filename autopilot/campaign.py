@@ -645,6 +645,9 @@ def _cmd_campaign(a) -> int:
     from autopilot.campaign_summary import format_summary
 
     out = Path(a.out) if a.out else Path("runs") / Path(a.campaign).stem
+    from autopilot.outputs import check_folder
+
+    check_folder("--out" if a.out else "--out (default)", out)
 
     def _terminate(signum, frame):   # a batch system's SIGTERM stops like Ctrl-C
         raise KeyboardInterrupt

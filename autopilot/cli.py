@@ -82,13 +82,27 @@ def _cmd_trim(a) -> int:
     return 0
 
 
+def _check_run_outputs(a, s) -> str:
+    """The log path, with it and --plot checked before the flight (never onto an input)."""
+    from autopilot.loop import default_log_path
+    from autopilot.outputs import check_outputs
+    from autopilot.profile import load_profile
+
+    out = a.out if a.out is not None else str(default_log_path(s, a.controller or s.controller))
+    what = "--out" if a.out is not None else "--out (default)"
+    check_outputs({what: out, "--plot": a.plot},
+                  inputs=[a.scenario, load_profile(s.aircraft).path])
+    return out
+
+
 def _cmd_run(a) -> int:
     from autopilot.loop import run_scenario
     from autopilot.metrics import format_metrics_table
     from autopilot.scenario import load_scenario
 
     s = load_scenario(a.scenario)
-    r = run_scenario(s, controller=a.controller, estimator=a.estimator, log_path=a.out)
+    out = _check_run_outputs(a, s)
+    r = run_scenario(s, controller=a.controller, estimator=a.estimator, log_path=out)
     if a.plot:
         from autopilot.plot import plot_run
         plot_run(r.data, title=f"{r.scenario} ({r.controller}, {r.aircraft})", path=a.plot)

@@ -741,6 +741,10 @@ def _replay_resim(a: argparse.Namespace) -> int:
 
 
 def _cmd_replay(a: argparse.Namespace) -> int:
+    from autopilot.outputs import check_outputs
+
+    check_outputs({"--plot": a.plot, "--csv": a.csv},
+                  inputs=[a.log, *(a.compare or ())])
     if a.compare:
         if a.log is not None:
             raise ConfigError("replay: give one log, or two after --compare, not both")
