@@ -3,8 +3,12 @@
 from __future__ import annotations
 
 import enum
+import errno
+import fcntl
 import json
+import os
 import re
+import stat
 import struct
 import tempfile
 import time
@@ -278,6 +282,42 @@ def _check_time(t_ns: object) -> None:
         )
 
 
+def _open_exclusive(path: Path) -> Any:
+    """Open `path` for a new log, holding an exclusive lock on it until the file is closed.
+
+    Never follows a symbolic link and never opens a FIFO or device for writing (it would
+    block, or write into something that is not a file); a second writer of the same path
+    is refused while the first holds the lock, so a log is never a splice of two runs. The
+    file is emptied only once the lock is held.
+    """
+    flags = os.O_WRONLY | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC
+    try:
+        fd = os.open(path, flags, 0o666)
+    except OSError as err:
+        if err.errno == errno.ELOOP:
+            raise LogError(f"cannot create run log '{path}': it is a symbolic link; "
+                           "expected a regular file or a new name") from None
+        if err.errno == errno.ENXIO:
+            raise LogError(f"cannot create run log '{path}': it is a FIFO; "
+                           "expected a regular file or a new name") from None
+        raise LogError(f"cannot create run log '{path}': {err.strerror}") from None
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise LogError(f"cannot create run log '{path}': it is not a regular file "
+                           "(a FIFO, socket or device); expected a regular file or a new name")
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise LogError(f"cannot create run log '{path}': another run is writing it; "
+                           "expected an --out no other run is using") from None
+        os.ftruncate(fd, 0)
+        fcntl.fcntl(fd, fcntl.F_SETFL, fcntl.fcntl(fd, fcntl.F_GETFL) & ~os.O_NONBLOCK)
+        return os.fdopen(fd, "wb")
+    except BaseException:
+        os.close(fd)
+        raise
+
+
 def _record(record: Any) -> bytes:
     builder = RecordBuilder()
     record.write(builder)
@@ -302,7 +342,8 @@ class RunLogWriter:
     Parameters
     ----------
     path : str or Path
-        File to create (overwritten if it exists).
+        File to create (overwritten if it exists and no other writer holds it; a symbolic
+        link, FIFO or device is refused).
     topics : Mapping[str, Sequence[str]]
         Topic name -> ordered float64 field names. Topic ids are 1, 2, ... in this order.
     metadata : Mapping[str, str], optional
@@ -387,10 +428,7 @@ class RunLogWriter:
         self._channels: list[Channel] = []
         self._finished = False
 
-        try:
-            self._file = open(self._path, "wb")
-        except OSError as err:
-            raise LogError(f"cannot create run log '{path}': {err.strerror}") from None
+        self._file = _open_exclusive(self._path)
         try:
             self._write_start(checked, run_metadata, blobs)
         except BaseException:

@@ -131,3 +131,19 @@ def test_run_from_an_unwritable_folder_refuses_the_default_path_before_flying():
     (line,) = p.stderr.splitlines()
     assert line.startswith("autopilot: error: --out (default) = 'runs/altitude_step-fpid-lqr-seed1.mcap'")
     assert "cannot create folder 'runs'" in line
+
+
+def test_a_log_another_run_is_writing_is_refused(tmp_path, scenario, capsys):
+    p = tmp_path / "busy.mcap"
+    with RunLogWriter(p, topics={"/frame": ("h_ft",)}) as first:
+        first.write(1, 0, (1.0,))
+        with pytest.raises(LogError, match="another run is writing it"):
+            RunLogWriter(p, topics={"/frame": ("h_ft",)})
+        rc = main(["run", str(scenario), "--out", str(p)])
+        _one_line(capsys, rc, r"--out = .*busy\.mcap'.*another run is writing it")
+        with pytest.raises(ConfigError, match="another run is writing it"):
+            check_outputs({"--out": p})
+    from autopilot.logread import read_run_log
+
+    log = read_run_log(p)   # the first run's log is whole: no splice
+    assert log.frames == 1 and not log.truncated
