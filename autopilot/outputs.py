@@ -29,7 +29,8 @@ def _same(a: Path, b: Path) -> bool:
     return os.path.realpath(a) == os.path.realpath(b)
 
 
-def _writable_folder(what: str, path: Path, folder: Path, *, create: bool = True) -> None:
+def _writable_folder(what: str, path: Path, folder: Path, *, create: bool = True,
+                     noun: str | None = None) -> None:
     """Raise unless `folder` exists (or, with `create`, can be made) as a folder a file can be
     created in: probed by creating a file, since permission bits say nothing to root or /proc."""
     probe = folder
@@ -39,8 +40,9 @@ def _writable_folder(what: str, path: Path, folder: Path, *, create: bool = True
         probe = probe.parent
     if probe.exists() and not probe.is_dir():
         raise ConfigError(f"{what} = {str(path)!r}: {str(probe)!r} is a file, expected a folder")
-    if not create and not folder.is_dir():
-        raise ConfigError(f"{what} = {str(path)!r}: folder {str(folder)!r} does not exist")
+    if not create and not folder.is_dir():   # the words of write_csv's and the plot's own check
+        raise ConfigError(f"{what} = {str(path)!r}: {noun or 'output'} path {str(path)!r}: "
+                          f"folder {str(folder)!r} does not exist")
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as err:
@@ -91,7 +93,8 @@ def _text(what: str, path: str | os.PathLike) -> str:
 
 
 def check_output(what: str, path: str | os.PathLike, *, inputs: Iterable[str | os.PathLike] = (),
-                 suffix: str | None = None, create_folder: bool = True) -> Path:
+                 suffix: str | None = None, create_folder: bool = True,
+                 noun: str | None = None) -> Path:
     """Check one output file path before anything is written.
 
     Parameters
@@ -141,12 +144,12 @@ def check_output(what: str, path: str | os.PathLike, *, inputs: Iterable[str | o
             raise ConfigError(f"{what} = {str(p)!r}: is not a regular file (a FIFO, socket or "
                               "device); expected a regular file or a new name")
         _not_locked(what, p)
-    _writable_folder(what, p, p.parent, create=create_folder)
+    _writable_folder(what, p, p.parent, create=create_folder, noun=noun)
     return p
 
 
-_KINDS = {"--plot": {"suffix": ".png", "create_folder": False},
-          "--csv": {"create_folder": False}}
+_KINDS = {"--plot": {"suffix": ".png", "create_folder": False, "noun": "plot"},
+          "--csv": {"create_folder": False, "noun": "csv"}}
 
 
 def check_outputs(outputs: Mapping[str, str | os.PathLike | None], *,
