@@ -38,6 +38,7 @@ import numpy as np
 
 from autopilot.config import Field, Table, check_table, fail, load_toml
 from autopilot.errors import ConfigError
+from autopilot.outputs import json_text
 from autopilot.scenario import (Scenario, apply_overrides, check_altitude_references, load_scenario,
                                 scenario_from_dict)
 
@@ -629,7 +630,7 @@ def _cmd_campaign(a) -> int:
                 "axes": {ax.name: len(ax.values) for ax in camp.axes},
                 "vary": [v.key for v in camp.vary]}
         if a.json:
-            print(json.dumps(info))
+            print(json_text(info))
         else:
             axes = " x ".join(f"{ax.name} ({len(ax.values)})" for ax in camp.axes) or "no axes"
             print(f"{camp.source}: {len(camp.runs)} runs = {camp.grid_points} grid points "
@@ -665,7 +666,7 @@ def _cmd_campaign(a) -> int:
               f"--resume", file=sys.stderr)
         return 130
     if a.json:
-        print(json.dumps(report.summary, allow_nan=False))
+        print(json_text(report.summary))
     else:
         print(format_summary(report.summary))
     return 0

@@ -25,6 +25,7 @@ import numpy as np
 
 from autopilot.campaign import Campaign
 from autopilot.campaign_worker import METRIC_COLUMNS, SIGNALS
+from autopilot.outputs import json_text
 
 __all__ = ["summarize", "group_stats", "format_summary", "SUMMARY_METRICS", "BOX_PLOT",
            "map_plot_name"]
@@ -125,7 +126,7 @@ def summarize(campaign: Campaign, rows: Sequence[Mapping[str, str]], *, out: str
         if _map_plot(rows, campaign.map_metric, out / name):
             summary["plots"].append(name)
         tmp = out / "summary.json.tmp"
-        tmp.write_text(json.dumps(summary, indent=1, allow_nan=False) + "\n", encoding="utf-8")
+        tmp.write_text(json_text(summary, indent=1) + "\n", encoding="utf-8")
         tmp.replace(out / "summary.json")
     return summary
 

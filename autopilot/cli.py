@@ -6,6 +6,7 @@ import argparse
 import json
 import logging
 import math
+import os
 import signal
 import sys
 import threading
@@ -14,6 +15,7 @@ import numpy as np
 
 from autopilot.campaign import add_campaign_parser
 from autopilot.errors import AutopilotError, Terminated, interruption
+from autopilot.outputs import json_text
 from autopilot.replay import add_replay_parser
 
 __all__ = ["main"]
@@ -31,6 +33,23 @@ def _finite_float(text: str) -> float:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
     if not math.isfinite(v):
         raise argparse.ArgumentTypeError(f"{text!r}: expected a finite number")
+    return v
+
+
+def _bench_seconds(text: str) -> float:
+    v = _finite_float(text)
+    if v < 0.1:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected at least 0.1 simulated seconds")
+    return v
+
+
+def _at_least_one(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected at least 1")
     return v
 
 
@@ -61,7 +80,7 @@ def _cmd_trim(a) -> int:
                          for k, v in modes.items()},
                "controllability_rank": m.controllability_rank,
                "observability_rank": m.observability_rank}
-        print(json.dumps(out))
+        print(json_text(out))
         return 0
     np.set_printoptions(precision=5, suppress=False, linewidth=120)
     print(f"{profile.name} trimmed at {a.altitude_ft:g} ft, {a.airspeed_kts:g} KCAS "
@@ -109,7 +128,7 @@ def _cmd_run(a) -> int:
     if a.json:
         d = r.as_dict()
         d["plot"] = a.plot
-        print(json.dumps(d, allow_nan=False))
+        print(json_text(d))
         return 0
     print(f"{r.scenario}: {r.controller} on {r.aircraft}, estimator {r.estimator}, seed {r.seed}")
     print(f"  {r.frames} frames, {r.sim_time_s:.2f} s simulated in {r.wall_time_s:.2f} s; "
@@ -152,8 +171,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_campaign_parser(sub)
 
     b = sub.add_parser("bench", help="raw JSBSim stepping against the closed loop, as a ratio")
-    b.add_argument("--seconds", type=_finite_float, default=30.0, help="simulated seconds per measurement")
-    b.add_argument("--repeats", type=int, default=3)
+    b.add_argument("--seconds", type=_bench_seconds, default=30.0, help="simulated seconds per measurement")
+    b.add_argument("--repeats", type=_at_least_one, default=3)
     b.set_defaults(func=_cmd_bench)
     return p
 
@@ -164,7 +183,23 @@ def _raise_terminated(signum, frame) -> None:
     raise Terminated
 
 
+def _closed(fd: int) -> bool:
+    try:
+        os.fstat(fd)
+    except OSError:
+        return True
+    return False
+
+
 def main(argv: list[str] | None = None) -> int:
+    out_closed, err_closed = _closed(1), _closed(2)
+    if out_closed or err_closed:
+        # `autopilot run S.toml >&-`: JSBSim's output capture duplicates fds 1 and 2, and the
+        # results go to stdout. Say so on whichever is open, before anything is flown.
+        if not err_closed:
+            print("autopilot: error: stdout is closed; expected somewhere to write the "
+                  "results (redirect it, e.g. >/dev/null)", file=sys.stderr)
+        return 2
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.ERROR + 10,
                         format="%(name)s: %(message)s", stream=sys.stderr)

@@ -51,9 +51,25 @@ def fail(source: str, key: str, value: Any, expected: str) -> ConfigError:
     return ConfigError(f"{source}: {key} = {value!r}: expected {expected}")
 
 
+MAX_DEPTH = 32
+"""Deepest nesting of tables and arrays a document may have (the shipped ones use 4)."""
+
+
+def _depth(value: Any, level: int = 0) -> int:
+    if level > MAX_DEPTH:
+        return level
+    if isinstance(value, Mapping):
+        return max((_depth(v, level + 1) for v in value.values()), default=level + 1)
+    if isinstance(value, list):
+        return max((_depth(v, level + 1) for v in value), default=level + 1)
+    return level
+
+
 def load_toml(path: str | Path) -> tuple[dict[str, Any], str]:
     """Read a TOML file; return (document, text). Errors name the file and the TOML problem."""
     p = Path(path)
+    if "\x00" in str(p):
+        raise ConfigError(f"{str(p)!r}: a path cannot hold a NUL byte")
     try:
         text = p.read_text(encoding="utf-8")
     except FileNotFoundError:
@@ -63,9 +79,17 @@ def load_toml(path: str | Path) -> tuple[dict[str, Any], str]:
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{p}: cannot read: {exc}") from None
     try:
-        return tomllib.loads(text), text
+        doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+    except RecursionError:
+        # tomllib parses nested arrays and inline tables recursively: 500 levels overflow it.
+        raise ConfigError(f"{p}: arrays or inline tables nested too deep to read "
+                          f"(expected at most {MAX_DEPTH} levels)") from None
+    if _depth(doc) > MAX_DEPTH:   # parsed, but deep enough to overflow what walks it later
+        raise ConfigError(f"{p}: tables or arrays nested more than {MAX_DEPTH} levels deep; "
+                          f"expected the flat tables of the schema")
+    return doc, text
 
 
 def _kind_name(kind: type) -> str:

@@ -65,7 +65,7 @@ class RunResult:
     sim_time_s: float
     terminated: str | None
     log: str | None
-    metrics: RunMetrics
+    metrics: RunMetrics | None   # None under 3 frames (frame_metrics)
     trim: TrimPoint
     wall_time_s: float
     data: dict = field(repr=False, default_factory=dict)
@@ -75,7 +75,8 @@ class RunResult:
                 "estimator": self.estimator, "aircraft": self.aircraft, "seed": self.seed,
                 "frames": self.frames, "sim_time_s": self.sim_time_s,
                 "terminated": self.terminated, "log": self.log,
-                "metrics": self.metrics.to_dict(), "wall_time_s": self.wall_time_s}
+                "metrics": self.metrics.to_dict() if self.metrics is not None else None,
+                "wall_time_s": self.wall_time_s}
 
 
 def reference_schedule(s: Scenario, t0: TrimPoint, n: int, dt: float) -> tuple[list[float], list[float]]:

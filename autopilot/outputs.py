@@ -9,15 +9,20 @@ overwritten, or a symlink, FIFO or device replaced by a file.
 from __future__ import annotations
 
 import fcntl
+import json
+import math
 import os
 import stat
 import tempfile
 from collections.abc import Iterable, Mapping
 from pathlib import Path
+from typing import Any
+
+import numpy as np
 
 from autopilot.errors import ConfigError
 
-__all__ = ["check_output", "check_outputs", "check_folder"]
+__all__ = ["check_output", "check_outputs", "check_folder", "finite_json", "json_text"]
 
 
 def _same(a: Path, b: Path) -> bool:
@@ -170,3 +175,25 @@ def check_outputs(outputs: Mapping[str, str | os.PathLike | None], *,
                 raise ConfigError(f"{what} = {str(p)!r}: is also the {other} file; expected "
                                   "two different files")
         seen[what] = p
+
+
+def finite_json(value: Any) -> Any:
+    """`value` with every non-finite float (inf, -inf, NaN) replaced by None, recursively.
+
+    JSON has no infinity: a metric that is infinite (an overshoot over a zero step, a ratio
+    over nothing) is "not measurable", which the documents already write as null.
+    """
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, Mapping):
+        return {k: finite_json(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [finite_json(v) for v in value]
+    if isinstance(value, np.generic):
+        return finite_json(value.item())
+    return value
+
+
+def json_text(value: Any, **kwargs: Any) -> str:
+    """``json.dumps`` of `finite_json(value)`: always valid JSON (allow_nan=False holds)."""
+    return json.dumps(finite_json(value), allow_nan=False, **kwargs)

@@ -103,7 +103,7 @@ class DualLQRFuzzyPID(_Base):
         self.spd = _loop(g["airspeed"], fuzzy=fuzzy, dt=dt, name=f"{self.name} airspeed", tau_d=0.5)
         self._dem_step = g["airspeed"].rate_limit * dt
         self._vt_dem = model.trim.vt_fps
-        self.design: LQRDesign = design_inner_loop(model, profile.lqr_q, profile.lqr_r)
+        self.design: LQRDesign = _design(profile, model)
         t = model.trim
         self.u0, self.w0, self.th0 = t.u_fps, t.w_fps, t.theta_rad
         self.thr0 = t.throttle
@@ -238,6 +238,22 @@ class JSBSimAltitudeHold(_Base):
         return (0.0, min(max(thr, self.thr_min), self.thr_max)) + self.gains()
 
     step_reference = step
+
+
+def _design(profile, model) -> LQRDesign:
+    """The LQR of the profile's weights; a Riccati solve that fails names the profile and weights."""
+    import warnings
+
+    try:
+        with warnings.catch_warnings(), np.errstate(all="ignore"):
+            warnings.simplefilter("ignore")   # the failure is said once, below
+            return design_inner_loop(model, profile.lqr_q, profile.lqr_r)
+    except Exception as exc:   # control/slycot/scipy raise their own types (ValueError, LinAlgError)
+        why = " ".join(str(exc).split()) or type(exc).__name__
+        raise ConfigError(f"{profile.path}: lqr.q = {list(profile.lqr_q)!r}, lqr.r = "
+                          f"{list(profile.lqr_r)!r}: the LQR cannot be designed with these weights "
+                          f"at this trim ({why}); expected weights that give a stabilising "
+                          "solution (q >= 0 with the states observable through it, r > 0)") from None
 
 
 def build_autopilot(name: str, profile: AircraftProfile, model: LongitudinalModel, *, dt: float):
