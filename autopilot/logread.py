@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import struct
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
@@ -12,7 +13,7 @@ from types import MappingProxyType
 from typing import Any
 
 import numpy as np
-from mcap.exceptions import McapError, RecordLengthLimitExceeded
+from mcap.exceptions import EndOfFile, McapError, RecordLengthLimitExceeded
 from mcap.records import (
     Attachment,
     Channel,
@@ -30,7 +31,8 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from autopilot.errors import LogError
 from autopilot.log import EVENTS_TOPIC, LOG_FORMAT_VERSION, MAGIC, METADATA_NAME
 
-__all__ = ["TopicData", "LogEvent", "RunLog", "read_run_log", "parse_ros2msg_fields"]
+__all__ = ["TopicData", "LogEvent", "RunLog", "read_run_log", "parse_ros2msg_fields", "time_base",
+           "frame_clock_ns"]
 
 _CDR_LE = np.array([0x00, 0x01, 0x00, 0x00], dtype=np.uint8)
 _TEXT_TYPES = ("application/toml", "text/")
@@ -129,6 +131,12 @@ class RunLog:
     frames: int
     chunks: int
     last_t_s: float | None
+    rate_hz: float | None = None
+    """The frame rate, Hz: the metadata's ``rate_hz`` checked against the frame topic's log
+    times (integer ns in every message); from the times when the two disagree."""
+    damaged: str | None = None
+    """Why the log is damaged (a chunk or record that does not read, a time base that
+    disagrees with the metadata), or None; what came before the damage is here."""
 
     def __getitem__(self, topic: str) -> TopicData:
         try:
@@ -211,7 +219,12 @@ def _topic_data(path: Path, channel: Channel, schema: Schema | None, parts: _Col
     topic = channel.topic
     if schema is None or schema.encoding != SchemaEncoding.ROS2:
         raise LogError(f"topic {topic!r} of '{path}' has no ros2msg schema")
-    fields = parse_ros2msg_fields(schema.data.decode("utf-8"), topic=topic)
+    try:
+        text = schema.data.decode("utf-8")
+    except UnicodeDecodeError:
+        raise LogError(f"run log '{path}' is damaged: the schema of topic {topic!r} is not "
+                       "UTF-8 text") from None
+    fields = parse_ros2msg_fields(text, topic=topic)
     size = 4 + 8 * len(fields)
     data = parts.data[channel.id]
     bad = next((d for d in data if len(d) != size), None)
@@ -270,6 +283,8 @@ def read_run_log(path: str | Path, *, required_topics: Iterable[str] = ()) -> Ru
     path = Path(path)
     if isinstance(required_topics, str):
         required_topics = [required_topics]
+    if "\x00" in str(path):
+        raise LogError(f"run log {str(path)!r}: a path cannot hold a NUL byte")
     try:
         blob = path.read_bytes()
     except FileNotFoundError:
@@ -292,25 +307,40 @@ def read_run_log(path: str | Path, *, required_topics: Iterable[str] = ()) -> Ru
     statistics: Statistics | None = None
     chunks = 0
     truncated = True
-    records = StreamReader(io.BytesIO(blob), emit_chunks=True).records
+    damaged: str | None = None
+    stream = io.BytesIO(blob)
+    records = StreamReader(stream, emit_chunks=True).records
     while True:
         # The torn end of a killed writer shows up as EndOfFile or a short struct read:
         # everything before it is whole (a chunk is yielded only once all its bytes are in).
+        # Anything else (a record that does not parse, text that is not UTF-8, a length
+        # that runs off the end of a file whose footer is intact) is damage: what came
+        # before it is kept and the log is marked damaged.
+        at = stream.tell()
         try:
             record = next(records)
         except StopIteration:
             break
         except RecordLengthLimitExceeded as err:
-            raise LogError(f"'{path}' is not a valid MCAP file: {err}") from None
-        except (McapError, struct.error):
+            if metadata is None:
+                raise LogError(f"'{path}' is not a valid MCAP file: {err}") from None
+            damaged = f"a record at byte {at} does not parse ({err})"
+            break
+        except (McapError, struct.error, UnicodeDecodeError, ValueError) as err:
+            torn = isinstance(err, (EndOfFile, struct.error)) and not blob.endswith(MAGIC)
+            if not torn:
+                damaged = f"a record at byte {at} does not parse ({' '.join(str(err).split())})"
             break
         if isinstance(record, Chunk):
             try:
-                inner = breakup_chunk(record, validate_crc=True)
+                inner = list(breakup_chunk(record, validate_crc=True))
             except Exception as err:  # CRC, zstd or lz4: a whole chunk that is damaged
-                raise LogError(
-                    f"run log '{path}' is corrupt: chunk {chunks + 1} cannot be read ({err})"
-                ) from None
+                if chunks == 0:
+                    raise LogError(
+                        f"run log '{path}' is corrupt: chunk {chunks + 1} cannot be read ({err})"
+                    ) from None
+                damaged = f"chunk {chunks + 1} (at byte {at}) cannot be read ({err})"
+                break
             for r in inner:
                 parts.add(r)
             chunks += 1
@@ -322,13 +352,18 @@ def read_run_log(path: str | Path, *, required_topics: Iterable[str] = ()) -> Ru
             if record.name == METADATA_NAME and metadata is None:
                 metadata = dict(record.metadata)
         elif isinstance(record, Attachment):
-            attachments[record.name] = _decode_attachment(record)
+            try:
+                attachments[record.name] = _decode_attachment(record)
+            except UnicodeDecodeError:
+                damaged = f"attachment {record.name!r} is not UTF-8 text"
         elif isinstance(record, Statistics):
             statistics = record
         elif isinstance(record, Footer):
             truncated = False
-    if header is None:
-        raise LogError(f"run log '{path}' is truncated before its MCAP header record")
+    if header is None or (metadata is None and damaged):
+        raise LogError(f"run log '{path}' is damaged before its run metadata: {damaged}"
+                       if damaged else
+                       f"run log '{path}' is truncated before its MCAP header record")
     if metadata is None and truncated:
         raise LogError(
             f"run log '{path}' is truncated after {len(blob)} bytes, before its run "
@@ -383,6 +418,9 @@ def read_run_log(path: str | Path, *, required_topics: Iterable[str] = ()) -> Ru
         )
     frame_topic = metadata.get("frame_topic", next(iter(topics), ""))
     times = [max(t) for t in parts.times.values() if t]
+    rate_hz, clock = time_base(metadata.get("rate_hz"), topics.get(frame_topic))
+    if clock is not None:
+        damaged = clock if damaged is None else f"{damaged}; {clock}"
     return RunLog(
         path=path,
         format_version=version,
@@ -396,4 +434,55 @@ def read_run_log(path: str | Path, *, required_topics: Iterable[str] = ()) -> Ru
         frames=len(topics[frame_topic]) if frame_topic in topics else 0,
         chunks=chunks,
         last_t_s=max(times) / 1e9 if times else None,
+        rate_hz=rate_hz,
+        damaged=damaged,
     )
+
+
+def frame_clock_ns(rate_hz: float, n: int) -> np.ndarray:
+    """The log times the closed loop writes: ``int(round(k * 1e9 / rate_hz))``, k < n, as uint64.
+
+    The same float operations as `autopilot.loop` (and round half to even), vectorised.
+    """
+    return np.round(np.arange(n, dtype=np.float64) * 1e9 / rate_hz).astype(np.uint64)
+
+
+def time_base(rate_text: str | None, frame: TopicData | None) -> tuple[float | None, str | None]:
+    """(rate_hz, problem) of a log: the metadata rate, checked against the frame times.
+
+    Every frame message carries its own integer-ns log time, so one flipped bit in the
+    metadata's ``rate_hz`` cannot rescale the run silently: when most frame times are off the
+    metadata's clock, the rate is taken from the times and the problem is returned; when a
+    few are off, the metadata rate is kept and the first odd message is the problem.
+    """
+    try:
+        rate = float(rate_text) if rate_text is not None else math.nan
+    except ValueError:
+        rate = math.nan
+    meta_ok = math.isfinite(rate) and rate > 0
+    t = frame.t_ns if frame is not None else np.zeros(0, dtype=np.uint64)
+    n = len(t)
+    if n < 2:
+        return (rate, None) if meta_ok else (
+            None, f"metadata rate_hz = {rate_text!r} is not a positive rate in Hz")
+    bad = None
+    if meta_ok:
+        bad = t != frame_clock_ns(rate, n)
+        if not bad.any():
+            return rate, None
+        if bad.mean() < 0.5:
+            i = int(np.flatnonzero(bad)[0])
+            return rate, (f"message {i} of {frame.topic!r} has log time {int(t[i])} ns; the "
+                          f"frame clock of rate_hz {rate_text} gives "
+                          f"{int(frame_clock_ns(rate, i + 1)[i])} ns")
+    span = int(t[-1]) - int(t[0])
+    if span <= 0:
+        return (rate if meta_ok else None), f"the {frame.topic!r} log times do not advance"
+    measured = 1e9 * (n - 1) / span
+    for digits in (6, 9, 12, 17):   # the rate the run was given, as written in a scenario
+        candidate = float(f"{measured:.{digits}g}")
+        if np.array_equal(t, frame_clock_ns(candidate, n)):
+            measured = candidate
+            break
+    return measured, (f"metadata rate_hz = {rate_text!r} does not match the {frame.topic!r} log "
+                      f"times, which give {measured:.9g} Hz: the time base is taken from the times")

@@ -37,6 +37,7 @@ from autopilot.errors import ConfigError, LogError
 from autopilot.log import EVENTS_TOPIC
 from autopilot.logread import RunLog, read_run_log
 from autopilot.metrics import RunMetrics, format_metrics_table, run_metrics
+from autopilot.outputs import json_text
 
 __all__ = [
     "FRAME_TOPIC",
@@ -176,11 +177,10 @@ def _meta(log: RunLog, key: str) -> str:
 
 def _frame_dt(log: RunLog) -> float:
     text = _meta(log, "rate_hz")
-    try:
-        rate_hz = float(text)
-    except ValueError:
-        rate_hz = math.nan
-    if not (math.isfinite(rate_hz) and rate_hz > 0):
+    # The reader's time base: the metadata rate checked against the frames' own log times
+    # (autopilot.logread.time_base); a disagreement is in log.damaged, said by the caller.
+    rate_hz = log.rate_hz
+    if rate_hz is None or not (math.isfinite(rate_hz) and rate_hz > 0):
         raise LogError(f"run log '{log.path}': rate_hz = {text!r}; expected a positive rate in Hz")
     # The same expression as JSBSimSession.dt_s, so that t_s is the run's to the bit.
     return 1.0 / rate_hz
@@ -323,6 +323,7 @@ class ReplayResult:
     wall_time_s: float
     data: dict = field(repr=False, default_factory=dict)
     run_log: RunLog | None = field(repr=False, default=None)
+    damaged: str | None = None
 
     def as_dict(self) -> dict[str, Any]:
         return {"scenario": self.scenario, "controller": self.controller,
@@ -331,7 +332,13 @@ class ReplayResult:
                 "terminated": self.terminated, "log": self.log,
                 "metrics": self.metrics.to_dict() if self.metrics is not None else None,
                 "wall_time_s": self.wall_time_s, "truncated": self.truncated,
-                "chunks": self.chunks, "last_t_s": self.last_t_s}
+                "chunks": self.chunks, "last_t_s": self.last_t_s, "damaged": self.damaged}
+
+    def damage_note(self) -> str:
+        """One line on what is damaged in the log and what was read."""
+        return (f"run log '{self.log}' is damaged: {self.damaged}; read: {self.frames} frames "
+                f"in {self.chunks} chunk{'s' if self.chunks != 1 else ''}"
+                + (f", up to t = {self.last_t_s:.3f} s" if self.last_t_s is not None else ""))
 
     def truncation_note(self) -> str:
         """One line on how far a truncated log reaches and what a crash can have lost."""
@@ -390,7 +397,7 @@ def replay_log(path: str | os.PathLike) -> ReplayResult:
         frames=n, sim_time_s=n * _frame_dt(log), terminated=terminated, log=str(path),
         metrics=metrics, truncated=log.truncated, chunks=log.chunks, last_t_s=log.last_t_s,
         duration_s=duration_s, wall_time_s=time.perf_counter() - wall0, data=data,
-        run_log=log,
+        run_log=log, damaged=log.damaged,
     )
 
 
@@ -474,6 +481,18 @@ def _first_topic_difference(topic: str, a, b, dt: float, n_frames: int | None
         k = int(longer.sequence[m]) - 1
         return FrameDifference(k, k * dt, topic, "(messages)",
                                f"{a_end} messages", f"{b_end} messages")
+    return None
+
+
+def metadata_difference(logged: RunLog, resim: RunLog) -> FrameDifference | None:
+    """The first run metadata key (rate, duration, seed, scenario) where a log and its
+    re-simulation differ, versions aside: a damaged ``rate_hz`` would otherwise rescale every
+    time metric of a log whose messages re-simulate identically."""
+    skip = {"autopilot_version", "jsbsim_version", "mcap_version"}
+    for key in sorted(set(logged.metadata) | set(resim.metadata)):
+        if key not in skip and logged.metadata.get(key) != resim.metadata.get(key):
+            return FrameDifference(0, 0.0, "metadata", key, logged.metadata.get(key, "(absent)"),
+                                   resim.metadata.get(key, "(absent)"))
     return None
 
 
@@ -635,7 +654,7 @@ def resimulate(path: str | os.PathLike, *, log: RunLog | None = None) -> ResimRe
     with tempfile.TemporaryDirectory(prefix="autopilot-resim-") as tmp:
         run_scenario(s, log_path=Path(tmp) / "resim.mcap")
         again = read_run_log(Path(tmp) / "resim.mcap", required_topics=(FRAME_TOPIC,))
-    diff = compare_logs(log, again)
+    diff = metadata_difference(log, again) or compare_logs(log, again)
     stop = interrupted_frame(log)
     frames = log.frames if stop is None else min(log.frames, stop)
     return ResimResult(identical=diff is None, difference=diff, frames_compared=frames,
@@ -652,7 +671,9 @@ def _warn(text: str) -> None:
 
 def _replay_one(a: argparse.Namespace) -> int:
     r = replay_log(a.log)
-    if r.truncated:
+    if r.damaged:
+        _warn(r.damage_note())
+    elif r.truncated:
         _warn(r.truncation_note())
     if r.metrics is None and r.frames > 2:
         _warn(f"run log '{r.log}': its {r.frames} frames cannot be measured (metrics null)")
@@ -666,7 +687,7 @@ def _replay_one(a: argparse.Namespace) -> int:
         d = r.as_dict()
         d["plot"] = a.plot
         d["csv"] = a.csv
-        print(json.dumps(d, allow_nan=False))
+        print(json_text(d))
         return 0
     print(f"{r.scenario}: {r.controller} on {r.aircraft}, estimator {r.estimator}, seed {r.seed}")
     end = ("truncated" if r.truncated else
@@ -693,7 +714,9 @@ def _labels(runs: Sequence[ReplayResult]) -> list[str]:
 def _replay_compare(a: argparse.Namespace) -> int:
     runs = [replay_log(p) for p in a.compare]
     for r in runs:
-        if r.truncated:
+        if r.damaged:
+            _warn(r.damage_note())
+        elif r.truncated:
             _warn(r.truncation_note())
     labels = _labels(runs)
     if a.plot:
@@ -704,7 +727,7 @@ def _replay_compare(a: argparse.Namespace) -> int:
     if a.json:
         out = {"labels": labels, "runs": [{"label": lbl, **r.as_dict()} for lbl, r in zip(labels, runs)],
                "plot": a.plot}
-        print(json.dumps(out, allow_nan=False))
+        print(json_text(out))
         return 0
     for lbl, r in zip(labels, runs):
         end = ("truncated" if r.truncated else
@@ -719,7 +742,10 @@ def _replay_compare(a: argparse.Namespace) -> int:
 
 def _replay_resim(a: argparse.Namespace) -> int:
     log = read_run_log(a.log, required_topics=(FRAME_TOPIC,))
-    if log.truncated:
+    if log.damaged:
+        _warn(f"run log '{a.log}' is damaged: {log.damaged}; comparing the {log.frames} "
+              "frames it holds")
+    elif log.truncated:
         _warn(f"run log '{a.log}' is truncated: comparing the {log.frames} frames it holds")
     stop = interrupted_frame(log)
     if stop is not None:
@@ -729,7 +755,7 @@ def _replay_resim(a: argparse.Namespace) -> int:
     for w in res.warnings:
         _warn(w)
     if a.json:
-        print(json.dumps(res.as_dict(), allow_nan=False))
+        print(json_text(res.as_dict()))
     elif res.identical:
         upto = (f" (up to the interruption: the run was {res.interrupted})"
                 if res.interrupted else "")
