@@ -152,6 +152,46 @@ def _quiet_distributed() -> Iterator[None]:
         lg.setLevel(old)
 
 
+_PROBE_S = 10.0
+
+
+def _probe_scheduler(address: str, timeout_s: float = _PROBE_S) -> None:
+    """Refuse, within `timeout_s`, an address that listens but is not a Dask scheduler.
+
+    A Dask server writes its handshake as soon as a connection is accepted; an HTTP server,
+    say, waits for a request, and the Dask client then waits on its handshake for as long as
+    the client's own timeouts allow (600 s were seen). Only plain ``tcp://`` is probed.
+    """
+    import socket
+    from urllib.parse import urlsplit
+
+    text = address if "://" in address else f"tcp://{address}"
+    parts = urlsplit(text)
+    if parts.scheme != "tcp":
+        return
+    try:
+        host, port = parts.hostname, parts.port
+    except ValueError:
+        host, port = None, None
+    if not host or port is None:
+        raise CampaignError(f"--scheduler = {address!r}: expected tcp://HOST:PORT")
+    try:
+        with socket.create_connection((host, port), timeout=timeout_s) as sock:
+            sock.settimeout(timeout_s)
+            first = sock.recv(16)
+    except socket.timeout:
+        raise CampaignError(f"--scheduler = {address!r}: something listens there but sent no "
+                            f"Dask handshake within {timeout_s:g} s: expected a Dask scheduler "
+                            "(`dask scheduler`)") from None
+    except OSError as exc:
+        raise CampaignError(f"cannot reach the Dask scheduler at {address!r}: "
+                            f"{exc.strerror or exc}") from None
+    if not first or first.startswith((b"HTTP", b"SSH-", b"<", b"220 ")):
+        raise CampaignError(f"--scheduler = {address!r}: the server there is not a Dask "
+                            f"scheduler (it answered {first[:16]!r}); expected `dask scheduler`'s "
+                            "address")
+
+
 @contextlib.contextmanager
 def open_pool(*, workers: int | None = None, scheduler: str | None = None) -> Iterator[Pool]:
     """A local pool of ``workers`` processes (default: the usable cores) or a Dask cluster.
@@ -191,6 +231,7 @@ def open_pool(*, workers: int | None = None, scheduler: str | None = None) -> It
             stack.callback(client.close)
             desc = f"local pool of {n} worker process{'es' if n > 1 else ''}"
         else:
+            _probe_scheduler(scheduler)
             try:
                 client = Client(scheduler, timeout="10s")
             except (OSError, TimeoutError, ValueError) as exc:
@@ -234,11 +275,27 @@ def read_results(path: str | Path) -> tuple[list[str], list[dict[str, str]]]:
     p = Path(path)
     if not p.exists() or p.stat().st_size == 0:
         return [], []
-    text = p.read_text(encoding="utf-8")
-    if not text.endswith("\n"):
-        text = text[: text.rfind("\n") + 1]
+    data = p.read_bytes()
+    if not data.endswith(b"\n"):
+        data = data[: data.rfind(b"\n") + 1]
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as err:
+        line = data[: err.start].count(b"\n") + 1
+        raise CampaignError(f"{p}: line {line} is not UTF-8 text (byte {err.start}): the file is "
+                            "damaged; move it away to fly the campaign again, or choose "
+                            "another --out") from None
     reader = csv.DictReader(text.splitlines())
-    return list(reader.fieldnames or []), list(reader)
+    try:
+        header = list(reader.fieldnames or [])
+        # A row of another length (a damaged line) is not a finished run: flown again.
+        rows = [row for row in reader
+                if None not in row and all(v is not None for v in row.values())]
+    except csv.Error as err:
+        raise CampaignError(f"{p}: line {reader.line_num + 1} cannot be read as CSV ({err}): the "
+                            "file is damaged; move it away to fly the campaign again, or "
+                            "choose another --out") from None
+    return header, rows
 
 
 class ResultsFile:
@@ -255,8 +312,9 @@ class ResultsFile:
             raise CampaignError(f"{path} was written by a campaign with other columns "
                                 f"({len(header)} against {len(columns)}: axes or draws changed): "
                                 f"choose another --out")
-        if header:
-            # Drop a partial last line left by a crash before appending after it.
+        if header or (path.exists() and path.stat().st_size):
+            # Drop a partial last line left by a crash before appending after it; a file cut
+            # inside its header holds no row and is emptied, so the header is written whole.
             with open(path, "r+b") as f:
                 data = f.read()
                 if not data.endswith(b"\n"):

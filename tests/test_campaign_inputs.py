@@ -1,0 +1,56 @@
+"""Campaign inputs that used to hang or end in a traceback (issue 15, D and E)."""
+
+from __future__ import annotations
+
+import http.server
+import threading
+import time
+
+import pytest
+
+from autopilot.campaign_exec import ResultsFile, _probe_scheduler, read_results
+from autopilot.errors import CampaignError
+
+COLUMNS = ["run_id", "index", "status", "h_ft.iae"]
+
+
+def test_a_results_file_cut_inside_its_header_is_resumable(tmp_path):
+    p = tmp_path / "results.csv"
+    p.write_text("run_id,ind")
+    f = ResultsFile(p, COLUMNS, resume=True)
+    f.write({"run_id": "a", "index": 0, "status": "ok", "h_ft.iae": 1.5})
+    f.close()
+    header, rows = read_results(p)
+    assert header == COLUMNS and rows == [{"run_id": "a", "index": "0", "status": "ok", "h_ft.iae": "1.5"}]
+
+
+def test_damaged_results_are_one_line_or_flown_again(tmp_path):
+    p = tmp_path / "results.csv"
+    p.write_bytes(b"run_id,index,status,h_ft.iae\na,0,ok,1.5\nb,1\nc,2,ok,2.5,extra\n")
+    header, rows = read_results(p)
+    assert [r["run_id"] for r in rows] == ["a"]   # rows of another length are not runs done
+    p.write_bytes(b"run_id,index,status,h_ft.iae\na,0,ok,1.5\n\xff\xfe,1,ok,2\n")
+    with pytest.raises(CampaignError, match=r"results.csv: line 3 is not UTF-8 text"):
+        read_results(p)
+    p.write_bytes(b"run_id,index,status,h_ft.iae\na,0,ok,1.5\n" + b"x" * 200_000 + b",1,ok,2\n")
+    with pytest.raises(CampaignError, match=r"results.csv: line 3 cannot be read as CSV"):
+        read_results(p)
+
+
+class _Quiet(http.server.BaseHTTPRequestHandler):
+    def log_message(self, *args):
+        pass
+
+
+def test_a_scheduler_address_that_is_not_dask_is_refused_quickly():
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), _Quiet)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(CampaignError, match=r"sent no Dask handshake within 1 s"):
+            _probe_scheduler(f"tcp://127.0.0.1:{server.server_address[1]}", timeout_s=1.0)
+        assert time.monotonic() - t0 < 5
+    finally:
+        server.shutdown()
+    with pytest.raises(CampaignError, match=r"expected tcp://HOST:PORT"):
+        _probe_scheduler("tcp://nohost")
