@@ -206,6 +206,13 @@ class Campaign:
     def grid_points(self) -> int:
         return math.prod(len(a.values) for a in self.axes)
 
+    @property
+    def identity(self) -> str:
+        """What the campaign flies: SHA-256 of its run ids in order (each the hash of a run's
+        whole scenario document), so comments and summary settings do not change it, and
+        another base, override, axis, seed or draw count does."""
+        return hashlib.sha256("\n".join(r.run_id for r in self.runs).encode()).hexdigest()[:16]
+
 
 # ------------------------------------------------------------------------------ identities
 
@@ -224,16 +231,35 @@ def run_id(doc: Mapping[str, Any]) -> str:
     return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
 
 
+def _distinct_seed(child: np.random.SeedSequence, taken: set[int]) -> int:
+    """The child's first 31-bit word, or its next word that no earlier draw took.
+
+    31-bit seeds of independent children collide by the birthday bound from about 50,000
+    draws on; the first word is kept whenever it is free (so every campaign below that keeps
+    its seeds), and a taken one is replaced deterministically from the same child's stream.
+    """
+    seed = int(child.generate_state(1)[0]) & _SEED_MASK
+    n = 1
+    while seed in taken:
+        n *= 4
+        words = [int(w) & _SEED_MASK for w in child.generate_state(n)]
+        seed = next((w for w in words[1:] if w not in taken), seed)
+    taken.add(seed)
+    return seed
+
+
 def draw_seeds(campaign_seed: int, count: int) -> list[int]:
-    """The scenario seed of each draw: ``SeedSequence(seed).spawn(count)[i]``, first word, 31 bits."""
-    return [int(c.generate_state(1)[0]) & _SEED_MASK
-            for c in np.random.SeedSequence(campaign_seed).spawn(count)]
+    """The scenario seed of each draw: ``SeedSequence(seed).spawn(count)[i]``, first word, 31
+    bits, distinct over the draws (`_distinct_seed`)."""
+    taken: set[int] = set()
+    return [_distinct_seed(c, taken) for c in np.random.SeedSequence(campaign_seed).spawn(count)]
 
 
 def _draw_values(campaign_seed: int, count: int, vary: Sequence[Vary]) -> list[tuple[int, dict]]:
     out = []
+    taken: set[int] = set()
     for child in np.random.SeedSequence(campaign_seed).spawn(count):
-        seed = int(child.generate_state(1)[0]) & _SEED_MASK
+        seed = _distinct_seed(child, taken)
         # One generator per varied key, on its own grandchild: keys do not share a stream.
         rngs = [np.random.default_rng(g) for g in child.spawn(len(vary))]
         out.append((seed, {v.key: v.draw(r) for v, r in zip(vary, rngs)}))

@@ -421,6 +421,40 @@ def _write_if_changed(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
+IDENTITY_FILE = "campaign.id"
+
+
+def _check_identity(out: Path, campaign: Campaign) -> None:
+    """Refuse a folder that holds another campaign; mark a new one with this campaign's identity.
+
+    DIR/campaign.id holds `Campaign.identity`, the name and the source of the campaign that
+    made the folder. A folder from before campaign.id existed is judged by its campaign.toml.
+    """
+    ident = out / IDENTITY_FILE
+    mine = f"{campaign.identity} {campaign.name} {campaign.source}\n"
+    try:
+        stored = ident.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        stored = None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise CampaignError(f"--out {out}: {ident} cannot be read ({exc}): choose another --out") from None
+    if stored is not None:
+        theirs = stored.split(" ", 2)
+        if theirs[0].strip() != campaign.identity:
+            other = f"{theirs[1]!r} ({theirs[2].strip()})" if len(theirs) == 3 else "another one"
+            raise CampaignError(f"--out {out}: holds campaign {other}, not {campaign.name!r} "
+                                f"({campaign.source}): its runs differ; choose another --out")
+        return
+    old = out / "campaign.toml"
+    if old.exists() and (out / RESULTS_FILE).exists() and \
+            old.read_text(encoding="utf-8", errors="replace") != campaign.text:
+        raise CampaignError(f"--out {out}: holds the results of another campaign file "
+                            f"(its campaign.toml differs from {campaign.source}); choose another --out")
+    if out.is_dir() or not out.exists():
+        out.mkdir(parents=True, exist_ok=True)
+        _write_if_changed(ident, mine)
+
+
 def _prepare_dir(out: Path) -> Path:
     if out.exists() and not out.is_dir():
         raise CampaignError(f"--out {out}: is a file, expected a folder for the campaign")
@@ -466,6 +500,7 @@ def run_campaign(campaign: Campaign, *, out: str | Path, workers: int | None = N
 
     wall0 = time.perf_counter()
     out = Path(out).resolve()
+    _check_identity(out, campaign)
     runs_dir = _prepare_dir(out)
     columns = results_columns(campaign)
     results = ResultsFile(out / RESULTS_FILE, columns, resume=resume)

@@ -54,3 +54,41 @@ def test_a_scheduler_address_that_is_not_dask_is_refused_quickly():
         server.shutdown()
     with pytest.raises(CampaignError, match=r"expected tcp://HOST:PORT"):
         _probe_scheduler("tcp://nohost")
+
+
+def test_resume_on_another_campaigns_folder_is_refused_and_changes_nothing(tmp_path):
+    from autopilot.campaign import load_campaign
+    from autopilot.campaign_exec import _check_identity, run_campaign
+    from tests.test_campaign import GRID, _campaign
+
+    a = load_campaign(_campaign(tmp_path, GRID))
+    b = load_campaign(_campaign(tmp_path, GRID.replace("seed = 11", "seed = 12"), name="b.toml"))
+    assert a.identity != b.identity
+    out = tmp_path / "out"
+    _check_identity(out, a)          # what a first `campaign a.toml --out out` leaves
+    (out / "campaign.toml").write_text(a.text)
+    (out / "results.csv").write_text("run_id\n")
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    with pytest.raises(CampaignError, match=r"holds campaign 'grid' \(.*c\.toml\), not 'grid' "
+                                            r"\(.*b\.toml\): its runs differ; choose another --out"):
+        run_campaign(b, out=out, resume=True, progress=False)
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    _check_identity(out, load_campaign(tmp_path / "c.toml"))   # the same campaign: accepted
+    # A folder made before campaign.id: judged by its campaign.toml.
+    (out / "campaign.id").unlink()
+    with pytest.raises(CampaignError, match=r"its campaign.toml differs from .*b\.toml"):
+        _check_identity(out, b)
+
+
+def test_monte_carlo_seeds_stay_distinct_past_the_birthday_bound():
+    import numpy as np
+
+    from autopilot.campaign import draw_seeds
+
+    first = [int(c.generate_state(1)[0]) & 0x7FFFFFFF for c in np.random.SeedSequence(1).spawn(60_000)]
+    assert len(set(first)) < 60_000            # the first words collide here ...
+    seeds = draw_seeds(1, 60_000)
+    assert len(set(seeds)) == 60_000            # ... the seeds do not
+    changed = [i for i, (x, y) in enumerate(zip(first, seeds)) if x != y]
+    assert len(changed) == 60_000 - len(set(first))   # only the colliding draws moved
+    assert seeds == draw_seeds(1, 60_000)       # deterministically
