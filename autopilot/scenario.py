@@ -81,8 +81,9 @@ _SCHEMA = Table({
     }, required=False),
     "estimator": Table({
         "alpha": Field(float, required=False, default=0.5, lo=1e-4, hi=1.0),
-        "process_noise": Field(list, required=False, item=float, length=5, lo=0.0),
-        "measurement_noise": Field(list, required=False, item=float, length=4, lo=0.0),
+        # Diagonals of the filter's Q and R, which must be positive definite: every entry > 0.
+        "process_noise": Field(list, required=False, item=float, length=5, positive=True),
+        "measurement_noise": Field(list, required=False, item=float, length=4, positive=True),
     }, required=False),
     "initial": Table({
         "du_fps": Field(float, required=False, default=0.0),
@@ -192,6 +193,33 @@ def apply_overrides(doc: dict, overrides: Mapping[str, Any]) -> dict:
     return doc
 
 
+def _jsbsim_model(aircraft: str) -> str:
+    """The JSBSim model a scenario's aircraft names: a profile name or a path to a profile."""
+    if aircraft in ("c172p", "c172x"):
+        return aircraft
+    from autopilot.profile import load_profile
+
+    return load_profile(aircraft).model
+
+
+def _check_reference_frames(source: str, i: int, r: "Reference", duration_s: float,
+                            rate_hz: float) -> None:
+    """A change must start after frame 0 (it is measured from the value before it) and leave a
+    frame after its own, on the loop's frame clock ``k / rate_hz`` (`autopilot.loop`)."""
+    if r.t_s <= 0.0:
+        raise ConfigError(f"{source}: reference[{i}].t_s = {r.t_s!r}: expected a time after the "
+                          "start (t_s > 0): a change is measured from the value before it")
+    n = int(round(duration_s * rate_hz))
+    dt = 1.0 / rate_hz
+    k0 = max(0, math.ceil(r.t_s * rate_hz) - 1)
+    while k0 * dt < r.t_s:   # the first frame with t >= t_s, as reference_schedule has it
+        k0 += 1
+    if k0 > n - 2:
+        raise ConfigError(f"{source}: reference[{i}].t_s = {r.t_s!r}: the change would start at "
+                          f"frame {k0} of a {n}-frame run; expected a time at least two frames "
+                          f"before the end (t_s <= {(n - 2) * dt:.6g} s)")
+
+
 def load_scenario(path: str | Path) -> Scenario:
     """Read and validate a scenario file; ConfigError names the file, the key and the value."""
     doc, text = load_toml(path)
@@ -211,11 +239,12 @@ def scenario_from_dict(doc: Mapping[str, Any], *, source: str, text: str = "") -
         if r.t_s >= sc["duration_s"]:
             raise ConfigError(f"{source}: reference[{i}].t_s = {r.t_s!r}: expected a time before "
                               f"the end of the run (scenario.duration_s = {sc['duration_s']!r})")
+        _check_reference_frames(source, i, r, sc["duration_s"], sc["rate_hz"])
     for i, o in enumerate(ovs):
         if o.end_s <= o.t_s:
             raise ConfigError(f"{source}: override[{i}].end_s = {o.end_s!r}: expected a time after "
                               f"override[{i}].t_s = {o.t_s!r}")
-    if sc["controller"] == "jsbsim-ap" and sc["aircraft"] != "c172x":
+    if sc["controller"] == "jsbsim-ap" and _jsbsim_model(sc["aircraft"]) != "c172x":
         raise ConfigError(f"{source}: scenario.controller = 'jsbsim-ap': JSBSim's stock altitude "
                           f"hold exists only on the c172x, not on {sc['aircraft']!r}")
     sensors = d.get("sensors", {})

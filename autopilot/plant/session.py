@@ -149,8 +149,40 @@ class JSBSimSession:
         if seed is not None:
             fdm["simulation/randomseed"] = int(seed) & 0x7FFFFFFF
         self.fdm = fdm
-        self.check_properties([profile.elevator_cmd, profile.throttle_cmd, profile.pitch_trim_cmd],
-                              source=f"{profile.path}: commands")
+        self.check_commands({"commands.elevator": profile.elevator_cmd,
+                             "commands.throttle": profile.throttle_cmd,
+                             "commands.pitch_trim": profile.pitch_trim_cmd},
+                            source=str(profile.path))
+
+    def check_commands(self, commands: dict[str, str], *, source: str) -> None:
+        """Raise ConfigError for a command property that would take a write and go nowhere.
+
+        A command must be a leaf of the property tree that JSBSim lets us write ("RW" in its
+        property catalog: a state such as velocities/u-fps is read-only and ignores writes)
+        and an input of the flight control system, named ``fcs/...-cmd-norm`` as JSBSim's
+        FCS inputs are (the RW ``fcs/...-pos-norm`` outputs are overwritten by the FCS every
+        step). The name is checked rather than the effect of a test write: a write and a
+        step before the trim would move the actuators' lag and hysteresis states, and the
+        run would no longer be the same bit for bit.
+        """
+        for key, name in commands.items():
+            where = f"{source}: {key} = {name!r}"
+            if not name or name.endswith("/") or name.startswith("/"):
+                raise ConfigError(f"{where}: expected a JSBSim property such as "
+                                  "'fcs/elevator-cmd-norm'")
+            self.check_properties([name], source=where)
+            lines = self.fdm.query_property_catalog(name).splitlines()
+            entry = next((ln for ln in lines if ln.rsplit(" (", 1)[0] == name), None)
+            if entry is None:
+                raise ConfigError(f"{where}: is a folder of the property tree, not a property; "
+                                  "expected a command such as 'fcs/elevator-cmd-norm'")
+            if not entry.endswith("(RW)"):
+                raise ConfigError(f"{where}: is read-only in JSBSim model {self.profile.model!r} "
+                                  "(a state or an output, writes to it are ignored); expected a "
+                                  "command input such as 'fcs/elevator-cmd-norm'")
+            if not (name.startswith("fcs/") and name.endswith("-cmd-norm")):
+                raise ConfigError(f"{where}: is not a flight-control command input; expected a "
+                                  "property named fcs/...-cmd-norm, such as 'fcs/throttle-cmd-norm'")
 
     def check_properties(self, names: Iterable[str], *, source: str) -> None:
         """Raise ConfigError for the first property the loaded model does not have.

@@ -68,6 +68,12 @@ def check_operating_point(profile: AircraftProfile, *, altitude_ft: float, airsp
     if altitude_ft > p.altitude_max_ft:
         raise ConfigError(f"{source}: {prefix}altitude_ft = {altitude_ft!r}: above the {p.name} envelope "
                           f"(altitude_max_ft = {p.altitude_max_ft:g})")
+    if altitude_ft < p.h_min_agl_ft:
+        # JSBSim's ground is at sea level here (no terrain is set): the first frame would end
+        # the run as ground contact, after a trim that cannot stand on its wheels anyway.
+        raise ConfigError(f"{source}: {prefix}altitude_ft = {altitude_ft!r}: below the {p.name} "
+                          f"ground-contact floor (envelope.h_min_agl_ft = {p.h_min_agl_ft:g} ft "
+                          f"above the ground at 0 ft): expected an altitude >= {p.h_min_agl_ft:g} ft")
     if not math.isfinite(airspeed_kts) or airspeed_kts <= 0:
         raise ConfigError(f"{source}: {prefix}airspeed_kts = {airspeed_kts!r}: expected a finite airspeed > 0 KCAS")
     if airspeed_kts < p.airspeed_min_kts:
@@ -128,12 +134,17 @@ def trim(session: JSBSimSession, *, altitude_ft: float, airspeed_kts: float,
     fdm.run_ic()
     fdm["propulsion/set-running"] = -1
     where = f"{p.name} at {altitude_ft:g} ft, {airspeed_kts:g} KCAS, gamma {gamma_deg:g} deg"
+    agl = fdm["position/h-agl-ft"]
+    if agl < p.h_min_agl_ft:
+        raise ConfigError(f"operating point: altitude_ft = {altitude_ft!r}: {agl:g} ft above the "
+                          f"ground there, below the {p.name} ground-contact floor "
+                          f"(envelope.h_min_agl_ft = {p.h_min_agl_ft:g} ft)")
     try:
         with native_stdout_to_log() as said:
             fdm.do_trim(1)
     except jsbsim.TrimFailureError:
         raise TrimError(f"JSBSim cannot trim the {where}: "
-                        f"{_which_side(session, said, altitude_ft, airspeed_kts)}") from None
+                        f"{_which_side(session, said, altitude_ft, airspeed_kts, gamma_deg)}") from None
     t = TrimPoint(
         aircraft=p.name, altitude_ft=float(altitude_ft), airspeed_kts=float(airspeed_kts),
         gamma_deg=float(gamma_deg),
@@ -150,7 +161,7 @@ def trim(session: JSBSimSession, *, altitude_ft: float, airspeed_kts: float,
             or abs(t.qdot_rad_s2) > _QDOT_TOL or not all(map(math.isfinite, t.x))):
         raise TrimError(f"JSBSim's trim of the {where} left residual accelerations "
                         f"udot {t.udot_ft_s2:.3g} ft/s^2, wdot {t.wdot_ft_s2:.3g} ft/s^2, "
-                        f"qdot {t.qdot_rad_s2:.3g} rad/s^2: {_which_side(session, [], altitude_ft, airspeed_kts)}")
+                        f"qdot {t.qdot_rad_s2:.3g} rad/s^2: {_which_side(session, [], altitude_ft, airspeed_kts, gamma_deg)}")
     lo, hi = p.throttle_limits
     if not lo <= t.throttle <= hi:
         raise TrimError(f"the trim of the {where} needs throttle {t.throttle:.3f}, outside "
@@ -158,34 +169,67 @@ def trim(session: JSBSimSession, *, altitude_ft: float, airspeed_kts: float,
     return t
 
 
+_MASS = ("inertia/pointmass-weight-lbs", "inertia/pointmass-location-X-inches")
+_PROBE_ALTITUDE_FT = 500.0
+
+
+def _probe_trims(session: JSBSimSession, *, altitude_ft: float, airspeed_kts: float,
+                 gamma_deg: float, same_mass: bool) -> tuple[bool, float]:
+    """(does a fresh copy of the aircraft trim there, its default gross weight in lbs)."""
+    probe = JSBSimSession(session.profile)
+    weight = math.nan
+    try:
+        fdm = probe.fdm
+        if same_mass:
+            for prop in _MASS:
+                fdm[prop] = session.fdm[prop]
+        fdm["ic/h-sl-ft"] = altitude_ft
+        fdm["ic/vc-kts"] = airspeed_kts
+        fdm["ic/gamma-deg"] = gamma_deg
+        fdm.run_ic()
+        weight = fdm["inertia/weight-lbs"]
+        fdm["propulsion/set-running"] = -1
+        with native_stdout_to_log():
+            fdm.do_trim(1)
+        return True, weight
+    except jsbsim.TrimFailureError:
+        pass
+    finally:
+        probe.close()
+    return False, weight
+
+
 def _which_side(session: JSBSimSession, said: list[str], altitude_ft: float,
-                airspeed_kts: float) -> str:
+                airspeed_kts: float, gamma_deg: float = 0.0) -> str:
     """Say which edge of the envelope a failed trim ran into.
 
-    JSBSim names the axis it could not trim ("udot doesn't appear to be trimmable"). udot
-    means thrust cannot balance drag: too fast, or too high for the engine, told apart by one
-    probe trim at the same airspeed low down. Any other axis (wdot, qdot) means lift or pitch
-    cannot be balanced: too slow.
+    JSBSim names the axis it could not trim ("udot doesn't appear to be trimmable"). Any axis
+    but udot means lift or pitch cannot be balanced: too slow. udot means thrust cannot
+    balance drag and weight, and probe trims tell the causes apart, each changing one thing:
+    level flight (the climb angle), the model's own mass (a heavier point mass), then 500 ft
+    (the altitude, only asked from above 500 ft); none trimming means too fast.
     """
     axes = [m.group(1) for line in said if (m := re.search(r"(\w+) doesn't appear to be trimmable", line))]
     if axes and axes[0] != "udot":
         return f"too slow ({axes[0]} cannot be trimmed: the wing or the elevator runs out before the stall)"
-    probe = JSBSimSession(session.profile)
-    try:
-        fdm = probe.fdm
-        fdm["ic/h-sl-ft"] = 500.0
-        fdm["ic/vc-kts"] = airspeed_kts
-        fdm["ic/gamma-deg"] = 0.0
-        fdm.run_ic()
-        fdm["propulsion/set-running"] = -1
-        with native_stdout_to_log():
-            fdm.do_trim(1)
-        low_ok = True
-    except jsbsim.TrimFailureError:
-        low_ok = False
-    finally:
-        probe.close()
-    if low_ok:
-        return (f"too high ({altitude_ft:g} ft): full throttle cannot hold {airspeed_kts:g} KCAS there, "
-                f"though it can at 500 ft")
-    return f"too fast ({airspeed_kts:g} KCAS): full throttle cannot balance the drag even at 500 ft"
+    if gamma_deg > 0:
+        ok, _ = _probe_trims(session, altitude_ft=altitude_ft, airspeed_kts=airspeed_kts,
+                             gamma_deg=0.0, same_mass=True)
+        if ok:
+            return (f"too steep (gamma {gamma_deg:g} deg): full throttle cannot climb at "
+                    f"{airspeed_kts:g} KCAS there, though it holds level flight")
+    weight = session.fdm["inertia/weight-lbs"]
+    ok, default_weight = _probe_trims(session, altitude_ft=altitude_ft, airspeed_kts=airspeed_kts,
+                                      gamma_deg=gamma_deg, same_mass=False)
+    if ok and weight > default_weight + 1e-6:
+        return (f"too heavy ({weight:.0f} lbs against the model's {default_weight:.0f} lbs): full "
+                f"throttle cannot hold {airspeed_kts:g} KCAS there with the extra mass")
+    if altitude_ft > _PROBE_ALTITUDE_FT:
+        low_ok, _ = _probe_trims(session, altitude_ft=_PROBE_ALTITUDE_FT, airspeed_kts=airspeed_kts,
+                                 gamma_deg=gamma_deg, same_mass=True)
+        if low_ok:
+            return (f"too high ({altitude_ft:g} ft): full throttle cannot hold {airspeed_kts:g} KCAS "
+                    f"there, though it can at {_PROBE_ALTITUDE_FT:g} ft")
+        return (f"too fast ({airspeed_kts:g} KCAS): full throttle cannot balance the drag even at "
+                f"{_PROBE_ALTITUDE_FT:g} ft")
+    return f"too fast ({airspeed_kts:g} KCAS): full throttle cannot balance the drag at {altitude_ft:g} ft"
