@@ -36,7 +36,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from autopilot.config import Field, Table, check_table, fail, load_toml
+from autopilot.config import Field, Table, check_table, fail, is_file, load_toml
 from autopilot.errors import ConfigError
 from autopilot.outputs import json_text
 from autopilot.scenario import (Scenario, apply_overrides, check_altitude_references, load_scenario,
@@ -519,7 +519,7 @@ def campaign_from_dict(doc: Mapping[str, Any], *, source: str, text: str = "",
     d = check_table(source, doc, _SCHEMA)
     c = d["campaign"]
     base_path = Path(root) / c["base"]
-    if not base_path.is_file():
+    if not is_file(base_path):
         raise fail(source, "campaign.base", c["base"], f"a scenario file ({base_path} does not exist)")
     base_scenario = load_scenario(base_path)
     base = copy.deepcopy(base_scenario.doc)

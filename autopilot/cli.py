@@ -15,7 +15,7 @@ import numpy as np
 
 from autopilot.campaign import add_campaign_parser
 from autopilot.errors import AutopilotError, Terminated, interruption
-from autopilot.outputs import json_text
+from autopilot.outputs import json_text, one_line
 from autopilot.replay import add_replay_parser
 
 __all__ = ["main"]
@@ -208,7 +208,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return args.func(args)
     except AutopilotError as exc:
-        print(f"autopilot: error: {exc}", file=sys.stderr)
+        print(f"autopilot: error: {one_line(str(exc))}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as exc:
         name = interruption(exc)

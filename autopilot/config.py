@@ -14,7 +14,7 @@ from typing import Any, Mapping
 
 from autopilot.errors import ConfigError
 
-__all__ = ["Field", "Table", "load_toml", "check_table", "fail"]
+__all__ = ["Field", "Table", "load_toml", "check_table", "fail", "is_file"]
 
 
 @dataclass(frozen=True)
@@ -44,6 +44,15 @@ class Table:
     fields: Mapping[str, "Field | Table"]
     required: bool = True
     open: bool = False
+
+
+def is_file(path: str | Path) -> bool:
+    """Path.is_file that says False, not OSError or ValueError, for a name the OS refuses
+    (too long, a NUL byte)."""
+    try:
+        return Path(path).is_file()
+    except (OSError, ValueError):
+        return False
 
 
 def fail(source: str, key: str, value: Any, expected: str) -> ConfigError:
@@ -92,6 +101,13 @@ def load_toml(path: str | Path) -> tuple[dict[str, Any], str]:
     return doc, text
 
 
+def _show_key(key: Any) -> str:
+    """A key as typed when it is a plain TOML bare key, else quoted (empty, spaces, newlines)."""
+    text = str(key)
+    return text if text and all(c.isalnum() or c in "_-" for c in text) and text.isascii() \
+        else repr(text)
+
+
 def _kind_name(kind: type) -> str:
     return {float: "a number", int: "an integer", str: "a string", bool: "true or false",
             list: "a list"}.get(kind, kind.__name__)
@@ -137,7 +153,7 @@ def check_table(source: str, doc: Mapping[str, Any], schema: Table, prefix: str 
         for key in doc:
             if key not in schema.fields:
                 known = ", ".join(sorted(schema.fields))
-                raise ConfigError(f"{source}: unknown key {prefix}{key!s}: expected one of {known}")
+                raise ConfigError(f"{source}: unknown key {prefix}{_show_key(key)}: expected one of {known}")
     for key, spec in schema.fields.items():
         dotted = prefix + key
         if key not in doc:

@@ -22,7 +22,7 @@ import numpy as np
 
 from autopilot.errors import ConfigError
 
-__all__ = ["check_output", "check_outputs", "check_folder", "finite_json", "json_text"]
+__all__ = ["check_output", "check_outputs", "check_folder", "finite_json", "json_text", "one_line"]
 
 
 def _same(a: Path, b: Path) -> bool:
@@ -197,3 +197,8 @@ def finite_json(value: Any) -> Any:
 def json_text(value: Any, **kwargs: Any) -> str:
     """``json.dumps`` of `finite_json(value)`: always valid JSON (allow_nan=False holds)."""
     return json.dumps(finite_json(value), allow_nan=False, **kwargs)
+
+
+def one_line(text: str) -> str:
+    """`text` on one line: line breaks (from a file name, a key or a value) shown escaped."""
+    return text.replace("\r", "\\r").replace("\n", "\\n")

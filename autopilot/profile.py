@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from autopilot.config import Field, Table, check_table, load_toml
+from autopilot.config import Field, Table, check_table, is_file, load_toml
 from autopilot.errors import ConfigError
 
 __all__ = ["AircraftProfile", "LoopGains", "load_profile", "profile_path", "AIRCRAFT_DIR",
@@ -118,7 +118,7 @@ def available_profiles() -> list[str]:
 def load_profile(name_or_path: str | Path) -> AircraftProfile:
     """Load and validate an aircraft profile; ConfigError names the file and the key."""
     path = profile_path(name_or_path)
-    if not path.exists() and path.parent == AIRCRAFT_DIR:
+    if not is_file(path) and path.parent == AIRCRAFT_DIR:
         raise ConfigError(f"unknown aircraft {str(name_or_path)!r}: expected one of "
                           f"{', '.join(available_profiles())} (profiles in {AIRCRAFT_DIR})")
     doc, text = load_toml(path)

@@ -37,7 +37,7 @@ from autopilot.errors import ConfigError, LogError
 from autopilot.log import EVENTS_TOPIC
 from autopilot.logread import RunLog, read_run_log
 from autopilot.metrics import RunMetrics, format_metrics_table, run_metrics
-from autopilot.outputs import json_text
+from autopilot.outputs import json_text, one_line
 
 __all__ = [
     "FRAME_TOPIC",
@@ -666,7 +666,7 @@ def resimulate(path: str | os.PathLike, *, log: RunLog | None = None) -> ResimRe
 
 
 def _warn(text: str) -> None:
-    print(f"autopilot: warning: {text}", file=sys.stderr)
+    print(f"autopilot: warning: {one_line(text)}", file=sys.stderr)
 
 
 def _replay_one(a: argparse.Namespace) -> int:

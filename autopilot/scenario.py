@@ -180,9 +180,15 @@ def apply_overrides(doc: dict, overrides: Mapping[str, Any]) -> dict:
                 except (ValueError, IndexError):
                     raise ConfigError(f"key {dotted!r}: {part!r} is not an index of the list "
                                       f"{'.'.join(parts[:i])}") from None
-            else:
+            elif isinstance(node, dict):
                 node = node.setdefault(part, {})
+            else:
+                raise ConfigError(f"key {dotted!r}: {'.'.join(parts[:i])} = {node!r} is not a "
+                                  "table or a list, so it has no key " + repr(part))
         last = parts[-1]
+        if not isinstance(node, (dict, list)):
+            raise ConfigError(f"key {dotted!r}: {'.'.join(parts[:-1])} = {node!r} is not a "
+                              "table or a list, so it has no key " + repr(last))
         if isinstance(node, list):
             try:
                 node[int(last)] = value
