@@ -8,6 +8,7 @@ import fcntl
 import json
 import os
 import re
+import signal
 import stat
 import struct
 import tempfile
@@ -539,6 +540,10 @@ class RunLogWriter:
         """
         if self._finished:
             return
+        # A second Ctrl-C or a SIGTERM while the summary is written would tear the log that
+        # the first one is finishing: the signals wait until the footer is on disk.
+        held = {signal.SIGINT, signal.SIGTERM}
+        old = signal.pthread_sigmask(signal.SIG_BLOCK, held)
         try:
             if self._buf:
                 self._close_chunk()
@@ -550,6 +555,7 @@ class RunLogWriter:
             self._finished = True
             self._pack = {}
             self._file.close()
+            signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
     def __enter__(self) -> RunLogWriter:
         return self

@@ -147,3 +147,14 @@ def test_a_log_another_run_is_writing_is_refused(tmp_path, scenario, capsys):
 
     log = read_run_log(p)   # the first run's log is whole: no splice
     assert log.frames == 1 and not log.truncated
+
+
+def test_campaign_out_that_cannot_be_a_folder_is_refused_before_anything(tmp_path, capsys):
+    f = tmp_path / "afile"
+    f.write_text("keep\n")
+    camp = REPO / "scenarios" / "campaigns" / "paper_comparison.toml"
+    rc = main(["campaign", str(camp), "--out", str(f), "-q"])
+    _one_line(capsys, rc, r"--out = .*afile': is a file, expected a folder")
+    rc = main(["campaign", str(camp), "--out", "/proc/nope", "-q"])
+    _one_line(capsys, rc, r"--out = '/proc/nope': cannot create folder")
+    assert f.read_text() == "keep\n"
