@@ -48,16 +48,17 @@ def _writable_folder(what: str, path: Path, folder: Path, *, create: bool = True
     if not create and not folder.is_dir():   # the words of write_csv's and the plot's own check
         raise ConfigError(f"{what} = {str(path)!r}: {noun or 'output'} path {str(path)!r}: "
                           f"folder {str(folder)!r} does not exist")
+    # A missing folder is not made here (a run refused later would leave it behind): the
+    # nearest existing one is probed instead, where the writer's mkdir will start.
+    where = folder if folder.is_dir() else probe
     try:
-        folder.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=where, prefix=".autopilot-probe-")
     except OSError as err:
+        if where == folder:
+            raise ConfigError(f"{what} = {str(path)!r}: cannot write in folder {str(folder)!r}: "
+                              f"{err.strerror or err}") from None
         raise ConfigError(f"{what} = {str(path)!r}: cannot create folder {str(folder)!r}: "
-                          f"{err.strerror or err}") from None
-    try:
-        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".autopilot-probe-")
-    except OSError as err:
-        raise ConfigError(f"{what} = {str(path)!r}: cannot write in folder {str(folder)!r}: "
-                          f"{err.strerror or err}") from None
+                          f"{err.strerror or err} in {str(where)!r}") from None
     os.close(fd)
     os.unlink(tmp)
 
