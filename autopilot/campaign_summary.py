@@ -15,7 +15,6 @@ campaign sweeps both trim altitude and airspeed, a map of one metric over them p
 
 from __future__ import annotations
 
-import json
 import math
 from collections import Counter
 from pathlib import Path
