@@ -463,9 +463,29 @@ def _prepare_dir(out: Path) -> Path:
         runs.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise CampaignError(f"--out {out}: cannot create the folder: {exc}") from None
-    for part in runs.glob("*.part"):     # MCAPs of runs cut short: flown again
-        part.unlink(missing_ok=True)
+    _remove_orphan_parts(runs)     # MCAPs of runs cut short: flown again
     return runs
+
+
+def _remove_orphan_parts(runs: Path) -> None:
+    """Delete the .part MCAPs no writer holds: a live writer keeps its file locked
+    (`autopilot.log`), so a run still being written by a worker that outlived the pool is
+    left alone and only what dead workers left behind goes."""
+    import fcntl
+
+    for part in runs.glob("*.part"):
+        try:
+            fd = os.open(part, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC)
+        except OSError:
+            continue
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            continue   # still being written
+        else:
+            part.unlink(missing_ok=True)
+        finally:
+            os.close(fd)
 
 
 def run_campaign(campaign: Campaign, *, out: str | Path, workers: int | None = None,
@@ -537,6 +557,8 @@ def run_campaign(campaign: Campaign, *, out: str | Path, workers: int | None = N
     finally:
         results.close()
         bar.close()
+        # Runs the closing pool cut short leave their .part; --resume flies them again.
+        _remove_orphan_parts(runs_dir)
 
     _, rows = read_results(out / RESULTS_FILE)
     final = {row["run_id"]: row for row in rows if row["run_id"] in ids}

@@ -203,8 +203,9 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.ERROR + 10,
                         format="%(name)s: %(message)s", stream=sys.stderr)
+    old = None
     if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, _raise_terminated)
+        old = signal.signal(signal.SIGTERM, _raise_terminated)
     try:
         return args.func(args)
     except AutopilotError as exc:
@@ -216,7 +217,8 @@ def main(argv: list[str] | None = None) -> int:
         return 128 + getattr(signal, name)
     except BrokenPipeError:
         # `autopilot trim | head`: the reader left; say nothing more, like any Unix tool.
-        import os
-
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
+    finally:
+        if old is not None:   # main() called in-process (tests) leaves the handler it found
+            signal.signal(signal.SIGTERM, old)
