@@ -36,8 +36,9 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from autopilot.config import Field, Table, check_table, fail, load_toml
+from autopilot.config import Field, Table, check_table, fail, is_file, load_toml
 from autopilot.errors import ConfigError
+from autopilot.outputs import json_text
 from autopilot.scenario import (Scenario, apply_overrides, check_altitude_references, load_scenario,
                                 scenario_from_dict)
 
@@ -205,6 +206,13 @@ class Campaign:
     def grid_points(self) -> int:
         return math.prod(len(a.values) for a in self.axes)
 
+    @property
+    def identity(self) -> str:
+        """What the campaign flies: SHA-256 of its run ids in order (each the hash of a run's
+        whole scenario document), so comments and summary settings do not change it, and
+        another base, override, axis, seed or draw count does."""
+        return hashlib.sha256("\n".join(r.run_id for r in self.runs).encode()).hexdigest()[:16]
+
 
 # ------------------------------------------------------------------------------ identities
 
@@ -223,16 +231,35 @@ def run_id(doc: Mapping[str, Any]) -> str:
     return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
 
 
+def _distinct_seed(child: np.random.SeedSequence, taken: set[int]) -> int:
+    """The child's first 31-bit word, or its next word that no earlier draw took.
+
+    31-bit seeds of independent children collide by the birthday bound from about 50,000
+    draws on; the first word is kept whenever it is free (so every campaign below that keeps
+    its seeds), and a taken one is replaced deterministically from the same child's stream.
+    """
+    seed = int(child.generate_state(1)[0]) & _SEED_MASK
+    n = 1
+    while seed in taken:
+        n *= 4
+        words = [int(w) & _SEED_MASK for w in child.generate_state(n)]
+        seed = next((w for w in words[1:] if w not in taken), seed)
+    taken.add(seed)
+    return seed
+
+
 def draw_seeds(campaign_seed: int, count: int) -> list[int]:
-    """The scenario seed of each draw: ``SeedSequence(seed).spawn(count)[i]``, first word, 31 bits."""
-    return [int(c.generate_state(1)[0]) & _SEED_MASK
-            for c in np.random.SeedSequence(campaign_seed).spawn(count)]
+    """The scenario seed of each draw: ``SeedSequence(seed).spawn(count)[i]``, first word, 31
+    bits, distinct over the draws (`_distinct_seed`)."""
+    taken: set[int] = set()
+    return [_distinct_seed(c, taken) for c in np.random.SeedSequence(campaign_seed).spawn(count)]
 
 
 def _draw_values(campaign_seed: int, count: int, vary: Sequence[Vary]) -> list[tuple[int, dict]]:
     out = []
+    taken: set[int] = set()
     for child in np.random.SeedSequence(campaign_seed).spawn(count):
-        seed = int(child.generate_state(1)[0]) & _SEED_MASK
+        seed = _distinct_seed(child, taken)
         # One generator per varied key, on its own grandchild: keys do not share a stream.
         rngs = [np.random.default_rng(g) for g in child.spawn(len(vary))]
         out.append((seed, {v.key: v.draw(r) for v, r in zip(vary, rngs)}))
@@ -492,7 +519,7 @@ def campaign_from_dict(doc: Mapping[str, Any], *, source: str, text: str = "",
     d = check_table(source, doc, _SCHEMA)
     c = d["campaign"]
     base_path = Path(root) / c["base"]
-    if not base_path.is_file():
+    if not is_file(base_path):
         raise fail(source, "campaign.base", c["base"], f"a scenario file ({base_path} does not exist)")
     base_scenario = load_scenario(base_path)
     base = copy.deepcopy(base_scenario.doc)
@@ -629,7 +656,7 @@ def _cmd_campaign(a) -> int:
                 "axes": {ax.name: len(ax.values) for ax in camp.axes},
                 "vary": [v.key for v in camp.vary]}
         if a.json:
-            print(json.dumps(info))
+            print(json_text(info))
         else:
             axes = " x ".join(f"{ax.name} ({len(ax.values)})" for ax in camp.axes) or "no axes"
             print(f"{camp.source}: {len(camp.runs)} runs = {camp.grid_points} grid points "
@@ -645,6 +672,9 @@ def _cmd_campaign(a) -> int:
     from autopilot.campaign_summary import format_summary
 
     out = Path(a.out) if a.out else Path("runs") / Path(a.campaign).stem
+    from autopilot.outputs import check_folder
+
+    check_folder("--out" if a.out else "--out (default)", out)
 
     def _terminate(signum, frame):   # a batch system's SIGTERM stops like Ctrl-C
         raise KeyboardInterrupt
@@ -662,7 +692,7 @@ def _cmd_campaign(a) -> int:
               f"--resume", file=sys.stderr)
         return 130
     if a.json:
-        print(json.dumps(report.summary, allow_nan=False))
+        print(json_text(report.summary))
     else:
         print(format_summary(report.summary))
     return 0

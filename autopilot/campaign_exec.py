@@ -152,6 +152,46 @@ def _quiet_distributed() -> Iterator[None]:
         lg.setLevel(old)
 
 
+_PROBE_S = 10.0
+
+
+def _probe_scheduler(address: str, timeout_s: float = _PROBE_S) -> None:
+    """Refuse, within `timeout_s`, an address that listens but is not a Dask scheduler.
+
+    A Dask server writes its handshake as soon as a connection is accepted; an HTTP server,
+    say, waits for a request, and the Dask client then waits on its handshake for as long as
+    the client's own timeouts allow (600 s were seen). Only plain ``tcp://`` is probed.
+    """
+    import socket
+    from urllib.parse import urlsplit
+
+    text = address if "://" in address else f"tcp://{address}"
+    parts = urlsplit(text)
+    if parts.scheme != "tcp":
+        return
+    try:
+        host, port = parts.hostname, parts.port
+    except ValueError:
+        host, port = None, None
+    if not host or port is None:
+        raise CampaignError(f"--scheduler = {address!r}: expected tcp://HOST:PORT")
+    try:
+        with socket.create_connection((host, port), timeout=timeout_s) as sock:
+            sock.settimeout(timeout_s)
+            first = sock.recv(16)
+    except socket.timeout:
+        raise CampaignError(f"--scheduler = {address!r}: something listens there but sent no "
+                            f"Dask handshake within {timeout_s:g} s: expected a Dask scheduler "
+                            "(`dask scheduler`)") from None
+    except OSError as exc:
+        raise CampaignError(f"cannot reach the Dask scheduler at {address!r}: "
+                            f"{exc.strerror or exc}") from None
+    if not first or first.startswith((b"HTTP", b"SSH-", b"<", b"220 ")):
+        raise CampaignError(f"--scheduler = {address!r}: the server there is not a Dask "
+                            f"scheduler (it answered {first[:16]!r}); expected `dask scheduler`'s "
+                            "address")
+
+
 @contextlib.contextmanager
 def open_pool(*, workers: int | None = None, scheduler: str | None = None) -> Iterator[Pool]:
     """A local pool of ``workers`` processes (default: the usable cores) or a Dask cluster.
@@ -191,6 +231,7 @@ def open_pool(*, workers: int | None = None, scheduler: str | None = None) -> It
             stack.callback(client.close)
             desc = f"local pool of {n} worker process{'es' if n > 1 else ''}"
         else:
+            _probe_scheduler(scheduler)
             try:
                 client = Client(scheduler, timeout="10s")
             except (OSError, TimeoutError, ValueError) as exc:
@@ -234,11 +275,27 @@ def read_results(path: str | Path) -> tuple[list[str], list[dict[str, str]]]:
     p = Path(path)
     if not p.exists() or p.stat().st_size == 0:
         return [], []
-    text = p.read_text(encoding="utf-8")
-    if not text.endswith("\n"):
-        text = text[: text.rfind("\n") + 1]
+    data = p.read_bytes()
+    if not data.endswith(b"\n"):
+        data = data[: data.rfind(b"\n") + 1]
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as err:
+        line = data[: err.start].count(b"\n") + 1
+        raise CampaignError(f"{p}: line {line} is not UTF-8 text (byte {err.start}): the file is "
+                            "damaged; move it away to fly the campaign again, or choose "
+                            "another --out") from None
     reader = csv.DictReader(text.splitlines())
-    return list(reader.fieldnames or []), list(reader)
+    try:
+        header = list(reader.fieldnames or [])
+        # A row of another length (a damaged line) is not a finished run: flown again.
+        rows = [row for row in reader
+                if None not in row and all(v is not None for v in row.values())]
+    except csv.Error as err:
+        raise CampaignError(f"{p}: line {reader.line_num + 1} cannot be read as CSV ({err}): the "
+                            "file is damaged; move it away to fly the campaign again, or "
+                            "choose another --out") from None
+    return header, rows
 
 
 class ResultsFile:
@@ -255,8 +312,9 @@ class ResultsFile:
             raise CampaignError(f"{path} was written by a campaign with other columns "
                                 f"({len(header)} against {len(columns)}: axes or draws changed): "
                                 f"choose another --out")
-        if header:
-            # Drop a partial last line left by a crash before appending after it.
+        if header or (path.exists() and path.stat().st_size):
+            # Drop a partial last line left by a crash before appending after it; a file cut
+            # inside its header holds no row and is emptied, so the header is written whole.
             with open(path, "r+b") as f:
                 data = f.read()
                 if not data.endswith(b"\n"):
@@ -363,6 +421,40 @@ def _write_if_changed(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
+IDENTITY_FILE = "campaign.id"
+
+
+def _check_identity(out: Path, campaign: Campaign) -> None:
+    """Refuse a folder that holds another campaign; mark a new one with this campaign's identity.
+
+    DIR/campaign.id holds `Campaign.identity`, the name and the source of the campaign that
+    made the folder. A folder from before campaign.id existed is judged by its campaign.toml.
+    """
+    ident = out / IDENTITY_FILE
+    mine = f"{campaign.identity} {campaign.name} {campaign.source}\n"
+    try:
+        stored = ident.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        stored = None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise CampaignError(f"--out {out}: {ident} cannot be read ({exc}): choose another --out") from None
+    if stored is not None:
+        theirs = stored.split(" ", 2)
+        if theirs[0].strip() != campaign.identity:
+            other = f"{theirs[1]!r} ({theirs[2].strip()})" if len(theirs) == 3 else "another one"
+            raise CampaignError(f"--out {out}: holds campaign {other}, not {campaign.name!r} "
+                                f"({campaign.source}): its runs differ; choose another --out")
+        return
+    old = out / "campaign.toml"
+    if old.exists() and (out / RESULTS_FILE).exists() and \
+            old.read_text(encoding="utf-8", errors="replace") != campaign.text:
+        raise CampaignError(f"--out {out}: holds the results of another campaign file "
+                            f"(its campaign.toml differs from {campaign.source}); choose another --out")
+    if out.is_dir() or not out.exists():
+        out.mkdir(parents=True, exist_ok=True)
+        _write_if_changed(ident, mine)
+
+
 def _prepare_dir(out: Path) -> Path:
     if out.exists() and not out.is_dir():
         raise CampaignError(f"--out {out}: is a file, expected a folder for the campaign")
@@ -371,9 +463,29 @@ def _prepare_dir(out: Path) -> Path:
         runs.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise CampaignError(f"--out {out}: cannot create the folder: {exc}") from None
-    for part in runs.glob("*.part"):     # MCAPs of runs cut short: flown again
-        part.unlink(missing_ok=True)
+    _remove_orphan_parts(runs)     # MCAPs of runs cut short: flown again
     return runs
+
+
+def _remove_orphan_parts(runs: Path) -> None:
+    """Delete the .part MCAPs no writer holds: a live writer keeps its file locked
+    (`autopilot.log`), so a run still being written by a worker that outlived the pool is
+    left alone and only what dead workers left behind goes."""
+    import fcntl
+
+    for part in runs.glob("*.part"):
+        try:
+            fd = os.open(part, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC)
+        except OSError:
+            continue
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            continue   # still being written
+        else:
+            part.unlink(missing_ok=True)
+        finally:
+            os.close(fd)
 
 
 def run_campaign(campaign: Campaign, *, out: str | Path, workers: int | None = None,
@@ -408,6 +520,7 @@ def run_campaign(campaign: Campaign, *, out: str | Path, workers: int | None = N
 
     wall0 = time.perf_counter()
     out = Path(out).resolve()
+    _check_identity(out, campaign)
     runs_dir = _prepare_dir(out)
     columns = results_columns(campaign)
     results = ResultsFile(out / RESULTS_FILE, columns, resume=resume)
@@ -444,6 +557,8 @@ def run_campaign(campaign: Campaign, *, out: str | Path, workers: int | None = N
     finally:
         results.close()
         bar.close()
+        # Runs the closing pool cut short leave their .part; --resume flies them again.
+        _remove_orphan_parts(runs_dir)
 
     _, rows = read_results(out / RESULTS_FILE)
     final = {row["run_id"]: row for row in rows if row["run_id"] in ids}

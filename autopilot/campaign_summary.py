@@ -15,7 +15,6 @@ campaign sweeps both trim altitude and airspeed, a map of one metric over them p
 
 from __future__ import annotations
 
-import json
 import math
 from collections import Counter
 from pathlib import Path
@@ -25,6 +24,7 @@ import numpy as np
 
 from autopilot.campaign import Campaign
 from autopilot.campaign_worker import METRIC_COLUMNS, SIGNALS
+from autopilot.outputs import json_text
 
 __all__ = ["summarize", "group_stats", "format_summary", "SUMMARY_METRICS", "BOX_PLOT",
            "map_plot_name"]
@@ -125,7 +125,7 @@ def summarize(campaign: Campaign, rows: Sequence[Mapping[str, str]], *, out: str
         if _map_plot(rows, campaign.map_metric, out / name):
             summary["plots"].append(name)
         tmp = out / "summary.json.tmp"
-        tmp.write_text(json.dumps(summary, indent=1, allow_nan=False) + "\n", encoding="utf-8")
+        tmp.write_text(json_text(summary, indent=1) + "\n", encoding="utf-8")
         tmp.replace(out / "summary.json")
     return summary
 

@@ -6,12 +6,16 @@ import argparse
 import json
 import logging
 import math
+import os
+import signal
 import sys
+import threading
 
 import numpy as np
 
 from autopilot.campaign import add_campaign_parser
-from autopilot.errors import AutopilotError
+from autopilot.errors import AutopilotError, Terminated, interruption
+from autopilot.outputs import json_text, one_line
 from autopilot.replay import add_replay_parser
 
 __all__ = ["main"]
@@ -29,6 +33,23 @@ def _finite_float(text: str) -> float:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
     if not math.isfinite(v):
         raise argparse.ArgumentTypeError(f"{text!r}: expected a finite number")
+    return v
+
+
+def _bench_seconds(text: str) -> float:
+    v = _finite_float(text)
+    if v < 0.1:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected at least 0.1 simulated seconds")
+    return v
+
+
+def _at_least_one(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected at least 1")
     return v
 
 
@@ -59,7 +80,7 @@ def _cmd_trim(a) -> int:
                          for k, v in modes.items()},
                "controllability_rank": m.controllability_rank,
                "observability_rank": m.observability_rank}
-        print(json.dumps(out))
+        print(json_text(out))
         return 0
     np.set_printoptions(precision=5, suppress=False, linewidth=120)
     print(f"{profile.name} trimmed at {a.altitude_ft:g} ft, {a.airspeed_kts:g} KCAS "
@@ -139,20 +160,34 @@ def _cmd_design(a) -> int:
     return 0
 
 
+def _check_run_outputs(a, s) -> str:
+    """The log path, with it and --plot checked before the flight (never onto an input)."""
+    from autopilot.loop import default_log_path
+    from autopilot.outputs import check_outputs
+    from autopilot.profile import load_profile
+
+    out = a.out if a.out is not None else str(default_log_path(s, a.controller or s.controller))
+    what = "--out" if a.out is not None else "--out (default)"
+    check_outputs({what: out, "--plot": a.plot},
+                  inputs=[a.scenario, load_profile(s.aircraft).path])
+    return out
+
+
 def _cmd_run(a) -> int:
     from autopilot.loop import run_scenario
     from autopilot.metrics import format_flight_lines, format_metrics_table
     from autopilot.scenario import load_scenario
 
     s = load_scenario(a.scenario)
-    r = run_scenario(s, controller=a.controller, estimator=a.estimator, log_path=a.out)
+    out = _check_run_outputs(a, s)
+    r = run_scenario(s, controller=a.controller, estimator=a.estimator, log_path=out)
     if a.plot:
         from autopilot.plot import plot_run
         plot_run(r.data, title=f"{r.scenario} ({r.controller}, {r.aircraft})", path=a.plot)
     if a.json:
         d = r.as_dict()
         d["plot"] = a.plot
-        print(json.dumps(d, allow_nan=False))
+        print(json_text(d))
         return 0
     print(f"{r.scenario}: {r.controller} on {r.aircraft}, estimator {r.estimator}, seed {r.seed}")
     print(f"  {r.frames} frames, {r.sim_time_s:.2f} s simulated in {r.wall_time_s:.2f} s; "
@@ -211,27 +246,54 @@ def build_parser() -> argparse.ArgumentParser:
     add_campaign_parser(sub)
 
     b = sub.add_parser("bench", help="raw JSBSim stepping against the closed loop, as a ratio")
-    b.add_argument("--seconds", type=_finite_float, default=30.0, help="simulated seconds per measurement")
-    b.add_argument("--repeats", type=int, default=3)
+    b.add_argument("--seconds", type=_bench_seconds, default=30.0, help="simulated seconds per measurement")
+    b.add_argument("--repeats", type=_at_least_one, default=3)
     b.set_defaults(func=_cmd_bench)
     return p
 
 
+def _raise_terminated(signum, frame) -> None:
+    # A SIGTERM (batch system, `kill`) unwinds like a Ctrl-C: the run logs how it ended,
+    # the writer finishes the log and the temporary JSBSim folders are removed.
+    raise Terminated
+
+
+def _closed(fd: int) -> bool:
+    try:
+        os.fstat(fd)
+    except OSError:
+        return True
+    return False
+
+
 def main(argv: list[str] | None = None) -> int:
+    out_closed, err_closed = _closed(1), _closed(2)
+    if out_closed or err_closed:
+        # `autopilot run S.toml >&-`: JSBSim's output capture duplicates fds 1 and 2, and the
+        # results go to stdout. Say so on whichever is open, before anything is flown.
+        if not err_closed:
+            print("autopilot: error: stdout is closed; expected somewhere to write the "
+                  "results (redirect it, e.g. >/dev/null)", file=sys.stderr)
+        return 2
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.ERROR + 10,
                         format="%(name)s: %(message)s", stream=sys.stderr)
+    old = None
+    if threading.current_thread() is threading.main_thread():
+        old = signal.signal(signal.SIGTERM, _raise_terminated)
     try:
         return args.func(args)
     except AutopilotError as exc:
-        print(f"autopilot: error: {exc}", file=sys.stderr)
+        print(f"autopilot: error: {one_line(str(exc))}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("autopilot: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        name = interruption(exc)
+        print(f"autopilot: interrupted ({name})", file=sys.stderr)
+        return 128 + getattr(signal, name)
     except BrokenPipeError:
         # `autopilot trim | head`: the reader left; say nothing more, like any Unix tool.
-        import os
-
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
+    finally:
+        if old is not None:   # main() called in-process (tests) leaves the handler it found
+            signal.signal(signal.SIGTERM, old)

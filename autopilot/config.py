@@ -14,7 +14,7 @@ from typing import Any, Mapping
 
 from autopilot.errors import ConfigError
 
-__all__ = ["Field", "Table", "load_toml", "check_table", "fail"]
+__all__ = ["Field", "Table", "load_toml", "check_table", "fail", "is_file"]
 
 
 @dataclass(frozen=True)
@@ -46,14 +46,39 @@ class Table:
     open: bool = False
 
 
+def is_file(path: str | Path) -> bool:
+    """Path.is_file that says False, not OSError or ValueError, for a name the OS refuses
+    (too long, a NUL byte)."""
+    try:
+        return Path(path).is_file()
+    except (OSError, ValueError):
+        return False
+
+
 def fail(source: str, key: str, value: Any, expected: str) -> ConfigError:
     """The package's one-line configuration error."""
     return ConfigError(f"{source}: {key} = {value!r}: expected {expected}")
 
 
+MAX_DEPTH = 32
+"""Deepest nesting of tables and arrays a document may have (the shipped ones use 4)."""
+
+
+def _depth(value: Any, level: int = 0) -> int:
+    if level > MAX_DEPTH:
+        return level
+    if isinstance(value, Mapping):
+        return max((_depth(v, level + 1) for v in value.values()), default=level + 1)
+    if isinstance(value, list):
+        return max((_depth(v, level + 1) for v in value), default=level + 1)
+    return level
+
+
 def load_toml(path: str | Path) -> tuple[dict[str, Any], str]:
     """Read a TOML file; return (document, text). Errors name the file and the TOML problem."""
     p = Path(path)
+    if "\x00" in str(p):
+        raise ConfigError(f"{str(p)!r}: a path cannot hold a NUL byte")
     try:
         text = p.read_text(encoding="utf-8")
     except FileNotFoundError:
@@ -63,9 +88,24 @@ def load_toml(path: str | Path) -> tuple[dict[str, Any], str]:
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{p}: cannot read: {exc}") from None
     try:
-        return tomllib.loads(text), text
+        doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+    except RecursionError:
+        # tomllib parses nested arrays and inline tables recursively: 500 levels overflow it.
+        raise ConfigError(f"{p}: arrays or inline tables nested too deep to read "
+                          f"(expected at most {MAX_DEPTH} levels)") from None
+    if _depth(doc) > MAX_DEPTH:   # parsed, but deep enough to overflow what walks it later
+        raise ConfigError(f"{p}: tables or arrays nested more than {MAX_DEPTH} levels deep; "
+                          f"expected the flat tables of the schema")
+    return doc, text
+
+
+def _show_key(key: Any) -> str:
+    """A key as typed when it is a plain TOML bare key, else quoted (empty, spaces, newlines)."""
+    text = str(key)
+    return text if text and all(c.isalnum() or c in "_-" for c in text) and text.isascii() \
+        else repr(text)
 
 
 def _kind_name(kind: type) -> str:
@@ -113,7 +153,7 @@ def check_table(source: str, doc: Mapping[str, Any], schema: Table, prefix: str 
         for key in doc:
             if key not in schema.fields:
                 known = ", ".join(sorted(schema.fields))
-                raise ConfigError(f"{source}: unknown key {prefix}{key!s}: expected one of {known}")
+                raise ConfigError(f"{source}: unknown key {prefix}{_show_key(key)}: expected one of {known}")
     for key, spec in schema.fields.items():
         dotted = prefix + key
         if key not in doc:

@@ -15,7 +15,7 @@ from autopilot.controllers.autopilots import GAIN_FIELDS, JSBSimAltitudeHold, bu
 from autopilot.controllers.lateral import LateralHold
 from autopilot.controllers.shaping import Mode, Shaper
 from autopilot.design import LINEARISABLE, design_report
-from autopilot.errors import EstimatorError
+from autopilot.errors import EstimatorError, interruption
 from autopilot.log import RunLogWriter
 from autopilot.metrics import FlightWarning, FlownEnvelope, RunMetrics, envelope_flown
 from autopilot.plant.lateral import LateralModel, linearise_lateral
@@ -84,7 +84,7 @@ class RunResult:
     sim_time_s: float
     terminated: str | None
     log: str | None
-    metrics: RunMetrics
+    metrics: RunMetrics | None   # None under 3 frames (frame_metrics)
     trim: TrimPoint
     wall_time_s: float
     data: dict = field(repr=False, default_factory=dict)
@@ -461,6 +461,10 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None) 
                 writer.event(int(round(wng.t_s * 1e9)), "warning", f"{wng.kind}: {wng.detail}")
             if terminated is not None:
                 writer.event(t_ns[min(k, n - 1)], "terminated", terminated)
+    except KeyboardInterrupt as exc:   # Ctrl-C, or SIGTERM through the CLI's handler
+        if writer is not None:
+            writer.event(t_ns[min(k, n - 1)] if n else 0, "interrupted", interruption(exc))
+        raise
     finally:
         if writer is not None:
             writer.finish()

@@ -40,6 +40,7 @@ from autopilot.metrics import (FlightWarning, FlownEnvelope, RunMetrics, envelop
                                flight_warnings, format_flight_lines, format_metrics_table,
                                protection_warnings,
                                run_metrics)
+from autopilot.outputs import json_text, one_line
 
 __all__ = [
     "FRAME_TOPIC",
@@ -47,6 +48,8 @@ __all__ = [
     "FrameDifference",
     "ResimResult",
     "command_limits",
+    "log_termination",
+    "interrupted_frame",
     "frame_metrics",
     "logged_command_limits",
     "frame_columns",
@@ -195,6 +198,25 @@ def logged_saturation_warn_s(log: RunLog) -> float:
 # --------------------------------------------------------------------------- frames
 
 
+def log_termination(log: RunLog) -> str | None:
+    """How the logged run ended early: a ``terminated`` event's reason, or
+    ``"interrupted (SIGINT)"`` for a run stopped by a signal; None when it ran to the end."""
+    for e in log.events:
+        if e.kind == "terminated":
+            return e.detail
+        if e.kind == "interrupted":
+            return f"interrupted ({e.detail})"
+    return None
+
+
+def interrupted_frame(log: RunLog) -> int | None:
+    """Frame index at which the run was interrupted (its ``interrupted`` event), or None."""
+    for e in log.events:
+        if e.kind == "interrupted":
+            return int(round(e.t_s / _frame_dt(log)))
+    return None
+
+
 def _meta(log: RunLog, key: str) -> str:
     try:
         return log.metadata[key]
@@ -207,11 +229,10 @@ def _meta(log: RunLog, key: str) -> str:
 
 def _frame_dt(log: RunLog) -> float:
     text = _meta(log, "rate_hz")
-    try:
-        rate_hz = float(text)
-    except ValueError:
-        rate_hz = math.nan
-    if not (math.isfinite(rate_hz) and rate_hz > 0):
+    # The reader's time base: the metadata rate checked against the frames' own log times
+    # (autopilot.logread.time_base); a disagreement is in log.damaged, said by the caller.
+    rate_hz = log.rate_hz
+    if rate_hz is None or not (math.isfinite(rate_hz) and rate_hz > 0):
         raise LogError(f"run log '{log.path}': rate_hz = {text!r}; expected a positive rate in Hz")
     # The same expression as JSBSimSession.dt_s, so that t_s is the run's to the bit.
     return 1.0 / rate_hz
@@ -357,6 +378,7 @@ class ReplayResult:
     warnings: tuple[FlightWarning, ...] = ()
     envelope: FlownEnvelope | None = None
     lateral_mode: str = "hold"
+    damaged: str | None = None
 
     def as_dict(self) -> dict[str, Any]:
         return {"scenario": self.scenario, "controller": self.controller,
@@ -368,7 +390,13 @@ class ReplayResult:
                 "warnings": [w.to_dict() for w in self.warnings],
                 "lateral": self.lateral_mode,
                 "wall_time_s": self.wall_time_s, "truncated": self.truncated,
-                "chunks": self.chunks, "last_t_s": self.last_t_s}
+                "chunks": self.chunks, "last_t_s": self.last_t_s, "damaged": self.damaged}
+
+    def damage_note(self) -> str:
+        """One line on what is damaged in the log and what was read."""
+        return (f"run log '{self.log}' is damaged: {self.damaged}; read: {self.frames} frames "
+                f"in {self.chunks} chunk{'s' if self.chunks != 1 else ''}"
+                + (f", up to t = {self.last_t_s:.3f} s" if self.last_t_s is not None else ""))
 
     def truncation_note(self) -> str:
         """One line on how far a truncated log reaches and what a crash can have lost."""
@@ -408,7 +436,7 @@ def replay_log(path: str | os.PathLike) -> ReplayResult:
     wall0 = time.perf_counter()
     log = read_run_log(path, required_topics=(FRAME_TOPIC,))
     data = frame_columns(log)
-    terminated = next((e.detail for e in log.events if e.kind == "terminated"), None)
+    terminated = log_termination(log)
     limits = logged_command_limits(log)
     try:
         metrics = frame_metrics(data, commands=limits)
@@ -441,6 +469,7 @@ def replay_log(path: str | os.PathLike) -> ReplayResult:
         duration_s=duration_s, wall_time_s=time.perf_counter() - wall0, data=data,
         run_log=log, warnings=warnings, envelope=envelope,
         lateral_mode="hold" if lateral_hold else "free",
+        damaged=log.damaged,
     )
 
 
@@ -527,6 +556,18 @@ def _first_topic_difference(topic: str, a, b, dt: float, n_frames: int | None
     return None
 
 
+def metadata_difference(logged: RunLog, resim: RunLog) -> FrameDifference | None:
+    """The first run metadata key (rate, duration, seed, scenario) where a log and its
+    re-simulation differ, versions aside: a damaged ``rate_hz`` would otherwise rescale every
+    time metric of a log whose messages re-simulate identically."""
+    skip = {"autopilot_version", "jsbsim_version", "mcap_version"}
+    for key in sorted(set(logged.metadata) | set(resim.metadata)):
+        if key not in skip and logged.metadata.get(key) != resim.metadata.get(key):
+            return FrameDifference(0, 0.0, "metadata", key, logged.metadata.get(key, "(absent)"),
+                                   resim.metadata.get(key, "(absent)"))
+    return None
+
+
 def compare_logs(logged: RunLog, resim: RunLog) -> FrameDifference | None:
     """The first frame, topic and field where two run logs differ, or None: bit for bit.
 
@@ -548,6 +589,11 @@ def compare_logs(logged: RunLog, resim: RunLog) -> FrameDifference | None:
     """
     dt = _frame_dt(logged)
     n_frames = logged.frames if logged.truncated else None
+    stop = interrupted_frame(logged)
+    if stop is not None:
+        # Frames before the one the signal landed in are whole; that one may be half logged,
+        # and the re-simulation flies on past it: compare up to the interruption.
+        n_frames = stop if n_frames is None else min(n_frames, stop)
     found: list[tuple[int, int, FrameDifference]] = []
     topics = list(logged.topics) + [t for t in resim.topics if t not in logged.topics]
     for order, topic in enumerate(topics):
@@ -560,8 +606,13 @@ def compare_logs(logged: RunLog, resim: RunLog) -> FrameDifference | None:
         if d is not None:
             found.append((d.frame, order, d))
     last = logged.last_t_s if logged.truncated else None
-    ea = [e for e in logged.events if last is None or e.t_s <= last]
-    eb = [e for e in resim.events if last is None or e.t_s <= last]
+
+    def kept(e) -> bool:
+        return ((last is None or e.t_s <= last) and e.kind != "interrupted"
+                and (stop is None or int(round(e.t_s / dt)) < n_frames))
+
+    ea = [e for e in logged.events if kept(e)]
+    eb = [e for e in resim.events if kept(e)]
     for i in range(max(len(ea), len(eb))):
         x = ea[i] if i < len(ea) else None
         y = eb[i] if i < len(eb) else None
@@ -602,12 +653,18 @@ class ResimResult:
     frames_compared: int
     topics: tuple[str, ...]
     warnings: tuple[str, ...] = ()
+    interrupted: str | None = None
+    """``"interrupted (SIGINT)"`` when the logged run was stopped by a signal: the frames
+    before the interruption were compared, the rest was never logged."""
 
     def as_dict(self) -> dict[str, Any]:
-        return {"identical": self.identical,
-                "difference": self.difference.as_dict() if self.difference else None,
-                "frames_compared": self.frames_compared, "topics": list(self.topics),
-                "warnings": list(self.warnings)}
+        d = {"identical": self.identical,
+             "difference": self.difference.as_dict() if self.difference else None,
+             "frames_compared": self.frames_compared, "topics": list(self.topics),
+             "warnings": list(self.warnings)}
+        if self.interrupted is not None:
+            d["interrupted"] = self.interrupted
+        return d
 
 
 def _version_warnings(log: RunLog) -> list[str]:
@@ -669,21 +726,26 @@ def resimulate(path: str | os.PathLike, *, log: RunLog | None = None) -> ResimRe
     with tempfile.TemporaryDirectory(prefix="autopilot-resim-") as tmp:
         run_scenario(s, log_path=Path(tmp) / "resim.mcap")
         again = read_run_log(Path(tmp) / "resim.mcap", required_topics=(FRAME_TOPIC,))
-    diff = compare_logs(log, again)
-    return ResimResult(identical=diff is None, difference=diff, frames_compared=log.frames,
-                       topics=tuple(log.topics), warnings=tuple(warnings))
+    diff = metadata_difference(log, again) or compare_logs(log, again)
+    stop = interrupted_frame(log)
+    frames = log.frames if stop is None else min(log.frames, stop)
+    return ResimResult(identical=diff is None, difference=diff, frames_compared=frames,
+                       topics=tuple(log.topics), warnings=tuple(warnings),
+                       interrupted=log_termination(log) if stop is not None else None)
 
 
 # --------------------------------------------------------------------------- command line
 
 
 def _warn(text: str) -> None:
-    print(f"autopilot: warning: {text}", file=sys.stderr)
+    print(f"autopilot: warning: {one_line(text)}", file=sys.stderr)
 
 
 def _replay_one(a: argparse.Namespace) -> int:
     r = replay_log(a.log)
-    if r.truncated:
+    if r.damaged:
+        _warn(r.damage_note())
+    elif r.truncated:
         _warn(r.truncation_note())
     if r.metrics is None and r.frames > 2:
         _warn(f"run log '{r.log}': its {r.frames} frames cannot be measured (metrics null)")
@@ -697,7 +759,7 @@ def _replay_one(a: argparse.Namespace) -> int:
         d = r.as_dict()
         d["plot"] = a.plot
         d["csv"] = a.csv
-        print(json.dumps(d, allow_nan=False))
+        print(json_text(d))
         return 0
     print(f"{r.scenario}: {r.controller} on {r.aircraft}, estimator {r.estimator}, seed {r.seed}")
     end = ("truncated" if r.truncated else
@@ -726,7 +788,9 @@ def _labels(runs: Sequence[ReplayResult]) -> list[str]:
 def _replay_compare(a: argparse.Namespace) -> int:
     runs = [replay_log(p) for p in a.compare]
     for r in runs:
-        if r.truncated:
+        if r.damaged:
+            _warn(r.damage_note())
+        elif r.truncated:
             _warn(r.truncation_note())
     labels = _labels(runs)
     if a.plot:
@@ -737,7 +801,7 @@ def _replay_compare(a: argparse.Namespace) -> int:
     if a.json:
         out = {"labels": labels, "runs": [{"label": lbl, **r.as_dict()} for lbl, r in zip(labels, runs)],
                "plot": a.plot}
-        print(json.dumps(out, allow_nan=False))
+        print(json_text(out))
         return 0
     for lbl, r in zip(labels, runs):
         end = ("truncated" if r.truncated else
@@ -752,22 +816,35 @@ def _replay_compare(a: argparse.Namespace) -> int:
 
 def _replay_resim(a: argparse.Namespace) -> int:
     log = read_run_log(a.log, required_topics=(FRAME_TOPIC,))
-    if log.truncated:
+    if log.damaged:
+        _warn(f"run log '{a.log}' is damaged: {log.damaged}; comparing the {log.frames} "
+              "frames it holds")
+    elif log.truncated:
         _warn(f"run log '{a.log}' is truncated: comparing the {log.frames} frames it holds")
+    stop = interrupted_frame(log)
+    if stop is not None:
+        _warn(f"run log '{a.log}' records a run {log_termination(log)} at frame {stop}: "
+              f"comparing the {min(stop, log.frames)} frames before the interruption")
     res = resimulate(a.log, log=log)
     for w in res.warnings:
         _warn(w)
     if a.json:
-        print(json.dumps(res.as_dict(), allow_nan=False))
+        print(json_text(res.as_dict()))
     elif res.identical:
+        upto = (f" (up to the interruption: the run was {res.interrupted})"
+                if res.interrupted else "")
         print(f"identical: {res.frames_compared} frames of {', '.join(res.topics)} and "
-              f"{EVENTS_TOPIC} re-simulated bit for bit")
+              f"{EVENTS_TOPIC} re-simulated bit for bit{upto}")
     else:
         print(res.difference.describe())
     return 0 if res.identical else 1
 
 
 def _cmd_replay(a: argparse.Namespace) -> int:
+    from autopilot.outputs import check_outputs
+
+    check_outputs({"--plot": a.plot, "--csv": a.csv},
+                  inputs=[a.log, *(a.compare or ())])
     if a.compare:
         if a.log is not None:
             raise ConfigError("replay: give one log, or two after --compare, not both")
