@@ -17,13 +17,13 @@ from autopilot.controllers.shaping import Mode, Shaper
 from autopilot.design import LINEARISABLE, design_report
 from autopilot.errors import EstimatorError, interruption
 from autopilot.log import RunLogWriter
-from autopilot.metrics import FlightWarning, FlownEnvelope, RunMetrics, envelope_flown
+from autopilot.metrics import FlightWarning, FlownEnvelope, RunMetrics
 from autopilot.plant.lateral import LateralModel, linearise_lateral
 from autopilot.plant.linearise import LongitudinalModel, linearise
 from autopilot.plant.session import JSBSimSession
 from autopilot.plant.trim import TrimPoint, set_state, trim
 from autopilot.profile import AircraftProfile, load_profile
-from autopilot.replay import command_limits, frame_metrics, frame_warnings
+from autopilot.replay import command_limits, frame_envelope, frame_metrics, frame_warnings
 from autopilot.scenario import Scenario, check_references_in_envelope
 
 __all__ = ["RunResult", "run_scenario", "FRAME_FIELDS", "FRAME_TOPIC", "reference_schedule",
@@ -480,7 +480,7 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None) 
                      aircraft=s.aircraft, seed=s.seed, frames=frames, sim_time_s=frames * dt,
                      terminated=terminated, log=str(path) if path else None, metrics=metrics,
                      trim=t0, wall_time_s=time.perf_counter() - wall0, data=data,
-                     warnings=tuple(warnings), envelope=envelope_flown(data),
+                     warnings=tuple(warnings), envelope=frame_envelope(data),
                      lateral_mode="hold" if hold is not None else "free")
 
 

@@ -130,6 +130,14 @@ def frame_metrics(
     return run_metrics(data, commands=commands)
 
 
+def frame_envelope(data: Mapping[str, np.ndarray]) -> FlownEnvelope | None:
+    """The envelope as flown that `run` and `replay` report: None under 2 frames, or for a
+    log from before the whole aircraft was logged."""
+    if len(data["t_s"]) < 2 or "phi_rad" not in data:
+        return None
+    return envelope_flown(data)
+
+
 def frame_warnings(
     data: Mapping[str, np.ndarray], *, commands: Mapping[str, tuple[float, float]],
     saturation_warn_s: float, lateral_hold: bool,
@@ -454,7 +462,7 @@ def replay_log(path: str | os.PathLike) -> ReplayResult:
         warnings = frame_warnings(data, commands=limits,
                                   saturation_warn_s=logged_saturation_warn_s(log),
                                   lateral_hold=lateral_hold)
-        envelope = envelope_flown(data)
+        envelope = frame_envelope(data)
     try:
         seed = int(_meta(log, "seed"))
         duration_s = float(_meta(log, "duration_s"))
