@@ -28,6 +28,9 @@ _GAINS = Table({
     "out_max": Field(float, doc="upper output limit"),
     "rate_limit": Field(float, required=False, default=math.inf, positive=True,
                         doc="largest rate of change of the loop's demand (reference), per second"),
+    "tau_d_s": Field(float, required=False, default=0.5, lo=0.0,
+                     doc="time constant of the low-pass on the differenced error, s (unused by "
+                         "a loop given a measured rate: the altitude loops get -h')"),
 })
 
 def _numbers(*keys: str, **bounds: dict) -> Table:
@@ -131,6 +134,7 @@ class LoopGains:
     out_min: float
     out_max: float
     rate_limit: float = math.inf
+    tau_d_s: float = 0.5
 
 
 @dataclass(frozen=True)

@@ -30,12 +30,10 @@ straight to the elevator and the throttle, no LQR), pid (fpid with fixed gains),
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from autopilot.controllers import fast
-from autopilot.controllers.fuzzy import default_surface
+from autopilot.controllers.fuzzy import FuzzySurface
 from autopilot.controllers.fuzzy_pid import FuzzyPID
 from autopilot.controllers.lqr import LQRDesign, design_inner_loop
 from autopilot.controllers.pid import PID, PIDGains
@@ -49,21 +47,45 @@ __all__ = ["build_autopilot", "DualLQRFuzzyPID", "DirectFuzzyPID", "JSBSimAltitu
 GAIN_FIELDS = ("alt_kp", "alt_ki", "alt_kd", "spd_kp", "spd_ki", "spd_kd")
 
 
-def _loop(g: LoopGains, *, fuzzy: bool, dt: float, name: str, tau_d: float = 0.0) -> PID:
+def _loop(g: LoopGains, *, fuzzy: bool, dt: float, name: str,
+          surface: FuzzySurface | None = None) -> PID:
     k0 = PIDGains(g.kp, g.ki, g.kd)
     if fuzzy:
         return FuzzyPID(k0=k0, s=PIDGains(g.kp_span, g.ki_span, g.kd_span), e_scale=g.e_scale,
                         de_scale=g.de_scale, dt=dt, u_min=g.out_min, u_max=g.out_max,
-                        tau_d=tau_d, name=name)
-    return PID(gains=k0, dt=dt, u_min=g.out_min, u_max=g.out_max, tau_d=tau_d, name=name)
+                        tau_d=g.tau_d_s, surface=surface, name=name)
+    return PID(gains=k0, dt=dt, u_min=g.out_min, u_max=g.out_max, tau_d=g.tau_d_s, name=name)
+
+
+def _surface_table(loops) -> tuple[np.ndarray, list[int]]:
+    """The surfaces the loops hold, stacked (each once), and the row each loop's starts at."""
+    surfaces: list[FuzzySurface] = []
+    rows = []
+    for pid in loops:
+        surface = getattr(pid, "surface", None)
+        if surface is None:
+            rows.append(0)
+            continue
+        k = next((k for k, s in enumerate(surfaces) if s is surface), len(surfaces))
+        if k == len(surfaces):
+            surfaces.append(surface)
+        rows.append(sum(s.n * s.n for s in surfaces[:k]))
+    if not surfaces:
+        return fast.NO_SURFACE, rows
+    if len(surfaces) == 1:
+        return surfaces[0].table, rows
+    tab = np.concatenate([s.table for s in surfaces])
+    tab.flags.writeable = False
+    return tab, rows
 
 
 class _Base:
     """An autopilot: step(u, w, q, theta, h, vt, h_ref, vt_ref) -> (elevator, throttle,
     alt_kp, alt_ki, alt_kd, spd_kp, spd_ki, spd_kd) every frame.
 
-    `step` is the compiled kernel (autopilot.controllers.fast); `step_reference` is the same
-    law on the Python PID objects `alt` and `spd`, the reference it is tested against.
+    `step` is the compiled kernel of autopilot.controllers.fast over the arrays ``_st`` and
+    ``_pa``; the loops `alt` and `spd` hold views of them (``alt.integrator``, `gains` read
+    the one store). `step_reference` is the same kernel as plain Python (`fast.reference`).
     """
 
     name = ""
@@ -72,37 +94,61 @@ class _Base:
     _kernel = None
 
     def gains(self) -> tuple[float, float, float, float, float, float]:
+        """The six gains of the last step: altitude kp ki kd, airspeed kp ki kd."""
         a, s = self.alt, self.spd
         return (a.kp, a.ki, a.kd, s.kp, s.ki, s.kd)
 
-    def _compile(self, extra_params: list[float], extra_state: list[float]) -> None:
-        surf = default_surface()
-        self._tab = np.ascontiguousarray(surf.values.reshape(surf.n * surf.n, 3))
-        self._grid_n = surf.n
-        self._inv_h = surf._inv_h
-        pa = fast.loop_params(self.alt) + fast.loop_params(self.spd) + extra_params
-        st = [0.0] * (2 * fast.LOOP_STATE) + extra_state
-        for o, pid in ((0, self.alt), (fast.LOOP_STATE, self.spd)):
-            st[o + 4], st[o + 5], st[o + 6] = pid.kp, pid.ki, pid.kd
-        self._pa = np.array(pa, dtype=float)
-        self._st = np.array(st, dtype=float)
+    def _compile(self, kernel, n_params: int, n_state: int) -> None:
+        """Lay the loops and this autopilot's slots out in one state and one parameter array,
+        with the fuzzy surfaces the loops hold."""
+        self._kernel = kernel
+        self._tab, rows = _surface_table((self.alt, self.spd))
+        self._pa = np.zeros(n_params)
+        self._st = np.zeros(n_state)
+        for pid, p, o, row in ((self.alt, fast.ALT_P, fast.ALT_S, rows[0]),
+                               (self.spd, fast.SPD_P, fast.SPD_S, rows[1])):
+            pid._bind(self._st[o:o + fast.LOOP_STATE], self._pa[p:p + fast.LOOP_PARAMS],
+                      self._tab)
+            pid._pa[fast.TAB_ROW] = float(row)
 
     def step(self, u, w, q, theta, h, vt, h_ref, vt_ref):
-        return self._kernel(self._st, self._pa, self._tab, self._grid_n, self._inv_h, u, w, q, theta,
-                            h, vt, h_ref, vt_ref)
+        return self._kernel(self._st, self._pa, self._tab, u, w, q, theta, h, vt, h_ref, vt_ref)
+
+    def step_reference(self, u, w, q, theta, h, vt, h_ref, vt_ref):
+        """`step` as plain Python, the same source, on the same state."""
+        return fast.reference(self._kernel)(self._st, self._pa, self._tab, u, w, q, theta, h,
+                                            vt, h_ref, vt_ref)
+
+
+def _feedforward(model: LongitudinalModel) -> np.ndarray:
+    """N: [dw, dtheta, d_elevator, d_throttle] = N [du_ref, d_gamma], the equilibrium of the
+    linear [u w q theta] model at a forward-speed and flight-path offset (4 x 2)."""
+    t = model.trim
+    F, G = model.F[:4, :4], model.G[:4, :]
+    vt2 = t.u_fps ** 2 + t.w_fps ** 2
+    L = np.zeros((4, 4))
+    L[:3] = np.column_stack([F[:3, 1], F[:3, 3], G[:3, :]])
+    L[3] = [-t.u_fps / vt2, 1.0, 0.0, 0.0]          # dtheta - dalpha = d_gamma
+    rhs = np.zeros((4, 2))
+    rhs[:3, 0] = -F[:3, 0]
+    rhs[3] = [-t.w_fps / vt2, 1.0]
+    return np.linalg.solve(L, rhs)
 
 
 class DualLQRFuzzyPID(_Base):
-    """fpid-lqr (fuzzy=True) and pid-lqr (fuzzy=False): see the module docstring."""
+    """fpid-lqr (fuzzy=True) and pid-lqr (fuzzy=False): see the module docstring.
+
+    ``surface``: the fuzzy surface of both loops (default: Table 3's, `default_surface`).
+    """
 
     def __init__(self, profile: AircraftProfile, model: LongitudinalModel, *, dt: float,
-                 fuzzy: bool = True) -> None:
+                 fuzzy: bool = True, surface: FuzzySurface | None = None) -> None:
         self.name = "fpid-lqr" if fuzzy else "pid-lqr"
         g = profile.loops["fpid_lqr"]
-        self.alt = _loop(g["altitude"], fuzzy=fuzzy, dt=dt, name=f"{self.name} altitude")
-        self.spd = _loop(g["airspeed"], fuzzy=fuzzy, dt=dt, name=f"{self.name} airspeed", tau_d=0.5)
-        self._dem_step = g["airspeed"].rate_limit * dt
-        self._vt_dem = model.trim.vt_fps
+        self.alt = _loop(g["altitude"], fuzzy=fuzzy, dt=dt, name=f"{self.name} altitude",
+                         surface=surface)
+        self.spd = _loop(g["airspeed"], fuzzy=fuzzy, dt=dt, name=f"{self.name} airspeed",
+                         surface=surface)
         self.design: LQRDesign = design_inner_loop(model, profile.lqr_q, profile.lqr_r)
         t = model.trim
         self.u0, self.w0, self.th0 = t.u_fps, t.w_fps, t.theta_rad
@@ -112,98 +158,49 @@ class DualLQRFuzzyPID(_Base):
         self.el_min, self.el_max = lo - t.elevator, hi - t.elevator
         self.thr_min, self.thr_max = profile.throttle_limits
         K = self.design.K
-        self._k = [float(v) for v in K.ravel()]
-        # Reference feedforward: [dw, dtheta, d_elevator, d_throttle] = N [du_ref, d_gamma].
-        F, G = model.F[:4, :4], model.G[:4, :]
-        vt2 = t.u_fps ** 2 + t.w_fps ** 2
-        L = np.zeros((4, 4))
-        L[:3] = np.column_stack([F[:3, 1], F[:3, 3], G[:3, :]])
-        L[3] = [-t.u_fps / vt2, 1.0, 0.0, 0.0]          # dtheta - dalpha = d_gamma
-        rhs = np.zeros((4, 2))
-        rhs[:3, 0] = -F[:3, 0]
-        rhs[3] = [-t.w_fps / vt2, 1.0]
-        self.N = np.linalg.solve(L, rhs)
-        self._n = [float(v) for v in self.N.ravel()]
+        self.N = N = _feedforward(model)
         # Sign of d(actuator)/d(outer output), for the anti-windup hold direction.
-        n_ = self.N
-        d_el_d_gamma = n_[2, 1] + K[0, 1] * n_[0, 1] + K[0, 3] * n_[1, 1]
-        d_thr_d_u = n_[3, 0] + K[1, 0] + K[1, 1] * n_[0, 0] + K[1, 3] * n_[1, 0]
-        self._alt_sign = 1 if d_el_d_gamma > 0 else -1
-        self._spd_sign = 1 if d_thr_d_u > 0 else -1
-        self._kernel = fast.dual_step
-        self._compile(self._k + self._n + [self.u0, self.w0, self.th0, self.thr0, self.el_min,
-                                           self.el_max, self.thr_min, self.thr_max,
-                                           float(self._alt_sign), float(self._spd_sign),
-                                           self._dem_step],
-                      [self._vt_dem, 0.0, 0.0])
-        self._el_sat = 0
-        self._thr_sat = 0
+        d_el_d_gamma = N[2, 1] + K[0, 1] * N[0, 1] + K[0, 3] * N[1, 1]
+        d_thr_d_u = N[3, 0] + K[1, 0] + K[1, 1] * N[0, 0] + K[1, 3] * N[1, 0]
+        self._compile(fast.dual_step, fast.DUAL_PARAMS, fast.DUAL_STATE)
+        pa = self._pa
+        pa[fast.D_K:fast.D_K + 8] = K.ravel()
+        pa[fast.D_N:fast.D_N + 8] = N.ravel()
+        pa[fast.D_U0], pa[fast.D_W0], pa[fast.D_TH0], pa[fast.D_THR0] = (
+            self.u0, self.w0, self.th0, self.thr0)
+        pa[fast.D_EL_MIN], pa[fast.D_EL_MAX] = self.el_min, self.el_max
+        pa[fast.D_THR_MIN], pa[fast.D_THR_MAX] = self.thr_min, self.thr_max
+        pa[fast.D_ALT_SIGN] = 1.0 if d_el_d_gamma > 0 else -1.0
+        pa[fast.D_SPD_SIGN] = 1.0 if d_thr_d_u > 0 else -1.0
+        pa[fast.D_DEM_STEP] = g["airspeed"].rate_limit * dt
+        self._st[fast.D_VT_DEM] = t.vt_fps
 
-    def step_reference(self, u: float, w: float, q: float, theta: float, h: float, vt: float,
-                       h_ref: float, vt_ref: float) -> tuple[float, ...]:
-        """One frame: state (absolute) and references in, elevator (about trim), throttle
-        and the six gains out."""
-        hdot = u * math.sin(theta) - w * math.cos(theta)
-        dga = self.alt.step(h_ref - h, de=-hdot, hold=self._alt_sign * self._el_sat)
-        # The airspeed demand moves toward the reference at a limited rate (TECS limits its
-        # demands the same way): a stepped demand would make the LQR dive for speed.
-        vr = self._vt_dem
-        step = self._dem_step
-        if vt_ref > vr + step:
-            vr += step
-        elif vt_ref < vr - step:
-            vr -= step
-        else:
-            vr = vt_ref
-        self._vt_dem = vr
-        du = self.spd.step(vr - vt, hold=self._spd_sign * self._thr_sat)
-        k = self._k
-        nn = self._n
-        x0 = u - self.u0 - du
-        x1 = w - self.w0 - (nn[0] * du + nn[1] * dga)
-        x3 = theta - self.th0 - (nn[2] * du + nn[3] * dga)
-        el = nn[4] * du + nn[5] * dga - (k[0] * x0 + k[1] * x1 + k[2] * q + k[3] * x3)
-        thr = self.thr0 + nn[6] * du + nn[7] * dga - (k[4] * x0 + k[5] * x1 + k[6] * q + k[7] * x3)
-        if el > self.el_max:
-            el, self._el_sat = self.el_max, 1
-        elif el < self.el_min:
-            el, self._el_sat = self.el_min, -1
-        else:
-            self._el_sat = 0
-        if thr > self.thr_max:
-            thr, self._thr_sat = self.thr_max, 1
-        elif thr < self.thr_min:
-            thr, self._thr_sat = self.thr_min, -1
-        else:
-            self._thr_sat = 0
-        return (el, thr) + self.gains()
+    @property
+    def vt_demand_fps(self) -> float:
+        """The rate-limited airspeed demand of the last step, ft/s TAS."""
+        return float(self._st[fast.D_VT_DEM])
 
 
 class DirectFuzzyPID(_Base):
     """fpid (fuzzy=True) and pid (fuzzy=False): the outer loops straight to the actuators."""
 
     def __init__(self, profile: AircraftProfile, model: LongitudinalModel, *, dt: float,
-                 fuzzy: bool = True) -> None:
+                 fuzzy: bool = True, surface: FuzzySurface | None = None) -> None:
         self.name = "fpid" if fuzzy else "pid"
         g = profile.loops["fpid"]
-        self.alt = _loop(g["altitude"], fuzzy=fuzzy, dt=dt, name=f"{self.name} altitude")
-        self.spd = _loop(g["airspeed"], fuzzy=fuzzy, dt=dt, name=f"{self.name} airspeed", tau_d=0.5)
+        self.alt = _loop(g["altitude"], fuzzy=fuzzy, dt=dt, name=f"{self.name} altitude",
+                         surface=surface)
+        self.spd = _loop(g["airspeed"], fuzzy=fuzzy, dt=dt, name=f"{self.name} airspeed",
+                         surface=surface)
         t = model.trim
         self.thr0 = t.throttle
         lo, hi = profile.elevator_limits
         self.el_min, self.el_max = lo - t.elevator, hi - t.elevator
         self.thr_min, self.thr_max = profile.throttle_limits
-        self._kernel = fast.direct_step
-        self._compile([self.thr0, self.el_min, self.el_max, self.thr_min, self.thr_max], [])
-
-    def step_reference(self, u, w, q, theta, h, vt, h_ref, vt_ref):
-        hdot = u * math.sin(theta) - w * math.cos(theta)
-        # The altitude loop's output is nose-up elevator, the negative of JSBSim's command.
-        el = -self.alt.step(h_ref - h, de=-hdot)
-        thr = self.thr0 + self.spd.step(vt_ref - vt)
-        el = min(max(el, self.el_min), self.el_max)
-        thr = min(max(thr, self.thr_min), self.thr_max)
-        return (el, thr) + self.gains()
+        self._compile(fast.direct_step, fast.DIRECT_PARAMS, fast.DIRECT_STATE)
+        pa = self._pa
+        pa[fast.F_THR0], pa[fast.F_EL_MIN], pa[fast.F_EL_MAX] = self.thr0, self.el_min, self.el_max
+        pa[fast.F_THR_MIN], pa[fast.F_THR_MAX] = self.thr_min, self.thr_max
 
 
 class JSBSimAltitudeHold(_Base):
@@ -220,10 +217,14 @@ class JSBSimAltitudeHold(_Base):
         if "jsbsim_ap" not in profile.loops:
             raise ConfigError(f"{profile.path}: jsbsim-ap needs a [jsbsim_ap.airspeed] table")
         self.spd = _loop(profile.loops["jsbsim_ap"]["airspeed"], fuzzy=False, dt=dt,
-                         name="jsbsim-ap airspeed", tau_d=0.5)
+                         name="jsbsim-ap airspeed")
         self.alt = PID(gains=PIDGains(0.0, 0.0, 0.0), dt=dt, name="jsbsim-ap altitude (stock)")
         self.thr0 = model.trim.throttle
         self.thr_min, self.thr_max = profile.throttle_limits
+        self._compile(fast.throttle_pi_step, fast.JSBSIM_AP_PARAMS, fast.JSBSIM_AP_STATE)
+        pa = self._pa
+        pa[fast.J_THR0], pa[fast.J_THR_MIN], pa[fast.J_THR_MAX] = (
+            self.thr0, self.thr_min, self.thr_max)
         self.fdm = None
 
     def attach(self, fdm) -> None:
@@ -234,10 +235,11 @@ class JSBSimAltitudeHold(_Base):
 
     def step(self, u, w, q, theta, h, vt, h_ref, vt_ref):
         self.fdm["ap/altitude_setpoint"] = h_ref - self.terrain_ft
-        thr = self.thr0 + self.spd.step(vt_ref - vt)
-        return (0.0, min(max(thr, self.thr_min), self.thr_max)) + self.gains()
+        return self._kernel(self._st, self._pa, self._tab, vt, vt_ref)
 
-    step_reference = step
+    def step_reference(self, u, w, q, theta, h, vt, h_ref, vt_ref):
+        self.fdm["ap/altitude_setpoint"] = h_ref - self.terrain_ft
+        return fast.reference(self._kernel)(self._st, self._pa, self._tab, vt, vt_ref)
 
 
 def build_autopilot(name: str, profile: AircraftProfile, model: LongitudinalModel, *, dt: float):

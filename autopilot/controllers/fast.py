@@ -1,43 +1,88 @@
-"""Compiled frame kernels of the autopilots: the same laws as pid.py, fuzzy_pid.py and
-autopilots.py, in one numba call a frame.
+"""The longitudinal control laws, once each: numba kernels over named float64 slots.
 
-The Python classes are the reference (readable, tested against scikit-fuzzy and by hand);
-these kernels do the same arithmetic in the same order and are tested against them frame by
-frame (tests/test_fast.py). They exist because the frame loop runs 120 times a simulated
-second for thousands of runs: the two fuzzy-PIDs and the LQR cost about 4.5 us a frame as
-Python objects, 0.7 us as one compiled call.
+Every law here exists once, as a compiled function; the classes in pid.py, fuzzy.py,
+fuzzy_pid.py and autopilots.py validate their inputs, own the state and parameter arrays and
+read them back (so ``pid.integrator`` or ``autopilot.gains()`` is never stale), and call these.
+The plain-Python reference is the same source: `reference` gives a kernel's ``py_func`` with
+every kernel it calls replaced by its own ``py_func`` (``NUMBA_DISABLE_JIT=1`` does the same
+for the whole process); tests/test_fast.py compares the two bit for bit.
 
-Layouts (float64 arrays):
+All compiled functions that call one another live in this module: numba's disk cache does not
+notice a change in another file, so a chain split over modules could run a stale callee.
 
-- a loop's parameters, 14 values at ``p``: kp0 ki0 kd0 skp ski skd inv_e_scale
-  inv_de_scale dt inv_dt alpha u_min u_max fuzzy(0/1);
-- a loop's state, 8 values at ``o``: integrator de e_prev has_prev kp ki kd saturated.
+Layouts (float64 arrays, slots named below):
+
+- a loop's parameters, `LOOP_PARAMS` slots from ``p``: KP0 .. GRID_INV_H;
+- a loop's state, `LOOP_STATE` slots from ``o``: INTEG .. U;
+- a fuzzy surface table ``tab``: ``(rows, 3)``, a node's three gains side by side, one or more
+  surfaces stacked (a loop's TAB_ROW says where its surface starts).
+- an autopilot: the altitude loop at ALT, the airspeed loop at SPD, then its own slots.
 """
 
 from __future__ import annotations
 
+import math
+import types
+
 import numpy as np
 from numba import njit
+from numba.core.registry import CPUDispatcher
 
-__all__ = ["LOOP_PARAMS", "LOOP_STATE", "loop_params", "pid_step", "dual_step", "direct_step"]
+__all__ = ["LOOP_PARAMS", "LOOP_STATE", "surface_lookup", "pid_step", "dual_step",
+           "direct_step", "throttle_pi_step", "reference", "NO_SURFACE"]
 
-LOOP_PARAMS = 14
-LOOP_STATE = 8
+# A loop's parameter slots: K0, the fuzzy spans s, the input scalings, the frame, the rate
+# filter's coefficient, the output limits, whether the gains are scheduled, and its surface.
+(KP0, KI0, KD0, SKP, SKI, SKD, INV_E_SCALE, INV_DE_SCALE, DT, INV_DT, ALPHA, U_MIN, U_MAX,
+ FUZZY, TAB_ROW, GRID_N, GRID_INV_H) = range(17)
+LOOP_PARAMS = 17
+# A loop's state slots: the integral term, the error rate used, the last error and whether
+# there is one, the gains of the last step, the saturation sign and the last output.
+(INTEG, DE, E_PREV, HAS_PREV, KP, KI, KD, SAT, U) = range(9)
+LOOP_STATE = 9
 
+# Where the two loops of an autopilot sit in its arrays.
+ALT_P, SPD_P = 0, LOOP_PARAMS
+ALT_S, SPD_S = 0, LOOP_STATE
+_P = 2 * LOOP_PARAMS
+_S = 2 * LOOP_STATE
 
-def loop_params(pid) -> list[float]:
-    """The 14 parameters of a `PID` or `FuzzyPID`, in the kernel's layout."""
-    fuzzy = hasattr(pid, "surface")
-    s = pid.s if fuzzy else None
-    return [pid.k0.kp, pid.k0.ki, pid.k0.kd,
-            s.kp if fuzzy else 0.0, s.ki if fuzzy else 0.0, s.kd if fuzzy else 0.0,
-            pid._inv_e_scale if fuzzy else 0.0, pid._inv_de_scale if fuzzy else 0.0,
-            pid.dt, pid._inv_dt, pid._alpha, pid.u_min, pid.u_max, 1.0 if fuzzy else 0.0]
+# fpid-lqr / pid-lqr parameters: the LQR gain K (2 x 4, rows elevator, throttle, columns
+# u w q theta), the feedforward N (4 x 2, rows dw dtheta d_elevator d_throttle, columns
+# du_ref d_gamma), the trim, the command limits, the anti-windup signs, the demand step.
+D_K = _P
+D_N = D_K + 8
+(D_U0, D_W0, D_TH0, D_THR0, D_EL_MIN, D_EL_MAX, D_THR_MIN, D_THR_MAX, D_ALT_SIGN, D_SPD_SIGN,
+ D_DEM_STEP) = range(D_N + 8, D_N + 19)
+DUAL_PARAMS = D_N + 19
+# fpid-lqr state: the rate-limited airspeed demand, the elevator and throttle saturation.
+(D_VT_DEM, D_EL_SAT, D_THR_SAT) = range(_S, _S + 3)
+DUAL_STATE = _S + 3
+
+# fpid / pid parameters: the trim throttle and the command limits (no own state).
+(F_THR0, F_EL_MIN, F_EL_MAX, F_THR_MIN, F_THR_MAX) = range(_P, _P + 5)
+DIRECT_PARAMS = _P + 5
+DIRECT_STATE = _S
+
+# jsbsim-ap parameters: the PI throttle's trim and limits (the elevator is JSBSim's).
+(J_THR0, J_THR_MIN, J_THR_MAX) = range(_P, _P + 3)
+JSBSIM_AP_PARAMS = _P + 3
+JSBSIM_AP_STATE = _S
+
+#: The table of a loop with fixed gains: never read (FUZZY is 0), but typed like a surface.
+NO_SURFACE = np.zeros((4, 3))
+NO_SURFACE.flags.writeable = False
 
 
 @njit(cache=True)
-def _lookup(tab, n, inv_h, e, de):
-    # FuzzySurface.lookup, the same operations in the same order.
+def surface_lookup(tab, row, n, inv_h, e, de):
+    """(dKp, dKi, dKd) bilinearly at normalised (e, de), clipped onto [-1, 1].
+
+    ``tab[row:row + n * n]`` is the surface, node (i, j) at ``row + i * n + j``; ``inv_h`` is
+    ``(n - 1) / 2``. NaN in gives NaN out.
+    """
+    if e != e or de != de:
+        return np.nan, np.nan, np.nan
     last = n - 1
     x = (e + 1.0) * inv_h
     if x <= 0.0:
@@ -59,7 +104,7 @@ def _lookup(tab, n, inv_h, e, de):
     else:
         j = int(y)
         fy = y - j
-    k00 = i * n + j
+    k00 = row + i * n + j
     k10 = k00 + n
     gx = 1.0 - fx
     gy = 1.0 - fy
@@ -67,8 +112,9 @@ def _lookup(tab, n, inv_h, e, de):
     w01 = gx * fy
     w10 = fx * gy
     w11 = fx * fy
-    # tab is (n * n, 3): the three gains of a node side by side, so that one lookup touches
-    # two pairs of neighbouring rows (a few cache lines) rather than twelve scattered values.
+    # The three gains of a node side by side: one lookup touches two pairs of neighbouring
+    # rows (a few cache lines) rather than twelve scattered values; JSBSim's step evicts the
+    # cache between frames, so this is what a lookup costs.
     a = tab[k00]
     b = tab[k00 + 1]
     c = tab[k10]
@@ -80,39 +126,12 @@ def _lookup(tab, n, inv_h, e, de):
 
 
 @njit(cache=True)
-def pid_step(st, o, pa, p, tab, n, inv_h, e, de, has_de, hold):
-    """PID.step / FuzzyPID.step on the state at st[o:] with the parameters at pa[p:].
+def _integrate(integrator, di, v, u_min, u_max, hold):
+    """Conditional integration: the new integral term and where the output landed (+-1, 0).
 
-    Returns the output, or NaN for a non-finite e or de (the caller raises).
+    Integrate only up to the limit ahead, never past it, and never toward a limit the caller
+    holds; "landed" settles the rounding of v + (u_max - v): the output is at the limit.
     """
-    if e - e != 0.0:
-        return np.nan
-    if has_de:
-        if de - de != 0.0:
-            return np.nan
-        st[o + 1] = de
-    elif st[o + 3] != 0.0:
-        st[o + 1] += pa[p + 10] * ((e - st[o + 2]) * pa[p + 9] - st[o + 1])
-    st[o + 2] = e
-    st[o + 3] = 1.0
-    rate = st[o + 1]
-    if pa[p + 13] != 0.0:
-        dkp, dki, dkd = _lookup(tab, n, inv_h, e * pa[p + 6], rate * pa[p + 7])
-        kp = pa[p] + pa[p + 3] * dkp
-        ki = pa[p + 1] + pa[p + 4] * dki
-        kd = pa[p + 2] + pa[p + 5] * dkd
-    else:
-        kp = pa[p]
-        ki = pa[p + 1]
-        kd = pa[p + 2]
-    st[o + 4] = kp
-    st[o + 5] = ki
-    st[o + 6] = kd
-    v = kp * e + kd * rate
-    integrator = st[o]
-    di = ki * e * pa[p + 8]
-    u_min = pa[p + 11]
-    u_max = pa[p + 12]
     landed = 0
     if di > 0.0:
         if hold <= 0:
@@ -138,86 +157,163 @@ def pid_step(st, o, pa, p, tab, n, inv_h, e, de, has_de, hold):
     elif integrator < u_min:
         integrator = u_min
         landed = 0
-    st[o] = integrator
-    u = v + integrator
-    if landed > 0 or u >= u_max:
-        u = u_max
-        st[o + 7] = 1.0
-    elif landed < 0 or u <= u_min:
-        u = u_min
-        st[o + 7] = -1.0
-    else:
-        st[o + 7] = 0.0
-    return u
-
-
-# Dual-loop parameters after the two loops' 2 x 14: K (8), N (8), u0 w0 th0 thr0,
-# el_min el_max thr_min thr_max, alt_sign spd_sign dem_step. State after the two loops' 2 x 8:
-# vt_dem el_sat thr_sat.
-_DP = 2 * LOOP_PARAMS
-_DS = 2 * LOOP_STATE
+    return integrator, landed
 
 
 @njit(cache=True)
-def dual_step(st, pa, tab, n, inv_h, u, w, q, theta, h, vt, h_ref, vt_ref):
-    """DualLQRFuzzyPID.step_reference as one call: returns (el, thr, 6 gains)."""
+def pid_step(st, o, pa, p, tab, e, de, has_de, hold):
+    """One frame of the (fuzzy-)PID law of pid.py on the state at st[o:], parameters at pa[p:].
+
+    ``has_de``: use ``de`` as the error rate, else the filtered difference of the errors.
+    ``hold``: > 0 do not integrate upward, < 0 not downward. Returns the output, or NaN for
+    a non-finite e or de (then the state is untouched).
+    """
+    # x - x is 0 for every finite float, NaN for NaN and inf: one cheap check for both.
+    if e - e != 0.0:
+        return np.nan
+    if has_de:
+        if de - de != 0.0:
+            return np.nan
+        st[o + DE] = de
+    elif st[o + HAS_PREV] != 0.0:
+        st[o + DE] += pa[p + ALPHA] * ((e - st[o + E_PREV]) * pa[p + INV_DT] - st[o + DE])
+    st[o + E_PREV] = e
+    st[o + HAS_PREV] = 1.0
+    rate = st[o + DE]
+    if pa[p + FUZZY] != 0.0:
+        # Fig. 3: the gain corrections from (e, de) by the fuzzy surface of Table 3.
+        dkp, dki, dkd = surface_lookup(tab, int(pa[p + TAB_ROW]), int(pa[p + GRID_N]),
+                                       pa[p + GRID_INV_H], e * pa[p + INV_E_SCALE],
+                                       rate * pa[p + INV_DE_SCALE])
+        kp = pa[p + KP0] + pa[p + SKP] * dkp
+        ki = pa[p + KI0] + pa[p + SKI] * dki
+        kd = pa[p + KD0] + pa[p + SKD] * dkd
+    else:
+        kp = pa[p + KP0]
+        ki = pa[p + KI0]
+        kd = pa[p + KD0]
+    st[o + KP] = kp
+    st[o + KI] = ki
+    st[o + KD] = kd
+    v = kp * e + kd * rate
+    u_min = pa[p + U_MIN]
+    u_max = pa[p + U_MAX]
+    integrator, landed = _integrate(st[o + INTEG], ki * e * pa[p + DT], v, u_min, u_max, hold)
+    st[o + INTEG] = integrator
+    u = v + integrator
+    if landed > 0 or u >= u_max:
+        u = u_max
+        st[o + SAT] = 1.0
+    elif landed < 0 or u <= u_min:
+        u = u_min
+        st[o + SAT] = -1.0
+    else:
+        st[o + SAT] = 0.0
+    st[o + U] = u
+    return u
+
+
+@njit(cache=True)
+def _clip_flag(x, lo, hi):
+    """x clipped onto [lo, hi] and the side it was clipped at (+1 hi, -1 lo, 0 inside)."""
+    if x > hi:
+        return hi, 1.0
+    if x < lo:
+        return lo, -1.0
+    return x, 0.0
+
+
+@njit(cache=True)
+def dual_step(st, pa, tab, u, w, q, theta, h, vt, h_ref, vt_ref):
+    """fpid-lqr / pid-lqr, one frame (autopilots.py's docstring): returns (elevator about
+    trim, throttle, alt kp ki kd, spd kp ki kd). A non-finite input gives a NaN elevator."""
     hdot = u * np.sin(theta) - w * np.cos(theta)
-    dga = pid_step(st, 0, pa, 0, tab, n, inv_h, h_ref - h, -hdot, True,
-                   int(pa[_DP + 24]) * int(st[_DS + 1]))
-    vr = st[_DS]
-    step = pa[_DP + 26]
+    dga = pid_step(st, ALT_S, pa, ALT_P, tab, h_ref - h, -hdot, True,
+                   int(pa[D_ALT_SIGN]) * int(st[D_EL_SAT]))
+    # The airspeed demand moves toward the reference at a limited rate (TECS limits its
+    # demands the same way): a stepped demand would make the LQR dive for speed.
+    vr = st[D_VT_DEM]
+    step = pa[D_DEM_STEP]
     if vt_ref > vr + step:
         vr += step
     elif vt_ref < vr - step:
         vr -= step
     else:
         vr = vt_ref
-    st[_DS] = vr
-    du = pid_step(st, LOOP_STATE, pa, LOOP_PARAMS, tab, n, inv_h, vr - vt, 0.0,
-                  False, int(pa[_DP + 25]) * int(st[_DS + 2]))
-    k = pa[_DP:_DP + 8]
-    nn = pa[_DP + 8:_DP + 16]
-    x0 = u - pa[_DP + 16] - du
-    x1 = w - pa[_DP + 17] - (nn[0] * du + nn[1] * dga)
-    x3 = theta - pa[_DP + 18] - (nn[2] * du + nn[3] * dga)
-    el = nn[4] * du + nn[5] * dga - (k[0] * x0 + k[1] * x1 + k[2] * q + k[3] * x3)
-    thr = pa[_DP + 19] + nn[6] * du + nn[7] * dga - (k[4] * x0 + k[5] * x1 + k[6] * q + k[7] * x3)
-    if el > pa[_DP + 21]:
-        el = pa[_DP + 21]
-        st[_DS + 1] = 1.0
-    elif el < pa[_DP + 20]:
-        el = pa[_DP + 20]
-        st[_DS + 1] = -1.0
-    else:
-        st[_DS + 1] = 0.0
-    if thr > pa[_DP + 23]:
-        thr = pa[_DP + 23]
-        st[_DS + 2] = 1.0
-    elif thr < pa[_DP + 22]:
-        thr = pa[_DP + 22]
-        st[_DS + 2] = -1.0
-    else:
-        st[_DS + 2] = 0.0
+    st[D_VT_DEM] = vr
+    du = pid_step(st, SPD_S, pa, SPD_P, tab, vr - vt, 0.0, False,
+                  int(pa[D_SPD_SIGN]) * int(st[D_THR_SAT]))
+    k = D_K
+    nn = D_N
+    x0 = u - pa[D_U0] - du
+    x1 = w - pa[D_W0] - (pa[nn] * du + pa[nn + 1] * dga)
+    x3 = theta - pa[D_TH0] - (pa[nn + 2] * du + pa[nn + 3] * dga)
+    el = pa[nn + 4] * du + pa[nn + 5] * dga - (pa[k] * x0 + pa[k + 1] * x1 + pa[k + 2] * q
+                                               + pa[k + 3] * x3)
+    thr = pa[D_THR0] + pa[nn + 6] * du + pa[nn + 7] * dga - (pa[k + 4] * x0 + pa[k + 5] * x1
+                                                             + pa[k + 6] * q + pa[k + 7] * x3)
+    el, el_sat = _clip_flag(el, pa[D_EL_MIN], pa[D_EL_MAX])
+    thr, thr_sat = _clip_flag(thr, pa[D_THR_MIN], pa[D_THR_MAX])
+    st[D_EL_SAT] = el_sat
+    st[D_THR_SAT] = thr_sat
     if dga != dga or du != du:
         el = np.nan
-    return (el, thr, st[4], st[5], st[6], st[LOOP_STATE + 4], st[LOOP_STATE + 5],
-            st[LOOP_STATE + 6])
+    return (el, thr, st[ALT_S + KP], st[ALT_S + KI], st[ALT_S + KD], st[SPD_S + KP],
+            st[SPD_S + KI], st[SPD_S + KD])
 
 
 @njit(cache=True)
-def direct_step(st, pa, tab, n, inv_h, u, w, q, theta, h, vt, h_ref, vt_ref):
-    """DirectFuzzyPID.step_reference as one call: returns (el, thr, 6 gains).
-
-    Parameters after the two loops: thr0 el_min el_max thr_min thr_max.
-    """
+def direct_step(st, pa, tab, u, w, q, theta, h, vt, h_ref, vt_ref):
+    """fpid / pid, one frame: the loops straight to the actuators; returns as `dual_step`."""
     hdot = u * np.sin(theta) - w * np.cos(theta)
-    a = pid_step(st, 0, pa, 0, tab, n, inv_h, h_ref - h, -hdot, True, 0)
-    b = pid_step(st, LOOP_STATE, pa, LOOP_PARAMS, tab, n, inv_h,
-                 vt_ref - vt, 0.0, False, 0)
+    a = pid_step(st, ALT_S, pa, ALT_P, tab, h_ref - h, -hdot, True, 0)
+    b = pid_step(st, SPD_S, pa, SPD_P, tab, vt_ref - vt, 0.0, False, 0)
     if a != a or b != b:
-        return (np.nan, np.nan, st[4], st[5], st[6], st[LOOP_STATE + 4], st[LOOP_STATE + 5],
-                st[LOOP_STATE + 6])
-    el = min(max(-a, pa[_DP + 1]), pa[_DP + 2])
-    thr = min(max(pa[_DP] + b, pa[_DP + 3]), pa[_DP + 4])
-    return (el, thr, st[4], st[5], st[6], st[LOOP_STATE + 4], st[LOOP_STATE + 5],
-            st[LOOP_STATE + 6])
+        return (np.nan, np.nan, st[ALT_S + KP], st[ALT_S + KI], st[ALT_S + KD],
+                st[SPD_S + KP], st[SPD_S + KI], st[SPD_S + KD])
+    # The altitude loop's output is nose-up elevator, the negative of JSBSim's command.
+    el = min(max(-a, pa[F_EL_MIN]), pa[F_EL_MAX])
+    thr = min(max(pa[F_THR0] + b, pa[F_THR_MIN]), pa[F_THR_MAX])
+    return (el, thr, st[ALT_S + KP], st[ALT_S + KI], st[ALT_S + KD], st[SPD_S + KP],
+            st[SPD_S + KI], st[SPD_S + KD])
+
+
+@njit(cache=True)
+def throttle_pi_step(st, pa, tab, vt, vt_ref):
+    """jsbsim-ap's throttle, one frame: returns (0 elevator, throttle, the six gains).
+
+    The altitude loop (JSBSim's own) is not stepped here: its slots stay at zero gains.
+    """
+    b = pid_step(st, SPD_S, pa, SPD_P, tab, vt_ref - vt, 0.0, False, 0)
+    if b != b:
+        thr = np.nan
+    else:
+        thr = min(max(pa[J_THR0] + b, pa[J_THR_MIN]), pa[J_THR_MAX])
+    return (0.0, thr, st[ALT_S + KP], st[ALT_S + KI], st[ALT_S + KD], st[SPD_S + KP],
+            st[SPD_S + KI], st[SPD_S + KD])
+
+
+def _pure_kernels(namespace: dict) -> dict:
+    """Copies of the module's kernels as plain Python, each calling the others' copies."""
+    pure: dict = dict(namespace)
+    for name, obj in namespace.items():
+        if isinstance(obj, CPUDispatcher) and obj.py_func.__module__ == namespace["__name__"]:
+            f = obj.py_func
+            pure[name] = types.FunctionType(f.__code__, pure, f.__name__, f.__defaults__,
+                                            f.__closure__)
+    return pure
+
+
+_PURE: dict | None = None
+
+
+def reference(kernel):
+    """The plain-Python version of one of this module's kernels, callees included.
+
+    The same source as the compiled kernel (its ``py_func``), with every kernel it calls
+    plain Python too: what ``NUMBA_DISABLE_JIT=1`` would run.
+    """
+    global _PURE
+    if _PURE is None:
+        _PURE = _pure_kernels(globals())
+    return _PURE[kernel.__name__] if isinstance(kernel, CPUDispatcher) else kernel

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from autopilot.controllers import fast
 from autopilot.errors import ConfigError
 
 __all__ = [
@@ -508,6 +509,10 @@ class FuzzySurface:
     ----------
     values : (n, n, 3) ndarray, read-only
         ``values[i, j] = engine.evaluate(x[i], x[j])`` with ``x = linspace(-1, 1, n)``.
+    table : (n * n, 3) ndarray, read-only
+        The same values, a node's three gains side by side, as the compiled lookup reads them.
+    inv_h : float
+        ``(n - 1) / 2``, the grid's inverse step.
     output_range : tuple of float
         Smallest and largest grid value: bilinear interpolation stays within them, so every
         `lookup` does.
@@ -528,51 +533,24 @@ class FuzzySurface:
         values.flags.writeable = False
         self.values = values
         self.output_range: tuple[float, float] = (float(values.min()), float(values.max()))
-        # Row-major flat lists of Python floats: indexing them is the cheapest read in CPython.
-        self._p = _float_list(values[:, :, 0])
-        self._i = _float_list(values[:, :, 1])
-        self._d = _float_list(values[:, :, 2])
-        self._inv_h = (n - 1) / 2.0
+        self.inv_h = (n - 1) / 2.0
+        # (n * n, 3), C order: the table the compiled lookup reads (`fast.surface_lookup`).
+        self.table = np.ascontiguousarray(values.reshape(n * n, len(GAINS)))
 
     def lookup(self, e: float, de: float) -> tuple[float, float, float]:
         """(dKp, dKi, dKd) at one normalised (e, de), clipped onto [-1, 1]; plain floats.
 
-        NaN raises `ValueError` from ``int()``; the caller checks its inputs.
+        The hot path's own lookup, `autopilot.controllers.fast.surface_lookup`.
+
+        Raises
+        ------
+        ValueError
+            For a NaN input.
         """
-        inv_h = self._inv_h
-        last = self.n - 1
-        x = (e + 1.0) * inv_h
-        if x <= 0.0:
-            i, fx = 0, 0.0
-        elif x >= last:
-            i, fx = last - 1, 1.0
-        else:
-            i = int(x)
-            fx = x - i
-        y = (de + 1.0) * inv_h
-        if y <= 0.0:
-            j, fy = 0, 0.0
-        elif y >= last:
-            j, fy = last - 1, 1.0
-        else:
-            j = int(y)
-            fy = y - j
-        k00 = i * self.n + j
-        k10 = k00 + self.n
-        gx = 1.0 - fx
-        gy = 1.0 - fy
-        w00 = gx * gy
-        w01 = gx * fy
-        w10 = fx * gy
-        w11 = fx * fy
-        p = self._p
-        q = self._i
-        d = self._d
-        return (
-            w00 * p[k00] + w01 * p[k00 + 1] + w10 * p[k10] + w11 * p[k10 + 1],
-            w00 * q[k00] + w01 * q[k00 + 1] + w10 * q[k10] + w11 * q[k10 + 1],
-            w00 * d[k00] + w01 * d[k00 + 1] + w10 * d[k10] + w11 * d[k10 + 1],
-        )
+        out = fast.surface_lookup(self.table, 0, self.n, self.inv_h, float(e), float(de))
+        if out[0] != out[0]:
+            raise ValueError(f"FuzzySurface.lookup: e = {e!r}, de = {de!r}; expected numbers")
+        return out
 
     def evaluate(self, e: ArrayLike, de: ArrayLike) -> NDArray[np.float64]:
         """Vectorised bilinear lookup, the same interpolation as `lookup`.
@@ -588,8 +566,8 @@ class FuzzySurface:
         """
         e, de = np.broadcast_arrays(np.asarray(e, dtype=float), np.asarray(de, dtype=float))
         last = self.n - 1
-        x = np.clip((e + 1.0) * self._inv_h, 0.0, last)
-        y = np.clip((de + 1.0) * self._inv_h, 0.0, last)
+        x = np.clip((e + 1.0) * self.inv_h, 0.0, last)
+        y = np.clip((de + 1.0) * self.inv_h, 0.0, last)
         i = np.minimum(x.astype(np.intp), last - 1)
         j = np.minimum(y.astype(np.intp), last - 1)
         fx = (x - i)[..., None]
@@ -601,17 +579,6 @@ class FuzzySurface:
             + fx * (1 - fy) * v[i + 1, j]
             + fx * fy * v[i + 1, j + 1]
         )
-
-
-def _float_list(a: NDArray[np.float64]) -> list[float]:
-    """Row-major list of a's values sharing one float object per distinct value.
-
-    The surface is flat over the plateaus, so about 9 in 10 nodes repeat a value: sharing
-    the objects cuts the lists from about 15 MB to 4 MB at n = 401.
-    """
-    unique, inverse = np.unique(a.ravel(), return_inverse=True)
-    objects = unique.tolist()
-    return list(map(objects.__getitem__, inverse.tolist()))
 
 
 @functools.lru_cache(maxsize=1)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+from autopilot.controllers import fast
 from autopilot.controllers.fuzzy import FuzzySurface, default_surface
 from autopilot.controllers.pid import PID, PIDGains, _finite
 from autopilot.errors import ConfigError
@@ -17,7 +18,7 @@ class FuzzyPID(PID):
     Each frame the error and its rate are scaled onto the universe [-1, 1]
     (``e / e_scale``, ``de / de_scale``, clipped), the precomputed fuzzy surface gives
     (dKp, dKi, dKd) within ``surface.output_range`` (about +-0.82 for the default sets), and
-    ``kp = kp0 + s.kp * dKp``, likewise ki and kd. The integrator holds the integral of
+    ``kp = kp0 + s.kp * dKp``, likewise ki and kd (`fast.pid_step` with the FUZZY slot set). The integrator holds the integral of
     ``ki * e``, so the scheduled Ki changes the integration rate without an output jump.
 
     Parameters
@@ -86,16 +87,13 @@ class FuzzyPID(PID):
                     f"{lo:.6g} (K0 = {g0!r}, s = {span!r}); expected s <= K0 / {-lo:.6g}"
                 )
         self.s = s
-        self._inv_e_scale = 1.0 / self.e_scale
-        self._inv_de_scale = 1.0 / self.de_scale
-        self._lookup = self.surface.lookup
         super().__init__(gains=k0, dt=dt, u_min=u_min, u_max=u_max, tau_d=tau_d, name=name)
-
-    def _schedule(self, e: float, de: float) -> None:
-        # Fig. 3: fuzzy inference of the gain corrections from (e, de), Table 3.
-        dkp, dki, dkd = self._lookup(e * self._inv_e_scale, de * self._inv_de_scale)
-        k0 = self.k0
-        s = self.s
-        self.kp = k0.kp + s.kp * dkp
-        self.ki = k0.ki + s.ki * dki
-        self.kd = k0.kd + s.kd * dkd
+        pa = self._pa
+        pa[fast.SKP], pa[fast.SKI], pa[fast.SKD] = s.kp, s.ki, s.kd
+        pa[fast.INV_E_SCALE] = 1.0 / self.e_scale
+        pa[fast.INV_DE_SCALE] = 1.0 / self.de_scale
+        pa[fast.FUZZY] = 1.0
+        pa[fast.TAB_ROW] = 0.0
+        pa[fast.GRID_N] = float(self.surface.n)
+        pa[fast.GRID_INV_H] = self.surface.inv_h
+        self._tab = self.surface.table

@@ -5,6 +5,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
+from autopilot.controllers import fast
 from autopilot.errors import ConfigError
 
 __all__ = ["PIDGains", "PID"]
@@ -77,6 +80,9 @@ class PID:
     name : str
         Used in error messages.
 
+    The law is one compiled function, `autopilot.controllers.fast.pid_step`; this class checks
+    the options, owns the law's state and parameter arrays and reads its attributes from them.
+
     Attributes
     ----------
     kp, ki, kd : float
@@ -118,10 +124,27 @@ class PID:
         self.u_min = float(u_min)
         self.u_max = float(u_max)
         self.k0 = gains
-        self._inv_dt = 1.0 / self.dt
+        # The law's parameters and state, in fast.py's slots: the one store every attribute
+        # below reads (an autopilot rebinds them to views of its own arrays, `_bind`).
+        self._pa = np.zeros(fast.LOOP_PARAMS)
+        self._st = np.zeros(fast.LOOP_STATE)
+        self._tab = fast.NO_SURFACE
+        pa = self._pa
+        pa[fast.KP0], pa[fast.KI0], pa[fast.KD0] = gains.kp, gains.ki, gains.kd
+        pa[fast.DT] = self.dt
+        pa[fast.INV_DT] = 1.0 / self.dt
         # Backward-Euler discretisation of 1 / (tau_d s + 1): stable for every tau_d >= 0.
-        self._alpha = self.dt / (self.tau_d + self.dt)
+        pa[fast.ALPHA] = self.dt / (self.tau_d + self.dt)
+        pa[fast.U_MIN], pa[fast.U_MAX] = self.u_min, self.u_max
+        pa[fast.GRID_N], pa[fast.GRID_INV_H] = 2.0, 0.5
         self.reset()
+
+    def _bind(self, st: np.ndarray, pa: np.ndarray, tab: np.ndarray) -> None:
+        """Move the state and parameters into ``st`` and ``pa`` (views into an autopilot's
+        arrays, `LOOP_STATE` and `LOOP_PARAMS` long) and the surface into ``tab``."""
+        st[:] = self._st
+        pa[:] = self._pa
+        self._st, self._pa, self._tab = st, pa, tab
 
     def reset(self, *, integrator: float = 0.0) -> None:
         """Forget the past: integrator (to the given value), error memory, rate filter.
@@ -137,20 +160,13 @@ class PID:
                 f"{self.name} integrator = {integrator!r}; expected a value within "
                 f"[{self.u_min}, {self.u_max}]"
             )
-        self.integrator = value
-        self.kp = self.k0.kp
-        self.ki = self.k0.ki
-        self.kd = self.k0.kd
-        self.de = 0.0
-        self.u = 0.0
-        self.saturated = 0
-        self._e_prev: float | None = None
-
-    def _schedule(self, e: float, de: float) -> None:
-        """Set kp, ki, kd for this frame (fixed here; `FuzzyPID` tunes them)."""
+        st = self._st
+        st[:] = 0.0
+        st[fast.INTEG] = value
+        st[fast.KP], st[fast.KI], st[fast.KD] = self.k0.kp, self.k0.ki, self.k0.kd
 
     def step(self, e: float, *, de: float | None = None, hold: int = 0) -> float:
-        """One frame: error in, output out.
+        """One frame: error in, output out (the law is `fast.pid_step`).
 
         Parameters
         ----------
@@ -166,66 +182,55 @@ class PID:
         -------
         float
             The output, within ``[u_min, u_max]``.
+
+        Raises
+        ------
+        ConfigError
+            For a non-finite e or de (the state is left as it was).
         """
-        # x - x is 0 for every finite float, NaN for NaN and inf: one cheap check for both.
-        if e - e != 0.0:
-            raise ConfigError(f"{self.name}.step: e = {e!r}; expected a finite number")
-        if de is None:
-            e_prev = self._e_prev
-            if e_prev is not None:
-                self.de += self._alpha * ((e - e_prev) * self._inv_dt - self.de)
-        elif de - de != 0.0:
-            raise ConfigError(f"{self.name}.step: de = {de!r}; expected a finite number")
-        else:
-            self.de = de
-        self._e_prev = e
-        rate = self.de
-        self._schedule(e, rate)
-        v = self.kp * e + self.kd * rate
-        integrator = self.integrator
-        di = self.ki * e * self.dt
-        u_max = self.u_max
-        u_min = self.u_min
-        # Conditional integration: integrate only up to the limit ahead, never past it, and
-        # never toward a limit the caller holds.
-        landed = 0
-        if di > 0.0:
-            if hold <= 0:
-                room = u_max - v - integrator
-                if room > 0.0:
-                    if di < room:
-                        integrator += di
-                    else:
-                        integrator += room
-                        landed = 1
-        elif di < 0.0:
-            if hold >= 0:
-                room = u_min - v - integrator
-                if room < 0.0:
-                    if di > room:
-                        integrator += di
-                    else:
-                        integrator += room
-                        landed = -1
-        if integrator > u_max:
-            integrator = u_max
-            landed = 0
-        elif integrator < u_min:
-            integrator = u_min
-            landed = 0
-        self.integrator = integrator
-        u = v + integrator
-        # "landed" settles the rounding of v + (u_max - v): the output is at the limit.
-        if landed > 0 or u >= u_max:
-            u = u_max
-            self.saturated = 1
-        elif landed < 0 or u <= u_min:
-            u = u_min
-            self.saturated = -1
-        else:
-            self.saturated = 0
-        self.u = u
+        e = float(e)
+        has_de = de is not None
+        rate = float(de) if has_de else 0.0
+        u = fast.pid_step(self._st, 0, self._pa, 0, self._tab, e, rate, has_de, int(hold))
+        if u != u:
+            name, value = ("e", e) if e - e != 0.0 else ("de", rate)
+            raise ConfigError(f"{self.name}.step: {name} = {value!r}; expected a finite number")
         return u
+
+    @property
+    def integrator(self) -> float:
+        """The integral term I, output units."""
+        return float(self._st[fast.INTEG])
+
+    @property
+    def de(self) -> float:
+        """The error rate used in the last step (filtered, or as passed)."""
+        return float(self._st[fast.DE])
+
+    @property
+    def u(self) -> float:
+        """The last output (0 after a reset)."""
+        return float(self._st[fast.U])
+
+    @property
+    def saturated(self) -> int:
+        """+1 if the last output is at ``u_max``, -1 at ``u_min``, else 0."""
+        return int(self._st[fast.SAT])
+
+    @property
+    def kp(self) -> float:
+        """The proportional gain of the last step (K0 after a reset)."""
+        return float(self._st[fast.KP])
+
+    @property
+    def ki(self) -> float:
+        """The integral gain of the last step."""
+        return float(self._st[fast.KI])
+
+    @property
+    def kd(self) -> float:
+        """The derivative gain of the last step."""
+        return float(self._st[fast.KD])
 
     @property
     def gains(self) -> PIDGains:
