@@ -129,17 +129,29 @@ def test_until_the_window_is_full_it_is_the_ukf():
     assert aukf.dod_mean != 0.0   # the 30th frame filled the window and adapted
 
 
-def test_compiled_adaptation_matches_the_reference_through_a_noise_change():
-    us, _, zs = flight(seed=3, frames=900, noise_steps=[NoiseStep(time_s=2.0, scale=3.0)])
-    config = AdaptationConfig(window_frames=60, rate_per_s=2.0, fading_max=1.05)
+def test_compiled_adaptation_is_its_plain_python_source_bit_for_bit():
+    us, _, zs = flight(seed=3, frames=300, noise_steps=[NoiseStep(time_s=1.0, scale=3.0)])
+    config = AdaptationConfig(window_frames=30, rate_per_s=2.0, fading_max=1.05)
     fast = AdaptiveUnscentedKalmanFilter(F, G, **filter_kwargs(), adaptation=config)
     ref = AdaptiveUnscentedKalmanFilter(F, G, **filter_kwargs(), adaptation=config,
                                         compiled=False)
+    for u, z in zip(us, zs):
+        assert np.array_equal(fast.step(z, u), ref.step(z, u))
+    assert np.array_equal(fast._memory, ref._memory) and np.array_equal(fast._state, ref._state)
+    assert fast.adaptive_factor > 1.5   # the adaptation did act during the comparison
+
+
+def test_compiled_adaptation_matches_the_numpy_formulation_through_a_noise_change():
+    us, _, zs = flight(seed=3, frames=900, noise_steps=[NoiseStep(time_s=2.0, scale=3.0)])
+    config = AdaptationConfig(window_frames=60, rate_per_s=2.0, fading_max=1.05)
+    fast = AdaptiveUnscentedKalmanFilter(F, G, **filter_kwargs(), adaptation=config)
+    ref = AdaptiveUnscentedKalmanFilter(F, G, **filter_kwargs(), adaptation=config)
     factors = []
     for u, z in zip(us, zs):
+        ref.predict(u)
+        ref.update(z)
         # 1e-12 of each state's magnitude; the factors to 1e-12 relative.
-        np.testing.assert_allclose(fast.step(z, u) / SCALE, ref.step(z, u) / SCALE,
-                                   rtol=0, atol=1e-12)
+        np.testing.assert_allclose(fast.step(z, u) / SCALE, ref.x / SCALE, rtol=0, atol=1e-12)
         np.testing.assert_allclose(
             [fast.adaptive_factor, fast.fading_factor, fast.dod_mean, fast.dod_covariance],
             [ref.adaptive_factor, ref.fading_factor, ref.dod_mean, ref.dod_covariance],

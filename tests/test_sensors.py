@@ -175,3 +175,21 @@ def test_truth_of_the_wrong_shape_is_an_estimator_error():
                              r"\(4,\)"):
         sensors.measure(np.zeros(4))
     assert sensors.frame == 0
+
+
+def test_measurement_kernels_are_their_plain_python_source_bit_for_bit():
+    from autopilot.estimation import kernels
+    from autopilot.estimation.sensors import channel_codes
+
+    rng = np.random.default_rng(12)
+    X = X_TRIM + rng.normal(0.0, 1.0, (500, 5)) * np.array([20.0, 5.0, 0.1, 0.1, 300.0])
+    codes = channel_codes(SENSOR_CHANNELS)
+    for kernel, args in ((kernels.h_rows, (X,)), (kernels.h_dev_rows, (X[0], X - X[0]))):
+        a, b = np.empty((500, 5)), np.empty((500, 5))
+        kernel(*args, codes, a)
+        kernels.reference(kernel)(*args, codes, b)
+        assert np.array_equal(a, b)
+    z, w = np.zeros(5), np.zeros(5)
+    kernels.add_h(X[3], codes, z)
+    kernels.reference(kernels.add_h)(X[3], codes, w)
+    assert np.array_equal(z, w) and np.array_equal(z, ideal_measurement(X[3], SENSOR_CHANNELS))

@@ -176,18 +176,36 @@ def test_filter_matches_filterpy_on_a_recorded_flight(alpha):
 
 
 @pytest.mark.parametrize("alpha", [1.0, 0.3, 1e-4])
-def test_compiled_step_matches_the_reference(alpha):
-    us, _, zs = recorded_flight(seed=4, frames=400)
+def test_compiled_step_is_its_plain_python_source_bit_for_bit(alpha):
+    us, _, zs = recorded_flight(seed=4, frames=150)
     fast, ref = make_ukf(alpha=alpha), make_ukf(alpha=alpha, compiled=False)
     for u, z in zip(us, zs):
+        assert np.array_equal(fast.step(z, u), ref.step(z, u))
+    assert np.array_equal(fast._state, ref._state) and fast.frame == ref.frame == 150
+
+
+@pytest.mark.parametrize("alpha", [1.0, 0.3, 1e-4])
+def test_compiled_step_matches_the_numpy_formulation(alpha):
+    us, _, zs = recorded_flight(seed=4, frames=400)
+    fast, ref = make_ukf(alpha=alpha), make_ukf(alpha=alpha)
+    for u, z in zip(us, zs):
+        ref.predict(u)
+        ref.update(z)
         # 1e-12 of each state's magnitude (ft/s, rad/s, rad, ft) and of P's largest entry.
-        assert_states_close(fast.step(z, u), ref.step(z, u), 1e-12)
+        assert_states_close(fast.step(z, u), ref.x, 1e-12)
         np.testing.assert_allclose(fast.P, ref.P, rtol=0, atol=1e-12 * np.abs(ref.P).max())
     np.testing.assert_allclose(fast.K, ref.K, rtol=1e-12, atol=1e-12 * np.abs(ref.K).max())
     np.testing.assert_allclose(fast.S, ref.S, rtol=1e-12)
     np.testing.assert_allclose(fast.innovation, ref.innovation, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(fast.innovation, zs[-1] - fast.z_pred, rtol=1e-12)
     assert fast.frame == ref.frame == 400
+
+
+def test_status_codes_are_named_with_one_message_each():
+    from autopilot.estimation import kernels
+
+    assert [int(s) for s in kernels.Status] == list(range(6)) and kernels.OK == kernels.Status.OK
+    assert set(kernels.STATUS_MESSAGES) == set(kernels.Status) - {kernels.Status.OK}
 
 
 def test_filter_is_consistent_on_the_linear_plant():
@@ -241,8 +259,12 @@ def test_retuning_q_and_r_reaches_the_kernel():
         f.Q = 4 * Q
         f.R = 9 * R
     for u, z in zip(us, zs):
-        assert_states_close(a.step(z, u), b.step(z, u), 1e-12)
-    np.testing.assert_allclose(a.S, b.S, rtol=1e-12)
+        assert np.array_equal(a.step(z, u), b.step(z, u))
+    assert np.array_equal(a.S, b.S)
+    c = make_ukf()
+    for u, z in zip(us, zs):
+        c.step(z, u)
+    assert not np.array_equal(a.S, c.S)
 
 
 def test_benchmark_reports_microseconds_and_leaves_the_filter_alone():

@@ -81,23 +81,11 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
-from numba import njit
 
 from autopilot.errors import EstimatorError
-from autopilot.estimation import sensors as _sensors
-from autopilot.estimation import ukf as _ukf
-from autopilot.estimation.sensors import DEFAULT_CHANNELS, _drop_stale_kernel_cache
-from autopilot.estimation.ukf import (
-    UnscentedKalmanFilter,
-    _model_views,
-    _predict_core,
-    _state_views,
-    _update_core,
-)
-
-# The AUKF kernel compiles ukf.py's and sensors.py's kernels in (see the helper).
-_drop_stale_kernel_cache(__file__, [_sensors.__file__, _ukf.__file__])
+from autopilot.estimation import kernels
+from autopilot.estimation.sensors import DEFAULT_CHANNELS
+from autopilot.estimation.ukf import UnscentedKalmanFilter
 
 __all__ = [
     "MU_SETS",
@@ -183,21 +171,24 @@ class AdaptationConfig:
 
 
 def trapezoid(x: float, abcd: Sequence[float]) -> float:
-    """Membership of x in the trapezoid (a, b, c, d); a = b or c = d make a shoulder."""
-    a, b, c, d = abcd
-    if x < a or x > d:
-        return 0.0
-    if x < b:
-        return (x - a) / (b - a)
-    if x <= c:
-        return 1.0
-    if x < d:
-        return (d - x) / (d - c)
-    return 0.0
+    """Membership of x in the trapezoid (a, b, c, d); a = b or c = d make a shoulder
+    (`kernels.trapezoid`, the filter's own)."""
+    a, b, c, d = (float(v) for v in abcd)
+    return kernels.trapezoid(float(x), a, b, c, d)
+
+
+# The sets and rules as the kernels read them.
+_MF_MU = np.array(MU_SETS, dtype=np.float64)
+_MF_XI = np.array(XI_SETS, dtype=np.float64)
+_RULES_R = np.array(RULES_R, dtype=np.float64)
+_RULES_F = np.array(RULES_FADING, dtype=np.float64)
 
 
 def fuzzy_adaptation(mu: float, xi: float) -> tuple[float, float]:
     """The Sugeno system of Table 2's softening factor: (mu, xi) -> (d, f).
+
+    The filter's own `kernels.fuzzy_rules` on `MU_SETS`, `XI_SETS`, `RULES_R` and
+    `RULES_FADING`.
 
     Parameters
     ----------
@@ -209,145 +200,12 @@ def fuzzy_adaptation(mu: float, xi: float) -> tuple[float, float]:
     Returns
     -------
     d : float
-        Change of the log R factor per unit rate, in [-1, 1].
+        Change of the log R factor per unit rate, in [-1, 1] (0 for a NaN input: no rule
+        fires, nothing changes).
     f : float
         Fraction of the fading range, in [0, 1].
     """
-    num_d = num_f = den = 0.0
-    for i, mu_set in enumerate(MU_SETS):
-        a = trapezoid(mu, mu_set)
-        if a == 0.0:
-            continue
-        for j, xi_set in enumerate(XI_SETS):
-            w = a * trapezoid(xi, xi_set)
-            num_d += w * RULES_R[i][j]
-            num_f += w * RULES_FADING[i][j]
-            den += w
-    if not den > 0.0:  # only for a NaN input: no rule fires, change nothing
-        return 0.0, 0.0
-    return num_d / den, num_f / den
-
-
-@njit(cache=True)
-def _trapezoid(x, a, b, c, d):  # pragma: no cover - compiled
-    if x < a or x > d:
-        return 0.0
-    if x < b:
-        return (x - a) / (b - a)
-    if x <= c:
-        return 1.0
-    if x < d:
-        return (d - x) / (d - c)
-    return 0.0
-
-
-@njit(cache=True)
-def _fuzzy_views(fuzzy, ring):  # pragma: no cover - compiled
-    """Views of the packed fuzzy buffer: params, mu sets, xi sets, the two rule tables."""
-    a, b = ring[0], ring[1]
-    o = 4
-    params = fuzzy[0:o]
-    mf_mu = fuzzy[o:o + 4 * a].reshape((a, 4))
-    o += 4 * a
-    mf_xi = fuzzy[o:o + 4 * b].reshape((b, 4))
-    o += 4 * b
-    rules_r = fuzzy[o:o + a * b].reshape((a, b))
-    o += a * b
-    rules_f = fuzzy[o:o + a * b].reshape((a, b))
-    return params, mf_mu, mf_xi, rules_r, rules_f
-
-
-@njit(cache=True)
-def _memory_views(memory, ring, m):  # pragma: no cover - compiled
-    """Views of the packed adaptation memory: [s, phi, mu, xi] and the (N, m) window."""
-    N = ring[2]
-    return memory[0:4], memory[4:4 + N * m].reshape((N, m))
-
-
-@njit(cache=True)
-def _adapt_core(v, Ls, window, ring, adapt, params, mf_mu, mf_xi, rules_r, rules_f
-                ):  # pragma: no cover - compiled
-    """Whiten v, push it into the window, and update adapt = [s, phi, mu, xi] in place."""
-    m = v.shape[0]
-    N = window.shape[0]
-    head = ring[4]
-    # e = Ls^-1 v by forward substitution.
-    for j in range(m):
-        t = v[j]
-        for k in range(j):
-            t -= Ls[j, k] * window[head, k]
-        window[head, j] = t / Ls[j, j]
-    ring[4] = (head + 1) % N
-    if ring[3] < N:
-        ring[3] += 1
-    if ring[3] < N:
-        return
-    ebar = np.zeros(m)
-    for r in range(N):
-        for j in range(m):
-            ebar[j] += window[r, j]
-    for j in range(m):
-        ebar[j] /= N
-    ss = 0.0
-    for r in range(N):
-        for j in range(m):
-            t = window[r, j] - ebar[j]
-            ss += t * t
-    xi = ss / (m * (N - 1))
-    e2 = 0.0
-    for j in range(m):
-        e2 += ebar[j] * ebar[j]
-    mu = math.sqrt(N / m * e2 / max(xi, 1e-12))
-    num_d = 0.0
-    num_f = 0.0
-    den = 0.0
-    for i in range(mf_mu.shape[0]):
-        a = _trapezoid(mu, mf_mu[i, 0], mf_mu[i, 1], mf_mu[i, 2], mf_mu[i, 3])
-        if a == 0.0:
-            continue
-        for j in range(mf_xi.shape[0]):
-            w = a * _trapezoid(xi, mf_xi[j, 0], mf_xi[j, 1], mf_xi[j, 2], mf_xi[j, 3])
-            num_d += w * rules_r[i, j]
-            num_f += w * rules_f[i, j]
-            den += w
-    # The sets cover [0, inf), so den > 0 unless mu is NaN (an overflowing innovation).
-    d = num_d / den if den > 0.0 else 0.0
-    f = num_f / den if den > 0.0 else 0.0
-    eta, s_min, s_max, phi_max = params[0], params[1], params[2], params[3]
-    s = adapt[0] * math.exp(eta * d)
-    adapt[0] = min(max(s, s_min), s_max)
-    adapt[1] = 1.0 + f * (phi_max - 1.0)
-    adapt[2] = mu
-    adapt[3] = xi
-
-
-@njit(cache=True)
-def _aukf_frame(z, u, x, x_new, state, model, ints, fuzzy, memory, ring
-                ):  # pragma: no cover - compiled
-    """One AUKF frame: faded predict, R-scaled update, then the Table 2 adaptation."""
-    Ad, Bd, x_trim, u_trim, Q, R, Wm, Wc, c2 = _model_views(model, ints)
-    P, K, S, v, z_pred = _state_views(state, ints)
-    params, mf_mu, mf_xi, rules_r, rules_f = _fuzzy_views(fuzzy, ring)
-    n = x.shape[0]
-    m = z.shape[0]
-    adapt, window = _memory_views(memory, ring, m)
-    x_pred = np.empty(n)
-    P_pred = np.empty((n, n))
-    status = _predict_core(x, P, u, Ad, Bd, x_trim, u_trim, Q, Wm, Wc, c2[0], adapt[1],
-                           x_pred, P_pred)
-    if status != 0:
-        return status
-    P_new = np.empty((n, n))
-    Ls = np.empty((m, m))
-    status = _update_core(x_pred, P_pred, z, R, adapt[0], ints[3:], Wm, Wc, c2[0],
-                          x_new, P_new, K, S, v, z_pred, Ls)
-    if status != 0:
-        return status
-    for i in range(n):
-        for j in range(n):
-            P[i, j] = P_new[i, j]
-    _adapt_core(v, Ls, window, ring, adapt, params, mf_mu, mf_xi, rules_r, rules_f)
-    return 0
+    return kernels.fuzzy_rules(float(mu), float(xi), _MF_MU, _MF_XI, _RULES_R, _RULES_F)
 
 
 class AdaptiveUnscentedKalmanFilter(UnscentedKalmanFilter):
@@ -406,8 +264,8 @@ class AdaptiveUnscentedKalmanFilter(UnscentedKalmanFilter):
     def _bind_views(self) -> None:
         super()._bind_views()
         (self._params, self._mf_mu, self._mf_xi, self._rules_r,
-         self._rules_f) = _fuzzy_views(self._fuzzy, self._ring)
-        self._window = _memory_views(self._memory, self._ring, self._m)[1]
+         self._rules_f) = kernels.fuzzy_views(self._fuzzy, self._ring)
+        self._window = kernels.memory_views(self._memory, self._ring, self._m)[1]
 
     @property
     def adaptive_factor(self) -> float:
@@ -431,36 +289,20 @@ class AdaptiveUnscentedKalmanFilter(UnscentedKalmanFilter):
     def _r_scale(self) -> float:
         return float(self._memory[0])
 
-    def _save(self) -> tuple:
-        return super()._save() + (self._memory.copy(), self._ring.copy())
-
-    def _restore(self, saved: tuple) -> None:
-        super()._restore(saved[:2])
-        self._memory[:], self._ring[:] = saved[2], saved[3]
-
     def _adapt(self, v: np.ndarray, Ls: np.ndarray) -> None:
-        """Reference (numpy) Table 2 adaptation after an update: see the module docstring."""
+        """Table 2's adaptation after a numpy `update` (module docstring): the kernel's own
+        `kernels.adapt_core` on this filter's buffers."""
         if not self.adaptive:
             return
-        N, m = self._window.shape
-        head = int(self._ring[4])
-        self._window[head] = scipy.linalg.solve_triangular(Ls, v, lower=True)
-        self._ring[4] = (head + 1) % N
-        self._ring[3] = min(int(self._ring[3]) + 1, N)
-        if self._ring[3] < N:
-            return
-        E = self._window
-        ebar = E.sum(axis=0) / N
-        xi = float(((E - ebar) ** 2).sum() / (m * (N - 1)))
-        mu = math.sqrt(N / m * float(ebar @ ebar) / max(xi, 1e-12))
-        d, f = fuzzy_adaptation(mu, xi)
-        eta, s_min, s_max, phi_max = self._params
-        s = self._memory[0] * math.exp(eta * d)
-        self._memory[:4] = [min(max(s, s_min), s_max), 1.0 + f * (phi_max - 1.0), mu, xi]
+        kernels.adapt_core(np.ascontiguousarray(v), np.ascontiguousarray(Ls), self._window,
+                           self._ring, self._memory[:4], self._params, self._mf_mu,
+                           self._mf_xi, self._rules_r, self._rules_f)
 
     def _frame(self, z: np.ndarray, u: np.ndarray, x_new: np.ndarray) -> int:
-        """One frame of Table 2: faded predict, R-scaled update, adaptation (see `step`)."""
+        """One frame of Table 2: faded predict, R-scaled update, adaptation (see `step`);
+        `kernels.aukf_frame`, compiled or as plain Python."""
         if not self.adaptive:
             return super()._frame(z, u, x_new)
-        return _aukf_frame(z, u, self._x, x_new, self._state, self._model, self._ints,
-                           self._fuzzy, self._memory, self._ring)
+        frame = kernels.aukf_frame if self.compiled else kernels.reference(kernels.aukf_frame)
+        return frame(z, u, self._x, x_new, self._state, self._model, self._ints,
+                     self._fuzzy, self._memory, self._ring)

@@ -32,9 +32,9 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
 from autopilot.errors import ConfigError, EstimatorError
+from autopilot.estimation import kernels
 
 __all__ = [
     "STATE_NAMES",
@@ -57,36 +57,8 @@ SENSOR_CHANNELS: tuple[str, ...] = ("q_rad_s", "theta_rad", "vt_fps", "h_ft", "a
 DEFAULT_CHANNELS: tuple[str, ...] = ("q_rad_s", "theta_rad", "vt_fps", "h_ft")
 """The default sensor set: gyro, attitude, pitot airspeed, baro altitude."""
 
-_Q, _THETA, _VT, _H, _ALPHA = range(5)
-
-
-def _drop_stale_kernel_cache(module_file: str, dependencies: Sequence[str]) -> None:
-    """Delete a module's numba cache when a module it compiles code from has changed.
-
-    numba's cache (``cache=True``) keys a kernel on the source of its own file only, so a
-    kernel that calls compiled code from another module keeps running the old code after
-    that module changes (numba issue #1833). The estimation kernels call across sensors.py,
-    ukf.py and aukf.py: at import, each module compares a hash of its dependencies' source
-    with the one stored beside its cache, and drops its cache files if they differ. Only the
-    default cache folder (``__pycache__`` beside the module) is handled; I/O errors are
-    ignored (the cache is then merely not cleaned).
-    """
-    import hashlib
-    from pathlib import Path
-
-    here = Path(module_file)
-    cache = here.parent / "__pycache__"
-    stamp = cache / f"{here.stem}.kernel-deps.sha256"
-    try:
-        digest = hashlib.sha256(b"".join(Path(d).read_bytes() for d in dependencies))
-        if stamp.is_file() and stamp.read_text() == digest.hexdigest():
-            return
-        for cached in cache.glob(f"{here.stem}.*.nb[ic]"):
-            cached.unlink(missing_ok=True)
-        cache.mkdir(exist_ok=True)
-        stamp.write_text(digest.hexdigest())
-    except OSError:
-        pass
+_Q, _THETA, _VT, _H, _ALPHA = (kernels.Q_RATE, kernels.THETA, kernels.VT, kernels.H,
+                               kernels.ALPHA)
 
 
 def channel_codes(channels: Sequence[str]) -> np.ndarray:
@@ -115,66 +87,9 @@ def channel_codes(channels: Sequence[str]) -> np.ndarray:
     return np.array([SENSOR_CHANNELS.index(name) for name in names], dtype=np.int64)
 
 
-@njit(cache=True)
-def _h_into(x, codes, out):  # pragma: no cover - compiled
-    """Write h(x) for the coded channels into out (eq. 9, nonlinear for vt and alpha)."""
-    for j in range(codes.shape[0]):
-        c = codes[j]
-        if c == 0:
-            out[j] = x[2]
-        elif c == 1:
-            out[j] = x[3]
-        elif c == 2:
-            out[j] = math.sqrt(x[0] * x[0] + x[1] * x[1])
-        elif c == 3:
-            out[j] = x[4]
-        else:
-            out[j] = math.atan2(x[1], x[0])
-
-
-@njit(cache=True)
-def _add_h(x, codes, z):  # pragma: no cover - compiled
-    """Add h(x) to z in place: z already holds bias + noise."""
-    for j in range(codes.shape[0]):
-        c = codes[j]
-        if c == 0:
-            z[j] += x[2]
-        elif c == 1:
-            z[j] += x[3]
-        elif c == 2:
-            z[j] += math.sqrt(x[0] * x[0] + x[1] * x[1])
-        elif c == 3:
-            z[j] += x[4]
-        else:
-            z[j] += math.atan2(x[1], x[0])
-
-
-@njit(cache=True)
-def _h_dev_into(x, d, codes, out):  # pragma: no cover - compiled
-    """Write h(x + d) - h(x) into out, without the cancellation of the plain difference."""
-    for j in range(codes.shape[0]):
-        c = codes[j]
-        if c == 0:
-            out[j] = d[2]
-        elif c == 1:
-            out[j] = d[3]
-        elif c == 3:
-            out[j] = d[4]
-        else:
-            u, w = x[0], x[1]
-            u1, w1 = u + d[0], w + d[1]
-            if c == 2:
-                # vt1 - vt0 = (vt1^2 - vt0^2) / (vt1 + vt0), with vt1^2 - vt0^2 expanded in d.
-                num = d[0] * (2.0 * u + d[0]) + d[1] * (2.0 * w + d[1])
-                out[j] = num / (math.sqrt(u1 * u1 + w1 * w1) + math.sqrt(u * u + w * w))
-            else:
-                # Angle between (u, w) and (u1, w1): atan2 of their cross and dot products.
-                out[j] = math.atan2(u * d[1] - w * d[0], u * u1 + w * w1)
-
-
 def ideal_measurement(x: np.ndarray, channels: Sequence[str] = DEFAULT_CHANNELS
                       ) -> np.ndarray:
-    """Noise-free sensor outputs h(x) (eq. 9); the reference for the compiled kernels.
+    """Noise-free sensor outputs h(x) (eq. 9): `kernels.h_channel`, the filters' own h.
 
     Parameters
     ----------
@@ -190,15 +105,13 @@ def ideal_measurement(x: np.ndarray, channels: Sequence[str] = DEFAULT_CHANNELS
     """
     codes = channel_codes(channels)
     X = np.asarray(x, dtype=np.float64)
-    u, w, q, theta, h = (X[..., i] for i in range(5))
-    columns = {
-        _Q: q,
-        _THETA: theta,
-        _VT: np.sqrt(u * u + w * w),
-        _H: h,
-        _ALPHA: np.arctan2(w, u),
-    }
-    return np.stack([columns[int(c)] for c in codes], axis=-1)
+    if X.shape[-1:] != (5,):
+        raise EstimatorError(f"Incompatible dimensions of x; expected (..., 5) but found "
+                             f"{X.shape}")
+    rows = np.ascontiguousarray(X.reshape(-1, 5))
+    Z = np.empty((rows.shape[0], codes.shape[0]))
+    kernels.h_rows(rows, codes, Z)
+    return Z.reshape(X.shape[:-1] + (codes.shape[0],))
 
 
 def measurement_deviation(x: np.ndarray, D: np.ndarray,
@@ -207,7 +120,8 @@ def measurement_deviation(x: np.ndarray, D: np.ndarray,
 
     The filters transform sigma-point deviations rather than absolute sigma points, so that
     the rounding of a large state (h near 5000 ft) never enters the spread; this is the
-    measurement half of that (the linear channels pass d through exactly).
+    measurement half of that (the linear channels pass d through exactly); it is the
+    filters' own `kernels.h_dev_into`.
 
     Parameters
     ----------
@@ -223,21 +137,14 @@ def measurement_deviation(x: np.ndarray, D: np.ndarray,
     dZ : (N, m) ndarray
     """
     codes = channel_codes(channels)
-    x = np.asarray(x, dtype=np.float64)
-    D = np.atleast_2d(np.asarray(D, dtype=np.float64))
-    u, w = x[0], x[1]
-    du, dw = D[:, 0], D[:, 1]
-    u1, w1 = u + du, w + dw
-    columns = {
-        _Q: D[:, 2],
-        _THETA: D[:, 3],
-        _H: D[:, 4],
-        # Same formulas as the compiled _h_dev_into, so both round alike.
-        _VT: (du * (2.0 * u + du) + dw * (2.0 * w + dw))
-        / (np.sqrt(u1 * u1 + w1 * w1) + math.sqrt(u * u + w * w)),
-        _ALPHA: np.arctan2(u * dw - w * du, u * u1 + w * w1),
-    }
-    return np.stack([columns[int(c)] for c in codes], axis=-1)
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    D = np.ascontiguousarray(np.atleast_2d(np.asarray(D, dtype=np.float64)))
+    if x.shape != (5,) or D.shape[-1] != 5:
+        raise EstimatorError(f"Incompatible dimensions of x, D; expected (5,), (N, 5) but "
+                             f"found {x.shape}, {D.shape}")
+    dZ = np.empty((D.shape[0], codes.shape[0]))
+    kernels.h_dev_rows(x, D, codes, dZ)
+    return dZ
 
 
 def measurement_jacobian(x: np.ndarray, channels: Sequence[str] = DEFAULT_CHANNELS
@@ -403,7 +310,7 @@ class SensorModel:
         z = self._block[self._row]
         self._row += 1
         self.frame += 1
-        _add_h(x, self._codes, z)
+        kernels.add_h(x, self._codes, z)
         return z
 
 

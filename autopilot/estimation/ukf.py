@@ -30,9 +30,14 @@ Two choices make the filter numerically sound at any alpha in Table 1's range:
 - P is re-symmetrised after every step, every covariance is checked by its Cholesky factor,
   and a failed factorisation raises ``EstimatorError`` instead of producing NaN.
 
-The filter has the textbook attributes (x, P, Q, R, K, S) and the verbs ``predict(u)`` and
-``update(z)`` (plain numpy: the reference), and ``step(z, u)`` for the closed loop: one
-compiled kernel (numba) doing predict + update, tested against the reference to 1e-12.
+The filter has the textbook attributes (x, P, Q, R, K, S), ``step(z, u)`` for the closed
+loop, and the verbs ``predict(u)`` and ``update(z)``. ``step`` is the one implementation of
+the filter: `autopilot.estimation.kernels.ukf_frame` (numba), whose plain-Python version is
+the same source (``compiled=False``; tested bit for bit). ``predict`` and ``update`` are a
+second formulation in numpy array algebra (a Cholesky by LAPACK, the transform as matrix
+products), kept as an oracle: the tests check ``step`` against them to 1e-12 and them against
+filterpy. Kernel status codes are `kernels.Status`, with their messages in
+`kernels.STATUS_MESSAGES`.
 """
 
 from __future__ import annotations
@@ -44,22 +49,16 @@ from collections.abc import Sequence
 
 import numpy as np
 import scipy.linalg
-from numba import njit
 
 from autopilot.errors import EstimatorError
-from autopilot.estimation import sensors as _sensors
+from autopilot.estimation import kernels
+from autopilot.estimation.kernels import Status
 from autopilot.estimation.sensors import (
     DEFAULT_CHANNELS,
-    _drop_stale_kernel_cache,
-    _h_dev_into,
-    _h_into,
     channel_codes,
     ideal_measurement,
     measurement_deviation,
 )
-
-# The kernels below compile sensors.py's measurement functions in (see the helper).
-_drop_stale_kernel_cache(__file__, [_sensors.__file__])
 
 __all__ = [
     "ALPHA_RANGE",
@@ -71,6 +70,7 @@ __all__ = [
     "cross_covariance",
     "discretise_zoh",
     "UnscentedKalmanFilter",
+    "Status",
     "benchmark_frame_us",
 ]
 
@@ -80,8 +80,6 @@ ALPHA_RANGE: tuple[float, float] = (1e-4, 1.0)
 N_STATES = 5
 N_INPUTS = 2
 
-# Kernel status codes (0 is success); _raise_status turns them into messages.
-_OK, _BAD_Z, _BAD_U, _BAD_P, _BAD_P_PRED, _BAD_S = range(6)
 
 
 # --------------------------------------------------------------------------------------
@@ -299,251 +297,8 @@ def _as_spd(name: str, value, n: int) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------------------
-# The compiled per-frame kernel (reference: UnscentedKalmanFilter.predict / update)
+# The buffers of the compiled frame (the kernels are autopilot.estimation.kernels)
 # --------------------------------------------------------------------------------------
-
-@njit(cache=True)
-def _chol_lower(A, L):  # pragma: no cover - compiled
-    """L L^T = A for symmetric A; False (L undefined) if A is not positive definite."""
-    n = A.shape[0]
-    for j in range(n):
-        s = A[j, j]
-        for k in range(j):
-            s -= L[j, k] * L[j, k]
-        if not s > 0.0:  # also catches NaN
-            return False
-        d = math.sqrt(s)
-        L[j, j] = d
-        for i in range(j + 1, n):
-            t = A[i, j]
-            for k in range(j):
-                t -= L[i, k] * L[j, k]
-            L[i, j] = t / d
-        for i in range(j):
-            L[i, j] = 0.0
-    return True
-
-
-@njit(cache=True)
-def _deviations(c2P, D, L):  # pragma: no cover - compiled
-    """Fill D (2n+1, n) with 0, +L[:, j], -L[:, j] for L = chol(c2P); False if not PD."""
-    n = c2P.shape[0]
-    if not _chol_lower(c2P, L):
-        return False
-    for k in range(n):
-        D[0, k] = 0.0
-    for j in range(n):
-        for k in range(n):
-            D[1 + j, k] = L[k, j]
-            D[1 + n + j, k] = -L[k, j]
-    return True
-
-
-@njit(cache=True)
-def _predict_core(x, P, u, Ad, Bd, x_trim, u_trim, Q, Wm, Wc, c2, phi,
-                  x_pred, P_pred):  # pragma: no cover - compiled
-    """Eq. 8 through Table 1: x_pred, P_pred = phi * spread + Q. Returns a status code."""
-    n = x.shape[0]
-    p = u.shape[0]
-    N = 2 * n + 1
-    for k in range(p):
-        if not math.isfinite(u[k]):
-            return 2
-    A = np.empty((n, n))
-    for i in range(n):
-        for j in range(n):
-            A[i, j] = c2 * P[i, j]
-    L = np.empty((n, n))
-    D = np.empty((N, n))
-    if not _deviations(A, D, L):
-        return 3
-    dx = np.empty(n)
-    du = np.empty(p)
-    for j in range(n):
-        dx[j] = x[j] - x_trim[j]
-    for k in range(p):
-        du[k] = u[k] - u_trim[k]
-    fx = np.empty(n)
-    for i in range(n):
-        s = 0.0
-        for j in range(n):
-            s += Ad[i, j] * dx[j]
-        t = 0.0
-        for k in range(p):
-            t += Bd[i, k] * du[k]
-        fx[i] = x_trim[i] + s + t
-    # Deviations through eq. 8: f(x + d) - f(x) = Ad d.
-    DF = np.empty((N, n))
-    for r in range(N):
-        for i in range(n):
-            s = 0.0
-            for j in range(n):
-                s += Ad[i, j] * D[r, j]
-            DF[r, i] = s
-    mean = np.zeros(n)
-    for r in range(N):
-        for i in range(n):
-            mean[i] += Wm[r] * DF[r, i]
-    for i in range(n):
-        x_pred[i] = fx[i] + mean[i]
-    C = np.zeros((n, n))
-    e = np.empty(n)
-    for r in range(N):
-        for i in range(n):
-            e[i] = DF[r, i] - mean[i]
-        w = Wc[r]
-        for i in range(n):
-            for j in range(n):
-                C[i, j] += w * e[i] * e[j]
-    for i in range(n):
-        for j in range(n):
-            P_pred[i, j] = phi * C[i, j] + Q[i, j]
-    for i in range(n):
-        for j in range(i + 1, n):
-            s = 0.5 * (P_pred[i, j] + P_pred[j, i])
-            P_pred[i, j] = s
-            P_pred[j, i] = s
-    return 0
-
-
-@njit(cache=True)
-def _update_core(x_pred, P_pred, z, R, r_scale, codes, Wm, Wc, c2,
-                 x_new, P_new, K, S, v, z_pred, Ls):  # pragma: no cover - compiled
-    """Table 1's update from redrawn sigma points, R scaled by r_scale. Returns a status."""
-    n = x_pred.shape[0]
-    m = z.shape[0]
-    N = 2 * n + 1
-    for j in range(m):
-        if not math.isfinite(z[j]):
-            return 1
-    A = np.empty((n, n))
-    for i in range(n):
-        for j in range(n):
-            A[i, j] = c2 * P_pred[i, j]
-    L = np.empty((n, n))
-    D = np.empty((N, n))
-    if not _deviations(A, D, L):
-        return 4
-    DZ = np.empty((N, m))
-    row = np.empty(m)
-    for r in range(N):
-        _h_dev_into(x_pred, D[r], codes, row)
-        for j in range(m):
-            DZ[r, j] = row[j]
-    hx = np.empty(m)
-    _h_into(x_pred, codes, hx)
-    mz = np.zeros(m)
-    mx = np.zeros(n)
-    for r in range(N):
-        for j in range(m):
-            mz[j] += Wm[r] * DZ[r, j]
-        for i in range(n):
-            mx[i] += Wm[r] * D[r, i]
-    for j in range(m):
-        z_pred[j] = hx[j] + mz[j]
-    for i in range(m):
-        for j in range(m):
-            S[i, j] = r_scale * R[i, j]
-    Pxz = np.zeros((n, m))
-    ez = np.empty(m)
-    ex = np.empty(n)
-    for r in range(N):
-        w = Wc[r]
-        for j in range(m):
-            ez[j] = DZ[r, j] - mz[j]
-        for i in range(n):
-            ex[i] = D[r, i] - mx[i]
-        for i in range(m):
-            for j in range(m):
-                S[i, j] += w * ez[i] * ez[j]
-        for i in range(n):
-            for j in range(m):
-                Pxz[i, j] += w * ex[i] * ez[j]
-    if not _chol_lower(S, Ls):
-        return 5
-    # K = Pxz S^-1: solve Ls Ls^T K^T = Pxz^T row by row of K.
-    y = np.empty(m)
-    for i in range(n):
-        for j in range(m):
-            t = Pxz[i, j]
-            for k in range(j):
-                t -= Ls[j, k] * y[k]
-            y[j] = t / Ls[j, j]
-        for j in range(m - 1, -1, -1):
-            t = y[j]
-            for k in range(j + 1, m):
-                t -= Ls[k, j] * K[i, k]
-            K[i, j] = t / Ls[j, j]
-    for j in range(m):
-        v[j] = z[j] - z_pred[j]
-    for i in range(n):
-        s = 0.0
-        for j in range(m):
-            s += K[i, j] * v[j]
-        x_new[i] = x_pred[i] + s
-    KS = np.zeros((n, m))
-    for i in range(n):
-        for j in range(m):
-            s = 0.0
-            for k in range(m):
-                s += K[i, k] * S[k, j]
-            KS[i, j] = s
-    for i in range(n):
-        for j in range(n):
-            s = 0.0
-            for k in range(m):
-                s += KS[i, k] * K[j, k]
-            P_new[i, j] = P_pred[i, j] - s
-    for i in range(n):
-        for j in range(i + 1, n):
-            s = 0.5 * (P_new[i, j] + P_new[j, i])
-            P_new[i, j] = s
-            P_new[j, i] = s
-    return 0
-
-
-@njit(cache=True)
-def _model_views(model, ints):  # pragma: no cover - compiled
-    """Views of the packed constant buffer: Ad, Bd, x_trim, u_trim, Q, R, Wm, Wc, c2."""
-    n, p, m = ints[0], ints[1], ints[2]
-    N = 2 * n + 1
-    o = 0
-    Ad = model[o:o + n * n].reshape((n, n))
-    o += n * n
-    Bd = model[o:o + n * p].reshape((n, p))
-    o += n * p
-    x_trim = model[o:o + n]
-    o += n
-    u_trim = model[o:o + p]
-    o += p
-    Q = model[o:o + n * n].reshape((n, n))
-    o += n * n
-    R = model[o:o + m * m].reshape((m, m))
-    o += m * m
-    Wm = model[o:o + N]
-    o += N
-    Wc = model[o:o + N]
-    o += N
-    c2 = model[o:o + 1]
-    return Ad, Bd, x_trim, u_trim, Q, R, Wm, Wc, c2
-
-
-@njit(cache=True)
-def _state_views(state, ints):  # pragma: no cover - compiled
-    """Views of the packed per-frame buffer: P, K, S, innovation, z_pred."""
-    n, m = ints[0], ints[2]
-    o = 0
-    P = state[o:o + n * n].reshape((n, n))
-    o += n * n
-    K = state[o:o + n * m].reshape((n, m))
-    o += n * m
-    S = state[o:o + m * m].reshape((m, m))
-    o += m * m
-    v = state[o:o + m]
-    o += m
-    z_pred = state[o:o + m]
-    return P, K, S, v, z_pred
-
 
 def _model_size(n: int, p: int, m: int) -> int:
     return n * n + n * p + n + p + n * n + m * m + 2 * (2 * n + 1) + 1
@@ -551,34 +306,6 @@ def _model_size(n: int, p: int, m: int) -> int:
 
 def _state_size(n: int, m: int) -> int:
     return n * n + n * m + m * m + 2 * m
-
-
-@njit(cache=True)
-def _ukf_frame(z, u, x, x_new, state, model, ints):  # pragma: no cover - compiled
-    """One frame: predict with u, update with z; P is overwritten only on success.
-
-    The arguments are packed buffers because a numba call costs about 80 ns per argument.
-    """
-    Ad, Bd, x_trim, u_trim, Q, R, Wm, Wc, c2 = _model_views(model, ints)
-    P, K, S, v, z_pred = _state_views(state, ints)
-    n = x.shape[0]
-    m = z.shape[0]
-    x_pred = np.empty(n)
-    P_pred = np.empty((n, n))
-    status = _predict_core(x, P, u, Ad, Bd, x_trim, u_trim, Q, Wm, Wc, c2[0], 1.0,
-                           x_pred, P_pred)
-    if status != 0:
-        return status
-    P_new = np.empty((n, n))
-    Ls = np.empty((m, m))
-    status = _update_core(x_pred, P_pred, z, R, 1.0, ints[3:], Wm, Wc, c2[0],
-                          x_new, P_new, K, S, v, z_pred, Ls)
-    if status != 0:
-        return status
-    for i in range(n):
-        for j in range(n):
-            P[i, j] = P_new[i, j]
-    return 0
 
 
 # --------------------------------------------------------------------------------------
@@ -616,7 +343,7 @@ class UnscentedKalmanFilter:
     channels : sequence of str
         Measured channels, from ``sensors.SENSOR_CHANNELS``; default q, theta, vt, h.
     compiled : bool
-        ``step`` runs the numba kernel (True) or the numpy reference predict + update.
+        ``step`` runs the numba kernel (True) or the same kernel as plain Python (False).
 
     Attributes
     ----------
@@ -686,9 +413,9 @@ class UnscentedKalmanFilter:
 
     def _bind_views(self) -> None:
         (self.Ad, self.Bd, self.x_trim, self.u_trim, self._Q, self._R, self.Wm, self.Wc,
-         self._c2) = _model_views(self._model, self._ints)
-        self._P, self._K, self._S, self._v, self._z_pred = _state_views(self._state,
-                                                                        self._ints)
+         self._c2) = kernels.model_views(self._model, self._ints)
+        self._P, self._K, self._S, self._v, self._z_pred = kernels.state_views(
+            self._state, self._ints)
 
     # Pickling and deepcopy copy the buffers and rebuild the views onto the copies.
     _VIEWS = ("Ad", "Bd", "x_trim", "u_trim", "_Q", "_R", "Wm", "Wc", "_c2",
@@ -774,13 +501,6 @@ class UnscentedKalmanFilter:
     def _adapt(self, v: np.ndarray, Ls: np.ndarray) -> None:
         return None
 
-    def _save(self) -> tuple:
-        return self._x, self._state.copy()
-
-    def _restore(self, saved: tuple) -> None:
-        self._x, state = saved
-        self._state[:] = state
-
     def fx(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """The process model of eq. 8, f(x, u) = x_trim + Ad (x - x_trim) + Bd (u - u_trim)."""
         return self.x_trim + self.Ad @ (x - self.x_trim) + self.Bd @ (u - self.u_trim)
@@ -797,7 +517,7 @@ class UnscentedKalmanFilter:
         return a
 
     def predict(self, u) -> None:
-        """Propagate x and P through eq. 8 with input u (Table 1, reference numpy code).
+        """Propagate x and P through eq. 8 with input u (Table 1; the numpy formulation, an oracle).
 
         Parameters
         ----------
@@ -806,11 +526,11 @@ class UnscentedKalmanFilter:
         """
         u = self._vector("u", u, self._p)
         if not np.all(np.isfinite(u)):
-            self._raise(_BAD_U, u=u)
+            self._raise(Status.BAD_U, u=u)
         try:
             D = sigma_deviations(self._P, alpha=self.alpha, kappa=self.kappa)
         except EstimatorError:
-            self._raise(_BAD_P)
+            self._raise(Status.BAD_P)
         fx = self.fx(self._x, u)
         # Eq. 8 is linear, so each sigma point moves by Ad d from f(x).
         mean, spread = unscented_transform(D @ self.Ad.T, self.Wm, self.Wc)
@@ -819,7 +539,7 @@ class UnscentedKalmanFilter:
         self._P[:] = 0.5 * (P + P.T)
 
     def update(self, z) -> None:
-        """Correct x and P with the measurement z (Table 1, reference numpy code).
+        """Correct x and P with the measurement z (Table 1; the numpy formulation, an oracle).
 
         Parameters
         ----------
@@ -828,11 +548,11 @@ class UnscentedKalmanFilter:
         """
         z = self._vector("z", z, self._m)
         if not np.all(np.isfinite(z)):
-            self._raise(_BAD_Z, z=z)
+            self._raise(Status.BAD_Z, z=z)
         try:
             D = sigma_deviations(self._P, alpha=self.alpha, kappa=self.kappa)
         except EstimatorError:
-            self._raise(_BAD_P_PRED)
+            self._raise(Status.BAD_P_PRED)
         DZ = measurement_deviation(self._x, D, self.channels)
         mz, S = unscented_transform(DZ, self.Wm, self.Wc, self._r_scale() * self._R)
         mx = self.Wm @ D
@@ -840,7 +560,7 @@ class UnscentedKalmanFilter:
         try:
             Ls = np.linalg.cholesky(S)
         except np.linalg.LinAlgError:
-            self._raise(_BAD_S)
+            self._raise(Status.BAD_S)
         K = scipy.linalg.cho_solve((Ls, True), Pxz.T).T
         z_pred = self.hx(self._x) + mz
         v = z - z_pred
@@ -866,8 +586,6 @@ class UnscentedKalmanFilter:
         x : (5,) ndarray
             The new estimate (also ``self.x``); never written again by the filter.
         """
-        if not self.compiled:
-            return self._reference_step(z, u)
         z = np.asarray(z, dtype=np.float64)
         u = np.asarray(u, dtype=np.float64)
         if z.shape != (self._m,) or u.shape != (self._p,):
@@ -882,37 +600,17 @@ class UnscentedKalmanFilter:
         return x_new
 
     def _frame(self, z: np.ndarray, u: np.ndarray, x_new: np.ndarray) -> int:
-        """The compiled frame into x_new; a non-zero status names what was wrong."""
-        return _ukf_frame(z, u, self._x, x_new, self._state, self._model, self._ints)
-
-    def _reference_step(self, z, u) -> np.ndarray:
-        # Keep the state as it was if the frame fails, like the compiled kernel.
-        saved = self._save()
-        try:
-            self.predict(u)
-            self.update(z)
-        except EstimatorError:
-            self._restore(saved)
-            raise
-        return self._x
+        """One frame into x_new (`kernels.ukf_frame`, compiled or as plain Python); a
+        non-zero status names what was wrong, and then nothing was written."""
+        frame = kernels.ukf_frame if self.compiled else kernels.reference(kernels.ukf_frame)
+        return frame(z, u, self._x, x_new, self._state, self._model, self._ints)
 
     def _raise(self, status: int, *, z=None, u=None):
-        k = self.frame + 1
-        if status == _BAD_Z:
-            msg = (f"measurement z must be finite; got z={np.asarray(z).tolist()} at frame {k} "
-                   f"(channels {self.channels})")
-        elif status == _BAD_U:
-            msg = f"input u must be finite; got u={np.asarray(u).tolist()} at frame {k}"
-        elif status == _BAD_P:
-            msg = (f"P is not positive definite at frame {k} (Cholesky of (n + lambda) P "
-                   f"failed): the filter has diverged")
-        elif status == _BAD_P_PRED:
-            msg = (f"predicted P is not positive definite at frame {k} (Cholesky of "
-                   f"(n + lambda) P_pred failed): check Q")
-        else:
-            msg = (f"innovation covariance S is not positive definite at frame {k} "
-                   f"(Cholesky failed): check R")
-        raise EstimatorError(msg)
+        """Raise the EstimatorError of a kernel status (`kernels.STATUS_MESSAGES`)."""
+        raise EstimatorError(kernels.STATUS_MESSAGES[Status(status)].format(
+            k=self.frame + 1, channels=self.channels,
+            z=None if z is None else np.asarray(z).tolist(),
+            u=None if u is None else np.asarray(u).tolist()))
 
 
 def benchmark_frame_us(estimator: UnscentedKalmanFilter, *, frames: int = 2000,

@@ -1,0 +1,565 @@
+"""The estimation laws, once each: the sensors' h, Table 1's UKF frame and Table 2's AUKF
+adaptation, as numba kernels over packed float64 buffers.
+
+sensors.py, ukf.py and aukf.py validate, own the buffers and present the readable interface;
+the arithmetic is here. The plain-Python version is the same source (`reference`, or
+``NUMBA_DISABLE_JIT=1``); the tests compare it with the compiled one bit for bit and both with
+filterpy and scikit-fuzzy.
+
+Every compiled function that calls another is in this module: numba's disk cache keys a
+kernel on its own file only, so a chain split over modules could run a stale callee (numba
+issue #1833). Kept together, the cache is always right and needs no workaround.
+
+Buffers (built by ukf.py and aukf.py; views cut by `model_views`, `state_views`,
+`fuzzy_views`, `memory_views`):
+
+- ``model``: Ad, Bd, x_trim, u_trim, Q, R, Wm, Wc, c2 = n + lambda;
+- ``state``: P, K, S, innovation, z_pred;
+- ``ints``: n, p, m, then the m channel codes;
+- ``fuzzy``: eta, r_scale_min, r_scale_max, fading_max, the mu and xi sets, the two rule tables;
+- ``memory``: s, phi, mu, xi, then the whitened-innovation window;
+- ``ring``: sets of mu, sets of xi, window length, frames in the window, head.
+"""
+
+from __future__ import annotations
+
+import math
+import types
+from enum import IntEnum
+
+import numpy as np
+from numba import njit
+from numba.core.registry import CPUDispatcher
+
+__all__ = ["Status", "STATUS_MESSAGES", "Q_RATE", "THETA", "VT", "H", "ALPHA",
+           "h_into", "add_h", "h_dev_into", "h_rows", "h_dev_rows", "ukf_frame",
+           "aukf_frame", "adapt_core", "fuzzy_rules", "trapezoid", "reference"]
+
+
+class Status(IntEnum):
+    """What a UKF frame kernel returns: OK, or what made it stop (the state is untouched)."""
+
+    OK = 0
+    BAD_Z = 1
+    BAD_U = 2
+    BAD_P = 3
+    BAD_P_PRED = 4
+    BAD_S = 5
+
+
+#: The message of each failure, formatted with the frame ``k``, ``z``, ``u`` and ``channels``.
+STATUS_MESSAGES: dict[Status, str] = {
+    Status.BAD_Z: "measurement z must be finite; got z={z} at frame {k} (channels {channels})",
+    Status.BAD_U: "input u must be finite; got u={u} at frame {k}",
+    Status.BAD_P: ("P is not positive definite at frame {k} (Cholesky of (n + lambda) P "
+                   "failed): the filter has diverged"),
+    Status.BAD_P_PRED: ("predicted P is not positive definite at frame {k} (Cholesky of "
+                        "(n + lambda) P_pred failed): check Q"),
+    Status.BAD_S: ("innovation covariance S is not positive definite at frame {k} "
+                   "(Cholesky failed): check R"),
+}
+
+# The same codes as plain ints, the form a kernel returns.
+OK, BAD_Z, BAD_U, BAD_P, BAD_P_PRED, BAD_S = (int(s) for s in Status)
+
+# Channel codes: the index of a channel in sensors.SENSOR_CHANNELS.
+Q_RATE, THETA, VT, H, ALPHA = range(5)
+
+
+@njit(cache=True)
+def h_channel(x, c):
+    """One channel of eq. 9's h(x), x = [u w q theta h]."""
+    if c == Q_RATE:
+        return x[2]
+    if c == THETA:
+        return x[3]
+    if c == VT:
+        return math.sqrt(x[0] * x[0] + x[1] * x[1])
+    if c == H:
+        return x[4]
+    return math.atan2(x[1], x[0])
+
+
+@njit(cache=True)
+def h_into(x, codes, out):
+    """Write h(x) for the coded channels into out (eq. 9, nonlinear for vt and alpha)."""
+    for j in range(codes.shape[0]):
+        out[j] = h_channel(x, codes[j])
+
+
+@njit(cache=True)
+def add_h(x, codes, z):
+    """Add h(x) to z in place: z already holds bias + noise."""
+    for j in range(codes.shape[0]):
+        z[j] += h_channel(x, codes[j])
+
+
+@njit(cache=True)
+def h_rows(X, codes, Z):
+    """h of every row of X (N, 5) into Z (N, m)."""
+    for r in range(X.shape[0]):
+        h_into(X[r], codes, Z[r])
+
+
+@njit(cache=True)
+def h_dev_into(x, d, codes, out):
+    """Write h(x + d) - h(x) into out, without the cancellation of the plain difference."""
+    for j in range(codes.shape[0]):
+        c = codes[j]
+        if c == Q_RATE:
+            out[j] = d[2]
+        elif c == THETA:
+            out[j] = d[3]
+        elif c == H:
+            out[j] = d[4]
+        else:
+            u, w = x[0], x[1]
+            u1, w1 = u + d[0], w + d[1]
+            if c == VT:
+                # vt1 - vt0 = (vt1^2 - vt0^2) / (vt1 + vt0), with vt1^2 - vt0^2 expanded in d.
+                num = d[0] * (2.0 * u + d[0]) + d[1] * (2.0 * w + d[1])
+                out[j] = num / (math.sqrt(u1 * u1 + w1 * w1) + math.sqrt(u * u + w * w))
+            else:
+                # Angle between (u, w) and (u1, w1): atan2 of their cross and dot products.
+                out[j] = math.atan2(u * d[1] - w * d[0], u * u1 + w * w1)
+
+
+@njit(cache=True)
+def h_dev_rows(x, D, codes, DZ):
+    """h(x + d) - h(x) of every row d of D (N, 5) into DZ (N, m)."""
+    for r in range(D.shape[0]):
+        h_dev_into(x, D[r], codes, DZ[r])
+
+
+@njit(cache=True)
+def chol_lower(A, L):
+    """L L^T = A for symmetric A; False (L undefined) if A is not positive definite."""
+    n = A.shape[0]
+    for j in range(n):
+        s = A[j, j]
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        if not s > 0.0:  # also catches NaN
+            return False
+        d = math.sqrt(s)
+        L[j, j] = d
+        for i in range(j + 1, n):
+            t = A[i, j]
+            for k in range(j):
+                t -= L[i, k] * L[j, k]
+            L[i, j] = t / d
+        for i in range(j):
+            L[i, j] = 0.0
+    return True
+
+
+@njit(cache=True)
+def deviations(c2P, D, L):
+    """Fill D (2n+1, n) with 0, +L[:, j], -L[:, j] for L = chol(c2P); False if not PD."""
+    n = c2P.shape[0]
+    if not chol_lower(c2P, L):
+        return False
+    for k in range(n):
+        D[0, k] = 0.0
+    for j in range(n):
+        for k in range(n):
+            D[1 + j, k] = L[k, j]
+            D[1 + n + j, k] = -L[k, j]
+    return True
+
+
+@njit(cache=True)
+def predict_core(x, P, u, Ad, Bd, x_trim, u_trim, Q, Wm, Wc, c2, phi,
+                  x_pred, P_pred):
+    """Eq. 8 through Table 1: x_pred, P_pred = phi * spread + Q. Returns a status code."""
+    n = x.shape[0]
+    p = u.shape[0]
+    N = 2 * n + 1
+    for k in range(p):
+        if not math.isfinite(u[k]):
+            return BAD_U
+    A = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            A[i, j] = c2 * P[i, j]
+    L = np.empty((n, n))
+    D = np.empty((N, n))
+    if not deviations(A, D, L):
+        return BAD_P
+    dx = np.empty(n)
+    du = np.empty(p)
+    for j in range(n):
+        dx[j] = x[j] - x_trim[j]
+    for k in range(p):
+        du[k] = u[k] - u_trim[k]
+    fx = np.empty(n)
+    for i in range(n):
+        s = 0.0
+        for j in range(n):
+            s += Ad[i, j] * dx[j]
+        t = 0.0
+        for k in range(p):
+            t += Bd[i, k] * du[k]
+        fx[i] = x_trim[i] + s + t
+    # Deviations through eq. 8: f(x + d) - f(x) = Ad d.
+    DF = np.empty((N, n))
+    for r in range(N):
+        for i in range(n):
+            s = 0.0
+            for j in range(n):
+                s += Ad[i, j] * D[r, j]
+            DF[r, i] = s
+    mean = np.zeros(n)
+    for r in range(N):
+        for i in range(n):
+            mean[i] += Wm[r] * DF[r, i]
+    for i in range(n):
+        x_pred[i] = fx[i] + mean[i]
+    C = np.zeros((n, n))
+    e = np.empty(n)
+    for r in range(N):
+        for i in range(n):
+            e[i] = DF[r, i] - mean[i]
+        w = Wc[r]
+        for i in range(n):
+            for j in range(n):
+                C[i, j] += w * e[i] * e[j]
+    for i in range(n):
+        for j in range(n):
+            P_pred[i, j] = phi * C[i, j] + Q[i, j]
+    for i in range(n):
+        for j in range(i + 1, n):
+            s = 0.5 * (P_pred[i, j] + P_pred[j, i])
+            P_pred[i, j] = s
+            P_pred[j, i] = s
+    return OK
+
+
+@njit(cache=True)
+def gain_and_correct(x_pred, P_pred, z, Pxz, S, Ls, K, v, z_pred, x_new, P_new):
+    """Table 1's gain K = Pxz S^-1 (Ls the lower Cholesky factor of S), innovation v,
+    x_new = x_pred + K v and P_new = P_pred - K S K^T, re-symmetrised."""
+    n = x_pred.shape[0]
+    m = z.shape[0]
+    # K = Pxz S^-1: solve Ls Ls^T K^T = Pxz^T row by row of K.
+    y = np.empty(m)
+    for i in range(n):
+        for j in range(m):
+            t = Pxz[i, j]
+            for k in range(j):
+                t -= Ls[j, k] * y[k]
+            y[j] = t / Ls[j, j]
+        for j in range(m - 1, -1, -1):
+            t = y[j]
+            for k in range(j + 1, m):
+                t -= Ls[k, j] * K[i, k]
+            K[i, j] = t / Ls[j, j]
+    for j in range(m):
+        v[j] = z[j] - z_pred[j]
+    for i in range(n):
+        s = 0.0
+        for j in range(m):
+            s += K[i, j] * v[j]
+        x_new[i] = x_pred[i] + s
+    KS = np.zeros((n, m))
+    for i in range(n):
+        for j in range(m):
+            s = 0.0
+            for k in range(m):
+                s += K[i, k] * S[k, j]
+            KS[i, j] = s
+    for i in range(n):
+        for j in range(n):
+            s = 0.0
+            for k in range(m):
+                s += KS[i, k] * K[j, k]
+            P_new[i, j] = P_pred[i, j] - s
+    for i in range(n):
+        for j in range(i + 1, n):
+            s = 0.5 * (P_new[i, j] + P_new[j, i])
+            P_new[i, j] = s
+            P_new[j, i] = s
+
+
+
+@njit(cache=True)
+def update_core(x_pred, P_pred, z, R, r_scale, codes, Wm, Wc, c2,
+                 x_new, P_new, K, S, v, z_pred, Ls):
+    """Table 1's update from redrawn sigma points, R scaled by r_scale. Returns a status."""
+    n = x_pred.shape[0]
+    m = z.shape[0]
+    N = 2 * n + 1
+    for j in range(m):
+        if not math.isfinite(z[j]):
+            return BAD_Z
+    A = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            A[i, j] = c2 * P_pred[i, j]
+    L = np.empty((n, n))
+    D = np.empty((N, n))
+    if not deviations(A, D, L):
+        return BAD_P_PRED
+    DZ = np.empty((N, m))
+    row = np.empty(m)
+    for r in range(N):
+        h_dev_into(x_pred, D[r], codes, row)
+        for j in range(m):
+            DZ[r, j] = row[j]
+    hx = np.empty(m)
+    h_into(x_pred, codes, hx)
+    mz = np.zeros(m)
+    mx = np.zeros(n)
+    for r in range(N):
+        for j in range(m):
+            mz[j] += Wm[r] * DZ[r, j]
+        for i in range(n):
+            mx[i] += Wm[r] * D[r, i]
+    for j in range(m):
+        z_pred[j] = hx[j] + mz[j]
+    for i in range(m):
+        for j in range(m):
+            S[i, j] = r_scale * R[i, j]
+    Pxz = np.zeros((n, m))
+    ez = np.empty(m)
+    ex = np.empty(n)
+    for r in range(N):
+        w = Wc[r]
+        for j in range(m):
+            ez[j] = DZ[r, j] - mz[j]
+        for i in range(n):
+            ex[i] = D[r, i] - mx[i]
+        for i in range(m):
+            for j in range(m):
+                S[i, j] += w * ez[i] * ez[j]
+        for i in range(n):
+            for j in range(m):
+                Pxz[i, j] += w * ex[i] * ez[j]
+    if not chol_lower(S, Ls):
+        return BAD_S
+    gain_and_correct(x_pred, P_pred, z, Pxz, S, Ls, K, v, z_pred, x_new, P_new)
+    return OK
+
+
+@njit(cache=True)
+def model_views(model, ints):
+    """Views of the packed constant buffer: Ad, Bd, x_trim, u_trim, Q, R, Wm, Wc, c2."""
+    n, p, m = ints[0], ints[1], ints[2]
+    N = 2 * n + 1
+    o = 0
+    Ad = model[o:o + n * n].reshape((n, n))
+    o += n * n
+    Bd = model[o:o + n * p].reshape((n, p))
+    o += n * p
+    x_trim = model[o:o + n]
+    o += n
+    u_trim = model[o:o + p]
+    o += p
+    Q = model[o:o + n * n].reshape((n, n))
+    o += n * n
+    R = model[o:o + m * m].reshape((m, m))
+    o += m * m
+    Wm = model[o:o + N]
+    o += N
+    Wc = model[o:o + N]
+    o += N
+    c2 = model[o:o + 1]
+    return Ad, Bd, x_trim, u_trim, Q, R, Wm, Wc, c2
+
+
+@njit(cache=True)
+def state_views(state, ints):
+    """Views of the packed per-frame buffer: P, K, S, innovation, z_pred."""
+    n, m = ints[0], ints[2]
+    o = 0
+    P = state[o:o + n * n].reshape((n, n))
+    o += n * n
+    K = state[o:o + n * m].reshape((n, m))
+    o += n * m
+    S = state[o:o + m * m].reshape((m, m))
+    o += m * m
+    v = state[o:o + m]
+    o += m
+    z_pred = state[o:o + m]
+    return P, K, S, v, z_pred
+
+
+@njit(cache=True)
+def ukf_frame(z, u, x, x_new, state, model, ints):
+    """One frame: predict with u, update with z; P is overwritten only on success.
+
+    The arguments are packed buffers because a numba call costs about 80 ns per argument.
+    """
+    Ad, Bd, x_trim, u_trim, Q, R, Wm, Wc, c2 = model_views(model, ints)
+    P, K, S, v, z_pred = state_views(state, ints)
+    n = x.shape[0]
+    m = z.shape[0]
+    x_pred = np.empty(n)
+    P_pred = np.empty((n, n))
+    status = predict_core(x, P, u, Ad, Bd, x_trim, u_trim, Q, Wm, Wc, c2[0], 1.0,
+                           x_pred, P_pred)
+    if status != OK:
+        return status
+    P_new = np.empty((n, n))
+    Ls = np.empty((m, m))
+    status = update_core(x_pred, P_pred, z, R, 1.0, ints[3:], Wm, Wc, c2[0],
+                          x_new, P_new, K, S, v, z_pred, Ls)
+    if status != OK:
+        return status
+    for i in range(n):
+        for j in range(n):
+            P[i, j] = P_new[i, j]
+    return OK
+
+
+@njit(cache=True)
+def trapezoid(x, a, b, c, d):
+    if x < a or x > d:
+        return 0.0
+    if x < b:
+        return (x - a) / (b - a)
+    if x <= c:
+        return 1.0
+    if x < d:
+        return (d - x) / (d - c)
+    return 0.0
+
+
+@njit(cache=True)
+def fuzzy_views(fuzzy, ring):
+    """Views of the packed fuzzy buffer: params, mu sets, xi sets, the two rule tables."""
+    a, b = ring[0], ring[1]
+    o = 4
+    params = fuzzy[0:o]
+    mf_mu = fuzzy[o:o + 4 * a].reshape((a, 4))
+    o += 4 * a
+    mf_xi = fuzzy[o:o + 4 * b].reshape((b, 4))
+    o += 4 * b
+    rules_r = fuzzy[o:o + a * b].reshape((a, b))
+    o += a * b
+    rules_f = fuzzy[o:o + a * b].reshape((a, b))
+    return params, mf_mu, mf_xi, rules_r, rules_f
+
+
+@njit(cache=True)
+def memory_views(memory, ring, m):
+    """Views of the packed adaptation memory: [s, phi, mu, xi] and the (N, m) window."""
+    N = ring[2]
+    return memory[0:4], memory[4:4 + N * m].reshape((N, m))
+
+
+@njit(cache=True)
+def fuzzy_rules(mu, xi, mf_mu, mf_xi, rules_r, rules_f):
+    """The Sugeno system of Table 2's softening factor: (mu, xi) -> (d, f), weighted mean
+    of the rule consequents, AND = product of the trapezoid memberships."""
+    num_d = 0.0
+    num_f = 0.0
+    den = 0.0
+    for i in range(mf_mu.shape[0]):
+        a = trapezoid(mu, mf_mu[i, 0], mf_mu[i, 1], mf_mu[i, 2], mf_mu[i, 3])
+        if a == 0.0:
+            continue
+        for j in range(mf_xi.shape[0]):
+            w = a * trapezoid(xi, mf_xi[j, 0], mf_xi[j, 1], mf_xi[j, 2], mf_xi[j, 3])
+            num_d += w * rules_r[i, j]
+            num_f += w * rules_f[i, j]
+            den += w
+    # The sets cover [0, inf), so den > 0 unless mu is NaN (an overflowing innovation).
+    d = num_d / den if den > 0.0 else 0.0
+    f = num_f / den if den > 0.0 else 0.0
+    return d, f
+
+
+@njit(cache=True)
+def adapt_core(v, Ls, window, ring, adapt, params, mf_mu, mf_xi, rules_r, rules_f
+                ):
+    """Whiten v, push it into the window, and update adapt = [s, phi, mu, xi] in place."""
+    m = v.shape[0]
+    N = window.shape[0]
+    head = ring[4]
+    # e = Ls^-1 v by forward substitution.
+    for j in range(m):
+        t = v[j]
+        for k in range(j):
+            t -= Ls[j, k] * window[head, k]
+        window[head, j] = t / Ls[j, j]
+    ring[4] = (head + 1) % N
+    if ring[3] < N:
+        ring[3] += 1
+    if ring[3] < N:
+        return
+    ebar = np.zeros(m)
+    for r in range(N):
+        for j in range(m):
+            ebar[j] += window[r, j]
+    for j in range(m):
+        ebar[j] /= N
+    ss = 0.0
+    for r in range(N):
+        for j in range(m):
+            t = window[r, j] - ebar[j]
+            ss += t * t
+    xi = ss / (m * (N - 1))
+    e2 = 0.0
+    for j in range(m):
+        e2 += ebar[j] * ebar[j]
+    mu = math.sqrt(N / m * e2 / max(xi, 1e-12))
+    d, f = fuzzy_rules(mu, xi, mf_mu, mf_xi, rules_r, rules_f)
+    eta, s_min, s_max, phi_max = params[0], params[1], params[2], params[3]
+    s = adapt[0] * math.exp(eta * d)
+    adapt[0] = min(max(s, s_min), s_max)
+    adapt[1] = 1.0 + f * (phi_max - 1.0)
+    adapt[2] = mu
+    adapt[3] = xi
+
+
+@njit(cache=True)
+def aukf_frame(z, u, x, x_new, state, model, ints, fuzzy, memory, ring
+                ):
+    """One AUKF frame: faded predict, R-scaled update, then the Table 2 adaptation."""
+    Ad, Bd, x_trim, u_trim, Q, R, Wm, Wc, c2 = model_views(model, ints)
+    P, K, S, v, z_pred = state_views(state, ints)
+    params, mf_mu, mf_xi, rules_r, rules_f = fuzzy_views(fuzzy, ring)
+    n = x.shape[0]
+    m = z.shape[0]
+    adapt, window = memory_views(memory, ring, m)
+    x_pred = np.empty(n)
+    P_pred = np.empty((n, n))
+    status = predict_core(x, P, u, Ad, Bd, x_trim, u_trim, Q, Wm, Wc, c2[0], adapt[1],
+                           x_pred, P_pred)
+    if status != OK:
+        return status
+    P_new = np.empty((n, n))
+    Ls = np.empty((m, m))
+    status = update_core(x_pred, P_pred, z, R, adapt[0], ints[3:], Wm, Wc, c2[0],
+                          x_new, P_new, K, S, v, z_pred, Ls)
+    if status != OK:
+        return status
+    for i in range(n):
+        for j in range(n):
+            P[i, j] = P_new[i, j]
+    adapt_core(v, Ls, window, ring, adapt, params, mf_mu, mf_xi, rules_r, rules_f)
+    return OK
+
+
+def _pure_kernels(namespace: dict) -> dict:
+    """Copies of the module's kernels as plain Python, each calling the others' copies."""
+    pure: dict = dict(namespace)
+    for name, obj in namespace.items():
+        if isinstance(obj, CPUDispatcher) and obj.py_func.__module__ == namespace["__name__"]:
+            f = obj.py_func
+            pure[name] = types.FunctionType(f.__code__, pure, f.__name__, f.__defaults__,
+                                            f.__closure__)
+    return pure
+
+
+_PURE: dict | None = None
+
+
+def reference(kernel):
+    """The plain-Python version of one of this module's kernels, callees included: the same
+    source as the compiled kernel, what ``NUMBA_DISABLE_JIT=1`` would run."""
+    global _PURE
+    if _PURE is None:
+        _PURE = _pure_kernels(globals())
+    return _PURE[kernel.__name__] if isinstance(kernel, CPUDispatcher) else kernel
