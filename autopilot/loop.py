@@ -182,14 +182,13 @@ def build_estimation(s: Scenario, model: LongitudinalModel, dt: float):
     from autopilot.estimation.aukf import AdaptiveUnscentedKalmanFilter
     from autopilot.estimation.ukf import UnscentedKalmanFilter
 
-    opts = s.estimator_options
-    q = opts.get("process_noise") or DEFAULT_PROCESS_NOISE
+    opts = s.estimator_options   # alpha, process_noise, initial_covariance: defaults in scenario.py
     r = opts.get("measurement_noise") or [max(sigma[c], SIGMA_FLOOR[c]) ** 2 for c in MEASUREMENT_FIELDS]
     t = model.trim
     cls = AdaptiveUnscentedKalmanFilter if s.estimator == "aukf" else UnscentedKalmanFilter
     est = cls(model.F, model.G, dt_s=dt, x_trim=np.array(t.x), u_trim=np.array([0.0, t.throttle]),
-              P0=np.diag([1.0, 1.0, 1e-4, 1e-4, 9.0]), Q=np.diag(q), R=np.diag(r),
-              alpha=opts.get("alpha", 1.0))
+              P0=np.diag(opts["initial_covariance"]), Q=np.diag(opts["process_noise"]),
+              R=np.diag(r), alpha=opts["alpha"])
     return sensors, est
 
 

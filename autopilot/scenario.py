@@ -53,6 +53,37 @@ _SENSOR = Table({
     "vt_fps": Field(float, required=False, default=0.0, lo=0.0),
     "h_ft": Field(float, required=False, default=0.0, lo=0.0),
 }, required=False)
+#: The filter's defaults (ukf and aukf), one place: README "The estimator" documents them.
+#: Process noise Q per frame on [u w q theta h], in (ft/s)^2, (ft/s)^2, (rad/s)^2, rad^2, ft^2:
+#: about the model error of the linearisation at the frame rate (sigmas 0.05 ft/s, 0.05 ft/s,
+#: 0.002 rad/s, 1e-4 rad, 0.02 ft).
+DEFAULT_PROCESS_NOISE = [0.05 ** 2, 0.05 ** 2, 0.002 ** 2, 1e-4 ** 2, 0.02 ** 2]
+#: Initial covariance P0 on [u w q theta h], same units: the trim state known to about 1 ft/s,
+#: 0.01 rad/s, 0.01 rad and 3 ft.
+DEFAULT_INITIAL_COVARIANCE = [1.0, 1.0, 1e-4, 1e-4, 9.0]
+#: Table 1's sigma-point spread; 1 makes every covariance weight positive.
+DEFAULT_ALPHA = 1.0
+
+ESTIMATOR_TABLE = Table({
+    "alpha": Field(float, required=False, default=DEFAULT_ALPHA, lo=1e-4, hi=1.0,
+                   doc="Table 1's sigma-point spread alpha"),
+    "process_noise": Field(list, required=False, default=DEFAULT_PROCESS_NOISE, item=float,
+                           length=5, lo=0.0,
+                           doc="diagonal of Q per frame on [u w q theta h] (units squared)"),
+    "initial_covariance": Field(list, required=False, default=DEFAULT_INITIAL_COVARIANCE,
+                                item=float, length=5, positive=True,
+                                doc="diagonal of P0 on [u w q theta h] (units squared)"),
+    "measurement_noise": Field(list, required=False, item=float, length=4, lo=0.0,
+                               doc="diagonal of R on [q theta vt h] (default: the sensors' "
+                                   "variances, floored)"),
+}, required=False)
+"""The scenario's [estimator] table; its defaults apply whether or not the table is there."""
+
+
+def estimator_options(table: Mapping[str, Any], *, source: str = "<scenario>") -> dict:
+    """The [estimator] table checked, with every default filled in (fresh lists)."""
+    return copy.deepcopy(check_table(source, table, ESTIMATOR_TABLE, "estimator."))
+
 _SCHEMA = Table({
     "scenario": Table({
         "name": Field(str),
@@ -79,11 +110,7 @@ _SCHEMA = Table({
                                      doc="from this time the noise is scaled by noise_scale"),
         "noise_scale": Field(float, required=False, default=1.0, lo=0.0),
     }, required=False),
-    "estimator": Table({
-        "alpha": Field(float, required=False, default=0.5, lo=1e-4, hi=1.0),
-        "process_noise": Field(list, required=False, item=float, length=5, lo=0.0),
-        "measurement_noise": Field(list, required=False, item=float, length=4, lo=0.0),
-    }, required=False),
+    "estimator": ESTIMATOR_TABLE,
     "initial": Table({
         "du_fps": Field(float, required=False, default=0.0),
         "dtheta_rad": Field(float, required=False, default=0.0),
@@ -158,7 +185,7 @@ class Scenario:
     bias: dict = field(default_factory=dict)
     noise_scale_after_s: float = math.inf
     noise_scale: float = 1.0
-    estimator_options: dict = field(default_factory=dict)
+    estimator_options: dict = field(default_factory=lambda: estimator_options({}))
     initial: dict = field(default_factory=dict)
     mass: dict = field(default_factory=dict)
     atmosphere: dict = field(default_factory=dict)
@@ -244,7 +271,8 @@ def scenario_from_dict(doc: Mapping[str, Any], *, source: str, text: str = "") -
         noise_std=dict(sensors.get("noise_std", {})), bias=dict(sensors.get("bias", {})),
         noise_scale_after_s=sensors.get("noise_scale_after_s", math.inf),
         noise_scale=sensors.get("noise_scale", 1.0),
-        estimator_options=dict(d.get("estimator", {})), initial=dict(d.get("initial", {})),
+        estimator_options=estimator_options(d.get("estimator", {}), source=source),
+        initial=dict(d.get("initial", {})),
         mass=dict(d.get("mass", {})), atmosphere=dict(d.get("atmosphere", {})),
         lateral_mode=lat.get("mode", "hold"), heading_deg=heading,
     )

@@ -94,3 +94,27 @@ def test_same_seed_same_noise_other_seed_other_noise():
     np.testing.assert_array_equal(a.data["/measurement/theta_rad"], b.data["/measurement/theta_rad"])
     np.testing.assert_array_equal(a.data["theta_rad"], b.data["theta_rad"])
     assert not np.array_equal(a.data["/measurement/theta_rad"], c.data["/measurement/theta_rad"])
+
+
+@pytest.mark.parametrize("table", [None, {}, {"process_noise": [1e-3] * 5}])
+def test_filter_defaults_are_the_same_with_or_without_an_estimator_table(table):
+    """Issue 13: alpha was 0.5 with an [estimator] table lacking it and 1.0 with none."""
+    import copy
+
+    from autopilot.loop import build_estimation
+    from autopilot.scenario import (DEFAULT_ALPHA, DEFAULT_INITIAL_COVARIANCE,
+                                    DEFAULT_PROCESS_NOISE, scenario_from_dict)
+    from tests.conftest import trimmed_model
+
+    base = load_scenario(NOISE)
+    doc = copy.deepcopy(base.doc)
+    doc.pop("estimator", None)
+    if table is not None:
+        doc["estimator"] = table
+    s = scenario_from_dict(doc, source=base.source, text=base.text)
+    _, est = build_estimation(s, trimmed_model("c172p", 5000.0, 100.0)[1], 1 / 120)
+    assert est.alpha == DEFAULT_ALPHA == 1.0
+    np.testing.assert_array_equal(np.diag(est.P), DEFAULT_INITIAL_COVARIANCE)
+    q = (table or {}).get("process_noise", DEFAULT_PROCESS_NOISE)
+    np.testing.assert_array_equal(np.diag(est.Q), q)
+    assert s.estimator_options["initial_covariance"] is not DEFAULT_INITIAL_COVARIANCE
