@@ -53,6 +53,7 @@ def test_kernel_equals_reference(controller, aircraft):
     assert (fast_ap.alt.u, fast_ap.spd.de) == (ref.alt.u, ref.spd.de)
 
 
+@pytest.mark.skipif(not hasattr(fast.dual_step, "py_func"), reason="NUMBA_DISABLE_JIT=1")
 def test_reference_is_plain_python_all_the_way_down():
     ref = fast.reference(fast.dual_step)
     assert not hasattr(ref, "py_func") and ref.__code__ is fast.dual_step.py_func.__code__

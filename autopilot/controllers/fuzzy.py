@@ -550,7 +550,7 @@ class FuzzySurface:
         out = fast.surface_lookup(self.table, 0, self.n, self.inv_h, float(e), float(de))
         if out[0] != out[0]:
             raise ValueError(f"FuzzySurface.lookup: e = {e!r}, de = {de!r}; expected numbers")
-        return out
+        return float(out[0]), float(out[1]), float(out[2])
 
     def evaluate(self, e: ArrayLike, de: ArrayLike) -> NDArray[np.float64]:
         """Vectorised bilinear lookup, the same interpolation as `lookup`.

@@ -195,7 +195,7 @@ class PID:
         if u != u:
             name, value = ("e", e) if e - e != 0.0 else ("de", rate)
             raise ConfigError(f"{self.name}.step: {name} = {value!r}; expected a finite number")
-        return u
+        return float(u)
 
     @property
     def integrator(self) -> float:
