@@ -144,6 +144,19 @@ def test_two_surfaces_are_stacked():
         assert ap.spd.kp == ref.spd.kp and ap.spd.integrator == ref.spd.integrator
 
 
+def test_jsbsim_ap_throttle_equals_reference():
+    t, model = trimmed_model("c172x", 5000.0, 100.0)
+    profile = load_profile("c172x")
+    a, b = (build_autopilot("jsbsim-ap", profile, model, dt=1 / 120) for _ in range(2))
+    pure = fast.reference(fast.throttle_pi_step)
+    X = _inputs(np.random.default_rng(8), t, 3000)
+    out_a = np.array([fast.throttle_pi_step(a._st, a._pa, a._tab, x[5], x[7]) for x in X])
+    out_b = np.array([pure(b._st, b._pa, b._tab, x[5], x[7]) for x in X])
+    assert np.array_equal(out_a, out_b) and np.array_equal(a._st, b._st)
+    assert a.spd.integrator != 0.0 and a.gains() == tuple(out_a[-1, 2:])
+    assert a.spd.tau_d == profile.loops["jsbsim_ap"]["airspeed"].tau_d_s == 0.5
+
+
 def test_kernel_non_finite_input_gives_non_finite_command():
     t, model = trimmed_model("c172p", 5000.0, 100.0)
     ap = build_autopilot("fpid-lqr", load_profile("c172p"), model, dt=1 / 120)

@@ -18,8 +18,10 @@ class FuzzyPID(PID):
     Each frame the error and its rate are scaled onto the universe [-1, 1]
     (``e / e_scale``, ``de / de_scale``, clipped), the precomputed fuzzy surface gives
     (dKp, dKi, dKd) within ``surface.output_range`` (about +-0.82 for the default sets), and
-    ``kp = kp0 + s.kp * dKp``, likewise ki and kd (`fast.pid_step` with the FUZZY slot set). The integrator holds the integral of
+    ``kp = kp0 + s.kp * dKp``, likewise ki and kd. The integrator holds the integral of
     ``ki * e``, so the scheduled Ki changes the integration rate without an output jump.
+    The law is `PID`'s one kernel, `autopilot.controllers.fast.pid_step`, with its FUZZY,
+    spans, scalings and surface slots set.
 
     Parameters
     ----------
