@@ -363,3 +363,16 @@ def test_a_failed_cholesky_raises_instead_of_producing_nan(compiled):
         g.step(z, U_TRIM)
     with pytest.raises(EstimatorError, match=r"P must be positive definite"):
         f.P = -np.eye(5)
+
+
+def test_the_numpy_formulation_raises_the_kernels_messages():
+    f = make_ukf()
+    z = ideal_measurement(X0)
+    with pytest.raises(EstimatorError, match=r"input u must be finite; got u=\[inf, 0\.6\]"):
+        f.predict([np.inf, 0.6])
+    with pytest.raises(EstimatorError,
+                       match=r"measurement z must be finite; got z=\[.*nan.*\] at frame 1"):
+        f.update(np.array([z[0], np.nan, z[2], z[3]]))
+    f._P[:] = np.diag([1.0, -1.0, 1.0, 1.0, 1.0])
+    with pytest.raises(EstimatorError, match=r"P is not positive definite at frame 1"):
+        f.predict(U_TRIM)
