@@ -610,6 +610,8 @@ def add_campaign_parser(sub) -> argparse.ArgumentParser:
     c.add_argument("--retry-failed", action="store_true",
                    help="with --resume, fly again the runs recorded as failed")
     c.add_argument("--no-log", action="store_true", help="no MCAP per run (metrics only)")
+    c.add_argument("--no-cache", action="store_true",
+                   help="recompute every run's trim and linearisation (no DIR/cache; same flights)")
     c.add_argument("--check", action="store_true",
                    help="validate and expand the campaign, print what would fly, fly nothing")
     c.add_argument("--json", action="store_true", help="print the summary as JSON instead of a table")
@@ -653,7 +655,7 @@ def _cmd_campaign(a) -> int:
     try:
         report = run_campaign(camp, out=out, workers=a.workers, scheduler=a.scheduler,
                               resume=a.resume, retry_failed=a.retry_failed, log=not a.no_log,
-                              progress=not a.quiet)
+                              progress=not a.quiet, cache=not a.no_cache)
     finally:
         signal.signal(signal.SIGTERM, old)
     if report.interrupted:

@@ -379,7 +379,7 @@ def _prepare_dir(out: Path) -> Path:
 def run_campaign(campaign: Campaign, *, out: str | Path, workers: int | None = None,
                  scheduler: str | None = None, resume: bool = False, retry_failed: bool = False,
                  log: bool = True, progress: bool = True,
-                 progress_stream: TextIO | None = None) -> CampaignReport:
+                 progress_stream: TextIO | None = None, cache: bool = True) -> CampaignReport:
     """Fly every run of ``campaign`` not yet in ``out``/results.csv, then summarise.
 
     Parameters
@@ -398,6 +398,9 @@ def run_campaign(campaign: Campaign, *, out: str | Path, workers: int | None = N
         With ``resume``, fly the failed runs again (their new row supersedes the old).
     log : bool
         Write each run's MCAP (default). False: metrics only.
+    cache : bool
+        Reuse trims and linearisations (in each worker's memory and in ``out``/cache);
+        False recomputes them for every run (the flights are the same bits either way).
 
     Raises
     ------
@@ -437,7 +440,7 @@ def run_campaign(campaign: Campaign, *, out: str | Path, workers: int | None = N
                 t_fly = time.perf_counter()
                 flown, retried, _, interrupted = _fly_all(
                     pool, todo, runs_dir, results, bar, log=log, skipped=skipped,
-                    failed_before=failed_before)
+                    failed_before=failed_before, cache=cache)
                 fly_time_s = time.perf_counter() - t_fly
     except KeyboardInterrupt:       # while the pool was starting or stopping
         interrupted = True
@@ -467,7 +470,8 @@ def _check_visible(pool: Pool, runs_dir: Path) -> None:
 
 
 def _fly_all(pool: Pool, todo: list[CampaignRun], runs_dir: Path, results: ResultsFile,
-             bar: Progress, *, log: bool, skipped: int, failed_before: int) -> tuple[int, int, int, bool]:
+             bar: Progress, *, log: bool, skipped: int, failed_before: int,
+             cache: bool = True) -> tuple[int, int, int, bool]:
     pending = deque(todo)
     inflight: dict[cf.Future, tuple[CampaignRun, RunTask, int]] = {}
     flown = retried = failed = 0
@@ -476,7 +480,8 @@ def _fly_all(pool: Pool, todo: list[CampaignRun], runs_dir: Path, results: Resul
     def task_of(run: CampaignRun) -> RunTask:
         return RunTask(run_id=run.run_id, scenario_path=str(runs_dir / f"{run.run_id}.toml"),
                        scenario_text=run.toml,
-                       log_path=str(runs_dir / f"{run.run_id}.mcap") if log else None)
+                       log_path=str(runs_dir / f"{run.run_id}.mcap") if log else None,
+                       cache=cache, cache_dir=str(runs_dir.parent / "cache") if cache else None)
 
     try:
         while pending or inflight:

@@ -61,12 +61,18 @@ class RunTask:
         ``autopilot run <scenario_path>`` flies.
     log_path : str or None
         Absolute path of the run's MCAP, or None for no log.
+    cache : bool
+        Use the trim and linearisation cache (autopilot.plant.cache); False recomputes.
+    cache_dir : str or None
+        The cache's folder on disk (the campaign's ``DIR/cache``), or None: memory only.
     """
 
     run_id: str
     scenario_path: str
     scenario_text: str
     log_path: str | None = None
+    cache: bool = True
+    cache_dir: str | None = None
 
 
 @dataclass(frozen=True)
@@ -124,6 +130,7 @@ def _flat_metrics(result) -> dict[str, Any]:
 def fly(task: RunTask) -> RunOutcome:
     """Fly one run; never raises for a problem of the run itself (it is in the outcome)."""
     from autopilot.loop import run_scenario
+    from autopilot.plant.cache import settings as cache_settings
     from autopilot.scenario import scenario_from_dict
 
     t0 = time.perf_counter()
@@ -132,7 +139,8 @@ def fly(task: RunTask) -> RunOutcome:
     try:
         doc = tomllib.loads(task.scenario_text)
         s = scenario_from_dict(doc, source=task.scenario_path, text=task.scenario_text)
-        r = run_scenario(s, log_path=part, log=part is not None)
+        with cache_settings(enabled=task.cache, folder=task.cache_dir):
+            r = run_scenario(s, log_path=part, log=part is not None)
         if part is not None:
             # The MCAP appears under its name only when complete: a run cut short (worker
             # killed, campaign interrupted) leaves a .part that --resume overwrites.

@@ -193,18 +193,26 @@ def build_estimation(s: Scenario, model: LongitudinalModel, dt: float):
     return sensors, est
 
 
-def prepare(s: Scenario) -> tuple[AircraftProfile, TrimPoint, LongitudinalModel, LateralModel,
-                                   JSBSimSession]:
-    """Load the profile, trim and linearise both axes: the session is left trimmed, ready to fly."""
+def prepare(s: Scenario, *, cache=None) -> tuple[AircraftProfile, TrimPoint, LongitudinalModel,
+                                                 LateralModel, JSBSimSession]:
+    """Load the profile, trim and linearise both axes: the session is left trimmed, ready to fly.
+
+    The session is trimmed once and never linearised: both axes' models come from
+    `autopilot.plant.cache.linearised` (a hit, or a separate session on a miss), so hit,
+    miss and ``cache=False`` fly from the same bits. ``cache``: None for the process's
+    settings (`autopilot.plant.cache.settings`), False to compute, or a LinearisationCache.
+    """
+    from autopilot.plant.cache import linearised
+
     profile = load_profile(s.aircraft)
     session = JSBSimSession(profile, rate_hz=s.rate_hz, seed=s.seed)
     try:
         _configure(session, s)
         t0 = trim(session, altitude_ft=s.altitude_ft, airspeed_kts=s.airspeed_kts, gamma_deg=s.gamma_deg)
         check_references_in_envelope(s, profile, t0)
-        # Lateral first: the longitudinal linearisation re-trims at the end.
-        lateral = linearise_lateral(session, t0)
-        model = linearise(session, t0)
+        lin = linearised(profile, t0, rate_hz=s.rate_hz, mass=s.mass,
+                         configure=lambda probe: _configure(probe, s), cache=cache)
+        model, lateral = lin.longitudinal, lin.lateral
         _turbulence(session, s)
     except BaseException:
         session.close()

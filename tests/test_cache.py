@@ -1,0 +1,209 @@
+"""The trim and linearisation cache (issue 14): hits are bit for bit, keys move with their inputs."""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from autopilot import loop
+from autopilot.logread import read_run_log
+from autopilot.plant import cache as pc
+from autopilot.plant.cache import CacheWarning, LinearisationCache, cache_key
+from autopilot.profile import load_profile
+from autopilot.scenario import load_scenario
+from tests.conftest import REPO, run_cli
+
+SCENARIO = REPO / "scenarios" / "paper" / "altitude_step.toml"
+
+
+def _scenario(duration_s: float = 6.0, **changes):
+    return load_scenario(SCENARIO).with_options(**{"scenario.duration_s": duration_s, **changes})
+
+
+def _snapshot(fdm) -> dict[str, float]:
+    """Every readable property of the session: its whole visible state."""
+    out = {}
+    for line in fdm.query_property_catalog("").splitlines():
+        name = line.split(" ")[0]
+        if name:
+            try:
+                out[name] = fdm[name]
+            except Exception:   # noqa: BLE001 - write-only or odd nodes
+                pass
+    return out
+
+
+# JSBSim leaves the side friction of a wheel off the ground uninitialised: two fresh sessions
+# trimmed alike already disagree there (3e+169 against 0.0), and nothing reads it in the air.
+_UNINITIALISED = "side_friction_coeff"
+
+
+def _same_bits(a: dict, b: dict) -> list[str]:
+    return [k for k in a if not k.endswith(_UNINITIALISED)
+            and np.float64(a[k]).tobytes() != np.float64(b.get(k, np.nan)).tobytes()]
+
+
+def _assert_lin_equal(a: pc.Linearisation, b: pc.Linearisation) -> None:
+    assert a.trim == b.trim
+    for name in ("M", "A", "B", "C"):
+        x, y = getattr(a.longitudinal, name), getattr(b.longitudinal, name)
+        assert x.dtype == y.dtype == np.float64 and x.tobytes() == y.tobytes(), name
+    assert a.longitudinal.mass_slug == b.longitudinal.mass_slug
+    assert a.longitudinal.iyy_slug_ft2 == b.longitudinal.iyy_slug_ft2
+    for name in ("F", "G"):
+        assert getattr(a.lateral, name).tobytes() == getattr(b.lateral, name).tobytes(), name
+
+
+def test_a_hit_leaves_the_session_in_the_bits_of_a_miss_and_of_no_cache():
+    s = _scenario()
+    cache = LinearisationCache()
+    states, lins = [], []
+    for mode in (False, cache, cache):       # uncached, miss, hit
+        profile, t0, model, lateral, session = loop.prepare(s, cache=mode)
+        try:
+            states.append(_snapshot(session.fdm))
+            lins.append((t0, model, lateral))
+        finally:
+            session.close()
+    assert (cache.hits, cache.misses) == (1, 1)
+    assert len(states[0]) > 500
+    assert _same_bits(states[0], states[1]) == [] and _same_bits(states[1], states[2]) == []
+    assert lins[1][1] is lins[2][1]          # the hit hands back the miss's own model
+    _assert_lin_equal(pc.Linearisation(*lins[0]), pc.Linearisation(*lins[2]))
+
+
+def test_a_run_flown_twice_miss_then_hit_writes_the_same_bytes_as_without_the_cache(tmp_path):
+    s = _scenario(duration_s=6.0)
+    results = {}
+    with pc.settings(enabled=False):
+        results["off"] = loop.run_scenario(s, log_path=tmp_path / "off.mcap")
+    with pc.settings(enabled=True, folder=tmp_path / "cache"):
+        c = pc._cache_for(tmp_path / "cache")
+        results["miss"] = loop.run_scenario(s, log_path=tmp_path / "miss.mcap")
+        results["hit"] = loop.run_scenario(s, log_path=tmp_path / "hit.mcap")
+        assert (c.hits, c.misses) == (1, 1)
+        c.clear_memory()
+        results["disk"] = loop.run_scenario(s, log_path=tmp_path / "disk.mcap")
+        assert c.disk_hits == 1
+    ref = (tmp_path / "off.mcap").read_bytes()
+    for name in ("miss", "hit", "disk"):
+        assert (tmp_path / f"{name}.mcap").read_bytes() == ref, name
+        d, d0 = results[name].data, results["off"].data
+        assert d.keys() == d0.keys()
+        for k in d0:
+            assert d[k].tobytes() == d0[k].tobytes(), (name, k)
+
+
+def test_replay_resim_of_a_cached_run_is_identical(tmp_path):
+    from autopilot.replay import resimulate
+
+    s = _scenario(duration_s=6.0)
+    with pc.settings(enabled=True):
+        loop.run_scenario(s, log_path=tmp_path / "a.mcap")    # a miss or a hit: either
+        loop.run_scenario(s, log_path=tmp_path / "b.mcap")    # surely a hit
+    res = resimulate(tmp_path / "b.mcap")
+    assert res.identical, res
+
+
+def _key(**kw):
+    profile = kw.pop("profile", None) or load_profile("c172p")
+    base = dict(altitude_ft=5000.0, airspeed_kts=100.0, gamma_deg=0.0, rate_hz=120.0,
+                mass={"pointmass_lbs": 180.0})
+    return cache_key(profile, **{**base, **kw})
+
+
+def test_keys_differ_with_everything_that_determines_the_linearisation():
+    profile = load_profile("c172p")
+    k = _key(profile=profile)
+    assert k == _key(profile=profile)
+    others = {
+        "profile text": _key(profile=dataclasses.replace(profile, text=profile.text + "\n# x\n")),
+        "altitude": _key(altitude_ft=5000.0 + 1e-9),
+        "airspeed": _key(airspeed_kts=101.0),
+        "gamma": _key(gamma_deg=1.0),
+        "rate": _key(rate_hz=100.0),
+        "mass": _key(mass={"pointmass_lbs": 181.0}),
+        "cg": _key(mass={"pointmass_lbs": 180.0, "pointmass_x_in": 2.0}),
+        "jsbsim version": _key(jsbsim_version="9.9.9"),
+        "harness version": _key(harness="another"),
+        "aircraft": _key(profile=load_profile("c172x")),
+    }
+    assert k not in others.values()
+    assert len(set(others.values())) == len(others)
+
+
+def test_the_seed_is_not_part_of_the_key_and_does_not_change_the_models():
+    cache = LinearisationCache()
+    a = loop.prepare(_scenario(**{"scenario.seed": 1}), cache=False)
+    b = loop.prepare(_scenario(**{"scenario.seed": 987654}), cache=cache)
+    for out in (a, b):
+        out[-1].close()
+    _assert_lin_equal(pc.Linearisation(a[1], a[2], a[3]), pc.Linearisation(b[1], b[2], b[3]))
+
+
+def test_the_disk_cache_round_trips_float64_bit_for_bit(tmp_path):
+    s = _scenario()
+    disk = LinearisationCache(tmp_path)
+    _, t0, model, lateral, session = loop.prepare(s, cache=disk)
+    session.close()
+    files = list(tmp_path.glob("*.npz"))
+    assert len(files) == 1 and not list(tmp_path.glob(".*"))     # no temporary left behind
+    fresh = LinearisationCache(tmp_path)
+    got = fresh.get(files[0].stem)
+    assert fresh.disk_hits == 1 and got is not None
+    _assert_lin_equal(got, pc.Linearisation(t0, model, lateral))
+    assert not got.longitudinal.A.flags.writeable
+
+
+@pytest.mark.parametrize("damage", ["garbage", "truncated", "empty", "wrong shape"])
+def test_a_corrupt_cache_file_is_ignored_with_a_warning_and_recomputed(tmp_path, damage):
+    s = _scenario()
+    _, t0, model, lateral, session = loop.prepare(s, cache=LinearisationCache(tmp_path))
+    session.close()
+    (path,) = tmp_path.glob("*.npz")
+    good = path.read_bytes()
+    if damage == "garbage":
+        path.write_bytes(b"not a cache file at all" * 10)
+    elif damage == "truncated":
+        path.write_bytes(good[: len(good) // 2])
+    elif damage == "empty":
+        path.write_bytes(b"")
+    else:
+        with np.load(path) as z:
+            d = dict(z)
+        d["A"] = d["A"][:4]
+        with open(path, "wb") as f:
+            np.savez(f, **d)
+    cache = LinearisationCache(tmp_path)
+    with pytest.warns(CacheWarning, match=r"ignoring unreadable .*\.npz .*recomputing"):
+        _, t1, model1, lateral1, session = loop.prepare(s, cache=cache)
+    session.close()
+    assert (cache.misses, cache.disk_hits) == (1, 0)
+    _assert_lin_equal(pc.Linearisation(t1, model1, lateral1), pc.Linearisation(t0, model, lateral))
+    assert path.read_bytes() == good      # rewritten with the recomputed entry
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert LinearisationCache(tmp_path).get(path.stem) is not None
+
+
+def test_campaign_no_cache_flies_the_same_rows_and_writes_no_cache(tmp_path):
+    camp = tmp_path / "c.toml"
+    camp.write_text(f'[campaign]\nname = "c"\nbase = "{SCENARIO}"\nseed = 3\n\n'
+                    '[override.scenario]\nduration_s = 6.0\n\n'
+                    '[[axis]]\nkey = "scenario.controller"\nvalues = ["fpid-lqr", "pid"]\n')
+    rows = {}
+    for flag in ("", "--no-cache"):
+        out = tmp_path / (flag or "cached")
+        p = run_cli("campaign", str(camp), "--out", str(out), "--workers", "1", "-q", "--json",
+                    *([flag] if flag else []))
+        assert p.returncode == 0, p.stderr
+        assert (out / "cache").is_dir() == (flag == "")
+        # The logs name their own folder (scenario_source): compare what was flown.
+        rows[flag] = {f.name: read_run_log(f).topics["/frame"].values.tobytes()
+                      for f in (out / "runs").glob("*.mcap")}
+    assert len(list((tmp_path / "cached" / "cache").glob("*.npz"))) == 1   # two runs, one point
+    assert rows[""] == rows["--no-cache"] and len(rows[""]) == 2
