@@ -1,11 +1,14 @@
 """`autopilot bench`: raw JSBSim stepping against the closed loop, in one process, as ratios.
 
-The machine is shared and noisy, so each figure is the best of a few repeats and the
-figure that matters is the ratio closed/raw measured in the same run.
+The machine is shared and noisy, so raw and closed-loop measurements alternate, each ratio
+is the median of its interleaved pairs, and the figure that matters is the ratio closed/raw
+measured in the same run. Also: a run's fixed cost with and without the linearisation cache,
+and the peak memory of a 30-minute flight with logging (in a fresh child process).
 """
 
 from __future__ import annotations
 
+import math
 import time
 from pathlib import Path
 
@@ -14,7 +17,8 @@ from autopilot.plant.session import JSBSimSession
 from autopilot.plant.trim import trim
 from autopilot.profile import load_profile
 
-__all__ = ["run_bench", "raw_steps_per_s", "trim_linearise_s", "closed_loop_steps_per_s"]
+__all__ = ["run_bench", "raw_steps_per_s", "trim_linearise_s", "closed_loop_steps_per_s",
+           "prepare_s", "fixed_cost_s", "flight_peak_rss_mb", "RSS_FLIGHT_S"]
 
 
 def raw_steps_per_s(seconds: float, *, aircraft: str = "c172p") -> float:
@@ -72,25 +76,145 @@ def _paper_noise() -> dict:
     return {"sensors": {"noise_std": dict(s.noise_std)}, "estimator": dict(s.estimator_options)}
 
 
-def run_bench(*, seconds: float = 30.0, repeats: int = 3) -> int:
-    raw = max(raw_steps_per_s(seconds) for _ in range(repeats))
-    tl = min(trim_linearise_s() for _ in range(repeats))
-    print(f"trim + linearise c172p, 5000 ft 100 KCAS: {tl * 1e3:.1f} ms (goal < 200 ms)")
-    print(f"raw JSBSim c172p at 120 Hz:              {raw:10.0f} steps/s ({1e6 / raw:.2f} us/step)")
-    closed_nolog = max(closed_loop_steps_per_s(seconds, log=False) for _ in range(repeats))
-    print(f"closed loop fpid-lqr, no logging:        {closed_nolog:10.0f} steps/s "
-          f"(ratio {closed_nolog / raw:.3f})")
-    closed = max(closed_loop_steps_per_s(seconds, log=True) for _ in range(repeats))
-    print(f"closed loop fpid-lqr, MCAP logging on:   {closed:10.0f} steps/s (ratio {closed / raw:.3f})")
-    per_frame_log_us = 1e6 / closed - 1e6 / closed_nolog
-    print(f"logging cost per frame:                  {per_frame_log_us:10.2f} us")
+def _bench_scenario(seconds: float, *, controller: str = "fpid-lqr", estimator: str = "none"):
+    from autopilot.scenario import scenario_from_dict
+
+    doc = {"scenario": {"name": "bench", "controller": controller, "estimator": estimator,
+                        "duration_s": seconds, "seed": 1},
+           "trim": {"altitude_ft": 5000.0, "airspeed_kts": 100.0},
+           "reference": [{"signal": "h_ft", "kind": "step", "t_s": min(1.0, seconds / 2),
+                          "change": 100.0}]}
+    if estimator != "none":
+        doc.update(_paper_noise())
+    return scenario_from_dict(doc, source="<bench>")
+
+
+def prepare_s(*, cache) -> float:
+    """Wall seconds of `loop.prepare` (profile, session, trim, both linearisations or a hit)."""
+    from autopilot import loop
+
+    s = _bench_scenario(10.0)
+    t0 = time.perf_counter()
+    session = loop.prepare(s, cache=cache)[-1]
+    elapsed = time.perf_counter() - t0
+    session.close()
+    return elapsed
+
+
+def fixed_cost_s(repeats: int, *, folder: str | Path) -> dict[str, float]:
+    """A run's fixed cost without the cache, on a memory hit and on a disk hit (a fresh
+    worker), the best of ``repeats`` each, interleaved."""
+    from autopilot.plant.cache import LinearisationCache
+
+    memory = LinearisationCache()
+    prepare_s(cache=memory)                      # fill it
+    LinearisationCache(folder).put(*_only(memory))
+    best = {"no cache": math.inf, "memory hit": math.inf, "disk hit": math.inf}
+    for _ in range(repeats):
+        best["no cache"] = min(best["no cache"], prepare_s(cache=False))
+        best["memory hit"] = min(best["memory hit"], prepare_s(cache=memory))
+        best["disk hit"] = min(best["disk hit"], prepare_s(cache=LinearisationCache(folder)))
+    return best
+
+
+def _only(cache):
+    (key, lin), = cache._memory.items()
+    return key, lin
+
+
+#: The long flight of the memory figure: 30 simulated minutes, logging on.
+RSS_FLIGHT_S = 1800.0
+
+
+def flight_peak_rss_mb(duration_s: float = RSS_FLIGHT_S, *, log: bool = True) -> dict[str, float]:
+    """Peak resident memory (MB) of a fresh process that flies one fpid-lqr flight of
+    ``duration_s`` with MCAP logging, and of one that flies 1 s (the fixed footprint:
+    Python, JSBSim, numba, the libraries)."""
+    import json
+    import subprocess
+    import sys
+
+    out = {}
+    for label, d in (("baseline_1s", 1.0), ("flight", duration_s)):
+        code = ("import sys; from autopilot.bench import _rss_child; "
+                f"_rss_child({d!r}, log={log!r})")
+        p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+        out[label] = json.loads(p.stdout.strip().splitlines()[-1])["vmhwm_mb"]
+    import resource
+
+    # ru_maxrss of the children (kB on Linux): the largest of the two, i.e. the long flight's.
+    out["children_ru_maxrss_mb"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    out["duration_s"] = duration_s
+    return out
+
+
+def _rss_child(duration_s: float, *, log: bool = True) -> None:
+    """In a child process: fly once and print {"vmhwm_mb": ...} (the kernel's high-water mark)."""
+    import json
+    import tempfile
+
+    from autopilot.loop import run_scenario
+
+    s = _bench_scenario(duration_s)
+    with tempfile.TemporaryDirectory() as d:
+        r = run_scenario(s, log_path=Path(d) / "rss.mcap", log=log)
+        assert r.terminated is None, r.terminated
+    hwm = next(int(line.split()[1]) for line in open("/proc/self/status") if line.startswith("VmHWM"))
+    print(json.dumps({"vmhwm_mb": hwm / 1024, "frames": r.frames}))
+
+
+def run_bench(*, seconds: float = 30.0, repeats: int = 3, rss: bool = True) -> int:
+    """Print the figures. Raw and closed-loop measurements alternate (raw, closed, raw,
+    closed, ...), so a load that drifts during the bench biases neither side of a ratio; each
+    ratio is the median of its pairs, with the best of each side beside it."""
+    import statistics
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        fixed = fixed_cost_s(repeats, folder=Path(d) / "cache")
+    print(f"run fixed cost (loop.prepare: session, trim, both linearisations), c172p 5000 ft 100 KCAS, "
+          f"best of {repeats}:")
+    for label, v in fixed.items():
+        print(f"  {label:10s} {v * 1e3:7.1f} ms")
+    print(f"  the cache saves {(fixed['no cache'] - fixed['memory hit']) * 1e3:.1f} ms a run "
+          f"({fixed['no cache'] / fixed['memory hit']:.1f}x)")
+
+    configs = (("closed loop fpid-lqr, no logging", dict(log=False)),
+               ("closed loop fpid-lqr, MCAP logging on", dict(log=True)),
+               ("closed loop fpid-lqr + sensors + AUKF, logging on", dict(estimator="aukf", log=True)))
+    for _, kw in configs:          # warm: the compiled kernels load on a process's first frame
+        closed_loop_steps_per_s(2.0, **kw)
+    raws: list[float] = []
+    closed: dict[str, list[float]] = {c: [] for c, _ in configs}
+    ratios: dict[str, list[float]] = {c: [] for c, _ in configs}
+    for _ in range(repeats):
+        for label, kw in configs:
+            raw = raw_steps_per_s(seconds)
+            c = closed_loop_steps_per_s(seconds, **kw)
+            raws.append(raw)
+            closed[label].append(c)
+            ratios[label].append(c / raw)
+    raw = max(raws)
+    print(f"raw JSBSim c172p at 120 Hz: {raw:10.0f} steps/s best ({1e6 / raw:.2f} us/step), "
+          f"{len(raws)} measurements interleaved with the closed loop")
+    med = {}
+    for label, _ in configs:
+        med[label] = statistics.median(ratios[label])
+        print(f"{label + ':':52s} {max(closed[label]):10.0f} steps/s best, ratio {med[label]:.3f} "
+              f"(median of {repeats} interleaved pairs; "
+              f"{' '.join(f'{r:.3f}' for r in ratios[label])})")
+    nolog, withlog = (max(closed[c]) for c, _ in configs[:2])
+    print(f"logging cost per frame:                  {1e6 / withlog - 1e6 / nolog:10.2f} us")
     aukf_us = aukf_frame_us()
     print(f"one AUKF frame (predict, update, adapt): {aukf_us:10.2f} us "
           f"({aukf_us * raw / 1e6:.2f} raw steps; goal <= 2)")
-    closed_aukf = max(closed_loop_steps_per_s(seconds, estimator="aukf", log=True) for _ in range(repeats))
-    print(f"closed loop fpid-lqr + sensors + AUKF, logging on: {closed_aukf:10.0f} steps/s "
-          f"(ratio {closed_aukf / raw:.3f})")
-    print(f"closed/raw ratio (fpid-lqr, logging on): {closed / raw:.3f}")
+    if rss:
+        m = flight_peak_rss_mb()
+        print(f"peak RSS of one {m['duration_s']:g} s flight with logging (a fresh process, VmHWM): "
+              f"{m['flight']:.0f} MB; a 1 s flight {m['baseline_1s']:.0f} MB; so "
+              f"{(m['flight'] - m['baseline_1s']) / (m['duration_s'] / 60):.1f} MB per simulated minute "
+              f"(children's ru_maxrss {m['children_ru_maxrss_mb']:.0f} MB)")
+    print(f"closed/raw ratio (fpid-lqr, logging on): {med[configs[1][0]]:.3f}")
     return 0
 
 

@@ -32,6 +32,23 @@ def _finite_float(text: str) -> float:
     return v
 
 
+def _positive_float(text: str) -> float:
+    v = _finite_float(text)
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a number > 0")
+    return v
+
+
+def _positive_count(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected at least 1")
+    return v
+
+
 def _cmd_trim(a) -> int:
     from autopilot.plant.linearise import linearise
     from autopilot.plant.session import JSBSimSession
@@ -168,7 +185,7 @@ def _cmd_run(a) -> int:
 def _cmd_bench(a) -> int:
     from autopilot.bench import run_bench
 
-    return run_bench(seconds=a.seconds, repeats=a.repeats)
+    return run_bench(seconds=a.seconds, repeats=a.repeats, rss=not a.no_rss)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -211,8 +228,11 @@ def build_parser() -> argparse.ArgumentParser:
     add_campaign_parser(sub)
 
     b = sub.add_parser("bench", help="raw JSBSim stepping against the closed loop, as a ratio")
-    b.add_argument("--seconds", type=_finite_float, default=30.0, help="simulated seconds per measurement")
-    b.add_argument("--repeats", type=int, default=3)
+    b.add_argument("--seconds", type=_positive_float, default=30.0, help="simulated seconds per measurement")
+    b.add_argument("--repeats", type=_positive_count, default=3,
+                   help="interleaved raw/closed-loop pairs per figure (default 3)")
+    b.add_argument("--no-rss", action="store_true",
+                   help="skip the peak memory of a 30-minute flight (a child process, ~5 s)")
     b.set_defaults(func=_cmd_bench)
     return p
 
