@@ -578,6 +578,18 @@ def design_report(profile: AircraftProfile, model: LongitudinalModel, controller
     else:
         ap = controller
     law = linear_law(ap)
+    # Every run logs its design report (design.json); a campaign's runs at one operating point
+    # share one model object (autopilot.plant.cache), so the report is remembered on it, keyed
+    # by everything else it depends on: the law's exact gains, dt, the lag, the aircraft.
+    memo = getattr(model, "_cache", None)
+    key = None
+    if isinstance(memo, dict):
+        key = ("design_report", law.controller, repr(law.altitude), repr(law.airspeed),
+               float(law.airspeed_tau_d_s).hex(), None if law.K is None else law.K.tobytes(),
+               None if law.N is None else law.N.tobytes(), float(dt).hex(), elevator_lag_rad_s,
+               profile.name)
+        if key in memo:
+            return memo[key]
     T = closed_loop(model, law, elevator_lag_rad_s=elevator_lag_rad_s)
     states = tuple(T.state_labels)
     lam = np.linalg.eigvals(T.A)
@@ -587,7 +599,10 @@ def design_report(profile: AircraftProfile, model: LongitudinalModel, controller
     margins = {act: loop_margins(broken_loop(model, law, act, elevator_lag_rad_s=elevator_lag_rad_s),
                                  w_max_rad_s=w_max) for act in ACTUATORS}
     t = model.trim
-    return DesignReport(controller=law.controller, aircraft=profile.name,
-                        altitude_ft=float(t.altitude_ft), airspeed_kts=float(t.airspeed_kts),
-                        law=law, states=states, closed_loop_eigenvalues=lam, modes=modes,
-                        margins=margins, elevator_lag_rad_s=elevator_lag_rad_s)
+    report = DesignReport(controller=law.controller, aircraft=profile.name,
+                          altitude_ft=float(t.altitude_ft), airspeed_kts=float(t.airspeed_kts),
+                          law=law, states=states, closed_loop_eigenvalues=lam, modes=modes,
+                          margins=margins, elevator_lag_rad_s=elevator_lag_rad_s)
+    if key is not None:
+        memo[key] = report
+    return report

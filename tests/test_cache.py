@@ -207,3 +207,23 @@ def test_campaign_no_cache_flies_the_same_rows_and_writes_no_cache(tmp_path):
                       for f in (out / "runs").glob("*.mcap")}
     assert len(list((tmp_path / "cached" / "cache").glob("*.npz"))) == 1   # two runs, one point
     assert rows[""] == rows["--no-cache"] and len(rows[""]) == 2
+
+
+def test_the_design_report_and_the_lqr_are_remembered_by_content():
+    from autopilot.controllers.autopilots import build_autopilot
+    from autopilot.controllers.lqr import lqr_gain
+    from autopilot.design import design_report
+
+    profile, t0, model, lateral, session = loop.prepare(_scenario(), cache=LinearisationCache())
+    session.close()
+    dt = 1 / 120
+    a = design_report(profile, model, build_autopilot("fpid-lqr", profile, model, dt=dt), dt=dt)
+    b = design_report(profile, model, build_autopilot("fpid-lqr", profile, model, dt=dt), dt=dt)
+    c = design_report(profile, model, "pid-lqr", dt=dt)
+    d = design_report(profile, model, "fpid-lqr", dt=1 / 100)
+    assert a is b and c is not a and d is not a
+    assert c.controller == "pid-lqr"
+    K1, P1, E1 = lqr_gain(model.F[:4, :4], model.G[:4], np.eye(4), np.eye(2))
+    K1[:] = 0.0                                  # the caller's copy, not the memo's
+    K2, _, _ = lqr_gain(model.F[:4, :4], model.G[:4], np.eye(4), np.eye(2))
+    assert np.all(K2 != 0.0)

@@ -68,11 +68,22 @@ def lqr_gain(A, B, Q, R) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     m = B.shape[1]
     Q = _check("Q", Q, (n, n))
     R = _check("R", R, (m, m))
-    K, P, E = control.lqr(A, B, Q, R)
-    K = np.asarray(K)
-    if not np.all(np.real(E) < 0):
-        raise ConfigError(f"the LQR closed loop is not stable: eigenvalues {E}")
-    return K, np.asarray(P), np.asarray(E)
+    # A pure function of its inputs' bits: a campaign designs the same LQR at every run of an
+    # operating point (issue 14), so the Riccati solution is remembered, by content.
+    key = (A.shape, B.shape, A.tobytes(), B.tobytes(), Q.tobytes(), R.tobytes())
+    hit = _LQR_MEMO.get(key)
+    if hit is None:
+        K, P, E = control.lqr(A, B, Q, R)
+        K = np.asarray(K)
+        if not np.all(np.real(E) < 0):
+            raise ConfigError(f"the LQR closed loop is not stable: eigenvalues {E}")
+        if len(_LQR_MEMO) >= 512:
+            _LQR_MEMO.clear()
+        hit = _LQR_MEMO[key] = (K.copy(), np.asarray(P).copy(), np.asarray(E).copy())
+    return hit[0].copy(), hit[1].copy(), hit[2].copy()
+
+
+_LQR_MEMO: dict[tuple, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
 
 def design_inner_loop(model: LongitudinalModel, q_diag, r_diag) -> LQRDesign:
