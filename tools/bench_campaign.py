@@ -191,15 +191,16 @@ def speedup(folder: Path, *, runs: int, seconds: float, repeats: int) -> dict:
     return {"runs": len(camp.runs), "sim_s_per_run": seconds, **_ratio_stats(times[1], times[2])}
 
 
-def long_campaign(folder: Path, *, runs: int, seconds: float, workers: int) -> dict:
+def long_campaign(folder: Path, *, runs: int, seconds: float, workers: int, cache: bool = True,
+                  tag: str = "long") -> dict:
     path = _write_campaign(folder, runs=runs, seconds=seconds)
     camp = load_campaign(path)
-    out = folder / "long"
+    out = folder / tag
     sampler = _RssSampler(out / "results.csv")
     sampler.start()
     me = psutil.Process()
     try:
-        r = run_campaign(camp, out=out, workers=workers, progress=True)
+        r = run_campaign(camp, out=out, workers=workers, progress=True, cache=cache)
     finally:
         sampler.stop.set()
         sampler.join()
@@ -218,7 +219,9 @@ def long_campaign(folder: Path, *, runs: int, seconds: float, workers: int) -> d
                     "max_mb_per_tenth": [max(t) if t else None for t in tenths],
                     "samples": len(series)}
     log_bytes = sum(f.stat().st_size for f in (out / "runs").glob("*.mcap"))
+    cache_files = len(list((out / "cache").glob("*.npz"))) if (out / "cache").is_dir() else 0
     return {"runs": n, "sim_s_per_run": seconds, "workers": workers, "ok": r.ok, "failed": r.failed,
+            "cache": cache, "cache_entries": cache_files,
             "wall_s": r.wall_time_s, "fly_s": r.fly_time_s,
             "runs_per_s": n / r.fly_time_s, "median_run_wall_s": float(np.median(wall)),
             "sim_s_per_wall_s_per_worker": float(sim.sum() / wall.sum()),
@@ -235,6 +238,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=len(os.sched_getaffinity(0)))
     ap.add_argument("--out", help="keep the campaign folders here (default: a temporary folder)")
     ap.add_argument("--skip-speedup", action="store_true")
+    ap.add_argument("--no-cache", action="store_true",
+                    help="fly the long campaign without the linearisation cache")
+    ap.add_argument("--cache-pairs", type=int, default=0,
+                    help="fly the long campaign 2N times, cache off and on alternately, instead "
+                         "of once (the ratio of wall times, same machine load)")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
 
@@ -252,7 +260,23 @@ def main(argv: list[str] | None = None) -> int:
                                      repeats=a.repeats)
         if a.runs == 0:
             return _print(res, a)
-        res["long"] = long_campaign(folder / "long", runs=a.runs, seconds=a.seconds, workers=a.workers)
+        if a.cache_pairs > 0:
+            pairs = []
+            for k in range(a.cache_pairs):
+                pair = {}
+                for cache in (False, True):
+                    pair[cache] = long_campaign(folder / "long", runs=a.runs, seconds=a.seconds,
+                                                workers=a.workers, cache=cache,
+                                                tag=f"long-{'on' if cache else 'off'}-{k}")
+                pairs.append(pair)
+            res["cache_pairs"] = [{"off_wall_s": p[False]["wall_s"], "on_wall_s": p[True]["wall_s"],
+                                   "off_fly_s": p[False]["fly_s"], "on_fly_s": p[True]["fly_s"],
+                                   "speedup": p[False]["fly_s"] / p[True]["fly_s"],
+                                   "cache_entries": p[True]["cache_entries"]} for p in pairs]
+            res["long"] = pairs[-1][True]
+        else:
+            res["long"] = long_campaign(folder / "long", runs=a.runs, seconds=a.seconds,
+                                        workers=a.workers, cache=not a.no_cache)
         # (raw wall per simulated second) x (simulated seconds a worker flies per wall second)
         res["long"]["closed_loop_vs_raw_jsbsim"] = raw * res["long"]["sim_s_per_wall_s_per_worker"]
     return _print(res, a)
@@ -279,9 +303,14 @@ def _print(res: dict, a) -> int:
                   f"pairs {' '.join(f'{p:.2f}' for p in X['pair_speedups'])})")
     if "long" not in res:
         return 0
+    for k, cp in enumerate(res.get("cache_pairs", ())):
+        print(f"cache pair {k + 1}: {a.runs} runs x {a.seconds:g} s: cache off {cp['off_wall_s']:.1f} s "
+              f"wall ({cp['off_fly_s']:.1f} s flying), on {cp['on_wall_s']:.1f} s wall "
+              f"({cp['on_fly_s']:.1f} s flying; {cp['cache_entries']} operating points): "
+              f"{cp['speedup']:.2f}x")
     L = res["long"]
     print(f"long campaign: {L['runs']} runs x {L['sim_s_per_run']:g} s on {L['workers']} workers, "
-          f"logging on: {L['wall_s']:.1f} s wall ({L['fly_s']:.1f} s flying, "
+          f"cache {'on' if L['cache'] else 'off'}, logging on: {L['wall_s']:.1f} s wall ({L['fly_s']:.1f} s flying, "
           f"{L['runs_per_s']:.2f} runs/s), {L['ok']} ok, {L['failed']} failed, "
           f"MCAPs {L['mcap_mb']:.0f} MB")
     print(f"  a run: median {L['median_run_wall_s'] * 1e3:.0f} ms wall on its worker (trim, "
