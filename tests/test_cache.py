@@ -227,3 +227,20 @@ def test_the_design_report_and_the_lqr_are_remembered_by_content():
     K1[:] = 0.0                                  # the caller's copy, not the memo's
     K2, _, _ = lqr_gain(model.F[:4, :4], model.G[:4], np.eye(4), np.eye(2))
     assert np.all(K2 != 0.0)
+
+
+def test_an_entry_whose_trim_differs_from_the_sessions_is_stale_and_recomputed(tmp_path):
+    s = _scenario()
+    cache = LinearisationCache(tmp_path)
+    _, t0, model, lateral, session = loop.prepare(s, cache=cache)
+    session.close()
+    (key,) = [p.stem for p in tmp_path.glob("*.npz")]
+    bad_trim = dataclasses.replace(t0, throttle=np.nextafter(t0.throttle, 1.0))
+    cache.put(key, pc.Linearisation(bad_trim, dataclasses.replace(model, trim=bad_trim),
+                                    dataclasses.replace(lateral, trim=bad_trim)))
+    with pytest.warns(CacheWarning, match="different trim"):
+        _, t1, model1, lateral1, session = loop.prepare(s, cache=cache)
+    session.close()
+    assert t1 == t0 and model1.trim == t0
+    _assert_lin_equal(pc.Linearisation(t1, model1, lateral1), pc.Linearisation(t0, model, lateral))
+    assert LinearisationCache(tmp_path).get(key).trim == t0     # the file was put right too
