@@ -145,6 +145,47 @@ def _fly_serially(tasks: list) -> float:
     return time.perf_counter() - t0
 
 
+def serial_cache(folder: Path, *, runs: int, seconds: float) -> dict:
+    """The campaign's runs flown one after the other in this process, each twice in a row,
+    cache off then cache on (a fresh memory cache and a fresh DIR/cache: misses and hits as
+    the campaign meets them), with the worker function itself. CPU seconds
+    (time.process_time) as well as wall: on a machine shared with other jobs the CPU time of
+    this one process is the figure the load disturbs least. The bare-loop reference is raw
+    JSBSim stepping measured the same way, interleaved."""
+    import dataclasses
+
+    from autopilot.campaign_worker import RunTask, fly
+    from autopilot.plant import cache as pc
+
+    camp = load_campaign(_write_campaign(folder, runs=runs, seconds=seconds))
+    tasks = [RunTask(run_id=r.run_id, scenario_path=str(folder / f"{r.run_id}.toml"),
+                     scenario_text=r.toml, log_path=str(folder / f"{r.run_id}.mcap"))
+             for r in camp.runs]
+    pc._caches.clear()
+    fly(dataclasses.replace(tasks[0], cache=False))        # warm
+    tot = {"off_cpu_s": 0.0, "on_cpu_s": 0.0, "off_wall_s": 0.0, "on_wall_s": 0.0,
+           "raw_cpu_s": 0.0}
+    for i, t in enumerate(tasks):
+        for on in (False, True):
+            c0, w0 = time.process_time(), time.perf_counter()
+            r = fly(dataclasses.replace(t, cache=on, cache_dir=str(folder / "cache") if on else None))
+            assert r.status == "ok", r
+            side = "on" if on else "off"
+            tot[f"{side}_cpu_s"] += time.process_time() - c0
+            tot[f"{side}_wall_s"] += time.perf_counter() - w0
+        if i % 4 == 0:      # raw JSBSim, the same simulated time, every fourth run
+            c0 = time.process_time()
+            raw_jsbsim_s_per_sim_s(seconds, repeats=1)
+            tot["raw_cpu_s"] += (time.process_time() - c0) * 4
+    cache = pc._cache_for(folder / "cache")
+    return {"runs": len(tasks), "sim_s_per_run": seconds, **tot,
+            "cpu_speedup": tot["off_cpu_s"] / tot["on_cpu_s"],
+            "wall_speedup": tot["off_wall_s"] / tot["on_wall_s"],
+            "hits": cache.hits, "misses": cache.misses, "disk_hits": cache.disk_hits,
+            "on_vs_raw_cpu": tot["raw_cpu_s"] / tot["on_cpu_s"],
+            "off_vs_raw_cpu": tot["raw_cpu_s"] / tot["off_cpu_s"]}
+
+
 def _ratio_stats(t1: list[float], t2: list[float]) -> dict:
     pairs = [a / b for a, b in zip(t1, t2)]
     return {"best_1": min(t1), "best_2": min(t2), "speedup_of_bests": min(t1) / min(t2),
@@ -243,8 +284,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cache-pairs", type=int, default=0,
                     help="fly the long campaign 2N times, cache off and on alternately, instead "
                          "of once (the ratio of wall times, same machine load)")
+    ap.add_argument("--serial-cache", type=int, default=0, metavar="N",
+                    help="only fly N campaign runs serially in this process, cache off and on "
+                         "in turn, and print CPU and wall seconds of each side")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
+    if a.serial_cache:
+        with tempfile.TemporaryDirectory(prefix="bench-cache-") as tmp:
+            print(json.dumps(serial_cache(Path(tmp), runs=a.serial_cache, seconds=a.seconds), indent=1))
+        return 0
 
     with tempfile.TemporaryDirectory(prefix="bench-campaign-") as tmp:
         folder = Path(a.out) if a.out else Path(tmp)
