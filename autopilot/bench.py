@@ -89,31 +89,36 @@ def _bench_scenario(seconds: float, *, controller: str = "fpid-lqr", estimator: 
     return scenario_from_dict(doc, source="<bench>")
 
 
-def prepare_s(*, cache) -> float:
-    """Wall seconds of `loop.prepare` (profile, session, trim, both linearisations or a hit)."""
+def prepare_s(*, cache) -> tuple[float, float]:
+    """Wall and CPU seconds of `loop.prepare` (profile, session, trim, both linearisations
+    or a hit). The CPU time of this process is what a shared machine's load disturbs least."""
     from autopilot import loop
 
     s = _bench_scenario(10.0)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     session = loop.prepare(s, cache=cache)[-1]
-    elapsed = time.perf_counter() - t0
+    elapsed, cpu = time.perf_counter() - t0, time.process_time() - c0
     session.close()
-    return elapsed
+    return elapsed, cpu
 
 
-def fixed_cost_s(repeats: int, *, folder: str | Path) -> dict[str, float]:
-    """A run's fixed cost without the cache, on a memory hit and on a disk hit (a fresh
-    worker), the best of ``repeats`` each, interleaved."""
+def fixed_cost_s(repeats: int, *, folder: str | Path) -> dict[str, tuple[float, float]]:
+    """A run's fixed cost (wall, CPU seconds) without the cache, on a memory hit and on a
+    disk hit (a fresh worker), the best of ``repeats`` each, interleaved."""
     from autopilot.plant.cache import LinearisationCache
 
     memory = LinearisationCache()
     prepare_s(cache=memory)                      # fill it
     LinearisationCache(folder).put(*_only(memory))
-    best = {"no cache": math.inf, "memory hit": math.inf, "disk hit": math.inf}
+    best = {k: (math.inf, math.inf) for k in ("no cache", "memory hit", "disk hit")}
+
+    def keep(k, v):
+        best[k] = (min(best[k][0], v[0]), min(best[k][1], v[1]))
+
     for _ in range(repeats):
-        best["no cache"] = min(best["no cache"], prepare_s(cache=False))
-        best["memory hit"] = min(best["memory hit"], prepare_s(cache=memory))
-        best["disk hit"] = min(best["disk hit"], prepare_s(cache=LinearisationCache(folder)))
+        keep("no cache", prepare_s(cache=False))
+        keep("memory hit", prepare_s(cache=memory))
+        keep("disk hit", prepare_s(cache=LinearisationCache(folder)))
     return best
 
 
@@ -174,10 +179,11 @@ def run_bench(*, seconds: float = 30.0, repeats: int = 3, rss: bool = True) -> i
         fixed = fixed_cost_s(repeats, folder=Path(d) / "cache")
     print(f"run fixed cost (loop.prepare: session, trim, both linearisations), c172p 5000 ft 100 KCAS, "
           f"best of {repeats}:")
-    for label, v in fixed.items():
-        print(f"  {label:10s} {v * 1e3:7.1f} ms")
-    print(f"  the cache saves {(fixed['no cache'] - fixed['memory hit']) * 1e3:.1f} ms a run "
-          f"({fixed['no cache'] / fixed['memory hit']:.1f}x)")
+    for label, (w, c) in fixed.items():
+        print(f"  {label:10s} {w * 1e3:7.1f} ms wall, {c * 1e3:7.1f} ms CPU")
+    (w0, c0), (w1, c1) = fixed["no cache"], fixed["memory hit"]
+    print(f"  the cache saves {(w0 - w1) * 1e3:.1f} ms wall a run ({w0 / w1:.1f}x), "
+          f"{(c0 - c1) * 1e3:.1f} ms CPU ({c0 / c1:.1f}x)")
 
     configs = (("closed loop fpid-lqr, no logging", dict(log=False)),
                ("closed loop fpid-lqr, MCAP logging on", dict(log=True)),
