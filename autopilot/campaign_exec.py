@@ -491,7 +491,7 @@ def _remove_orphan_parts(runs: Path) -> None:
 def run_campaign(campaign: Campaign, *, out: str | Path, workers: int | None = None,
                  scheduler: str | None = None, resume: bool = False, retry_failed: bool = False,
                  log: bool = True, progress: bool = True,
-                 progress_stream: TextIO | None = None) -> CampaignReport:
+                 progress_stream: TextIO | None = None, cache: bool = True) -> CampaignReport:
     """Fly every run of ``campaign`` not yet in ``out``/results.csv, then summarise.
 
     Parameters
@@ -510,6 +510,9 @@ def run_campaign(campaign: Campaign, *, out: str | Path, workers: int | None = N
         With ``resume``, fly the failed runs again (their new row supersedes the old).
     log : bool
         Write each run's MCAP (default). False: metrics only.
+    cache : bool
+        Reuse trims and linearisations (in each worker's memory and in ``out``/cache);
+        False recomputes them for every run (the flights are the same bits either way).
 
     Raises
     ------
@@ -550,7 +553,7 @@ def run_campaign(campaign: Campaign, *, out: str | Path, workers: int | None = N
                 t_fly = time.perf_counter()
                 flown, retried, _, interrupted = _fly_all(
                     pool, todo, runs_dir, results, bar, log=log, skipped=skipped,
-                    failed_before=failed_before)
+                    failed_before=failed_before, cache=cache)
                 fly_time_s = time.perf_counter() - t_fly
     except KeyboardInterrupt:       # while the pool was starting or stopping
         interrupted = True
@@ -582,7 +585,8 @@ def _check_visible(pool: Pool, runs_dir: Path) -> None:
 
 
 def _fly_all(pool: Pool, todo: list[CampaignRun], runs_dir: Path, results: ResultsFile,
-             bar: Progress, *, log: bool, skipped: int, failed_before: int) -> tuple[int, int, int, bool]:
+             bar: Progress, *, log: bool, skipped: int, failed_before: int,
+             cache: bool = True) -> tuple[int, int, int, bool]:
     pending = deque(todo)
     inflight: dict[cf.Future, tuple[CampaignRun, RunTask, int]] = {}
     flown = retried = failed = 0
@@ -591,7 +595,8 @@ def _fly_all(pool: Pool, todo: list[CampaignRun], runs_dir: Path, results: Resul
     def task_of(run: CampaignRun) -> RunTask:
         return RunTask(run_id=run.run_id, scenario_path=str(runs_dir / f"{run.run_id}.toml"),
                        scenario_text=run.toml,
-                       log_path=str(runs_dir / f"{run.run_id}.mcap") if log else None)
+                       log_path=str(runs_dir / f"{run.run_id}.mcap") if log else None,
+                       cache=cache, cache_dir=str(runs_dir.parent / "cache") if cache else None)
 
     try:
         while pending or inflight:

@@ -203,7 +203,7 @@ def _cmd_run(a) -> int:
 def _cmd_bench(a) -> int:
     from autopilot.bench import run_bench
 
-    return run_bench(seconds=a.seconds, repeats=a.repeats)
+    return run_bench(seconds=a.seconds, repeats=a.repeats, rss=not a.no_rss)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -247,7 +247,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     b = sub.add_parser("bench", help="raw JSBSim stepping against the closed loop, as a ratio")
     b.add_argument("--seconds", type=_bench_seconds, default=30.0, help="simulated seconds per measurement")
-    b.add_argument("--repeats", type=_at_least_one, default=3)
+    b.add_argument("--repeats", type=_at_least_one, default=3,
+                   help="interleaved raw/closed-loop pairs per figure (default 3)")
+    b.add_argument("--no-rss", action="store_true",
+                   help="skip the peak memory of a 30-minute flight (a child process, ~5 s)")
     b.set_defaults(func=_cmd_bench)
     return p
 
