@@ -10,8 +10,8 @@ from typing import Any
 from autopilot.config import Field, Table, check_table, load_toml
 from autopilot.errors import ConfigError
 
-__all__ = ["AircraftProfile", "LoopGains", "LateralGains", "load_profile", "profile_path", "AIRCRAFT_DIR",
-           "available_profiles"]
+__all__ = ["AircraftProfile", "LoopGains", "LateralGains", "MixtureSchedule", "load_profile", "profile_path",
+           "AIRCRAFT_DIR", "available_profiles"]
 
 AIRCRAFT_DIR = Path(__file__).resolve().parent.parent / "aircraft"
 
@@ -113,6 +113,12 @@ _SCHEMA = Table({
     "jsbsim_ap": Table({"airspeed": _GAINS}, required=False),
     "tecs": _TECS,
     "cascade_pid": _CASCADE,
+    "mixture": Table({
+        "command": Field(str, doc="the JSBSim mixture command property the schedule writes"),
+        "density_altitude_ft": Field(list, item=float, doc="breakpoints, strictly increasing"),
+        "mixture": Field(list, item=float, lo=0.0, hi=1.0,
+                         doc="mixture command at each breakpoint, non-increasing with altitude"),
+    }, required=False),
 })
 
 
@@ -143,6 +149,45 @@ class LateralGains:
     heading_kp: float
     heading_ki: float
     bank_demand_max_deg: float
+
+
+@dataclass(frozen=True)
+class MixtureSchedule:
+    """The engine's mixture command against density altitude (best-power leaning).
+
+    Piecewise linear between the breakpoints, held at the end values outside them.
+    """
+
+    command: str
+    density_altitude_ft: tuple[float, ...]
+    mixture: tuple[float, ...]
+
+    def at(self, density_altitude_ft: float) -> float:
+        """The scheduled mixture command at a density altitude (ft)."""
+        xs, ys = self.density_altitude_ft, self.mixture
+        if density_altitude_ft <= xs[0]:
+            return ys[0]
+        for x0, x1, y0, y1 in zip(xs, xs[1:], ys, ys[1:]):
+            if density_altitude_ft <= x1:
+                # Equal ends return the end exactly (no rounding): full rich stays 1.0.
+                return y0 if y0 == y1 else y0 + (density_altitude_ft - x0) / (x1 - x0) * (y1 - y0)
+        return ys[-1]
+
+
+def _mixture_schedule(path: Path, m: dict[str, Any]) -> MixtureSchedule:
+    """Check the [mixture] table's shape: same lengths, increasing altitudes, leaning with altitude."""
+    xs, ys = m["density_altitude_ft"], m["mixture"]
+    if len(xs) < 2 or len(xs) != len(ys):
+        raise ConfigError(f"{path}: mixture.mixture = {ys!r}: expected as many values as "
+                          f"mixture.density_altitude_ft ({len(xs)}), at least 2")
+    for i in range(1, len(xs)):
+        if not xs[i] > xs[i - 1]:
+            raise ConfigError(f"{path}: mixture.density_altitude_ft[{i}] = {xs[i]!r}: expected strictly "
+                              f"increasing breakpoints (above {xs[i - 1]!r})")
+        if ys[i] > ys[i - 1]:
+            raise ConfigError(f"{path}: mixture.mixture[{i}] = {ys[i]!r}: expected a schedule that never "
+                              f"richens with altitude (<= mixture.mixture[{i - 1}] = {ys[i - 1]!r})")
+    return MixtureSchedule(command=m["command"], density_altitude_ft=tuple(xs), mixture=tuple(ys))
 
 
 @dataclass(frozen=True)
@@ -181,6 +226,8 @@ class AircraftProfile:
     lateral: LateralGains = LateralGains((0.04, 25.0, 100.0, 400.0), (25.0, 25.0), 1.0, 0.02, 20.0)
     # The baselines' parameter tables by name ("tecs", "cascade_pid"), as validated numbers.
     baselines: dict[str, dict[str, float]] = field(default_factory=dict)
+    # The [mixture] schedule, or None: the engine keeps the mixture the model gives it.
+    mixture: MixtureSchedule | None = None
 
 
 def profile_path(name_or_path: str | Path) -> Path:
@@ -248,6 +295,7 @@ def load_profile(name_or_path: str | Path) -> AircraftProfile:
                              heading_ki=la["heading_ki"],
                              bank_demand_max_deg=la["bank_demand_max_deg"]),
         baselines={k: dict(d[k]) for k in ("tecs", "cascade_pid") if k in d},
+        mixture=_mixture_schedule(path, d["mixture"]) if "mixture" in d else None,
     )
 
 

@@ -146,6 +146,10 @@ class JSBSimSession:
         self.check_properties([profile.elevator_cmd, profile.throttle_cmd, profile.pitch_trim_cmd,
                                profile.aileron_cmd, profile.rudder_cmd],
                               source=f"{profile.path}: commands")
+        if profile.mixture is not None:
+            # That the model leaves the command alone (an input, not an FCS output) is
+            # checked where it is written, in trim().
+            self.check_properties([profile.mixture.command], source=f"{profile.path}: mixture.command")
 
     def check_properties(self, names: Iterable[str], *, source: str) -> None:
         """Raise ConfigError for the first property the loaded model does not have.

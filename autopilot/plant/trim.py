@@ -12,7 +12,8 @@ from autopilot.errors import ConfigError, TrimError
 from autopilot.plant.session import JSBSimSession, native_stdout_to_log
 from autopilot.profile import AircraftProfile
 
-__all__ = ["TrimPoint", "trim", "check_operating_point", "set_state"]
+__all__ = ["TrimPoint", "trim", "check_operating_point", "set_state", "apply_mixture_schedule",
+           "full_throttle_power_hp", "best_power_mixture"]
 
 # Largest residual accelerations accepted as a trim: JSBSim's own trim converges far below.
 _UDOT_TOL = 0.05    # ft/s^2
@@ -51,6 +52,8 @@ class TrimPoint:
     aileron: float = 0.0
     rudder: float = 0.0
     psi_rad: float = 0.0
+    mixture: float = 1.0      # fcs/mixture-pos-norm at trim: the profile's schedule or the model's own
+    density_altitude_ft: float = 0.0
 
     @property
     def x(self) -> tuple[float, float, float, float, float]:
@@ -135,13 +138,21 @@ def trim(session: JSBSimSession, *, altitude_ft: float, airspeed_kts: float,
     fdm["ic/beta-deg"] = 0.0
     fdm.run_ic()
     fdm["propulsion/set-running"] = -1
+    # After set-running, which leaves the mixture full rich: the schedule's value at this
+    # density altitude, held through the trim and the run.
+    mixture = apply_mixture_schedule(session)
+    da_ft = fdm["atmosphere/density-altitude"]
     where = f"{p.name} at {altitude_ft:g} ft, {airspeed_kts:g} KCAS, gamma {gamma_deg:g} deg"
     try:
         with native_stdout_to_log() as said:
             fdm.do_trim(1)
+        failed = False
     except jsbsim.TrimFailureError:
+        failed = True
+    _check_mixture_held(session, mixture)
+    if failed:
         raise TrimError(f"JSBSim cannot trim the {where}: "
-                        f"{_which_side(session, said, altitude_ft, airspeed_kts)}") from None
+                        f"{_which_side(session, said, altitude_ft, airspeed_kts, gamma_deg, da_ft)}") from None
     t = TrimPoint(
         aircraft=p.name, altitude_ft=float(altitude_ft), airspeed_kts=float(airspeed_kts),
         gamma_deg=float(gamma_deg),
@@ -154,48 +165,163 @@ def trim(session: JSBSimSession, *, altitude_ft: float, airspeed_kts: float,
         qdot_rad_s2=fdm["accelerations/qdot-rad_sec2"],
         aileron=fdm[p.aileron_cmd], rudder=fdm[p.rudder_cmd],
         psi_rad=math.remainder(fdm["attitude/psi-rad"], 2 * math.pi) % (2 * math.pi),
+        mixture=fdm[_MIXTURE_POS], density_altitude_ft=fdm["atmosphere/density-altitude"],
     )
     # A trim is only as good as its residuals: never hand on a silent bad trim.
     if (abs(t.udot_ft_s2) > _UDOT_TOL or abs(t.wdot_ft_s2) > _WDOT_TOL
             or abs(t.qdot_rad_s2) > _QDOT_TOL or not all(map(math.isfinite, t.x))):
         raise TrimError(f"JSBSim's trim of the {where} left residual accelerations "
                         f"udot {t.udot_ft_s2:.3g} ft/s^2, wdot {t.wdot_ft_s2:.3g} ft/s^2, "
-                        f"qdot {t.qdot_rad_s2:.3g} rad/s^2: {_which_side(session, [], altitude_ft, airspeed_kts)}")
+                        f"qdot {t.qdot_rad_s2:.3g} rad/s^2: "
+                        f"{_which_side(session, [], altitude_ft, airspeed_kts, gamma_deg, da_ft)}")
     lo, hi = p.throttle_limits
-    if not lo <= t.throttle <= hi:
-        raise TrimError(f"the trim of the {where} needs throttle {t.throttle:.3f}, outside "
-                        f"[{lo:g}, {hi:g}]")
+    if t.throttle > hi:
+        raise TrimError(f"the trim of the {where} needs throttle {t.throttle:.3f}, above "
+                        f"throttle_max {hi:g}: power (the allowed throttle cannot balance the drag)")
+    if t.throttle < lo:
+        raise TrimError(f"the trim of the {where} needs throttle {t.throttle:.3f}, below "
+                        f"throttle_min {lo:g}: too steep a descent for idle power")
     return t
 
 
-def _which_side(session: JSBSimSession, said: list[str], altitude_ft: float,
-                airspeed_kts: float) -> str:
-    """Say which edge of the envelope a failed trim ran into.
+def apply_mixture_schedule(session: JSBSimSession) -> float | None:
+    """Write the profile's scheduled mixture for the density altitude the session is at.
 
-    JSBSim names the axis it could not trim ("udot doesn't appear to be trimmable"). udot
-    means thrust cannot balance drag: too fast, or too high for the engine, told apart by one
-    probe trim at the same airspeed low down. Any other axis (wdot, qdot) means lift or pitch
-    cannot be balanced: too slow.
+    trim() calls it once; the run holds that mixture (over the few hundred feet of an
+    altitude step the best-power mixture moves by about 0.01). A loop that should follow the
+    schedule through large altitude changes may call it every N frames. Returns the mixture
+    written, or None when the profile has no [mixture] table.
+    """
+    sched = session.profile.mixture
+    if sched is None:
+        return None
+    m = sched.at(session.fdm["atmosphere/density-altitude"])
+    session.fdm[sched.command] = m
+    return m
+
+
+def _check_mixture_held(session: JSBSimSession, mixture: float | None) -> None:
+    """Refuse a schedule whose command the model itself drives (an FCS output, not an input)."""
+    if mixture is None:
+        return
+    p = session.profile
+    held = session.fdm[p.mixture.command]
+    if held != mixture:
+        raise ConfigError(f"{p.path}: mixture.command = {p.mixture.command!r}: not an input of JSBSim "
+                          f"model {p.model!r} (the model overwrote the scheduled {mixture:.3f} with "
+                          f"{held:.3f} during the trim)")
+
+
+_MIXTURE_CMD = "fcs/mixture-cmd-norm"
+_MIXTURE_POS = "fcs/mixture-pos-norm"
+
+
+def full_throttle_power_hp(session: JSBSimSession, *, altitude_ft: float, airspeed_kts: float,
+                           mixture: float | None = None, duration_s: float = 3.0,
+                           dt_s: float = 0.05) -> float:
+    """Engine power (propulsion/engine/power-hp) at full throttle, settled with the airframe held.
+
+    The airframe is put back at the point (level, at the calibrated airspeed) every step while
+    the engine's rpm and manifold lags run to their steady state, as in the linearisation.
+    mixture None keeps the model's own (the c172x's automatic mixture control); a number is
+    written to fcs/mixture-cmd-norm every step. Leaves the session untrimmed.
+    """
+    fdm = session.fdm
+    p = session.profile
+    cmd = p.mixture.command if p.mixture is not None else _MIXTURE_CMD
+
+    def at_point():
+        fdm["ic/h-sl-ft"] = altitude_ft
+        fdm["ic/vc-kts"] = airspeed_kts
+        fdm["ic/gamma-deg"] = 0.0
+        fdm["ic/phi-deg"] = 0.0
+        fdm["ic/beta-deg"] = 0.0
+
+    with native_stdout_to_log():
+        at_point()
+        fdm.run_ic()
+        fdm["propulsion/set-running"] = -1
+        fdm.set_dt(dt_s)
+        try:
+            for _ in range(int(round(duration_s / dt_s))):
+                at_point()
+                fdm[p.throttle_cmd] = p.throttle_limits[1]
+                if mixture is not None:
+                    fdm[cmd] = mixture
+                fdm.run_ic()
+                fdm.run()
+        finally:
+            fdm.set_dt(session.dt_s)
+    return fdm["propulsion/engine/power-hp"]
+
+
+def best_power_mixture(session: JSBSimSession, *, altitude_ft: float,
+                       airspeed_kts: float) -> tuple[float, float]:
+    """The mixture of most full-throttle power at a point, and that power: (mixture, hp).
+
+    A sweep of 0.40-1.00 in steps of 0.05, refined in steps of 0.01 about the best.
+    """
+    def hp(m):
+        return full_throttle_power_hp(session, altitude_ft=altitude_ft, airspeed_kts=airspeed_kts,
+                                      mixture=m)
+    coarse = [round(1.0 - 0.05 * i, 2) for i in range(13)]
+    best = max(((hp(m), m) for m in coarse))
+    fine = [round(best[1] + 0.01 * k, 2) for k in range(-4, 5) if k and 0.0 <= best[1] + 0.01 * k <= 1.0]
+    best = max([best] + [(hp(m), m) for m in fine])
+    return best[1], best[0]
+
+
+def _trims_with_mixture(session: JSBSimSession, mixture: float, altitude_ft: float,
+                        airspeed_kts: float, gamma_deg: float) -> bool:
+    fdm = session.fdm
+    cmd = session.profile.mixture.command if session.profile.mixture is not None else _MIXTURE_CMD
+    fdm["ic/h-sl-ft"] = altitude_ft
+    fdm["ic/vc-kts"] = airspeed_kts
+    fdm["ic/gamma-deg"] = gamma_deg
+    fdm["ic/phi-deg"] = 0.0
+    fdm["ic/beta-deg"] = 0.0
+    fdm.run_ic()
+    fdm["propulsion/set-running"] = -1
+    fdm[cmd] = mixture
+    try:
+        with native_stdout_to_log():
+            fdm.do_trim(1)
+    except jsbsim.TrimFailureError:
+        return False
+    return fdm[cmd] == mixture
+
+
+def _which_side(session: JSBSimSession, said: list[str], altitude_ft: float,
+                airspeed_kts: float, gamma_deg: float, da_ft: float) -> str:
+    """Name the cause of a failed trim: lift, power or the mixture (one line).
+
+    JSBSim names the axis it could not trim ("udot doesn't appear to be trimmable"). wdot or
+    qdot mean lift or pitch cannot be balanced: the wing or the elevator runs out, too slow.
+    udot means thrust cannot balance drag plus the climb's weight component; then the engine
+    is asked what it makes at full throttle there with the mixture the trim used, and what the
+    best-power mixture would make. If the best-power mixture makes clearly more and trims the
+    point, the cause is the mixture; otherwise it is power, whatever makes the demand: speed,
+    altitude, a steep climb or a heavy aircraft. Leaves the session untrimmed (the caller
+    raises).
     """
     axes = [m.group(1) for line in said if (m := re.search(r"(\w+) doesn't appear to be trimmable", line))]
     if axes and axes[0] != "udot":
-        return f"too slow ({axes[0]} cannot be trimmed: the wing or the elevator runs out before the stall)"
-    probe = JSBSimSession(session.profile)
-    try:
-        fdm = probe.fdm
-        fdm["ic/h-sl-ft"] = 500.0
-        fdm["ic/vc-kts"] = airspeed_kts
-        fdm["ic/gamma-deg"] = 0.0
-        fdm.run_ic()
-        fdm["propulsion/set-running"] = -1
-        with native_stdout_to_log():
-            fdm.do_trim(1)
-        low_ok = True
-    except jsbsim.TrimFailureError:
-        low_ok = False
-    finally:
-        probe.close()
-    if low_ok:
-        return (f"too high ({altitude_ft:g} ft): full throttle cannot hold {airspeed_kts:g} KCAS there, "
-                f"though it can at 500 ft")
-    return f"too fast ({airspeed_kts:g} KCAS): full throttle cannot balance the drag even at 500 ft"
+        return (f"lift: too slow ({axes[0]} cannot be trimmed: the wing or the elevator runs out "
+                f"before the stall)")
+    fdm = session.fdm
+    p = session.profile
+    scheduled = p.mixture.at(da_ft) if p.mixture is not None else None
+    hp = full_throttle_power_hp(session, altitude_ft=altitude_ft, airspeed_kts=airspeed_kts,
+                                mixture=scheduled)
+    used = fdm[_MIXTURE_POS]
+    m_best, hp_best = best_power_mixture(session, altitude_ft=altitude_ft, airspeed_kts=airspeed_kts)
+    what = (f"full throttle makes {hp:.0f} hp at mixture {used:.2f} (density altitude {da_ft:,.0f} ft)")
+    if (hp_best > 1.05 * hp + 5.0 and abs(m_best - used) > 0.005
+            and _trims_with_mixture(session, m_best, altitude_ft, airspeed_kts, gamma_deg)):
+        return (f"mixture: {what}; the best-power mixture {m_best:.2f} makes {hp_best:.0f} hp and trims "
+                f"here (lean the engine: [mixture] in {p.path.name})")
+    weight_lbs = fdm["inertia/weight-lbs"]
+    best = (f"; even the best-power mixture {m_best:.2f} makes only {hp_best:.0f} hp"
+            if hp_best > 1.05 * hp + 5.0 else "")
+    return (f"power: {what}{best}, too little to balance the drag at {airspeed_kts:g} KCAS, "
+            f"gamma {gamma_deg:g} deg, {weight_lbs:,.0f} lb")
