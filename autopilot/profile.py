@@ -10,7 +10,7 @@ from typing import Any
 from autopilot.config import Field, Table, check_table, load_toml
 from autopilot.errors import ConfigError
 
-__all__ = ["AircraftProfile", "LoopGains", "LateralGains", "MixtureSchedule", "load_profile", "profile_path",
+__all__ = ["AircraftProfile", "LoopGains", "LateralGains", "MixtureSchedule", "AirspeedByAltitude", "load_profile", "profile_path",
            "AIRCRAFT_DIR", "available_profiles"]
 
 AIRCRAFT_DIR = Path(__file__).resolve().parent.parent / "aircraft"
@@ -90,6 +90,11 @@ _SCHEMA = Table({
                           doc="normal load factor below which the run terminates (load limit)"),
         "saturation_warn_s": Field(float, required=False, default=3.0, positive=True,
                                    doc="an actuator at a limit this long in a row is a warning"),
+        "by_altitude": Table({
+            "altitude_ft": Field(list, item=float, lo=0.0, doc="rows, strictly increasing"),
+            "airspeed_min_kts": Field(list, item=float, positive=True, doc="slowest KCAS that trims"),
+            "airspeed_max_kts": Field(list, item=float, positive=True, doc="fastest KCAS that trims"),
+        }, required=False),
     }),
     "lqr": Table({
         "q": Field(list, item=float, length=4, lo=0.0, doc="diagonal state weights on [u w q theta]"),
@@ -163,8 +168,13 @@ class MixtureSchedule:
     mixture: tuple[float, ...]
 
     def at(self, density_altitude_ft: float) -> float:
-        """The scheduled mixture command at a density altitude (ft)."""
+        """The scheduled mixture command at a density altitude (ft).
+
+        Read at the density altitude rounded to the foot: JSBSim gives 8000.000000000006 ft
+        at 8,000 ft, which must not lean a full-rich breakpoint by 1e-15.
+        """
         xs, ys = self.density_altitude_ft, self.mixture
+        density_altitude_ft = float(round(density_altitude_ft))
         if density_altitude_ft <= xs[0]:
             return ys[0]
         for x0, x1, y0, y1 in zip(xs, xs[1:], ys, ys[1:]):
@@ -172,6 +182,55 @@ class MixtureSchedule:
                 # Equal ends return the end exactly (no rounding): full rich stays 1.0.
                 return y0 if y0 == y1 else y0 + (density_altitude_ft - x0) / (x1 - x0) * (y1 - y0)
         return ys[-1]
+
+
+@dataclass(frozen=True)
+class AirspeedByAltitude:
+    """The trimmable airspeed range at each altitude row (from tools/envelope_sweep.py).
+
+    Between two rows the narrower of the two ranges holds (the higher minimum, the lower
+    maximum): conservative, since only the rows were trimmed.
+    """
+
+    altitude_ft: tuple[float, ...]
+    airspeed_min_kts: tuple[float, ...]
+    airspeed_max_kts: tuple[float, ...]
+
+    def at(self, altitude_ft: float) -> tuple[float, float]:
+        """(min, max) KCAS that trims at altitude_ft; the end rows hold beyond the table."""
+        hs = self.altitude_ft
+        if altitude_ft <= hs[0]:
+            return self.airspeed_min_kts[0], self.airspeed_max_kts[0]
+        for i in range(1, len(hs)):
+            if altitude_ft <= hs[i]:
+                if altitude_ft == hs[i]:
+                    return self.airspeed_min_kts[i], self.airspeed_max_kts[i]
+                return (max(self.airspeed_min_kts[i - 1], self.airspeed_min_kts[i]),
+                        min(self.airspeed_max_kts[i - 1], self.airspeed_max_kts[i]))
+        return self.airspeed_min_kts[-1], self.airspeed_max_kts[-1]
+
+
+def _airspeed_by_altitude(path: Path, t: dict[str, Any], e: dict[str, Any]) -> AirspeedByAltitude:
+    """Check [envelope.by_altitude]: equal lengths, increasing rows, each range inside the rectangle."""
+    hs, lo, hi = t["altitude_ft"], t["airspeed_min_kts"], t["airspeed_max_kts"]
+    key = "envelope.by_altitude."
+    for name, v in (("airspeed_min_kts", lo), ("airspeed_max_kts", hi)):
+        if len(hs) < 1 or len(v) != len(hs):
+            raise ConfigError(f"{path}: {key}{name} = {v!r}: expected as many values as "
+                              f"{key}altitude_ft ({len(hs)}), at least 1")
+    for i in range(len(hs)):
+        if i and not hs[i] > hs[i - 1]:
+            raise ConfigError(f"{path}: {key}altitude_ft[{i}] = {hs[i]!r}: expected strictly increasing "
+                              f"rows (above {hs[i - 1]!r})")
+        if not e["airspeed_min_kts"] <= lo[i] < hi[i] <= e["airspeed_max_kts"]:
+            raise ConfigError(f"{path}: {key}airspeed_min_kts[{i}] = {lo[i]!r}, airspeed_max_kts[{i}] = "
+                              f"{hi[i]!r}: expected envelope.airspeed_min_kts <= min < max <= "
+                              f"envelope.airspeed_max_kts ({e['airspeed_min_kts']:g} to "
+                              f"{e['airspeed_max_kts']:g} KCAS)")
+    if hs[-1] > e["altitude_max_ft"]:
+        raise ConfigError(f"{path}: {key}altitude_ft[{len(hs) - 1}] = {hs[-1]!r}: above "
+                          f"envelope.altitude_max_ft = {e['altitude_max_ft']!r}")
+    return AirspeedByAltitude(tuple(hs), tuple(lo), tuple(hi))
 
 
 def _mixture_schedule(path: Path, m: dict[str, Any]) -> MixtureSchedule:
@@ -228,6 +287,8 @@ class AircraftProfile:
     baselines: dict[str, dict[str, float]] = field(default_factory=dict)
     # The [mixture] schedule, or None: the engine keeps the mixture the model gives it.
     mixture: MixtureSchedule | None = None
+    # [envelope.by_altitude], or None: the rectangle's airspeed range at every altitude.
+    airspeed_by_altitude: AirspeedByAltitude | None = None
 
 
 def profile_path(name_or_path: str | Path) -> Path:
@@ -296,6 +357,8 @@ def load_profile(name_or_path: str | Path) -> AircraftProfile:
                              bank_demand_max_deg=la["bank_demand_max_deg"]),
         baselines={k: dict(d[k]) for k in ("tecs", "cascade_pid") if k in d},
         mixture=_mixture_schedule(path, d["mixture"]) if "mixture" in d else None,
+        airspeed_by_altitude=(_airspeed_by_altitude(path, e["by_altitude"], e)
+                              if "by_altitude" in e else None),
     )
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jsbsim
@@ -209,12 +210,19 @@ def test_bad_operating_point(alt, kts, match):
 
 
 def test_untrimmable_sides():
-    with JSBSimSession(load_profile("c172p")) as s:
-        with pytest.raises(TrimError, match=r"cannot trim the c172p at 13000 ft, 100 KCAS.*too high"):
+    """Issue 10: a failed trim names its cause (lift, power, mixture); tests/test_envelope.py has more."""
+    full_rich = dataclasses.replace(load_profile("c172p"), mixture=None)
+    with JSBSimSession(full_rich) as s:
+        with pytest.raises(TrimError, match=r"cannot trim the c172p at 13000 ft, 100 KCAS.*: mixture: "):
             trim(s, altitude_ft=13000.0, airspeed_kts=100.0)
     with JSBSimSession(load_profile("c172x")) as s:
-        with pytest.raises(TrimError, match=r"cannot trim the c172x at 5000 ft, 129 KCAS.*too fast"):
+        with pytest.raises(ConfigError, match=r"airspeed_kts = 129.0: too fast for the c172x envelope at 5000 ft"):
             trim(s, altitude_ft=5000.0, airspeed_kts=129.0)
+    c172x = dataclasses.replace(load_profile("c172x"), airspeed_by_altitude=None)
+    with JSBSimSession(c172x) as s:
+        with pytest.raises(TrimError, match=r"cannot trim the c172x at 5000 ft, 125 KCAS.*: power: full "
+                                            r"throttle makes \d+ hp"):
+            trim(s, altitude_ft=5000.0, airspeed_kts=125.0)
 
 
 def test_malformed_profiles(tmp_path):

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import logging
 import math
 import re
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
+from typing import Iterator
 
 import jsbsim
 
@@ -85,6 +88,16 @@ def check_operating_point(profile: AircraftProfile, *, altitude_ft: float, airsp
     if airspeed_kts > p.airspeed_max_kts:
         raise ConfigError(f"{source}: {prefix}airspeed_kts = {airspeed_kts!r}: too fast for the {p.name} "
                           f"envelope (airspeed_max_kts = {p.airspeed_max_kts:g} KCAS)")
+    if p.airspeed_by_altitude is not None:
+        lo, hi = p.airspeed_by_altitude.at(altitude_ft)
+        if airspeed_kts < lo:
+            raise ConfigError(f"{source}: {prefix}airspeed_kts = {airspeed_kts!r}: too slow for the {p.name} "
+                              f"envelope at {altitude_ft:g} ft ({lo:g} to {hi:g} KCAS, "
+                              f"envelope.by_altitude)")
+        if airspeed_kts > hi:
+            raise ConfigError(f"{source}: {prefix}airspeed_kts = {airspeed_kts!r}: too fast for the {p.name} "
+                              f"envelope at {altitude_ft:g} ft ({lo:g} to {hi:g} KCAS, "
+                              f"envelope.by_altitude)")
     if not math.isfinite(gamma_deg) or abs(gamma_deg) > 10:
         raise ConfigError(f"{source}: {prefix}gamma_deg = {gamma_deg!r}: expected a flight-path angle within +/-10 deg")
 
@@ -142,9 +155,10 @@ def trim(session: JSBSimSession, *, altitude_ft: float, airspeed_kts: float,
     # density altitude, held through the trim and the run.
     mixture = apply_mixture_schedule(session)
     da_ft = fdm["atmosphere/density-altitude"]
+    agl_ft = fdm["position/h-agl-ft"] if fdm["gear/wow"] > 0 else None   # the gear on the ground
     where = f"{p.name} at {altitude_ft:g} ft, {airspeed_kts:g} KCAS, gamma {gamma_deg:g} deg"
     try:
-        with native_stdout_to_log() as said:
+        with native_stdout_to_log() as said, _jsbsim_log_to(said):
             fdm.do_trim(1)
         failed = False
     except jsbsim.TrimFailureError:
@@ -152,7 +166,7 @@ def trim(session: JSBSimSession, *, altitude_ft: float, airspeed_kts: float,
     _check_mixture_held(session, mixture)
     if failed:
         raise TrimError(f"JSBSim cannot trim the {where}: "
-                        f"{_which_side(session, said, altitude_ft, airspeed_kts, gamma_deg, da_ft)}") from None
+                        f"{_which_side(session, said, altitude_ft, airspeed_kts, gamma_deg, da_ft, agl_ft)}") from None
     t = TrimPoint(
         aircraft=p.name, altitude_ft=float(altitude_ft), airspeed_kts=float(airspeed_kts),
         gamma_deg=float(gamma_deg),
@@ -173,7 +187,7 @@ def trim(session: JSBSimSession, *, altitude_ft: float, airspeed_kts: float,
         raise TrimError(f"JSBSim's trim of the {where} left residual accelerations "
                         f"udot {t.udot_ft_s2:.3g} ft/s^2, wdot {t.wdot_ft_s2:.3g} ft/s^2, "
                         f"qdot {t.qdot_rad_s2:.3g} rad/s^2: "
-                        f"{_which_side(session, [], altitude_ft, airspeed_kts, gamma_deg, da_ft)}")
+                        f"{_which_side(session, [], altitude_ft, airspeed_kts, gamma_deg, da_ft, agl_ft)}")
     lo, hi = p.throttle_limits
     if t.throttle > hi:
         raise TrimError(f"the trim of the {where} needs throttle {t.throttle:.3f}, above "
@@ -182,6 +196,32 @@ def trim(session: JSBSimSession, *, altitude_ft: float, airspeed_kts: float,
         raise TrimError(f"the trim of the {where} needs throttle {t.throttle:.3f}, below "
                         f"throttle_min {lo:g}: too steep a descent for idle power")
     return t
+
+
+class _ListHandler(logging.Handler):
+    def __init__(self, sink: list[str]) -> None:
+        super().__init__(logging.DEBUG)
+        self.sink = sink
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.sink.append(record.getMessage())
+
+
+@contextmanager
+def _jsbsim_log_to(sink: list[str]) -> Iterator[None]:
+    """Also collect what JSBSim says through its logger: its trim names the axis it could not
+    trim there ("wdot doesn't appear to be trimmable"), not on stdout."""
+    h = _ListHandler(sink)
+    logger = logging.getLogger("autopilot.jsbsim")
+    logger.addHandler(h)
+    level = logger.level
+    if logger.getEffectiveLevel() > logging.INFO:
+        logger.setLevel(logging.INFO)
+    try:
+        yield
+    finally:
+        logger.removeHandler(h)
+        logger.setLevel(level)
 
 
 def apply_mixture_schedule(session: JSBSimSession) -> float | None:
@@ -259,16 +299,20 @@ def best_power_mixture(session: JSBSimSession, *, altitude_ft: float,
                        airspeed_kts: float) -> tuple[float, float]:
     """The mixture of most full-throttle power at a point, and that power: (mixture, hp).
 
-    A sweep of 0.40-1.00 in steps of 0.05, refined in steps of 0.01 about the best.
+    A sweep of 0.40-1.00 in steps of 0.05, refined in steps of 0.01 about the best. The
+    mixture returned is the one the engine ran (fcs/mixture-pos-norm): on a model that drives
+    its own mixture, the model's.
     """
     def hp(m):
-        return full_throttle_power_hp(session, altitude_ft=altitude_ft, airspeed_kts=airspeed_kts,
-                                      mixture=m)
+        power = full_throttle_power_hp(session, altitude_ft=altitude_ft, airspeed_kts=airspeed_kts,
+                                       mixture=m)
+        # The mixture the engine got: a model that drives its own (the c172x) ignores m.
+        return power, m, session.fdm[_MIXTURE_POS]
     coarse = [round(1.0 - 0.05 * i, 2) for i in range(13)]
-    best = max(((hp(m), m) for m in coarse))
+    best = max((hp(m) for m in coarse), key=lambda r: r[0])
     fine = [round(best[1] + 0.01 * k, 2) for k in range(-4, 5) if k and 0.0 <= best[1] + 0.01 * k <= 1.0]
-    best = max([best] + [(hp(m), m) for m in fine])
-    return best[1], best[0]
+    best = max([best] + [hp(m) for m in fine], key=lambda r: r[0])
+    return best[2], best[0]
 
 
 def _trims_with_mixture(session: JSBSimSession, mixture: float, altitude_ft: float,
@@ -292,8 +336,9 @@ def _trims_with_mixture(session: JSBSimSession, mixture: float, altitude_ft: flo
 
 
 def _which_side(session: JSBSimSession, said: list[str], altitude_ft: float,
-                airspeed_kts: float, gamma_deg: float, da_ft: float) -> str:
-    """Name the cause of a failed trim: lift, power or the mixture (one line).
+                airspeed_kts: float, gamma_deg: float, da_ft: float,
+                on_ground_agl_ft: float | None = None) -> str:
+    """Name the cause of a failed trim: lift, power or the mixture, or the ground (one line).
 
     JSBSim names the axis it could not trim ("udot doesn't appear to be trimmable"). wdot or
     qdot mean lift or pitch cannot be balanced: the wing or the elevator runs out, too slow.
@@ -301,9 +346,14 @@ def _which_side(session: JSBSimSession, said: list[str], altitude_ft: float,
     is asked what it makes at full throttle there with the mixture the trim used, and what the
     best-power mixture would make. If the best-power mixture makes clearly more and trims the
     point, the cause is the mixture; otherwise it is power, whatever makes the demand: speed,
-    altitude, a steep climb or a heavy aircraft. Leaves the session untrimmed (the caller
+    altitude, a steep climb or a heavy aircraft. A point whose gear is on the ground (0 ft over
+    JSBSim's sea-level terrain) cannot be trimmed in the air at all. Leaves the session untrimmed (the caller
     raises).
     """
+    if on_ground_agl_ft is not None:
+        p = session.profile
+        return (f"ground: the gear touches the ground at {on_ground_agl_ft:g} ft above it (JSBSim trims "
+                f"only in the air; the harness flies from h_min_agl_ft = {p.h_min_agl_ft:g} ft up)")
     axes = [m.group(1) for line in said if (m := re.search(r"(\w+) doesn't appear to be trimmable", line))]
     if axes and axes[0] != "udot":
         return (f"lift: too slow ({axes[0]} cannot be trimmed: the wing or the elevator runs out "
