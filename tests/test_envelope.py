@@ -81,7 +81,12 @@ def test_every_corner_of_the_declared_envelope_trims(aircraft):
     env = p.airspeed_by_altitude
     assert env.altitude_ft[-1] == p.altitude_max_ft
     assert min(env.airspeed_min_kts) == p.airspeed_min_kts and max(env.airspeed_max_kts) == p.airspeed_max_kts
-    for h, lo, hi in zip(env.altitude_ft, env.airspeed_min_kts, env.airspeed_max_kts):
+    rows = list(env.altitude_ft)
+    # Every row's ends, and between two rows the narrower range's ends (0 ft is flown at 50 ft:
+    # the gear is on the ground at 0 ft).
+    heights = [max(h, p.h_min_agl_ft) for h in rows] + [(a + b) / 2 for a, b in zip(rows, rows[1:])]
+    for h in heights:
+        lo, hi = env.at(h)
         for kts in (lo, hi):
             t = _trim(p, h, kts)
             assert 0.0 <= t.throttle <= 1.0, (h, kts)
