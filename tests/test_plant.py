@@ -216,8 +216,8 @@ def test_untrimmable_sides():
         with pytest.raises(TrimError, match=r"cannot trim the c172p at 13000 ft, 100 KCAS.*: mixture: "):
             trim(s, altitude_ft=13000.0, airspeed_kts=100.0)
     with JSBSimSession(load_profile("c172x")) as s:
-        with pytest.raises(ConfigError, match=r"airspeed_kts = 129.0: too fast for the c172x envelope at 5000 ft"):
-            trim(s, altitude_ft=5000.0, airspeed_kts=129.0)
+        with pytest.raises(ConfigError, match=r"airspeed_kts = 120.0: too fast for the c172x envelope at 5000 ft"):
+            trim(s, altitude_ft=5000.0, airspeed_kts=120.0)
     c172x = dataclasses.replace(load_profile("c172x"), airspeed_by_altitude=None)
     with JSBSimSession(c172x) as s:
         with pytest.raises(TrimError, match=r"cannot trim the c172x at 5000 ft, 125 KCAS.*: power: full "
