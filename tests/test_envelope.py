@@ -29,7 +29,7 @@ def _wide(profile, **kw):
 
 def test_c172p_trims_at_12000_ft_with_the_schedule():
     t = _trim(load_profile("c172p"), 12000.0, 85.0)
-    assert t.mixture == pytest.approx(0.72, abs=1e-9)       # the schedule's row at 12,000 ft
+    assert t.mixture == pytest.approx(0.73, abs=1e-9)       # the schedule's row at 12,000 ft
     assert t.density_altitude_ft == pytest.approx(12000.0, abs=1.0)
     assert 0.6 < t.throttle < 0.85                            # measured 0.746
 
@@ -46,24 +46,24 @@ def test_c172p_full_rich_fails_at_12000_ft_naming_the_mixture():
 
 def test_the_mixture_command_is_a_real_input():
     """fcs/mixture-cmd-norm exists and moves the engine: full throttle at 12,000 ft makes no power
-    full rich and about 157 hp at the scheduled 0.72."""
+    full rich and about 158 hp at the scheduled 0.73."""
     with JSBSimSession(load_profile("c172p")) as s:
         s.check_properties(["fcs/mixture-cmd-norm"], source="test")
         rich = full_throttle_power_hp(s, altitude_ft=12000.0, airspeed_kts=85.0, mixture=1.0)
-        lean = full_throttle_power_hp(s, altitude_ft=12000.0, airspeed_kts=85.0, mixture=0.72)
+        lean = full_throttle_power_hp(s, altitude_ft=12000.0, airspeed_kts=85.0, mixture=0.73)
     assert rich < 10.0 and lean > 140.0
 
 
 def test_apply_mixture_schedule_follows_density_altitude():
     p = load_profile("c172p")
     assert p.mixture.at(5000.0) == 1.0 and p.mixture.at(8000.0) == 1.0
-    assert p.mixture.at(8500.0) == pytest.approx(0.905)
+    assert p.mixture.at(8500.0) == pytest.approx(0.91)
     assert p.mixture.at(-2000.0) == 1.0 and p.mixture.at(20000.0) == 0.64
     with JSBSimSession(p) as s:
         s.fdm["ic/h-sl-ft"] = 11000.0
         s.fdm.run_ic()
-        assert apply_mixture_schedule(s) == pytest.approx(0.75)
-        assert s.fdm["fcs/mixture-cmd-norm"] == pytest.approx(0.75)
+        assert apply_mixture_schedule(s) == pytest.approx(0.76)
+        assert s.fdm["fcs/mixture-cmd-norm"] == pytest.approx(0.76)
     assert apply_mixture_schedule.__doc__ and "every N frames" in apply_mixture_schedule.__doc__
 
 
@@ -148,7 +148,7 @@ def test_paper_points_unchanged_bit_for_bit(altitude_ft, airspeed_kts):
 _GOOD_MIXTURE = """[mixture]
 command = "fcs/mixture-cmd-norm"
 density_altitude_ft = [0.0, 8000.0, 9000.0, 10000.0, 11000.0, 12000.0, 13000.0, 14000.0, 15000.0]
-mixture = [1.0, 1.0, 0.81, 0.78, 0.75, 0.72, 0.70, 0.67, 0.64]
+mixture = [1.0, 1.0, 0.82, 0.79, 0.76, 0.73, 0.70, 0.67, 0.64]
 """
 
 
@@ -164,8 +164,8 @@ def _profile_with(tmp_path, mixture_text, base="c172p"):
 
 
 @pytest.mark.parametrize("old,new,match", [
-    ("0.81, 0.78", "0.78, 0.81", r"mixture.mixture\[3\] = 0.81: expected a schedule that never richens with "
-                                 r"altitude \(<= mixture.mixture\[2\] = 0.78\)"),
+    ("0.82, 0.79", "0.79, 0.82", r"mixture.mixture\[3\] = 0.82: expected a schedule that never richens with "
+                                 r"altitude \(<= mixture.mixture\[2\] = 0.79\)"),
     ("0.67, 0.64]", "0.67]", r"mixture.mixture = \[.*\]: expected as many values as "
                              r"mixture.density_altitude_ft \(9\)"),
     ("[1.0, 1.0,", "[1.2, 1.0,", r"mixture.mixture\[0\] = 1.2: expected a number <= 1"),
@@ -196,8 +196,8 @@ def test_a_mixture_the_model_drives_itself_is_refused(tmp_path):
 
 
 def test_bad_schedule_on_the_command_line_exits_2(tmp_path):
-    path = _profile_with(tmp_path, _GOOD_MIXTURE.replace("0.81, 0.78", "0.78, 0.81"))
+    path = _profile_with(tmp_path, _GOOD_MIXTURE.replace("0.82, 0.79", "0.79, 0.82"))
     r = run_cli("trim", "--aircraft", str(path), "--altitude-ft", "9000", "--airspeed-kts", "85")
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and "mixture.mixture[3] = 0.81: expected a schedule that never richens" in lines[0]
+    assert len(lines) == 1 and "mixture.mixture[3] = 0.82: expected a schedule that never richens" in lines[0]
