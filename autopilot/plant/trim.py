@@ -133,12 +133,17 @@ def trim(session: JSBSimSession, *, altitude_ft: float, airspeed_kts: float,
     gamma_deg : float
         Flight-path angle (positive climbing).
 
+    The profile's [mixture] schedule, if any, is written for JSBSim's density altitude at the
+    point before JSBSim trims, and stays there for the run (apply_mixture_schedule).
+
     Raises
     ------
     ConfigError
-        The point lies outside the profile's declared envelope.
+        The point lies outside the profile's declared envelope (the rectangle and
+        [envelope.by_altitude]), or the model overwrites the scheduled mixture command.
     TrimError
-        JSBSim cannot trim there; the message says which side of the envelope it fell off.
+        JSBSim cannot trim there; the one-line message names the cause: lift (too slow),
+        power (with the full-throttle hp), the mixture, or the ground (issue 10).
     """
     check_operating_point(session.profile, altitude_ft=altitude_ft, airspeed_kts=airspeed_kts,
                           gamma_deg=gamma_deg)
@@ -165,8 +170,8 @@ def trim(session: JSBSimSession, *, altitude_ft: float, airspeed_kts: float,
         failed = True
     _check_mixture_held(session, mixture)
     if failed:
-        raise TrimError(f"JSBSim cannot trim the {where}: "
-                        f"{_which_side(session, said, altitude_ft, airspeed_kts, gamma_deg, da_ft, agl_ft)}") from None
+        cause = _which_side(session, said, altitude_ft, airspeed_kts, gamma_deg, da_ft, agl_ft)
+        raise TrimError(f"JSBSim cannot trim the {where}: {cause}")
     t = TrimPoint(
         aircraft=p.name, altitude_ft=float(altitude_ft), airspeed_kts=float(airspeed_kts),
         gamma_deg=float(gamma_deg),
