@@ -155,6 +155,10 @@ class JSBSimSession:
                              "commands.aileron": profile.aileron_cmd,
                              "commands.rudder": profile.rudder_cmd},
                             source=str(profile.path))
+        if profile.mixture is not None:
+            # That the model leaves the command alone (an input, not an FCS output) is
+            # checked where it is written, in trim().
+            self.check_properties([profile.mixture.command], source=f"{profile.path}: mixture.command")
 
     def check_commands(self, commands: dict[str, str], *, source: str) -> None:
         """Raise ConfigError for a command property that would take a write and go nowhere.

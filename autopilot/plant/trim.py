@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import logging
 import math
 import re
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
+from typing import Iterator
 
 import jsbsim
 
@@ -12,7 +15,8 @@ from autopilot.errors import ConfigError, TrimError
 from autopilot.plant.session import JSBSimSession, native_stdout_to_log
 from autopilot.profile import AircraftProfile
 
-__all__ = ["TrimPoint", "trim", "check_operating_point", "set_state"]
+__all__ = ["TrimPoint", "trim", "check_operating_point", "set_state", "apply_mixture_schedule",
+           "full_throttle_power_hp", "best_power_mixture"]
 
 # Largest residual accelerations accepted as a trim: JSBSim's own trim converges far below.
 _UDOT_TOL = 0.05    # ft/s^2
@@ -51,6 +55,8 @@ class TrimPoint:
     aileron: float = 0.0
     rudder: float = 0.0
     psi_rad: float = 0.0
+    mixture: float = 1.0      # fcs/mixture-pos-norm at trim: the profile's schedule or the model's own
+    density_altitude_ft: float = 0.0
 
     @property
     def x(self) -> tuple[float, float, float, float, float]:
@@ -88,6 +94,16 @@ def check_operating_point(profile: AircraftProfile, *, altitude_ft: float, airsp
     if airspeed_kts > p.airspeed_max_kts:
         raise ConfigError(f"{source}: {prefix}airspeed_kts = {airspeed_kts!r}: too fast for the {p.name} "
                           f"envelope (airspeed_max_kts = {p.airspeed_max_kts:g} KCAS)")
+    if p.airspeed_by_altitude is not None:
+        lo, hi = p.airspeed_by_altitude.at(altitude_ft)
+        if airspeed_kts < lo:
+            raise ConfigError(f"{source}: {prefix}airspeed_kts = {airspeed_kts!r}: too slow for the {p.name} "
+                              f"envelope at {altitude_ft:g} ft ({lo:g} to {hi:g} KCAS, "
+                              f"envelope.by_altitude)")
+        if airspeed_kts > hi:
+            raise ConfigError(f"{source}: {prefix}airspeed_kts = {airspeed_kts!r}: too fast for the {p.name} "
+                              f"envelope at {altitude_ft:g} ft ({lo:g} to {hi:g} KCAS, "
+                              f"envelope.by_altitude)")
     if not math.isfinite(gamma_deg) or abs(gamma_deg) > 10:
         raise ConfigError(f"{source}: {prefix}gamma_deg = {gamma_deg!r}: expected a flight-path angle within +/-10 deg")
 
@@ -123,12 +139,17 @@ def trim(session: JSBSimSession, *, altitude_ft: float, airspeed_kts: float,
     gamma_deg : float
         Flight-path angle (positive climbing).
 
+    The profile's [mixture] schedule, if any, is written for JSBSim's density altitude at the
+    point before JSBSim trims, and stays there for the run (apply_mixture_schedule).
+
     Raises
     ------
     ConfigError
-        The point lies outside the profile's declared envelope.
+        The point lies outside the profile's declared envelope (the rectangle and
+        [envelope.by_altitude]), or the model overwrites the scheduled mixture command.
     TrimError
-        JSBSim cannot trim there; the message says which side of the envelope it fell off.
+        JSBSim cannot trim there; the one-line message names the cause: lift (too slow),
+        power (with the full-throttle hp), the mixture, or the ground (issue 10).
     """
     check_operating_point(session.profile, altitude_ft=altitude_ft, airspeed_kts=airspeed_kts,
                           gamma_deg=gamma_deg)
@@ -141,6 +162,11 @@ def trim(session: JSBSimSession, *, altitude_ft: float, airspeed_kts: float,
     fdm["ic/beta-deg"] = 0.0
     fdm.run_ic()
     fdm["propulsion/set-running"] = -1
+    # After set-running, which leaves the mixture full rich: the schedule's value at this
+    # density altitude, held through the trim and the run.
+    mixture = apply_mixture_schedule(session)
+    da_ft = fdm["atmosphere/density-altitude"]
+    agl_ft = fdm["position/h-agl-ft"] if fdm["gear/wow"] > 0 else None   # the gear on the ground
     where = f"{p.name} at {altitude_ft:g} ft, {airspeed_kts:g} KCAS, gamma {gamma_deg:g} deg"
     agl = fdm["position/h-agl-ft"]
     if agl < p.h_min_agl_ft:
@@ -148,11 +174,15 @@ def trim(session: JSBSimSession, *, altitude_ft: float, airspeed_kts: float,
                           f"ground there, below the {p.name} ground-contact floor "
                           f"(envelope.h_min_agl_ft = {p.h_min_agl_ft:g} ft)")
     try:
-        with native_stdout_to_log() as said:
+        with native_stdout_to_log() as said, _jsbsim_log_to(said):
             fdm.do_trim(1)
+        failed = False
     except jsbsim.TrimFailureError:
-        raise TrimError(f"JSBSim cannot trim the {where}: "
-                        f"{_which_side(session, said, altitude_ft, airspeed_kts, gamma_deg)}") from None
+        failed = True
+    _check_mixture_held(session, mixture)
+    if failed:
+        cause = _which_side(session, said, altitude_ft, airspeed_kts, gamma_deg, da_ft, agl_ft)
+        raise TrimError(f"JSBSim cannot trim the {where}: {cause}")
     t = TrimPoint(
         aircraft=p.name, altitude_ft=float(altitude_ft), airspeed_kts=float(airspeed_kts),
         gamma_deg=float(gamma_deg),
@@ -165,81 +195,199 @@ def trim(session: JSBSimSession, *, altitude_ft: float, airspeed_kts: float,
         qdot_rad_s2=fdm["accelerations/qdot-rad_sec2"],
         aileron=fdm[p.aileron_cmd], rudder=fdm[p.rudder_cmd],
         psi_rad=math.remainder(fdm["attitude/psi-rad"], 2 * math.pi) % (2 * math.pi),
+        mixture=fdm[_MIXTURE_POS], density_altitude_ft=fdm["atmosphere/density-altitude"],
     )
     # A trim is only as good as its residuals: never hand on a silent bad trim.
     if (abs(t.udot_ft_s2) > _UDOT_TOL or abs(t.wdot_ft_s2) > _WDOT_TOL
             or abs(t.qdot_rad_s2) > _QDOT_TOL or not all(map(math.isfinite, t.x))):
         raise TrimError(f"JSBSim's trim of the {where} left residual accelerations "
                         f"udot {t.udot_ft_s2:.3g} ft/s^2, wdot {t.wdot_ft_s2:.3g} ft/s^2, "
-                        f"qdot {t.qdot_rad_s2:.3g} rad/s^2: {_which_side(session, [], altitude_ft, airspeed_kts, gamma_deg)}")
+                        f"qdot {t.qdot_rad_s2:.3g} rad/s^2: "
+                        f"{_which_side(session, [], altitude_ft, airspeed_kts, gamma_deg, da_ft, agl_ft)}")
     lo, hi = p.throttle_limits
-    if not lo <= t.throttle <= hi:
-        raise TrimError(f"the trim of the {where} needs throttle {t.throttle:.3f}, outside "
-                        f"[{lo:g}, {hi:g}]")
+    if t.throttle > hi:
+        raise TrimError(f"the trim of the {where} needs throttle {t.throttle:.3f}, above "
+                        f"throttle_max {hi:g}: power (the allowed throttle cannot balance the drag)")
+    if t.throttle < lo:
+        raise TrimError(f"the trim of the {where} needs throttle {t.throttle:.3f}, below "
+                        f"throttle_min {lo:g}: too steep a descent for idle power")
     return t
 
 
-_MASS = ("inertia/pointmass-weight-lbs", "inertia/pointmass-location-X-inches")
-_PROBE_ALTITUDE_FT = 500.0
+class _ListHandler(logging.Handler):
+    def __init__(self, sink: list[str]) -> None:
+        super().__init__(logging.DEBUG)
+        self.sink = sink
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.sink.append(record.getMessage())
 
 
-def _probe_trims(session: JSBSimSession, *, altitude_ft: float, airspeed_kts: float,
-                 gamma_deg: float, same_mass: bool) -> tuple[bool, float]:
-    """(does a fresh copy of the aircraft trim there, its default gross weight in lbs)."""
-    probe = JSBSimSession(session.profile)
-    weight = math.nan
+@contextmanager
+def _jsbsim_log_to(sink: list[str]) -> Iterator[None]:
+    """Also collect what JSBSim says through its logger: its trim names the axis it could not
+    trim there ("wdot doesn't appear to be trimmable"), not on stdout."""
+    h = _ListHandler(sink)
+    logger = logging.getLogger("autopilot.jsbsim")
+    logger.addHandler(h)
+    level = logger.level
+    if logger.getEffectiveLevel() > logging.INFO:
+        logger.setLevel(logging.INFO)
     try:
-        fdm = probe.fdm
-        if same_mass:
-            for prop in _MASS:
-                fdm[prop] = session.fdm[prop]
+        yield
+    finally:
+        logger.removeHandler(h)
+        logger.setLevel(level)
+
+
+def apply_mixture_schedule(session: JSBSimSession) -> float | None:
+    """Write the profile's scheduled mixture for the density altitude the session is at.
+
+    trim() calls it once; the run holds that mixture (over the few hundred feet of an
+    altitude step the best-power mixture moves by about 0.01). A loop that should follow the
+    schedule through large altitude changes may call it every N frames. Returns the mixture
+    written, or None when the profile has no [mixture] table.
+    """
+    sched = session.profile.mixture
+    if sched is None:
+        return None
+    m = sched.at(session.fdm["atmosphere/density-altitude"])
+    session.fdm[sched.command] = m
+    return m
+
+
+def _check_mixture_held(session: JSBSimSession, mixture: float | None) -> None:
+    """Refuse a schedule whose command the model itself drives (an FCS output, not an input)."""
+    if mixture is None:
+        return
+    p = session.profile
+    held = session.fdm[p.mixture.command]
+    if held != mixture:
+        raise ConfigError(f"{p.path}: mixture.command = {p.mixture.command!r}: not an input of JSBSim "
+                          f"model {p.model!r} (the model overwrote the scheduled {mixture:.3f} with "
+                          f"{held:.3f} during the trim)")
+
+
+_MIXTURE_CMD = "fcs/mixture-cmd-norm"
+_MIXTURE_POS = "fcs/mixture-pos-norm"
+
+
+def full_throttle_power_hp(session: JSBSimSession, *, altitude_ft: float, airspeed_kts: float,
+                           mixture: float | None = None, duration_s: float = 3.0,
+                           dt_s: float = 0.05) -> float:
+    """Engine power (propulsion/engine/power-hp) at full throttle, settled with the airframe held.
+
+    The airframe is put back at the point (level, at the calibrated airspeed) every step while
+    the engine's rpm and manifold lags run to their steady state, as in the linearisation.
+    mixture None keeps the model's own (the c172x's automatic mixture control); a number is
+    written to fcs/mixture-cmd-norm every step. Leaves the session untrimmed.
+    """
+    fdm = session.fdm
+    p = session.profile
+    cmd = p.mixture.command if p.mixture is not None else _MIXTURE_CMD
+
+    def at_point():
         fdm["ic/h-sl-ft"] = altitude_ft
         fdm["ic/vc-kts"] = airspeed_kts
-        fdm["ic/gamma-deg"] = gamma_deg
+        fdm["ic/gamma-deg"] = 0.0
+        fdm["ic/phi-deg"] = 0.0
+        fdm["ic/beta-deg"] = 0.0
+
+    with native_stdout_to_log():
+        at_point()
         fdm.run_ic()
-        weight = fdm["inertia/weight-lbs"]
         fdm["propulsion/set-running"] = -1
+        fdm.set_dt(dt_s)
+        try:
+            for _ in range(int(round(duration_s / dt_s))):
+                at_point()
+                fdm[p.throttle_cmd] = p.throttle_limits[1]
+                if mixture is not None:
+                    fdm[cmd] = mixture
+                fdm.run_ic()
+                fdm.run()
+        finally:
+            fdm.set_dt(session.dt_s)
+    return fdm["propulsion/engine/power-hp"]
+
+
+def best_power_mixture(session: JSBSimSession, *, altitude_ft: float,
+                       airspeed_kts: float) -> tuple[float, float]:
+    """The mixture of most full-throttle power at a point, and that power: (mixture, hp).
+
+    A sweep of 0.40-1.00 in steps of 0.05, refined in steps of 0.01 about the best. The
+    mixture returned is the one the engine ran (fcs/mixture-pos-norm): on a model that drives
+    its own mixture, the model's.
+    """
+    def hp(m):
+        power = full_throttle_power_hp(session, altitude_ft=altitude_ft, airspeed_kts=airspeed_kts,
+                                       mixture=m)
+        # The mixture the engine got: a model that drives its own (the c172x) ignores m.
+        return power, m, session.fdm[_MIXTURE_POS]
+    coarse = [round(1.0 - 0.05 * i, 2) for i in range(13)]
+    best = max((hp(m) for m in coarse), key=lambda r: r[0])
+    fine = [round(best[1] + 0.01 * k, 2) for k in range(-4, 5) if k and 0.0 <= best[1] + 0.01 * k <= 1.0]
+    best = max([best] + [hp(m) for m in fine], key=lambda r: r[0])
+    return best[2], best[0]
+
+
+def _trims_with_mixture(session: JSBSimSession, mixture: float, altitude_ft: float,
+                        airspeed_kts: float, gamma_deg: float) -> bool:
+    fdm = session.fdm
+    cmd = session.profile.mixture.command if session.profile.mixture is not None else _MIXTURE_CMD
+    fdm["ic/h-sl-ft"] = altitude_ft
+    fdm["ic/vc-kts"] = airspeed_kts
+    fdm["ic/gamma-deg"] = gamma_deg
+    fdm["ic/phi-deg"] = 0.0
+    fdm["ic/beta-deg"] = 0.0
+    fdm.run_ic()
+    fdm["propulsion/set-running"] = -1
+    fdm[cmd] = mixture
+    try:
         with native_stdout_to_log():
             fdm.do_trim(1)
-        return True, weight
     except jsbsim.TrimFailureError:
-        pass
-    finally:
-        probe.close()
-    return False, weight
+        return False
+    return fdm[cmd] == mixture
 
 
 def _which_side(session: JSBSimSession, said: list[str], altitude_ft: float,
-                airspeed_kts: float, gamma_deg: float = 0.0) -> str:
-    """Say which edge of the envelope a failed trim ran into.
+                airspeed_kts: float, gamma_deg: float, da_ft: float,
+                on_ground_agl_ft: float | None = None) -> str:
+    """Name the cause of a failed trim: lift, power or the mixture, or the ground (one line).
 
-    JSBSim names the axis it could not trim ("udot doesn't appear to be trimmable"). Any axis
-    but udot means lift or pitch cannot be balanced: too slow. udot means thrust cannot
-    balance drag and weight, and probe trims tell the causes apart, each changing one thing:
-    level flight (the climb angle), the model's own mass (a heavier point mass), then 500 ft
-    (the altitude, only asked from above 500 ft); none trimming means too fast.
+    JSBSim names the axis it could not trim ("udot doesn't appear to be trimmable"). wdot or
+    qdot mean lift or pitch cannot be balanced: the wing or the elevator runs out, too slow.
+    udot means thrust cannot balance drag plus the climb's weight component; then the engine
+    is asked what it makes at full throttle there with the mixture the trim used, and what the
+    best-power mixture would make. If the best-power mixture makes clearly more and trims the
+    point, the cause is the mixture; otherwise it is power, whatever makes the demand: speed,
+    altitude, a steep climb or a heavy aircraft. A point whose gear is on the ground (0 ft over
+    JSBSim's sea-level terrain) cannot be trimmed in the air at all. Leaves the session untrimmed (the caller
+    raises).
     """
+    if on_ground_agl_ft is not None:
+        p = session.profile
+        return (f"ground: the gear touches the ground at {on_ground_agl_ft:g} ft above it (JSBSim trims "
+                f"only in the air; the harness flies from h_min_agl_ft = {p.h_min_agl_ft:g} ft up)")
     axes = [m.group(1) for line in said if (m := re.search(r"(\w+) doesn't appear to be trimmable", line))]
     if axes and axes[0] != "udot":
-        return f"too slow ({axes[0]} cannot be trimmed: the wing or the elevator runs out before the stall)"
-    if gamma_deg > 0:
-        ok, _ = _probe_trims(session, altitude_ft=altitude_ft, airspeed_kts=airspeed_kts,
-                             gamma_deg=0.0, same_mass=True)
-        if ok:
-            return (f"too steep (gamma {gamma_deg:g} deg): full throttle cannot climb at "
-                    f"{airspeed_kts:g} KCAS there, though it holds level flight")
-    weight = session.fdm["inertia/weight-lbs"]
-    ok, default_weight = _probe_trims(session, altitude_ft=altitude_ft, airspeed_kts=airspeed_kts,
-                                      gamma_deg=gamma_deg, same_mass=False)
-    if ok and weight > default_weight + 1e-6:
-        return (f"too heavy ({weight:.0f} lbs against the model's {default_weight:.0f} lbs): full "
-                f"throttle cannot hold {airspeed_kts:g} KCAS there with the extra mass")
-    if altitude_ft > _PROBE_ALTITUDE_FT:
-        low_ok, _ = _probe_trims(session, altitude_ft=_PROBE_ALTITUDE_FT, airspeed_kts=airspeed_kts,
-                                 gamma_deg=gamma_deg, same_mass=True)
-        if low_ok:
-            return (f"too high ({altitude_ft:g} ft): full throttle cannot hold {airspeed_kts:g} KCAS "
-                    f"there, though it can at {_PROBE_ALTITUDE_FT:g} ft")
-        return (f"too fast ({airspeed_kts:g} KCAS): full throttle cannot balance the drag even at "
-                f"{_PROBE_ALTITUDE_FT:g} ft")
-    return f"too fast ({airspeed_kts:g} KCAS): full throttle cannot balance the drag at {altitude_ft:g} ft"
+        return (f"lift: too slow ({axes[0]} cannot be trimmed: the wing or the elevator runs out "
+                f"before the stall)")
+    fdm = session.fdm
+    p = session.profile
+    scheduled = p.mixture.at(da_ft) if p.mixture is not None else None
+    hp = full_throttle_power_hp(session, altitude_ft=altitude_ft, airspeed_kts=airspeed_kts,
+                                mixture=scheduled)
+    used = fdm[_MIXTURE_POS]
+    m_best, hp_best = best_power_mixture(session, altitude_ft=altitude_ft, airspeed_kts=airspeed_kts)
+    what = (f"full throttle makes {hp:.0f} hp at mixture {used:.2f} (density altitude {da_ft:,.0f} ft)")
+    if (hp_best > 1.05 * hp + 5.0 and abs(m_best - used) > 0.005
+            and _trims_with_mixture(session, m_best, altitude_ft, airspeed_kts, gamma_deg)):
+        return (f"mixture: {what}; the best-power mixture {m_best:.2f} makes {hp_best:.0f} hp and trims "
+                f"here (lean the engine: [mixture] in {p.path.name})")
+    weight_lbs = fdm["inertia/weight-lbs"]
+    best = (f"; even the best-power mixture {m_best:.2f} makes only {hp_best:.0f} hp"
+            if hp_best > 1.05 * hp + 5.0 else "")
+    return (f"power: {what}{best}, too little to balance the drag at {airspeed_kts:g} KCAS, "
+            f"gamma {gamma_deg:g} deg, {weight_lbs:,.0f} lb")
