@@ -387,14 +387,14 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None) 
                 if mode != m:
                     mode_changes.append((k, mode))
             if sensors is None:
-                out = step(u, w, q, th, h, vt, hr, vr)
+                out = step(u, w, q, th, h, vt, hr, vr, hds)
             else:
                 truth[0] = u; truth[1] = w; truth[2] = q; truth[3] = th; truth[4] = h
                 z = sensors.measure(truth)
                 if est is None:
                     # Raw measurements: u, w from the measured airspeed at the trim's alpha.
                     zq, zth, zvt, zh = z.tolist()
-                    out = step(zvt * ca, zvt * sa, zq, zth, zh, zvt, hr, vr)
+                    out = step(zvt * ca, zvt * sa, zq, zth, zh, zvt, hr, vr, hds)
                     mrow = (zq, zth, zvt, zh)
                 else:
                     try:
@@ -403,7 +403,7 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None) 
                         terminated = f"estimator failure: {exc}"
                         break
                     vth = math.hypot(xh[0], xh[1])
-                    out = step(xh[0], xh[1], xh[2], xh[3], xh[4], vth, hr, vr)
+                    out = step(xh[0], xh[1], xh[2], xh[3], xh[4], vth, hr, vr, hds)
                     mrow = tuple(z.tolist())
                     inn = est.innovation.tolist()
                     erow = (xh[0], xh[1], xh[2], xh[3], xh[4], vth, est.adaptive_factor,

@@ -133,6 +133,8 @@ _SCHEMA = Table({
         "protection_band_kts": Field(float, required=False, default=5.0, positive=True),
         "lead_max_ft": Field(float, required=False, default=100.0, positive=True,
                              doc="power-limited: the shaped altitude waits this far ahead"),
+        "capture_tau_s": Field(float, required=False, default=3.0, positive=True, hi=60.0,
+                               doc="the capture's final exponential approach, time constant"),
     }, required=False),
     "fpid_lqr": Table({"altitude": _GAINS, "airspeed": _GAINS}),
     "fpid": Table({"altitude": _GAINS, "airspeed": _GAINS}),
@@ -193,6 +195,7 @@ class ShapingLimits:
     vc_max_kts: float = 125.0
     protection_band_kts: float = 5.0
     lead_max_ft: float = 100.0
+    capture_tau_s: float = 3.0
 
 
 @dataclass(frozen=True)

@@ -127,6 +127,12 @@ _SCHEMA = Table({
         "pointmass_lbs": Field(float, required=False, default=0.0, lo=0.0, hi=1000.0),
         "pointmass_x_in": Field(float, required=False, default=0.0, lo=-200.0, hi=200.0),
     }, required=False),
+    "engage": Table({
+        "altitude_ft": Field(float, doc="where the aircraft flies when the autopilot engages"),
+        "airspeed_kts": Field(float, doc="calibrated airspeed at engagement, knots"),
+        "climb_fpm": Field(float, required=False, default=0.0, lo=-2000.0, hi=2000.0,
+                           doc="its steady climb (negative: descent) at engagement, ft/min"),
+    }, required=False),
     "lateral": Table({
         "mode": Field(str, required=False, default="hold", choices=("hold", "free"),
                       doc="hold: the harness holds wings level and heading; free: hands off"),
@@ -200,6 +206,7 @@ class Scenario:
     lateral_mode: str = "hold"
     heading_deg: float | None = None
     shaping: str = "autopilot"
+    engage: dict = field(default_factory=dict)
 
     @property
     def frames(self) -> int:
@@ -318,6 +325,7 @@ def scenario_from_dict(doc: Mapping[str, Any], *, source: str, text: str = "") -
         initial=dict(d.get("initial", {})),
         mass=dict(d.get("mass", {})), atmosphere=dict(d.get("atmosphere", {})),
         lateral_mode=lat.get("mode", "hold"), heading_deg=heading, shaping=sc["shaping"],
+        engage=dict(d.get("engage", {})),
     )
 
 

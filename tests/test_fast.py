@@ -163,5 +163,8 @@ def test_kernel_non_finite_input_gives_non_finite_command():
     out = ap.step(t.u_fps, t.w_fps, 0.0, t.theta_rad, float("nan"), t.vt_fps, t.h_ft, t.vt_fps)
     assert out[0] != out[0]   # the loop ends such a run as "non-finite command"
     ref = fast.reference(fast.dual_step)(ap._st.copy(), ap._pa, ap._tab, t.u_fps, t.w_fps, 0.0,
-                                         t.theta_rad, float("nan"), t.vt_fps, t.h_ft, t.vt_fps)
+                                         t.theta_rad, float("nan"), t.vt_fps, t.h_ft, t.vt_fps, 0.0)
     assert ref[0] != ref[0]
+    # A non-finite shaped climb rate too (issue 10's feedforward).
+    out = ap.step(t.u_fps, t.w_fps, 0.0, t.theta_rad, t.h_ft, t.vt_fps, t.h_ft, t.vt_fps, float("nan"))
+    assert out[0] != out[0]

@@ -8,8 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from autopilot.controllers.shaping import (ACCEL, CAPTURE_FRACTION, G_FPS2, Mode, Shaper,
-                                           limit_step, shape_step)
+from autopilot.controllers.shaping import (ACCEL, CAPTURE_FRACTION, G_FPS2, HOLD_FT, Mode,
+                                           Shaper, limit_step, shape_step)
 from autopilot.errors import ConfigError
 from autopilot.loop import run_scenario
 from autopilot.profile import load_profile
@@ -48,9 +48,18 @@ def test_reference_climbs_at_the_selected_speed_and_captures_at_the_acceleration
     seen = [Mode(int(m)) for m in mode[np.r_[True, np.diff(mode) != 0]]]
     if abs(change) >= 100:
         assert seen == [Mode.CLIMB if change > 0 else Mode.DESCENT, Mode.CAPTURE, Mode.HOLD]
-        # Time-optimal: accelerate, cruise, decelerate: |change| / vs + vs / a in all.
+        # Accelerate (vs / a, over vs^2 / 2a), cruise, then the exponential approach from
+        # vs tau out to HOLD_FT: |change| / vs + vs / 2a - tau + tau ln(vs tau / HOLD_FT), give
+        # or take the acceleration limit's rounding of the approach's start (< vs / 2a).
+        vs, tau = 500 / 60, PROFILE.shaping.capture_tau_s
         t_on = np.flatnonzero(mode == Mode.HOLD)[0] * DT
-        assert t_on == pytest.approx(abs(change) / (500 / 60) + (500 / 60) / a, abs=0.05)
+        bound = abs(change) / vs + vs / (2 * a) - tau + tau * math.log(vs * tau / HOLD_FT)
+        assert abs(t_on - bound) < vs / (2 * a)
+        # The capture's last part is the exponential approach: each frame's rate is the
+        # distance left at the frame before over tau.
+        k = np.flatnonzero((mode[1:] == Mode.CAPTURE) & (np.abs(5000.0 + change - h[:-1]) < vs * tau / 2)) + 1
+        assert k.size > 500
+        np.testing.assert_allclose(hd[k], (5000.0 + change - h[k - 1]) / tau, rtol=1e-12, atol=1e-12)
 
 
 def test_speed_protection_gives_way_in_vertical_speed():

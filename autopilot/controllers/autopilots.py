@@ -111,13 +111,14 @@ class _Base:
                       self._tab)
             pid._pa[fast.TAB_ROW] = float(row)
 
-    def step(self, u, w, q, theta, h, vt, h_ref, vt_ref):
-        return self._kernel(self._st, self._pa, self._tab, u, w, q, theta, h, vt, h_ref, vt_ref)
+    def step(self, u, w, q, theta, h, vt, h_ref, vt_ref, hdot_ref=0.0):
+        return self._kernel(self._st, self._pa, self._tab, u, w, q, theta, h, vt, h_ref, vt_ref,
+                            hdot_ref)
 
-    def step_reference(self, u, w, q, theta, h, vt, h_ref, vt_ref):
+    def step_reference(self, u, w, q, theta, h, vt, h_ref, vt_ref, hdot_ref=0.0):
         """`step` as plain Python, the same source, on the same state."""
         return fast.reference(self._kernel)(self._st, self._pa, self._tab, u, w, q, theta, h,
-                                            vt, h_ref, vt_ref)
+                                            vt, h_ref, vt_ref, hdot_ref)
 
 
 def _feedforward(model: LongitudinalModel) -> np.ndarray:
@@ -233,11 +234,11 @@ class JSBSimAltitudeHold(_Base):
         self.terrain_ft = fdm["position/h-sl-ft"] - fdm["position/h-agl-ft"]
         fdm["ap/altitude_hold"] = 1.0
 
-    def step(self, u, w, q, theta, h, vt, h_ref, vt_ref):
+    def step(self, u, w, q, theta, h, vt, h_ref, vt_ref, hdot_ref=0.0):
         self.fdm["ap/altitude_setpoint"] = h_ref - self.terrain_ft
         return self._kernel(self._st, self._pa, self._tab, vt, vt_ref)
 
-    def step_reference(self, u, w, q, theta, h, vt, h_ref, vt_ref):
+    def step_reference(self, u, w, q, theta, h, vt, h_ref, vt_ref, hdot_ref=0.0):
         self.fdm["ap/altitude_setpoint"] = h_ref - self.terrain_ft
         return fast.reference(self._kernel)(self._st, self._pa, self._tab, vt, vt_ref)
 

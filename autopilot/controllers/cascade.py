@@ -39,17 +39,19 @@ N_STATE = 5
 
 
 @njit(cache=True)
-def cascade_step(st, pa, u, w, q, theta, h, vt, h_ref, vt_ref):
+def cascade_step(st, pa, u, w, q, theta, h, vt, h_ref, vt_ref, hdot_ref):
     """One frame of cascade-pid: returns (elevator, throttle, 6 gains).
 
-    st : (N_STATE,) float64, updated in place; pa : (N_PARAMS,) float64.
+    st : (N_STATE,) float64, updated in place; pa : (N_PARAMS,) float64. hdot_ref (ft/s),
+    the shaped reference's climb rate (0 for a raw reference), is fed forward into the
+    vertical-speed demand.
     """
-    s = u + w + q + theta + h + vt + h_ref + vt_ref
+    s = u + w + q + theta + h + vt + h_ref + vt_ref + hdot_ref
     if s - s != 0.0:
         return (np.nan, np.nan, pa[H_KP], pa[VS_KI], pa[VS_KP], pa[SPD_KP], pa[SPD_KI], 0.0)
     dt = pa[DT]
     hdot = u * math.sin(theta) - w * math.cos(theta)
-    vs_dem = pa[H_KP] * (h_ref - h)
+    vs_dem = pa[H_KP] * (h_ref - h) + hdot_ref
     if vs_dem > pa[VS_MAX]:
         vs_dem = pa[VS_MAX]
     elif vs_dem < -pa[VS_MAX]:
@@ -129,8 +131,9 @@ class CascadePID:
         self._pa = pa
         self._st = np.zeros(N_STATE)
 
-    def step(self, u, w, q, theta, h, vt, h_ref, vt_ref):
-        return cascade_step(self._st, self._pa, u, w, q, theta, h, vt, h_ref, vt_ref)
+    def step(self, u, w, q, theta, h, vt, h_ref, vt_ref, hdot_ref=0.0):
+        return cascade_step(self._st, self._pa, u, w, q, theta, h, vt, h_ref, vt_ref, hdot_ref)
 
-    def step_reference(self, u, w, q, theta, h, vt, h_ref, vt_ref):
-        return cascade_step.py_func(self._st, self._pa, u, w, q, theta, h, vt, h_ref, vt_ref)
+    def step_reference(self, u, w, q, theta, h, vt, h_ref, vt_ref, hdot_ref=0.0):
+        return cascade_step.py_func(self._st, self._pa, u, w, q, theta, h, vt, h_ref, vt_ref,
+                                    hdot_ref)

@@ -224,12 +224,17 @@ def _clip_flag(x, lo, hi):
 
 
 @njit(cache=True)
-def dual_step(st, pa, tab, u, w, q, theta, h, vt, h_ref, vt_ref):
+def dual_step(st, pa, tab, u, w, q, theta, h, vt, h_ref, vt_ref, hdot_ref):
     """fpid-lqr / pid-lqr, one frame (autopilots.py's docstring): returns (elevator about
-    trim, throttle, alt kp ki kd, spd kp ki kd). A non-finite input gives a NaN elevator."""
+    trim, throttle, alt kp ki kd, spd kp ki kd). A non-finite input gives a NaN elevator.
+
+    hdot_ref (ft/s) is the shaped reference's climb rate (0 for a raw reference): the error
+    rate the altitude loop sees is hdot_ref - h', and the flight-path offset it asks of the
+    LQR gains the feedforward hdot_ref / V at the trim's airspeed (issue 10)."""
     hdot = u * np.sin(theta) - w * np.cos(theta)
-    dga = pid_step(st, ALT_S, pa, ALT_P, tab, h_ref - h, -hdot, True,
+    dga = pid_step(st, ALT_S, pa, ALT_P, tab, h_ref - h, hdot_ref - hdot, True,
                    int(pa[D_ALT_SIGN]) * int(st[D_EL_SAT]))
+    dga += hdot_ref / np.sqrt(pa[D_U0] * pa[D_U0] + pa[D_W0] * pa[D_W0])
     # The airspeed demand moves toward the reference at a limited rate (TECS limits its
     # demands the same way): a stepped demand would make the LQR dive for speed.
     vr = st[D_VT_DEM]
@@ -263,10 +268,12 @@ def dual_step(st, pa, tab, u, w, q, theta, h, vt, h_ref, vt_ref):
 
 
 @njit(cache=True)
-def direct_step(st, pa, tab, u, w, q, theta, h, vt, h_ref, vt_ref):
-    """fpid / pid, one frame: the loops straight to the actuators; returns as `dual_step`."""
+def direct_step(st, pa, tab, u, w, q, theta, h, vt, h_ref, vt_ref, hdot_ref):
+    """fpid / pid, one frame: the loops straight to the actuators; returns as `dual_step`.
+    The altitude error's rate is hdot_ref - h' (no feedforward: the paper's structure has
+    no flight-path variable to give it to)."""
     hdot = u * np.sin(theta) - w * np.cos(theta)
-    a = pid_step(st, ALT_S, pa, ALT_P, tab, h_ref - h, -hdot, True, 0)
+    a = pid_step(st, ALT_S, pa, ALT_P, tab, h_ref - h, hdot_ref - hdot, True, 0)
     b = pid_step(st, SPD_S, pa, SPD_P, tab, vt_ref - vt, 0.0, False, 0)
     if a != a or b != b:
         return (np.nan, np.nan, st[ALT_S + KP], st[ALT_S + KI], st[ALT_S + KD],

@@ -11,9 +11,11 @@ comparison stays fair:
                   hd_des = sign(e) min(vs_limit, sqrt(2 a |e|)),  e = h_target - h_s,
               by at most a dt per frame, and h_s integrates it. That is the time-optimal
               profile with |h_s''| <= a: a climb (or descent) at the selected vertical speed,
-              then a capture at constant vertical deceleration a that lands exactly on the
-              target (in discrete time: the braking rate solves |e| = v^2/2a + v dt/2, and
-              the last frame's rate is e/dt). a = CAPTURE_FRACTION x nz_increment_max_g x g: the reference's own
+              then a capture at constant vertical deceleration a, ending in an exponential
+              approach hd = e / capture_tau_s (it starts vs x tau from the target: 25 ft at
+              500 fpm with tau = 3 s, where GA autopilots start at about |VS|/5 = 100 ft; the
+              tighter capture keeps a 100 ft step's settling under 20 s). In discrete time the
+              braking rate solves |e| = v^2/2a + v dt/2. a = CAPTURE_FRACTION x nz_increment_max_g x g: the reference's own
               vertical acceleration leaves headroom below the normal-acceleration limit for
               the controller's tracking transient.
     speed     the airspeed demand moves toward its target at airspeed_accel_max_fps2.
@@ -44,12 +46,15 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["Mode", "Shaper", "shape_step", "limit_step", "CAPTURE_FRACTION", "G_FPS2"]
+__all__ = ["Mode", "Shaper", "shape_step", "limit_step", "CAPTURE_FRACTION", "G_FPS2", "HOLD_FT"]
 
 G_FPS2 = 32.174
 #: The shaped reference's vertical acceleration as a fraction of the profile's
 #: normal-acceleration increment limit: the rest is the tracking transient's headroom.
 CAPTURE_FRACTION = 0.7
+#: Within this distance (ft) of its target, at a rate below one frame's acceleration, the
+#: shaped altitude is put on the target and the mode is HOLD.
+HOLD_FT = 0.05
 
 
 class Mode(enum.IntEnum):
@@ -65,8 +70,8 @@ class Mode(enum.IntEnum):
 
 # Parameter slots.
 (ACCEL, CLIMB_MAX, SINK_MAX, V_STEP, DT, VC_MIN, VC_MAX, BAND, THR_MIN, THR_MAX,
- EL_STEP, THR_STEP, LEAD) = range(13)
-P_SLOTS = 13
+ EL_STEP, THR_STEP, LEAD, TAU) = range(14)
+P_SLOTS = 14
 # State slots.
 (H_S, HD_S, V_S, MODE, EL_PREV, THR_PREV, PROTECT) = range(7)
 S_SLOTS = 7
@@ -108,10 +113,12 @@ def shape_step(st, pa, h_target, vs_fps, vt_target, vc_kts, h_ft):
     up *= prot if e > 0.0 else 1.0
     down *= prot if e < 0.0 else 1.0
     # The fastest rate from which a deceleration of a per frame still stops on the target
-    # (discrete time: |e| = v^2 / 2a + v dt / 2), and the rate that lands on it this frame.
+    # (discrete time: |e| = v^2 / 2a + v dt / 2), and the final approach |e| / tau (an
+    # exponential capture: a lagging aircraft's error decays with it instead of overshooting
+    # the corner of a constant-deceleration stop).
     half = 0.5 * a * dt
     brake = math.sqrt(half * half + 2.0 * a * abs(e)) - half
-    land = abs(e) / dt
+    land = abs(e) / max(pa[TAU], dt)
     limit = up if e > 0.0 else down
     if e > 0.0:
         want = min(up, brake, land)
@@ -128,11 +135,13 @@ def shape_step(st, pa, h_target, vs_fps, vt_target, vc_kts, h_ft):
     else:
         hd = want
     h = st[H_S] + hd * dt
-    if abs(h_target - h) <= 1e-9 * max(1.0, abs(h_target)) and abs(hd) <= dv:
-        # Landed on the target: hold it (the next frame's rate is zero, a step of at most dv).
+    if abs(h_target - h) <= HOLD_FT and abs(hd) <= dv:
+        # On the target: hold it (the last HOLD_FT of the exponential approach is a step of
+        # the reference too small to fly; the rate's last step is at most dv).
         h = h_target
+        hd = 0.0
         mode = _MODE_HOLD
-    elif brake < limit and hd * e > 0.0 and abs(hd) < abs(st[HD_S]):
+    elif min(brake, land) < limit and hd * e > 0.0 and abs(hd) < abs(st[HD_S]):
         mode = _MODE_CAPTURE
     elif hd > 0.0:
         mode = _MODE_CLIMB
@@ -205,6 +214,7 @@ class Shaper:
         pa[EL_STEP] = g.elevator_rate_max_per_s * dt
         pa[THR_STEP] = g.throttle_rate_max_per_s * dt
         pa[LEAD] = g.lead_max_ft / 2.0
+        pa[TAU] = g.capture_tau_s
         st = np.zeros(S_SLOTS)
         st[H_S] = h_ft
         st[HD_S] = hdot_fps

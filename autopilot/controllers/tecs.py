@@ -300,8 +300,11 @@ class TECS:
     def underspeed(self) -> bool:
         return bool(self._st[UNDERSPEED])
 
-    def step(self, u, w, q, theta, h, vt, h_ref, vt_ref):
+    def step(self, u, w, q, theta, h, vt, h_ref, vt_ref, hdot_ref=0.0):
+        # hdot_ref is not used: TECS forms its own height-rate demand from the height demand
+        # (its second-order demand filter), as ArduPilot and PX4 do; a shaped reference is
+        # smooth enough for it to follow.
         return tecs_step(self._st, self._pa, u, w, q, theta, h, vt, h_ref, vt_ref)
 
-    def step_reference(self, u, w, q, theta, h, vt, h_ref, vt_ref):
+    def step_reference(self, u, w, q, theta, h, vt, h_ref, vt_ref, hdot_ref=0.0):
         return tecs_step.py_func(self._st, self._pa, u, w, q, theta, h, vt, h_ref, vt_ref)
