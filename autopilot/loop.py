@@ -13,9 +13,10 @@ import numpy as np
 
 from autopilot.controllers.autopilots import GAIN_FIELDS, JSBSimAltitudeHold, build_autopilot
 from autopilot.controllers.lateral import LateralHold
+from autopilot.controllers.engage import engage
 from autopilot.controllers.shaping import Mode, Shaper
 from autopilot.design import LINEARISABLE, design_report
-from autopilot.errors import EstimatorError, interruption
+from autopilot.errors import ConfigError, EstimatorError, interruption
 from autopilot.log import RunLogWriter
 from autopilot.metrics import FlightWarning, FlownEnvelope, RunMetrics
 from autopilot.plant.lateral import LateralModel, linearise_lateral
@@ -228,11 +229,42 @@ def prepare(s: Scenario, *, cache=None) -> tuple[AircraftProfile, TrimPoint, Lon
         lin = linearised(profile, t0, rate_hz=s.rate_hz, mass=s.mass,
                          configure=lambda probe: _configure(probe, s), cache=cache)
         model, lateral = lin.longitudinal, lin.lateral
+        session.engage_trim = _engage_trim(session, s, profile, t0) if s.engage else None
         _turbulence(session, s)
     except BaseException:
         session.close()
         raise
     return profile, t0, model, lateral, session
+
+
+def _engage_trim(session: JSBSimSession, s: Scenario, profile: AircraftProfile,
+                 t0: TrimPoint) -> TrimPoint:
+    """Re-trim the flown session at the scenario's [engage] point (issue 10's bumpless
+    engagement): the autopilot, designed at t0, takes over the aircraft in that steady flight.
+
+    The pitch trim is put back to t0's, the elevator command carrying the difference, so the
+    aircraft flies on as trimmed and the autopilot's elevator stays about its design trim.
+    """
+    from autopilot.errors import TrimError
+    from autopilot.plant.trim import check_operating_point
+
+    e = s.engage
+    fdm = session.fdm
+    fdm["ic/h-sl-ft"] = e["altitude_ft"]
+    fdm["ic/vc-kts"] = e["airspeed_kts"]
+    vt = fdm["ic/vt-fps"]
+    gamma = math.degrees(math.asin(max(-1.0, min(1.0, e["climb_fpm"] / 60.0 / vt)))) if vt > 0 else 0.0
+    check_operating_point(profile, altitude_ft=e["altitude_ft"], airspeed_kts=e["airspeed_kts"],
+                          gamma_deg=gamma, source=s.source, prefix="engage.")
+    try:
+        te = trim(session, altitude_ft=e["altitude_ft"], airspeed_kts=e["airspeed_kts"], gamma_deg=gamma)
+    except TrimError as exc:
+        raise ConfigError(f"{s.source}: engage.altitude_ft = {e['altitude_ft']!r}, "
+                          f"engage.airspeed_kts = {e['airspeed_kts']!r}, engage.climb_fpm = "
+                          f"{e['climb_fpm']!r}: the aircraft cannot fly steadily there ({exc})") from None
+    fdm[profile.pitch_trim_cmd] = t0.elevator
+    fdm[profile.elevator_cmd] = te.elevator - t0.elevator
+    return te
 
 
 def default_log_path(s: Scenario, controller: str) -> Path:
@@ -277,18 +309,21 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None) 
     if isinstance(ap, JSBSimAltitudeHold):
         session.check_properties(ap.PROPERTIES, source=f"{profile.path}: jsbsim-ap")
         ap.attach(fdm)
+    te = getattr(session, "engage_trim", None)
+    start = te if te is not None else t0      # the steady flight the run starts in
+    el0 = start.elevator - t0.elevator         # its elevator, about the design trim's
     hold = None
     if s.lateral_mode == "hold":
         if lateral is None:
             raise ValueError("_fly: the lateral hold needs the lateral model from prepare()")
-        heading = t0.psi_rad if s.heading_deg is None else math.radians(s.heading_deg)
-        hold = LateralHold(profile, lateral, dt=dt, heading_rad=heading)
+        heading = start.psi_rad if s.heading_deg is None else math.radians(s.heading_deg)
+        hold = LateralHold(profile, lateral, dt=dt, heading_rad=heading, trim=start)
     if s.initial:
-        x = list(t0.x)
+        x = list(start.x)
         x[0] += s.initial.get("du_fps", 0.0)
         x[2] += s.initial.get("dq_rad_s", 0.0)
         x[3] += s.initial.get("dtheta_rad", 0.0)
-        set_state(fdm, x, psi_rad=t0.psi_rad)
+        set_state(fdm, x, psi_rad=start.psi_rad)
         fdm.run_ic()
     h_ref, v_ref = reference_schedule(s, t0, n, dt)
     shaper = None
@@ -296,11 +331,22 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None) 
         vs_sel = vs_schedule(s, profile, n, dt)
         shaper = Shaper(profile, dt=dt, h_ft=fdm["position/h-sl-ft"],
                         hdot_fps=fdm["velocities/h-dot-fps"], vt_fps=fdm["velocities/vt-fps"],
-                        elevator=0.0, throttle=t0.throttle)
+                        elevator=el0, throttle=start.throttle)
         shape = shaper.shape
         limit = shaper.limit
     mode = float(Mode.NONE)
     hds = 0.0
+    engage_miss = None
+    if te is not None:
+        # Bumpless: the integrators take the values that make the first frame command what
+        # the aircraft is flying with (autopilot/controllers/engage.py).
+        x0 = (fdm["velocities/u-fps"], fdm["velocities/w-fps"], fdm["velocities/q-rad_sec"],
+              fdm["attitude/theta-rad"], fdm["position/h-sl-ft"], fdm["velocities/vt-fps"])
+        refs = ((x0[4], x0[5], fdm["velocities/h-dot-fps"]) if shaper is not None
+                else (h_ref[0], v_ref[0], 0.0))
+        if hasattr(ap, "start_at"):
+            ap.start_at(x0[5])
+        engage_miss = engage(ap, x0 + refs, el0, te.throttle)
     mode_changes: list[tuple[int, float]] = []
     el_hold = _input_schedule(s, "elevator", n, dt)
     thr_hold = _input_schedule(s, "throttle", n, dt)
@@ -321,8 +367,8 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None) 
     set_ail = session.node(profile.aileron_cmd).set_double_value
     set_rud = session.node(profile.rudder_cmd).set_double_value
     lat_step = hold.step if hold is not None else None
-    ail = t0.aileron
-    rud = t0.rudder
+    ail = start.aileron
+    rud = start.rudder
     ap_el = session.node("ap/elevator_cmd").get_double_value if isinstance(ap, JSBSimAltitudeHold) else None
     set_wind = session.node("atmosphere/wind-down-fps").set_double_value if gust else None
     alpha_max = math.radians(profile.alpha_max_deg)
@@ -348,11 +394,11 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None) 
         if est is not None:
             topics[ESTIMATE_TOPIC] = ESTIMATE_FIELDS
         writer = RunLogWriter(path, topics=topics, metadata=_metadata(s),
-                              attachments=_attachments(s, profile, t0, model, ap, hold, lateral))
+                              attachments=_attachments(s, profile, t0, model, ap, hold, lateral, te))
     terminated = None
     k = 0
     truth = np.zeros(5)
-    u_applied = np.array([0.0, thr0])
+    u_applied = np.array([el0, start.throttle])
     meas_rows: list[tuple] = []
     est_rows: list[tuple] = []
     try:
@@ -506,7 +552,7 @@ def _metadata(s: Scenario) -> dict[str, str]:
             "scenario_doc": json.dumps(s.doc, sort_keys=True, default=str)}
 
 
-def _attachments(s, profile, t0, model, ap, hold, lateral) -> dict[str, Any]:
+def _attachments(s, profile, t0, model, ap, hold, lateral, te=None) -> dict[str, Any]:
     out = {"scenario.toml": s.text, "profile.toml": profile.text, "trim.json": t0.as_dict(),
            "model.json": model.as_dict()}
     design = getattr(ap, "design", None)
@@ -517,6 +563,8 @@ def _attachments(s, profile, t0, model, ap, hold, lateral) -> dict[str, Any]:
         out["design.json"] = design_report(profile, model, ap, dt=1.0 / s.rate_hz).as_dict()
     if lateral is not None:
         out["lateral_model.json"] = lateral.as_dict()
+    if s.engage:
+        out["engage.json"] = {"engage": dict(s.engage), "trim": te.as_dict() if te is not None else None}
     if hold is not None:
         out["lateral.json"] = {**hold.design.as_dict(), "heading_rad": hold.heading_rad,
                                "heading_kp": profile.lateral.heading_kp,

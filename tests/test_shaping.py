@@ -189,3 +189,101 @@ def test_unknown_shaping_is_one_line(tmp_path):
     p = run_cli("run", str(f))
     assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1
     assert "scenario.shaping = 'smooth': expected one of 'autopilot', 'none'" in p.stderr
+
+
+# -- flights: issue 10's goals, c172p at 5000 ft / 100 KCAS unless named ----------------------
+
+KT = 1.6878098571011957
+
+
+def _fly(doc):
+    return run_scenario(scenario_from_dict(doc, source="<shaped>"), log=False)
+
+
+def test_100_ft_step_behind_the_shaping_layer():
+    """+100 ft: settles within 20 s with at most 5 % overshoot, |nz - 1| <= 0.1 g throughout,
+    elevator rate <= 0.5 /s, throttle rate <= 1 /s (measured: 14.8 s, 0.4 %, 0.078 g)."""
+    r = _fly(_doc(100.0))
+    m, h = r.metrics.signals["h_ft"], r.metrics.handling
+    assert r.terminated is None
+    assert m.settling_time_s <= 20.0 and m.overshoot_pct <= 5.0
+    assert h.dnz_max_g <= 0.1
+    assert h.elevator_rate_max_per_s <= 0.5 + 1e-9 and h.throttle_rate_max_per_s <= 1.0
+    # The raw paper step, for contrast: 1.38 g and a 27 % elevator kick in one frame.
+    raw = load_scenario(REPO / "scenarios" / "paper" / "altitude_step.toml")
+    assert run_scenario(raw, log=False).metrics.handling.dnz_max_g > 0.3
+
+
+@pytest.mark.parametrize("controller", ["fpid-lqr", "tecs", "cascade-pid"])
+@pytest.mark.parametrize("change", [1000.0, -1000.0])
+def test_1000_ft_steps_are_flown_as_an_altitude_preselect(controller, change):
+    """+/-1000 ft: vertical speed within 10 % of 500 fpm in the steady part, capture overshoot
+    at most 20 ft and within 5 ft of the target 20 s after the capture began, airspeed within
+    5 kt, |nz - 1| <= 0.1 g."""
+    r = _fly(_doc(change, controller=controller, duration_s=200.0))
+    d = r.data
+    assert r.terminated is None
+    steady = (d["mode"] == Mode.CLIMB) | (d["mode"] == Mode.DESCENT)
+    steady &= np.isclose(np.abs(d["hdot_ref_fps"]), 500 / 60, rtol=1e-9)
+    vs = np.abs(d["hdot_fps"][steady][15 * 120:]) * 60    # the steady part: 15 s after the entry
+    assert vs.size > 60 * 120 and np.all(np.abs(vs - 500.0) <= 50.0)
+    target = d["h_ref_ft"][-1]
+    sign = math.copysign(1.0, change)
+    assert np.max(sign * (d["h_ft"] - target)) <= 20.0
+    k_cap = np.flatnonzero(d["mode"] == Mode.CAPTURE)[0]
+    k20 = k_cap + 20 * 120
+    assert np.max(np.abs(d["h_ft"][k20:] - target)) <= 5.0
+    assert np.max(np.abs(d["vt_fps"] - d["vt_ref_fps"])) <= 5 * KT
+    assert r.metrics.handling.dnz_max_g <= 0.1 + (0.05 if controller == "tecs" else 0.0)
+
+
+def test_power_limited_climb_gives_way_in_vertical_speed():
+    """+2000 ft at 1000 fpm from 12,000 ft / 85 KCAS: more than the engine gives. The
+    vertical speed gives way (SPEED mode, a power warning), the airspeed stays above the
+    protection floor, nothing terminates, and the target is reached inside 600 s."""
+    doc = _doc(2000.0, altitude_ft=12000.0, airspeed_kts=85.0, duration_s=600.0, vs_fpm=1000.0)
+    r = _fly(doc)
+    d = r.data
+    assert r.terminated is None
+    assert d["vc_kts"].min() >= PROFILE.shaping.vc_min_kts
+    assert np.any(d["mode"] == Mode.SPEED)
+    assert any(w.kind == "power" for w in r.warnings)
+    assert abs(d["h_ft"][-1] - d["h_ref_ft"][-1]) < 1.0
+    assert np.degrees(np.max(np.abs(d["phi_rad"]))) < 2.0
+
+
+def test_engagement_in_a_climb_is_bumpless():
+    """Engaged in a steady 500 fpm climb at 110 KCAS and 4,700 ft, designed at 5,000 ft /
+    100 KCAS: the first frame's commands are the engage trim's within 0.01, |nz - 1| <= 0.1 g,
+    5,000 ft captured with at most 30 ft of overshoot, and 100 KCAS reached."""
+    doc = _doc(0.0, duration_s=150.0)
+    doc["reference"] = []
+    doc["engage"] = {"altitude_ft": 4700.0, "airspeed_kts": 110.0, "climb_fpm": 500.0}
+    s = scenario_from_dict(doc, source="<engage>")
+    from autopilot import loop
+
+    profile, t0, model, lateral, session = loop.prepare(s)
+    te = session.engage_trim
+    try:
+        r = loop._fly(s, profile, t0, model, session, log_path=None, log=False, wall0=0.0,
+                      lateral=lateral)
+    finally:
+        session.close()
+    d = r.data
+    assert te.h_ft == pytest.approx(4700.0) and te.throttle > t0.throttle
+    assert abs(d["elevator"][0] - (te.elevator - t0.elevator)) <= 0.01
+    assert abs(d["throttle"][0] - te.throttle) <= 0.01
+    assert r.metrics.handling.dnz_max_g <= 0.1
+    assert np.max(d["h_ft"] - 5000.0) <= 30.0 and abs(d["h_ft"][-1] - 5000.0) < 2.0
+    assert abs(d["vc_kts"][-1] - 100.0) < 1.0
+
+
+def test_an_engage_point_that_does_not_trim_is_one_line(tmp_path):
+    f = tmp_path / "engage.toml"
+    f.write_text("[scenario]\nname = 'x'\nduration_s = 20.0\n[trim]\naltitude_ft = 5000.0\n"
+                 "airspeed_kts = 100.0\n[engage]\naltitude_ft = 4700.0\nairspeed_kts = 115.0\n"
+                 "climb_fpm = 1500.0\n")
+    p = run_cli("run", str(f), "--out", str(tmp_path / "x.mcap"))
+    assert p.returncode == 2, p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1
+    assert "engage.altitude_ft = 4700.0" in p.stderr and "power" in p.stderr

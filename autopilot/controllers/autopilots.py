@@ -142,6 +142,10 @@ class DualLQRFuzzyPID(_Base):
     ``surface``: the fuzzy surface of both loops (default: Table 3's, `default_surface`).
     """
 
+    #: Bumpless engagement (controllers/engage.py): the outer integrators carry the steady
+    #: flight-path and forward-speed offsets, so they carry the steady commands.
+    ENGAGE_SLOTS = (fast.ALT_S + fast.INTEG, fast.SPD_S + fast.INTEG)
+
     def __init__(self, profile: AircraftProfile, model: LongitudinalModel, *, dt: float,
                  fuzzy: bool = True, surface: FuzzySurface | None = None) -> None:
         self.name = "fpid-lqr" if fuzzy else "pid-lqr"
@@ -176,6 +180,10 @@ class DualLQRFuzzyPID(_Base):
         pa[fast.D_DEM_STEP] = g["airspeed"].rate_limit * dt
         self._st[fast.D_VT_DEM] = t.vt_fps
 
+    def start_at(self, vt_fps: float) -> None:
+        """Engage at another airspeed than the design trim's: the demand starts from it."""
+        self._st[fast.D_VT_DEM] = vt_fps
+
     @property
     def vt_demand_fps(self) -> float:
         """The rate-limited airspeed demand of the last step, ft/s TAS."""
@@ -184,6 +192,9 @@ class DualLQRFuzzyPID(_Base):
 
 class DirectFuzzyPID(_Base):
     """fpid (fuzzy=True) and pid (fuzzy=False): the outer loops straight to the actuators."""
+
+    #: The altitude integrator carries the steady elevator, the airspeed one the throttle.
+    ENGAGE_SLOTS = (fast.ALT_S + fast.INTEG, fast.SPD_S + fast.INTEG)
 
     def __init__(self, profile: AircraftProfile, model: LongitudinalModel, *, dt: float,
                  fuzzy: bool = True, surface: FuzzySurface | None = None) -> None:
@@ -210,6 +221,10 @@ class JSBSimAltitudeHold(_Base):
     The stock altitude hold writes ap/elevator_cmd, summed in the FCS with our elevator
     command (kept at zero) and the pitch trim; the loop reads it back for the log.
     """
+
+    #: Only the throttle PI's integrator: the stock hold's own state lives in JSBSim's XML.
+    ENGAGE_SLOTS = (fast.SPD_S + fast.INTEG,)
+    ENGAGE_OUTPUTS = (1,)
 
     name = "jsbsim-ap"
     PROPERTIES = ("ap/altitude_hold", "ap/altitude_setpoint", "ap/elevator_cmd")

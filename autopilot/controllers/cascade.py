@@ -104,6 +104,10 @@ class CascadePID:
     """The cascade-pid autopilot (see the module docstring); `step` is compiled,
     `step_reference` the same source as plain Python."""
 
+    #: Bumpless engagement (controllers/engage.py): the integrators that carry the steady
+    #: elevator and throttle.
+    ENGAGE_SLOTS = (VS_I, SPD_I)
+
     name = "cascade-pid"
 
     def __init__(self, profile, model, *, dt: float) -> None:

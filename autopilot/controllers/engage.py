@@ -51,7 +51,6 @@ def engage(ap, inputs: tuple[float, ...], elevator: float, throttle: float,
         out = ap.step(*inputs)
         return np.array(out[:2], dtype=float)
 
-    which = [i for i, s in enumerate(getattr(ap, "ENGAGE_OUTPUTS", (0, 1)[:len(slots)]))]
     outputs = list(getattr(ap, "ENGAGE_OUTPUTS", (0, 1)[:len(slots)]))
     values = base[slots].copy()
     residual = np.inf
@@ -74,5 +73,4 @@ def engage(ap, inputs: tuple[float, ...], elevator: float, throttle: float,
     final = commands(values) - target
     st[:] = base
     st[slots] = values
-    del which
     return float(np.max(np.abs(final)))

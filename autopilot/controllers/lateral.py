@@ -138,10 +138,12 @@ class LateralHold:
     """
 
     def __init__(self, profile: AircraftProfile, model: LateralModel, *, dt: float,
-                 heading_rad: float) -> None:
+                 heading_rad: float, trim=None) -> None:
         g = profile.lateral
         self.design = design_lateral(model, g.q, g.r, source=str(profile.path))
-        t = model.trim
+        # The aileron and rudder the aircraft is trimmed with: the design trim's, or those of
+        # the steady flight the autopilot engages in (issue 10).
+        t = model.trim if trim is None else trim
         K, N = self.design.K, self.design.N
         pa = np.zeros(P_SLOTS)
         pa[K_AV:K_RPHI + 1] = K.ravel()

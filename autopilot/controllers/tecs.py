@@ -252,6 +252,10 @@ class TECS:
     `step` is the compiled kernel; `step_reference` the same source as plain Python.
     """
 
+    #: Bumpless engagement (controllers/engage.py): the integrators that carry the steady
+    #: elevator and throttle.
+    ENGAGE_SLOTS = (PITCH_I, THR_I)
+
     name = "tecs"
 
     def __init__(self, profile, model, *, dt: float) -> None:
