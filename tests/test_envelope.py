@@ -56,8 +56,9 @@ def test_the_mixture_command_is_a_real_input():
 
 def test_apply_mixture_schedule_follows_density_altitude():
     p = load_profile("c172p")
-    assert p.mixture.at(5000.0) == 1.0 and p.mixture.at(8000.0) == 1.0
-    assert p.mixture.at(8500.0) == pytest.approx(0.91)
+    # Full rich to 5,000 ft (the paper's points), best power from 6,000 ft.
+    assert p.mixture.at(5000.0) == 1.0 and p.mixture.at(8000.0) == 0.85
+    assert p.mixture.at(5500.0) == pytest.approx(0.96)
     assert p.mixture.at(-2000.0) == 1.0 and p.mixture.at(20000.0) == 0.64
     with JSBSimSession(p) as s:
         s.fdm["ic/h-sl-ft"] = 11000.0
@@ -93,9 +94,9 @@ def test_every_corner_of_the_declared_envelope_trims(aircraft):
 
 
 def test_outside_the_declared_envelope_is_refused_before_jsbsim():
-    with pytest.raises(ConfigError, match=r"airspeed_kts = 115.0: too fast for the c172p envelope at "
-                                          r"8000 ft \(50 to 105 KCAS, envelope.by_altitude\)"):
-        _trim(load_profile("c172p"), 8000.0, 115.0)
+    with pytest.raises(ConfigError, match=r"airspeed_kts = 125.0: too fast for the c172p envelope at "
+                                          r"8000 ft \(50 to 120 KCAS, envelope.by_altitude\)"):
+        _trim(load_profile("c172p"), 8000.0, 125.0)
 
 
 def test_beyond_the_power_envelope_fails_on_power_with_the_hp():
@@ -110,7 +111,8 @@ def test_beyond_the_power_envelope_fails_on_power_with_the_hp():
 
 def test_too_steep_a_climb_is_power_not_too_high():
     with pytest.raises(TrimError, match=r"c172p at 5000 ft, 100 KCAS, gamma 10 deg: power: full throttle "
-                                        r"makes \d+ hp .*gamma 10 deg, 1,879 lb$") as e:
+                                        r"makes \d+ hp .*gamma 10 deg, 1,879 lb \(too steep: it holds level "
+                                        r"flight there, but not a 10 deg climb\)$") as e:
         _trim(load_profile("c172p"), 5000.0, 100.0, 10.0)
     assert "too high" not in str(e.value)
 
@@ -129,15 +131,21 @@ def test_too_slow_is_lift():
 
 
 def test_on_the_ground_is_ground_not_too_high():
+    # Below the ground-contact floor the point is refused before JSBSim is asked (issue 15);
+    # the trim's own "ground" cause remains for a model whose gear reaches lower.
     p = dataclasses.replace(load_profile("c172p"), airspeed_by_altitude=None)
-    with pytest.raises(TrimError, match=r"c172p at 0 ft, 90 KCAS, gamma 0 deg: ground: the gear touches"):
+    with pytest.raises(ConfigError, match=r"altitude_ft = 0.0: below the c172p ground-contact floor"):
         _trim(p, 0.0, 90.0)
+    low = dataclasses.replace(p, h_min_agl_ft=0.0)
+    with pytest.raises(TrimError, match=r"c172p at 0 ft, 90 KCAS, gamma 0 deg: ground: the gear touches"):
+        _trim(low, 0.0, 90.0)
 
 
-# The paper's and the tests' points all lie at or below 8,000 ft, where the schedule is full
-# rich: their trims are what they were without it, to the last bit.
-@pytest.mark.parametrize("altitude_ft,airspeed_kts", [(5000.0, 100.0), (3000.0, 90.0), (8000.0, 95.0),
-                                                      (8000.0, 100.0), (2000.0, 75.0)])
+# The paper's points lie at or below 5,000 ft, where the schedule is full rich: their trims
+# are what they were without it, to the last bit (8,000 ft points are leaned since the schedule
+# leans from 6,000 ft).
+@pytest.mark.parametrize("altitude_ft,airspeed_kts", [(5000.0, 100.0), (3000.0, 90.0),
+                                                      (2000.0, 75.0)])
 def test_paper_points_unchanged_bit_for_bit(altitude_ft, airspeed_kts):
     p = load_profile("c172p")
     with_schedule = _trim(p, altitude_ft, airspeed_kts)

@@ -18,15 +18,19 @@ SCENARIO = REPO / "scenarios" / "paper" / "altitude_step.toml"
 
 def test_a_trim_too_steep_is_blamed_on_the_climb_angle():
     with JSBSimSession(load_profile("c172p")) as s:
-        with pytest.raises(TrimError, match=r"gamma 10 deg: too steep \(gamma 10 deg\): full throttle "
-                                            r"cannot climb at 100 KCAS there, though it holds level"):
+        # The cause named as tools/envelope_sweep.py classifies it (power), with the climb
+        # named as what it cannot give (issue 15: not blamed on the altitude).
+        with pytest.raises(TrimError, match=r"gamma 10 deg: power: full throttle makes \d+ hp .* "
+                                            r"\(too steep: it holds level flight there, but not a 10 "
+                                            r"deg climb\)"):
             trim(s, altitude_ft=5000.0, airspeed_kts=100.0, gamma_deg=10.0)
 
 
 def test_a_trim_too_heavy_is_blamed_on_the_mass():
     with JSBSimSession(load_profile("c172p")) as s:
         s.fdm["inertia/pointmass-weight-lbs"] = 3000.0
-        with pytest.raises(TrimError, match=r"too heavy \(\d+ lbs against the model's \d+ lbs\)"):
+        with pytest.raises(TrimError, match=r"power: full throttle makes \d+ hp .* gamma 0 deg, "
+                                            r"4,699 lb$"):
             trim(s, altitude_ft=5000.0, airspeed_kts=100.0)
 
 

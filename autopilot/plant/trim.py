@@ -169,7 +169,7 @@ def trim(session: JSBSimSession, *, altitude_ft: float, airspeed_kts: float,
     agl_ft = fdm["position/h-agl-ft"] if fdm["gear/wow"] > 0 else None   # the gear on the ground
     where = f"{p.name} at {altitude_ft:g} ft, {airspeed_kts:g} KCAS, gamma {gamma_deg:g} deg"
     agl = fdm["position/h-agl-ft"]
-    if agl < p.h_min_agl_ft:
+    if agl < p.h_min_agl_ft - 1e-6:     # at the floor itself (50 ft MSL gives 49.99999...) is allowed
         raise ConfigError(f"operating point: altitude_ft = {altitude_ft!r}: {agl:g} ft above the "
                           f"ground there, below the {p.name} ground-contact floor "
                           f"(envelope.h_min_agl_ft = {p.h_min_agl_ft:g} ft)")
@@ -389,5 +389,9 @@ def _which_side(session: JSBSimSession, said: list[str], altitude_ft: float,
     weight_lbs = fdm["inertia/weight-lbs"]
     best = (f"; even the best-power mixture {m_best:.2f} makes only {hp_best:.0f} hp"
             if hp_best > 1.05 * hp + 5.0 else "")
+    steep = ""
+    if gamma_deg > 0.5 and _trims_with_mixture(session, used, altitude_ft, airspeed_kts, 0.0):
+        # The climb, not the altitude or the speed: it holds level flight there (issue 15).
+        steep = f" (too steep: it holds level flight there, but not a {gamma_deg:g} deg climb)"
     return (f"power: {what}{best}, too little to balance the drag at {airspeed_kts:g} KCAS, "
-            f"gamma {gamma_deg:g} deg, {weight_lbs:,.0f} lb")
+            f"gamma {gamma_deg:g} deg, {weight_lbs:,.0f} lb{steep}")
