@@ -53,10 +53,11 @@ def _campaign(folder: Path, body: str, *, duration_s: float = 10.0, name: str = 
     return path
 
 
-# 4 runs: c172p at two altitudes x two airspeeds; 8000 ft / 115 KCAS cannot be trimmed by
-# JSBSim (full throttle is not enough) though it is inside the profile's envelope, so it passes
-# validation and raises a TrimError on its worker. Sensor noise makes every result depend on
-# the run's seed.
+# 4 runs: c172p at two altitudes x two airspeeds, in a 2 deg climb; 8000 ft / 115 KCAS cannot
+# be trimmed by JSBSim there (full throttle is not enough; the declared envelope is level
+# flight's) though it is inside the profile's envelope, so it passes validation and raises a
+# TrimError on its worker. (Level, it trims since the c172p is leaned above 6,000 ft.) Sensor
+# noise makes every result depend on the run's seed.
 GRID = """
 [campaign]
 name = "grid"
@@ -66,6 +67,9 @@ seed = 11
 [override.sensors.noise_std]
 h_ft = 2.0
 theta_rad = 0.01
+
+[override.trim]
+gamma_deg = 2.0
 
 [[axis]]
 key = "trim.altitude_ft"

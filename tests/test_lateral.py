@@ -207,7 +207,10 @@ def test_load_limit_terminates(tmp_path):
 
 
 def test_power_limited_climb_warns_of_a_saturated_throttle(tmp_path):
-    r = run_scenario(_scenario("c172p", 8000.0, 90.0, [("h_ft", 2.0, 2000.0)], 60.0),
+    # Full throttle held open loop from 2 s (the override adds 0.3 to the trim's 0.74: at the
+    # limit for the rest of the minute) while the autopilot holds altitude on the elevator.
+    r = run_scenario(_scenario("c172p", 5000.0, 100.0, [], 60.0,
+                               override=[{"input": "throttle", "t_s": 2.0, "value": 0.3}]),
                      log_path=tmp_path / "climb.mcap")
     sat = [w for w in r.warnings if w.kind == "saturation"]
     assert sat and "throttle" in sat[0].detail
