@@ -304,10 +304,14 @@ def scenario_toml(doc: Mapping[str, Any], *, header: str = "") -> str:
 
 # ------------------------------------------------------------------------------ loading
 
-def load_campaign(path: str | Path) -> Campaign:
-    """Read, validate and expand a campaign file; ConfigError names the file, key and value."""
+def load_campaign(path: str | Path, *, gains: str | Path | None = None) -> Campaign:
+    """Read, validate and expand a campaign file; ConfigError names the file, key and value.
+
+    ``gains`` (``--gains``): a gains overlay flown by every run, inlined into each run's
+    scenario as ``[gains]`` (it replaces one the base scenario or an override names).
+    """
     doc, text = load_toml(path)
-    return campaign_from_dict(doc, source=str(path), text=text, root=Path(path).parent)
+    return campaign_from_dict(doc, source=str(path), text=text, root=Path(path).parent, gains=gains)
 
 
 def _flatten(prefix: str, node: Mapping[str, Any]) -> dict[str, Any]:
@@ -338,12 +342,13 @@ def _check_envelope(s: Scenario, where: str, profiles: dict) -> None:
     from autopilot.plant.trim import check_operating_point
     from autopilot.profile import load_profile
 
+    key = (s.aircraft, json.dumps(s.gains, sort_keys=True, default=str))
     try:
-        if s.aircraft not in profiles:
-            profiles[s.aircraft] = load_profile(s.aircraft)
+        if key not in profiles:
+            profiles[key] = load_profile(s.aircraft, gains=s.gains or None)
     except ConfigError as exc:
         raise ConfigError(f"{where}: scenario.aircraft = {s.aircraft!r}: {exc}") from None
-    p = profiles[s.aircraft]
+    p = profiles[key]
     check_operating_point(p, altitude_ft=s.altitude_ft, airspeed_kts=s.airspeed_kts,
                           gamma_deg=s.gamma_deg, source=where, prefix="trim.")
     check_altitude_references(s, p, source=where)
@@ -475,7 +480,7 @@ def _vary(source: str, entries: list, swept: set[str]) -> tuple[Vary, ...]:
 
 
 def campaign_from_dict(doc: Mapping[str, Any], *, source: str, text: str = "",
-                       root: str | Path = ".") -> Campaign:
+                       root: str | Path = ".", gains: str | Path | None = None) -> Campaign:
     """Validate a campaign document and expand it into runs (nothing flies).
 
     Parameters
@@ -501,6 +506,10 @@ def campaign_from_dict(doc: Mapping[str, Any], *, source: str, text: str = "",
     for k in overrides:
         _check_free_key(source, "override", k)
     _apply(base, overrides, f"{source}: override")
+    # scenario.gains set by an override is relative to the campaign file; --gains replaces it.
+    from autopilot.scenario import resolve_gains
+
+    base = resolve_gains(base, root=Path(root), source=f"{source}: override", gains=gains)
 
     axes = _axes(source, d["axis"])
     swept = {k for a in axes for k in a.keys}
@@ -610,6 +619,8 @@ def add_campaign_parser(sub) -> argparse.ArgumentParser:
     c.add_argument("--retry-failed", action="store_true",
                    help="with --resume, fly again the runs recorded as failed")
     c.add_argument("--no-log", action="store_true", help="no MCAP per run (metrics only)")
+    c.add_argument("--gains", metavar="FILE",
+                   help="a gains overlay (autopilot tune's tuned-<controller>.toml) every run flies")
     c.add_argument("--check", action="store_true",
                    help="validate and expand the campaign, print what would fly, fly nothing")
     c.add_argument("--json", action="store_true", help="print the summary as JSON instead of a table")
@@ -622,7 +633,7 @@ def _cmd_campaign(a) -> int:
     import signal
     import sys
 
-    camp = load_campaign(a.campaign)
+    camp = load_campaign(a.campaign, gains=getattr(a, "gains", None))
     if a.check:
         info = {"campaign": camp.name, "source": camp.source, "runs": len(camp.runs),
                 "grid_points": camp.grid_points, "draws": camp.count,

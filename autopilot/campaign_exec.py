@@ -40,7 +40,7 @@ from autopilot.campaign_worker import METRIC_COLUMNS, RunOutcome, RunTask, fly
 from autopilot.errors import CampaignError
 
 __all__ = ["CampaignReport", "Pool", "open_pool", "ResultsFile", "Progress", "run_campaign",
-           "results_columns", "read_results", "RESULTS_FILE"]
+           "results_columns", "read_results", "RESULTS_FILE", "fly_runs"]
 
 RESULTS_FILE = "results.csv"
 _NO_WORKERS_S = 120.0       # a cluster without any worker for this long stops the campaign
@@ -516,3 +516,15 @@ def _fly_all(pool: Pool, todo: list[CampaignRun], runs_dir: Path, results: Resul
             fut.cancel()
         return flown, retried, failed, True
     return flown, retried, failed, False
+
+
+def fly_runs(pool: Pool, runs: list[CampaignRun], results: ResultsFile, bar: Progress, *,
+             done_before: int = 0) -> tuple[int, bool]:
+    """Fly ``runs`` on an open pool without logs, one ``results`` row each (a batch of
+    ``autopilot tune``: the campaign's own submit, retry and Ctrl-C path).
+
+    Returns (runs flown, interrupted); ``bar`` is told ``done_before + flown``.
+    """
+    flown, _, _, interrupted = _fly_all(pool, list(runs), results.path.parent, results, bar,
+                                        log=False, skipped=done_before, failed_before=0)
+    return flown, interrupted

@@ -1,4 +1,4 @@
-"""The `autopilot` command: trim | design | run | replay | campaign | bench."""
+"""The `autopilot` command: trim | design | run | replay | campaign | tune | bench."""
 
 from __future__ import annotations
 
@@ -11,7 +11,9 @@ import sys
 import numpy as np
 
 from autopilot.campaign import add_campaign_parser
-from autopilot.errors import AutopilotError
+from pathlib import Path
+
+from autopilot.errors import AutopilotError, ConfigError
 from autopilot.replay import add_replay_parser
 
 __all__ = ["main"]
@@ -95,7 +97,9 @@ def _cmd_design(a) -> int:
     from autopilot.profile import load_profile
 
     check_linearisable(a.controller)
-    profile = load_profile(a.aircraft)
+    if a.gains is not None and not Path(a.gains).is_file():
+        raise ConfigError(f"--gains {a.gains}: no such file")
+    profile = load_profile(a.aircraft, gains=a.gains)
     altitude_ft = profile.design_altitude_ft if a.altitude_ft is None else a.altitude_ft
     airspeed_kts = profile.design_airspeed_kts if a.airspeed_kts is None else a.airspeed_kts
     with JSBSimSession(profile) as s:
@@ -144,7 +148,7 @@ def _cmd_run(a) -> int:
     from autopilot.metrics import format_flight_lines, format_metrics_table
     from autopilot.scenario import load_scenario
 
-    s = load_scenario(a.scenario)
+    s = load_scenario(a.scenario, gains=a.gains)
     r = run_scenario(s, controller=a.controller, estimator=a.estimator, log_path=a.out)
     if a.plot:
         from autopilot.plot import plot_run
@@ -194,6 +198,8 @@ def build_parser() -> argparse.ArgumentParser:
                    choices=("fpid-lqr", "pid-lqr", "fpid", "pid", "jsbsim-ap"))
     d.add_argument("--elevator-lag-rad-s", type=_finite_float, default=None,
                    help="add a first-order elevator actuator a/(s+a) (the c172x's is 60 rad/s); default none")
+    d.add_argument("--gains", metavar="FILE",
+                   help="a gains overlay (autopilot tune's tuned-<controller>.toml) on the profile")
     d.add_argument("--json", action="store_true")
     d.set_defaults(func=_cmd_design)
 
@@ -204,11 +210,17 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--estimator", choices=("none", "ukf", "aukf"))
     r.add_argument("--out", help="MCAP log path (default runs/<scenario>-<controller>-seed<seed>.mcap)")
     r.add_argument("--plot", help="write a PNG of airspeed, altitude, pitch and commands")
+    r.add_argument("--gains", metavar="FILE",
+                   help="a gains overlay (autopilot tune's tuned-<controller>.toml) on the profile; "
+                        "replaces the scenario's scenario.gains")
     r.add_argument("--json", action="store_true")
     r.set_defaults(func=_cmd_run)
 
     add_replay_parser(sub)
     add_campaign_parser(sub)
+    from autopilot.tune import add_tune_parser
+
+    add_tune_parser(sub)
 
     b = sub.add_parser("bench", help="raw JSBSim stepping against the closed loop, as a ratio")
     b.add_argument("--seconds", type=_finite_float, default=30.0, help="simulated seconds per measurement")

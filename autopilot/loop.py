@@ -196,7 +196,7 @@ def build_estimation(s: Scenario, model: LongitudinalModel, dt: float):
 def prepare(s: Scenario) -> tuple[AircraftProfile, TrimPoint, LongitudinalModel, LateralModel,
                                    JSBSimSession]:
     """Load the profile, trim and linearise both axes: the session is left trimmed, ready to fly."""
-    profile = load_profile(s.aircraft)
+    profile = load_profile(s.aircraft, gains=s.gains or None)
     session = JSBSimSession(profile, rate_hz=s.rate_hz, seed=s.seed)
     try:
         _configure(session, s)

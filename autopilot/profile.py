@@ -2,16 +2,17 @@
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Mapping
 
 from autopilot.config import Field, Table, check_table, load_toml
 from autopilot.errors import ConfigError
 
 __all__ = ["AircraftProfile", "LoopGains", "LateralGains", "load_profile", "profile_path", "AIRCRAFT_DIR",
-           "available_profiles"]
+           "available_profiles", "load_gains", "apply_gains", "flatten_keys"]
 
 AIRCRAFT_DIR = Path(__file__).resolve().parent.parent / "aircraft"
 
@@ -113,6 +114,9 @@ _SCHEMA = Table({
     "jsbsim_ap": Table({"airspeed": _GAINS}, required=False),
     "tecs": _TECS,
     "cascade_pid": _CASCADE,
+    # [tune.<controller>]: dotted profile keys -> [low, high], what `autopilot tune` may move
+    # (checked by autopilot.tune, which knows the controllers).
+    "tune": Table({}, required=False, open=True),
 })
 
 
@@ -181,6 +185,12 @@ class AircraftProfile:
     lateral: LateralGains = LateralGains((0.04, 25.0, 100.0, 400.0), (25.0, 25.0), 1.0, 0.02, 20.0)
     # The baselines' parameter tables by name ("tecs", "cascade_pid"), as validated numbers.
     baselines: dict[str, dict[str, float]] = field(default_factory=dict)
+    # The [tune] table as written: controller -> {dotted key: [low, high]}.
+    tune: dict[str, dict[str, Any]] = field(default_factory=dict)
+    # The profile document as validated (defaults filled in, a gains overlay applied).
+    doc: dict[str, Any] = field(default_factory=dict)
+    # The gains overlay applied at load (a nested table mirroring the profile), {} if none.
+    gains: dict[str, Any] = field(default_factory=dict)
 
 
 def profile_path(name_or_path: str | Path) -> Path:
@@ -195,24 +205,90 @@ def available_profiles() -> list[str]:
     return sorted(p.stem for p in AIRCRAFT_DIR.glob("*.toml"))
 
 
-def load_profile(name_or_path: str | Path) -> AircraftProfile:
-    """Load and validate an aircraft profile; ConfigError names the file and the key."""
+def flatten_keys(node: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """{"fpid_lqr": {"altitude": {"kp": 1.0}}} -> {"fpid_lqr.altitude.kp": 1.0}."""
+    out: dict[str, Any] = {}
+    for k, v in node.items():
+        if isinstance(v, Mapping):
+            out.update(flatten_keys(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def load_gains(path: str | Path) -> dict[str, Any]:
+    """Read a gains overlay (TOML tables mirroring the profile, e.g. DIR/tuned-tecs.toml)."""
+    doc, _ = load_toml(path)
+    return doc
+
+
+def apply_gains(doc: Mapping[str, Any], gains: Mapping[str, Any], *, source: str,
+                profile: str) -> dict[str, Any]:
+    """A copy of the profile document ``doc`` with the overlay's keys replaced.
+
+    Every key of the overlay must be a key the profile has (or a schema default of a table
+    it has): a misspelt gain is refused, never silently ignored. ``source`` (the overlay's
+    file) and ``profile`` (the profile's) are named in the error.
+    """
+    have = flatten_keys(check_table(profile, doc, _SCHEMA))
+    out = copy.deepcopy(dict(doc))
+    for key, value in flatten_keys(gains).items():
+        if key.startswith("tune.") or key.startswith("aircraft."):
+            raise ConfigError(f"{source}: {key} = {value!r}: a gains overlay sets gains and "
+                              f"limits, not [aircraft] or [tune]")
+        if key not in have:
+            raise ConfigError(f"{source}: unknown key {key} = {value!r}: expected a key of the "
+                              f"profile {profile} (such as fpid_lqr.altitude.kp)")
+        node = out
+        parts = key.split(".")
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+        node[parts[-1]] = value
+    return out
+
+
+def load_profile(name_or_path: str | Path, *,
+                 gains: str | Path | Mapping[str, Any] | None = None) -> AircraftProfile:
+    """Load and validate an aircraft profile; ConfigError names the file and the key.
+
+    Parameters
+    ----------
+    gains : path or Mapping, optional
+        A gains overlay (``autopilot tune``'s ``tuned-<controller>.toml``, ``--gains``,
+        ``scenario.gains``): TOML tables mirroring the profile whose keys replace the
+        profile's. The profile's ``text`` is then the merged document as TOML (what the log's
+        profile.toml attachment holds), its ``gains`` the overlay.
+    """
     path = profile_path(name_or_path)
     if not path.exists() and path.parent == AIRCRAFT_DIR:
         raise ConfigError(f"unknown aircraft {str(name_or_path)!r}: expected one of "
                           f"{', '.join(available_profiles())} (profiles in {AIRCRAFT_DIR})")
     doc, text = load_toml(path)
-    d = check_table(str(path), doc, _SCHEMA)
+    overlay: dict[str, Any] = {}
+    source = str(path)
+    if gains is not None:
+        if isinstance(gains, Mapping):
+            overlay, gsource = copy.deepcopy(dict(gains)), "the scenario's [gains] table"
+        else:
+            overlay, gsource = load_gains(gains), str(gains)
+        if overlay:
+            from autopilot.campaign import scenario_toml
+
+            doc = apply_gains(doc, overlay, source=gsource, profile=str(path))
+            text = scenario_toml(doc, header=f"profile {path} with the gains overlay of {gsource}")
+            source = f"{path} with gains {gsource}"
+    d = check_table(source, doc, _SCHEMA)
+    path_for_errors = source
     c, e = d["commands"], d["envelope"]
     for lo, hi in (("elevator_min", "elevator_max"), ("throttle_min", "throttle_max"),
                    ("aileron_min", "aileron_max"), ("rudder_min", "rudder_max")):
         if c[lo] >= c[hi]:
-            raise ConfigError(f"{path}: commands.{lo} = {c[lo]!r} must be below commands.{hi} = {c[hi]!r}")
+            raise ConfigError(f"{path_for_errors}: commands.{lo} = {c[lo]!r} must be below commands.{hi} = {c[hi]!r}")
     if e["airspeed_min_kts"] >= e["airspeed_max_kts"]:
-        raise ConfigError(f"{path}: envelope.airspeed_min_kts = {e['airspeed_min_kts']!r} must be below "
+        raise ConfigError(f"{path_for_errors}: envelope.airspeed_min_kts = {e['airspeed_min_kts']!r} must be below "
                           f"envelope.airspeed_max_kts = {e['airspeed_max_kts']!r}")
     if not e["nz_min_g"] < 1.0 < e["nz_max_g"]:
-        raise ConfigError(f"{path}: envelope.nz_min_g = {e['nz_min_g']!r}, envelope.nz_max_g = "
+        raise ConfigError(f"{path_for_errors}: envelope.nz_min_g = {e['nz_min_g']!r}, envelope.nz_max_g = "
                           f"{e['nz_max_g']!r}: expected load limits that bracket 1 g "
                           f"(nz_min_g < 1 < nz_max_g)")
     la = d.get("lateral") or check_table(str(path), {}, _SCHEMA.fields["lateral"], "lateral.")
@@ -223,7 +299,7 @@ def load_profile(name_or_path: str | Path) -> AircraftProfile:
         loops[ctrl] = {}
         for loop, g in d[ctrl].items():
             if g["out_min"] >= g["out_max"]:
-                raise ConfigError(f"{path}: {ctrl}.{loop}.out_min = {g['out_min']!r} must be below "
+                raise ConfigError(f"{path_for_errors}: {ctrl}.{loop}.out_min = {g['out_min']!r} must be below "
                                   f"{ctrl}.{loop}.out_max = {g['out_max']!r}")
             loops[ctrl][loop] = LoopGains(**g)
     dp = d["design_point"]
@@ -248,6 +324,8 @@ def load_profile(name_or_path: str | Path) -> AircraftProfile:
                              heading_ki=la["heading_ki"],
                              bank_demand_max_deg=la["bank_demand_max_deg"]),
         baselines={k: dict(d[k]) for k in ("tecs", "cascade_pid") if k in d},
+        tune={k: dict(v) for k, v in d.get("tune", {}).items() if isinstance(v, Mapping)},
+        doc=d, gains=overlay,
     )
 
 

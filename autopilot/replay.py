@@ -657,7 +657,7 @@ def resimulate(path: str | os.PathLike, *, log: RunLog | None = None) -> ResimRe
                            text=log.metadata.get("scenario_text", ""))
     warnings = _version_warnings(log)
     logged_profile = log.attachments.get("profile.toml")
-    current = load_profile(s.aircraft)
+    current = load_profile(s.aircraft, gains=s.gains or None)
     if isinstance(logged_profile, str) and logged_profile != current.text:
         warnings.append(
             f"the aircraft profile {s.aircraft!r} ({current.path}) differs from the "

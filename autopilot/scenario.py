@@ -20,7 +20,7 @@ from autopilot.errors import ConfigError
 
 __all__ = ["Scenario", "Reference", "Override", "Disturbance", "load_scenario", "scenario_from_dict",
            "CONTROLLERS", "ESTIMATORS", "apply_overrides", "check_altitude_references",
-           "check_references_in_envelope"]
+           "check_references_in_envelope", "resolve_gains"]
 
 CONTROLLERS = ("fpid-lqr", "pid-lqr", "fpid", "pid", "jsbsim-ap", "tecs", "cascade-pid")
 ESTIMATORS = ("none", "ukf", "aukf")
@@ -63,7 +63,13 @@ _SCHEMA = Table({
         "duration_s": Field(float, positive=True, hi=3600.0),
         "rate_hz": Field(float, required=False, default=120.0, lo=10.0, hi=1000.0),
         "seed": Field(int, required=False, default=0, lo=0, hi=2**63 - 1),
+        "gains": Field(str, required=False,
+                       doc="a gains overlay TOML (autopilot tune's tuned-<controller>.toml), "
+                           "relative to this file; inlined as [gains] at load"),
     }),
+    # The gains overlay as flown (tables mirroring the aircraft profile), inlined from
+    # scenario.gains or --gains so that the log's scenario_doc carries it (replay --resim).
+    "gains": Table({}, required=False, open=True),
     "trim": Table({
         "altitude_ft": Field(float),
         "airspeed_kts": Field(float, doc="calibrated airspeed, knots"),
@@ -164,6 +170,7 @@ class Scenario:
     atmosphere: dict = field(default_factory=dict)
     lateral_mode: str = "hold"
     heading_deg: float | None = None
+    gains: dict = field(default_factory=dict)
 
     @property
     def frames(self) -> int:
@@ -202,13 +209,62 @@ def apply_overrides(doc: dict, overrides: Mapping[str, Any]) -> dict:
     return doc
 
 
-def load_scenario(path: str | Path) -> Scenario:
-    """Read and validate a scenario file; ConfigError names the file, the key and the value."""
+def resolve_gains(doc: Mapping[str, Any], *, root: str | Path, source: str,
+                  gains: str | Path | None = None) -> dict:
+    """A copy of ``doc`` with its gains overlay inlined as the ``[gains]`` table.
+
+    ``gains`` (a path, e.g. ``--gains``) or else ``scenario.gains`` (relative to ``root``,
+    the folder of the file that names it) is read and validated against the scenario's
+    aircraft profile; ``scenario.gains`` is then dropped, so that the document says what
+    flies without depending on a file (a remote worker, ``replay --resim`` a year later).
+    """
+    from autopilot.profile import apply_gains, load_gains, profile_path
+
+    out = copy.deepcopy(dict(doc))
+    sc = out.get("scenario")
+    named = sc.get("gains") if isinstance(sc, dict) else None
+    if gains is None and named is None:
+        return out
+    if gains is None:
+        if not isinstance(named, str):
+            raise ConfigError(f"{source}: scenario.gains = {named!r}: expected a string (a path)")
+        gpath = Path(named) if Path(named).is_absolute() else Path(root) / named
+        if not gpath.is_file():
+            raise ConfigError(f"{source}: scenario.gains = {named!r}: expected a gains overlay "
+                              f"file ({gpath} does not exist)")
+    else:
+        gpath = Path(gains)
+        if not gpath.is_file():
+            raise ConfigError(f"--gains {gains}: no such file")
+    overlay = load_gains(gpath)
+    aircraft = sc.get("aircraft", "c172p") if isinstance(sc, dict) else "c172p"
+    if isinstance(aircraft, str):
+        from autopilot.config import load_toml as _load
+
+        ppath = profile_path(aircraft)
+        if ppath.is_file():
+            pdoc, _ = _load(ppath)
+            apply_gains(pdoc, overlay, source=str(gpath), profile=str(ppath))
+    if isinstance(sc, dict):
+        sc.pop("gains", None)
+    out["gains"] = overlay
+    return out
+
+
+def load_scenario(path: str | Path, *, gains: str | Path | None = None) -> Scenario:
+    """Read and validate a scenario file; ConfigError names the file, the key and the value.
+
+    ``gains`` (``--gains``) replaces the gains overlay the file names, if any.
+    """
     doc, text = load_toml(path)
+    doc = resolve_gains(doc, root=Path(path).parent, source=str(path), gains=gains)
     return scenario_from_dict(doc, source=str(path), text=text)
 
 
 def scenario_from_dict(doc: Mapping[str, Any], *, source: str, text: str = "") -> Scenario:
+    if isinstance(doc.get("scenario"), Mapping) and "gains" in doc["scenario"]:
+        p = Path(source)
+        doc = resolve_gains(doc, root=p.parent if p.is_file() else Path.cwd(), source=source)
     d = check_table(source, doc, _SCHEMA)
     sc = d["scenario"]
     refs = tuple(Reference(**check_table(source, r, _REFERENCE, f"reference[{i}]."))
@@ -247,6 +303,7 @@ def scenario_from_dict(doc: Mapping[str, Any], *, source: str, text: str = "") -
         estimator_options=dict(d.get("estimator", {})), initial=dict(d.get("initial", {})),
         mass=dict(d.get("mass", {})), atmosphere=dict(d.get("atmosphere", {})),
         lateral_mode=lat.get("mode", "hold"), heading_deg=heading,
+        gains=copy.deepcopy(d.get("gains", {})),
     )
 
 
