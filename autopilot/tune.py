@@ -12,7 +12,7 @@ gains=...)``).
 
     J = ITAE_h / (D_h T^2 / 2) + ITAE_v / (D_v T^2 / 2)
         + 0.01 (TV_elevator + TV_throttle)
-        + 10 max(0, dnz_max - 0.1 g) / g
+        + max(0, dnz_max - 0.1 g) / g
         + 10 if the run terminated or failed (and then nothing else)
 
 - ITAE_h, ITAE_v: results.csv's ``h_ft.itae``, ``vt_fps.itae`` (ft s^2, ft/s s^2), from the
@@ -26,7 +26,8 @@ gains=...)``).
 - TV: total variation of the elevator and throttle commands (normalised, ``*.total_variation``):
   a weight 0.01 makes a full-travel swing of either cost as much as a 10 % normalised ITAE.
 - dnz_max: ``handling.dnz_max_g``, the largest |nz - 1|: 0.1 g of load change is free, each
-  g beyond it costs 10 (0.2 g costs 1).
+  g beyond it costs 1 (a 0.4 g pull-up costs 0.3, about the ITAE of a sluggish step; the
+  shipped fpid-lqr pulls 0.38-0.59 g in the training set's altitude steps).
 - A run that terminates (ground, stall, load limit ...) or fails costs 10, far above any
   run flown to the end (the shipped gains score 0.01-0.3 a run).
 
@@ -82,7 +83,7 @@ H_SCALE_FT = 100.0          # D of a held altitude
 VT_SCALE_FPS = 10.0         # D of a held airspeed
 EFFORT_WEIGHT = 0.01        # per unit of total variation of a normalised command
 LOAD_FREE_G = 0.1           # |nz - 1| allowed without cost
-LOAD_WEIGHT_PER_G = 10.0
+LOAD_WEIGHT_PER_G = 1.0
 FAIL_COST = 10.0
 
 
@@ -556,7 +557,7 @@ def _write_outputs(out: Path, controller: str, tuned: Mapping[str, float],
              + f"; {report['wall_time_s']:.0f} s wall on {report['pool']}.", "",
              "Cost (mean over the runs; module docstring of autopilot/tune.py): normalised ITAE "
              "of altitude and airspeed + 0.01 x total variation of elevator and throttle + "
-             "10 x max(0, dnz_max - 0.1 g) + 10 for a run that terminates or fails.", "",
+             "max(0, dnz_max - 0.1 g) / g + 10 for a run that terminates or fails.", "",
              "| | cost | ITAE h | ITAE vt | effort | load | failed runs |", "|---|---|---|---|---|---|---|"]
     for name, c in (("training, shipped", report["before"]), ("training, tuned", report["after"]),
                     ("held-out, shipped", report["holdout_before"]),

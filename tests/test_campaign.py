@@ -396,7 +396,7 @@ def test_shipped_campaigns_expand(name):
     assert len({r.run_id for r in runs}) == len(runs) >= 250
     ctrls = {r.scenario.controller for r in runs}
     if name == "paper_comparison.toml":
-        assert ctrls == {"fpid-lqr", "fpid", "pid", "jsbsim-ap"}
+        assert ctrls == {"fpid-lqr", "pid-lqr", "fpid", "pid", "tecs", "cascade-pid", "jsbsim-ap"}
         assert {r.scenario.aircraft for r in runs if r.scenario.controller == "jsbsim-ap"} == {"c172x"}
     else:
         assert {r.scenario.estimator for r in runs} == {"none", "aukf"} and camp.count == 10
