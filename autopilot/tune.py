@@ -70,7 +70,7 @@ from autopilot.profile import AircraftProfile, flatten_keys, load_profile
 from autopilot.scenario import CONTROLLERS, apply_overrides, scenario_from_dict
 
 __all__ = ["Parameter", "RunCost", "TuneResult", "run_cost", "campaign_cost", "tune_parameters",
-           "budget_plan", "tune", "nest", "add_tune_parser", "CONTROLLER_TABLES",
+           "budget_plan", "tune", "evaluate", "nest", "add_tune_parser", "CONTROLLER_TABLES",
            "H_SCALE_FT", "VT_SCALE_FPS", "EFFORT_WEIGHT", "LOAD_FREE_G", "LOAD_WEIGHT_PER_G",
            "FAIL_COST"]
 
@@ -510,6 +510,25 @@ def tune(campaign_path: str | Path, *, controller: str, budget: int = 200, seed:
     return TuneResult(controller, paths[0], paths[1], paths[2],
                       before["cost"] if before else math.nan, c_best["cost"], tuned,
                       len(ev.history), interrupted, wall, report)
+
+
+def evaluate(campaign_path: str | Path, *, controller: str,
+             overlays: Sequence[Mapping[str, Any] | str | Path | None], out: str | Path,
+             workers: int | None = None, scheduler: str | None = None) -> list[dict[str, Any]]:
+    """The cost (and parts, and step metrics) of each overlay (a table, an overlay file, or
+    None for the shipped profile) over a campaign's runs flown by ``controller``."""
+    from autopilot.campaign_exec import open_pool
+    from autopilot.profile import load_gains
+
+    camp = load_campaign(campaign_path)
+    runs = _training_runs(camp, controller)
+    tables = [o if o is None or isinstance(o, Mapping) else load_gains(o) for o in overlays]
+    folder = Path(out).resolve()
+    folder.mkdir(parents=True, exist_ok=True)
+    with open_pool(workers=workers, scheduler=scheduler) as pool:
+        ev = _Evaluator(train=camp, runs=runs, controller=controller, params=(), pool=pool,
+                        folder=folder, bar=_progress_class()(len(tables), len(runs), enabled=False))
+        return ev.fly(tables, label="evaluate", metrics=True)
 
 
 # ------------------------------------------------------------------------------ outputs
