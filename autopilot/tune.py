@@ -247,9 +247,11 @@ def _progress_class():
             left = (self.total - self.done) * elapsed / self.done if self.done else math.inf
             width = 24
             filled = int(width * self.done / self.total) if self.total else width
+            best = f"{self.best:.5g}" if math.isfinite(self.best) else "-"
+            shipped = f"{self.shipped:.5g}" if math.isfinite(self.shipped) else "-"
             return (f"tune [{'#' * filled}{'.' * (width - filled)}] "
                     f"{self.done // self.per}/{self.evaluations} evaluations, best cost "
-                    f"{self.best:.5g} (shipped {self.shipped:.5g}), {_hms(left)} left")
+                    f"{best} (shipped {shipped}), {_hms(left)} left")
 
     return TuneProgress
 
