@@ -220,7 +220,7 @@ def prepare(s: Scenario, *, cache=None) -> tuple[AircraftProfile, TrimPoint, Lon
     """
     from autopilot.plant.cache import linearised
 
-    profile = load_profile(s.aircraft)
+    profile = load_profile(s.aircraft, gains=s.gains or None)
     session = JSBSimSession(profile, rate_hz=s.rate_hz, seed=s.seed)
     try:
         _configure(session, s)
