@@ -309,6 +309,11 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None) 
     if isinstance(ap, JSBSimAltitudeHold):
         session.check_properties(ap.PROPERTIES, source=f"{profile.path}: jsbsim-ap")
         ap.attach(fdm)
+    sched = None
+    if s.schedule == "scheduled":   # issue 10: K, N and trim from the flight condition, each frame
+        from autopilot.controllers.schedule import attach_schedule
+        sched = attach_schedule(ap, s, profile, configure=lambda probe: _configure(probe, s),
+                                vc_kts=fdm["velocities/vc-kts"], h_ft=fdm["position/h-sl-ft"])
     te = getattr(session, "engage_trim", None)
     start = te if te is not None else t0      # the steady flight the run starts in
     el0 = start.elevator - t0.elevator         # its elevator, about the design trim's
@@ -427,6 +432,8 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None) 
             hr = h_ref[k]
             vr = v_ref[k]
             vc = g_vc()
+            if sched is not None:
+                sched(vc, h)
             if shaper is not None:
                 m = mode
                 hr, hds, vr, mode = shape(hr, vs_sel[k], vr, vc, h)
@@ -561,6 +568,8 @@ def _attachments(s, profile, t0, model, ap, hold, lateral, te=None) -> dict[str,
     if ap.name in LINEARISABLE:
         # The closed-loop design figures of `autopilot design` for this run's own trim.
         out["design.json"] = design_report(profile, model, ap, dt=1.0 / s.rate_hz).as_dict()
+    if getattr(ap, "gain_schedule", None) is not None:
+        out["schedule.json"] = ap.gain_schedule.as_dict()
     if lateral is not None:
         out["lateral_model.json"] = lateral.as_dict()
     if s.engage:

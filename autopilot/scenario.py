@@ -98,6 +98,10 @@ _SCHEMA = Table({
         "shaping": Field(str, required=False, default="autopilot", choices=SHAPINGS,
                          doc="autopilot: altitude preselect, capture, speed protection and "
                              "rate limits in front of the controller; none: the raw reference"),
+        "schedule": Field(str, required=False, default="fixed", choices=("fixed", "scheduled"),
+                          doc="fixed: the inner loop designed once at [trim]; scheduled: K, N "
+                              "and the trim references interpolated each frame in airspeed and "
+                              "altitude (fpid-lqr, pid-lqr; autopilot/controllers/schedule.py)"),
         "duration_s": Field(float, positive=True, hi=3600.0),
         "rate_hz": Field(float, required=False, default=120.0, lo=10.0, hi=1000.0),
         "seed": Field(int, required=False, default=0, lo=0, hi=2**63 - 1),
@@ -206,6 +210,7 @@ class Scenario:
     lateral_mode: str = "hold"
     heading_deg: float | None = None
     shaping: str = "autopilot"
+    schedule: str = "fixed"
     engage: dict = field(default_factory=dict)
 
     @property
@@ -305,6 +310,8 @@ def scenario_from_dict(doc: Mapping[str, Any], *, source: str, text: str = "") -
     if sc["controller"] == "jsbsim-ap" and _jsbsim_model(sc["aircraft"]) != "c172x":
         raise ConfigError(f"{source}: scenario.controller = 'jsbsim-ap': JSBSim's stock altitude "
                           f"hold exists only on the c172x, not on {sc['aircraft']!r}")
+    from autopilot.controllers.schedule import check_schedulable
+    check_schedulable(source, sc["controller"], sc["schedule"])
     sensors = d.get("sensors", {})
     lat = d.get("lateral", {})
     heading = lat.get("heading_deg")
@@ -325,6 +332,7 @@ def scenario_from_dict(doc: Mapping[str, Any], *, source: str, text: str = "") -
         initial=dict(d.get("initial", {})),
         mass=dict(d.get("mass", {})), atmosphere=dict(d.get("atmosphere", {})),
         lateral_mode=lat.get("mode", "hold"), heading_deg=heading, shaping=sc["shaping"],
+        schedule=sc["schedule"],
         engage=dict(d.get("engage", {})),
     )
 

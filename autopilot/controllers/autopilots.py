@@ -30,6 +30,8 @@ straight to the elevator and the throttle, no LQR), pid (fpid with fixed gains),
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from autopilot.controllers import fast
@@ -158,6 +160,8 @@ class DualLQRFuzzyPID(_Base):
         t = model.trim
         self.u0, self.w0, self.th0 = t.u_fps, t.w_fps, t.theta_rad
         self.thr0 = t.throttle
+        self.design_trim_elevator = t.elevator
+        self.gain_schedule = None
         lo, hi = profile.elevator_limits
         # The FCS sums command and pitch trim and clips the sum: limit the command to match.
         self.el_min, self.el_max = lo - t.elevator, hi - t.elevator
@@ -179,6 +183,36 @@ class DualLQRFuzzyPID(_Base):
         pa[fast.D_SPD_SIGN] = 1.0 if d_thr_d_u > 0 else -1.0
         pa[fast.D_DEM_STEP] = g["airspeed"].rate_limit * dt
         self._st[fast.D_VT_DEM] = t.vt_fps
+
+    def use_schedule(self, sched) -> None:
+        """Fly with a gain schedule (autopilot.controllers.schedule.GainSchedule): `schedule`
+        then writes K, N and the trim references of the flight condition into the slots.
+
+        The scheduled elevator trim is taken about this design's pitch trim, which the run
+        keeps. `schedule` becomes the compiled kernel bound to this autopilot's arrays (a
+        call costs what numba's dispatch of two floats does).
+        """
+        self.gain_schedule = sched
+        tab = np.array(sched.table, dtype=np.float64)
+        tab[:, -1] -= self.design_trim_elevator
+        tab.setflags(write=False)
+        v, h = sched.kcas, sched.altitude_ft
+        pa = self._pa
+        pa[fast.D_S_V0], pa[fast.D_S_NV] = v[0], len(v)
+        pa[fast.D_S_INV_DV] = (len(v) - 1) / (v[-1] - v[0]) if len(v) > 1 else 0.0
+        pa[fast.D_S_H0], pa[fast.D_S_NH] = h[0], len(h)
+        pa[fast.D_S_INV_DH] = (len(h) - 1) / (h[-1] - h[0]) if len(h) > 1 else 0.0
+        self._sched_table = tab
+        self.schedule = functools.partial(fast.schedule_step, pa, tab)
+
+    def schedule(self, vc_kts: float, h_ft: float) -> None:
+        """Interpolate the gain schedule at this calibrated airspeed and altitude (after
+        `use_schedule`, which replaces this method by the bound kernel)."""
+        raise ConfigError(f"{self.name}: no gain schedule to interpolate (use_schedule first)")
+
+    def schedule_reference(self, vc_kts: float, h_ft: float) -> None:
+        """`schedule` as plain Python, the same source, on the same slots."""
+        fast.reference(fast.schedule_step)(self._pa, self._sched_table, vc_kts, h_ft)
 
     def start_at(self, vt_fps: float) -> None:
         """Engage at another airspeed than the design trim's: the demand starts from it."""

@@ -29,7 +29,7 @@ from numba import njit
 from numba.core.registry import CPUDispatcher
 
 __all__ = ["LOOP_PARAMS", "LOOP_STATE", "surface_lookup", "pid_step", "dual_step",
-           "direct_step", "throttle_pi_step", "reference", "NO_SURFACE"]
+           "direct_step", "throttle_pi_step", "schedule_step", "reference", "NO_SURFACE"]
 
 # A loop's parameter slots: K0, the fuzzy spans s, the input scalings, the frame, the rate
 # filter's coefficient, the output limits, whether the gains are scheduled, and its surface.
@@ -49,12 +49,19 @@ _S = 2 * LOOP_STATE
 
 # fpid-lqr / pid-lqr parameters: the LQR gain K (2 x 4, rows elevator, throttle, columns
 # u w q theta), the feedforward N (4 x 2, rows dw dtheta d_elevator d_throttle, columns
-# du_ref d_gamma), the trim, the command limits, the anti-windup signs, the demand step.
+# du_ref d_gamma), the trim, the command limits, the anti-windup signs, the demand step, and
+# the trimmed elevator about the design trim's pitch trim (0 unless the gains are scheduled).
 D_K = _P
 D_N = D_K + 8
 (D_U0, D_W0, D_TH0, D_THR0, D_EL_MIN, D_EL_MAX, D_THR_MIN, D_THR_MAX, D_ALT_SIGN, D_SPD_SIGN,
- D_DEM_STEP) = range(D_N + 8, D_N + 19)
-DUAL_PARAMS = D_N + 19
+ D_DEM_STEP, D_EL0) = range(D_N + 8, D_N + 20)
+# The gain schedule's grid (issue 10, `schedule_step`): first airspeed (KCAS) and nodes per
+# KCAS, the airspeed node count, first altitude (ft) and nodes per ft, the altitude node count.
+(D_S_V0, D_S_INV_DV, D_S_NV, D_S_H0, D_S_INV_DH, D_S_NH) = range(D_N + 20, D_N + 26)
+DUAL_PARAMS = D_N + 26
+# A gain schedule's row: K, N, u0 w0 theta0 throttle0 (the contiguous slots D_K to D_THR0),
+# then the elevator offset D_EL0.
+SCHED_COLS = D_THR0 - D_K + 2
 # fpid-lqr state: the rate-limited airspeed demand, the elevator and throttle saturation.
 (D_VT_DEM, D_EL_SAT, D_THR_SAT) = range(_S, _S + 3)
 DUAL_STATE = _S + 3
@@ -257,6 +264,9 @@ def dual_step(st, pa, tab, u, w, q, theta, h, vt, h_ref, vt_ref, hdot_ref):
                                                + pa[k + 3] * x3)
     thr = pa[D_THR0] + pa[nn + 6] * du + pa[nn + 7] * dga - (pa[k + 4] * x0 + pa[k + 5] * x1
                                                              + pa[k + 6] * q + pa[k + 7] * x3)
+    el0 = pa[D_EL0]
+    if el0 != 0.0:   # scheduled only: a fixed design's commands keep their bits (even -0.0)
+        el += el0
     el, el_sat = _clip_flag(el, pa[D_EL_MIN], pa[D_EL_MAX])
     thr, thr_sat = _clip_flag(thr, pa[D_THR_MIN], pa[D_THR_MAX])
     st[D_EL_SAT] = el_sat
@@ -265,6 +275,62 @@ def dual_step(st, pa, tab, u, w, q, theta, h, vt, h_ref, vt_ref, hdot_ref):
         el = np.nan
     return (el, thr, st[ALT_S + KP], st[ALT_S + KI], st[ALT_S + KD], st[SPD_S + KP],
             st[SPD_S + KI], st[SPD_S + KD])
+
+
+@njit(cache=True)
+def schedule_step(pa, table, vc, h):
+    """Write the gain schedule's values at (vc KCAS, h ft) into fpid-lqr's slots, bilinearly.
+
+    ``table`` is ``(nh * nv, SCHED_COLS)``, grid node (altitude i, airspeed j) at row
+    ``i * nv + j``, airspeeds ``v0 + j / inv_dv``, altitudes ``h0 + i / inv_dh`` (the grid in
+    slots D_S_V0 .. D_S_NH); outside the grid the edge holds. A non-finite vc or h leaves the
+    slots as they are.
+    """
+    if vc - vc != 0.0 or h - h != 0.0:
+        return
+    v0 = pa[D_S_V0]
+    inv_dv = pa[D_S_INV_DV]
+    nv = int(pa[D_S_NV])
+    h0 = pa[D_S_H0]
+    inv_dh = pa[D_S_INV_DH]
+    nh = int(pa[D_S_NH])
+    x = (vc - v0) * inv_dv
+    if x <= 0.0 or nv < 2:
+        j = 0
+        fx = 0.0
+    elif x >= nv - 1:
+        j = nv - 2
+        fx = 1.0
+    else:
+        j = int(x)
+        fx = x - j
+    y = (h - h0) * inv_dh
+    if y <= 0.0 or nh < 2:
+        i = 0
+        fy = 0.0
+    elif y >= nh - 1:
+        i = nh - 2
+        fy = 1.0
+    else:
+        i = int(y)
+        fy = y - i
+    dj = 1 if nv > 1 else 0
+    di = nv if nh > 1 else 0
+    r00 = i * nv + j
+    a = table[r00]
+    b = table[r00 + dj]
+    c = table[r00 + di]
+    d = table[r00 + di + dj]
+    gx = 1.0 - fx
+    gy = 1.0 - fy
+    w00 = gx * gy
+    w01 = fx * gy
+    w10 = gx * fy
+    w11 = fx * fy
+    last = a.shape[0] - 1
+    for k in range(last):
+        pa[D_K + k] = w00 * a[k] + w01 * b[k] + w10 * c[k] + w11 * d[k]
+    pa[D_EL0] = w00 * a[last] + w01 * b[last] + w10 * c[last] + w11 * d[last]
 
 
 @njit(cache=True)
