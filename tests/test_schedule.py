@@ -1,0 +1,145 @@
+"""Tests of autopilot.controllers.schedule: fpid-lqr's inner loop scheduled in airspeed and
+altitude (issue 10)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from autopilot.controllers import fast
+from autopilot.controllers.autopilots import DualLQRFuzzyPID
+from autopilot.controllers.schedule import ALTITUDE_GRID_FT, KCAS_GRID, build_schedule
+from autopilot.errors import ConfigError
+from autopilot.loop import _configure, prepare, run_scenario
+from autopilot.scenario import scenario_from_dict
+from tests.conftest import run_cli
+
+DT = 1 / 120
+
+
+def _doc(kcas: float, *, schedule: str, slow_down_fps: float | None = None,
+         duration_s: float = 200.0, step_t_s: float = 120.0, controller: str = "fpid-lqr") -> dict:
+    refs = []
+    if slow_down_fps is not None:
+        refs.append({"signal": "vt_fps", "kind": "step", "t_s": 5.0, "change": slow_down_fps})
+    refs.append({"signal": "h_ft", "kind": "step", "t_s": step_t_s, "change": 100.0})
+    return {"scenario": {"name": "schedule", "controller": controller, "duration_s": duration_s,
+                         "seed": 1, "shaping": "none", "schedule": schedule},
+            "trim": {"altitude_ft": 5000.0, "airspeed_kts": kcas}, "reference": refs}
+
+
+@pytest.fixture(scope="module")
+def design():
+    """The 5000 ft / 100 KCAS design: its scenario, profile, model, and the c172p's schedule."""
+    s = scenario_from_dict(_doc(100.0, schedule="scheduled"), source="<t>")
+    profile, t0, model, _, session = prepare(s)
+    session.close()
+    sched = build_schedule(profile, rate_hz=s.rate_hz, mass=s.mass,
+                           configure=lambda probe: _configure(probe, s))
+    return s, profile, t0, model, sched
+
+
+def test_grid_covers_the_declared_envelope_only(design):
+    _, profile, _, _, sched = design
+    assert sched.kcas == KCAS_GRID and sched.altitude_ft == ALTITUDE_GRID_FT
+    assert sched.table.shape == (len(ALTITUDE_GRID_FT) * len(KCAS_GRID), fast.SCHED_COLS)
+    for i, h in enumerate(ALTITUDE_GRID_FT):
+        lo, hi = profile.airspeed_by_altitude.at(h)
+        for j, v in enumerate(KCAS_GRID):
+            assert sched.trimmed[i, j] == (lo <= v <= hi), (h, v)
+    assert not sched.trimmed[-1, -1]   # 120 KCAS at 11,000 ft: above the envelope (110)
+    # The node outside takes its row's nearest trimmed node.
+    np.testing.assert_array_equal(sched.table[-1], sched.table[-2])
+
+
+def test_kernel_matches_python_bit_for_bit_and_hits_the_nodes(design):
+    s, profile, t0, model, sched = design
+    ap = DualLQRFuzzyPID(profile, model, dt=DT)
+    fixed = ap._pa.copy()
+    ap.use_schedule(sched)
+    ref = DualLQRFuzzyPID(profile, model, dt=DT)
+    ref.use_schedule(sched)
+    # At the design node the scheduled slots are the fixed design's, bit for bit.
+    ap.schedule(100.0, 5000.0)
+    grid = slice(fast.D_S_V0, fast.D_S_NH + 1)
+    assert np.array_equal(np.delete(ap._pa, np.r_[grid]), np.delete(fixed, np.r_[grid]))
+    rng = np.random.default_rng(10)
+    points = [(80.0, 5000.0), (60.0, 0.0), (130.0, 14000.0), (85.3, 4321.0), (119.9, 10999.0)]
+    points += [tuple(p) for p in rng.uniform((60.0, 0.0), (130.0, 13000.0), (200, 2))]
+    for vc, h in points:
+        ap.schedule(vc, h)
+        ref.schedule_reference(vc, h)
+        assert np.array_equal(ap._pa.view(np.uint64), ref._pa.view(np.uint64)), (vc, h)
+    # A node: K, N, the trim references and the elevator about the design trim's pitch trim.
+    ap.schedule(80.0, 7000.0)
+    row = sched.table[3 * len(KCAS_GRID) + 1]
+    np.testing.assert_array_equal(ap._pa[fast.D_K:fast.D_THR0 + 1], row[:-1])
+    assert ap._pa[fast.D_EL0] == row[-1] - t0.elevator
+    # A non-finite flight condition leaves the slots as they were.
+    before = ap._pa.copy()
+    ap.schedule(math.nan, 5000.0)
+    ap.schedule(90.0, math.inf)
+    assert np.array_equal(ap._pa, before)
+
+
+@pytest.mark.parametrize("controller, aircraft", [("fpid", "c172p"), ("pid", "c172p"),
+                                                  ("tecs", "c172p"), ("cascade-pid", "c172p"),
+                                                  ("jsbsim-ap", "c172x")])
+def test_scheduled_is_refused_without_a_model_based_inner_loop(controller, aircraft):
+    doc = _doc(100.0, schedule="scheduled", controller=controller)
+    doc["scenario"]["aircraft"] = aircraft
+    with pytest.raises(ConfigError, match=(
+            rf"^<s>: scenario\.schedule = 'scheduled': gain scheduling applies only to the "
+            rf"controllers with an LQR inner loop \(fpid-lqr, pid-lqr\), not to '{controller}'$")):
+        scenario_from_dict(doc, source="<s>")
+    doc["scenario"]["schedule"] = "fixed"
+    assert scenario_from_dict(doc, source="<s>").schedule == "fixed"
+
+
+def _step_at_120(r):
+    (seg,) = [g for g in r.metrics.segments if g.signal == "h_ft" and g.t_s == 120.0]
+    return seg.metrics
+
+
+def test_step_after_a_slow_down_settles_like_the_trimmed_reference(design):
+    """+100 ft at 120 s after a slow-down from 100 to 80 KCAS (at the trim's TAS per KCAS) at
+    5 s, raw step (shaping none): the scheduled gains settle within 15 % of the same step flown
+    from a trim at 80 KCAS. Measured (JSBSim 1.3.3, c172p): reference 17.1 s, 2.7 % overshoot;
+    scheduled 17.9 s, 2.8 %; fixed 18.8 s, 0 %."""
+    _, _, t0, _, _ = design
+    slow = (80.0 - 100.0) * t0.vt_fps / t0.airspeed_kts
+    runs = {name: run_scenario(scenario_from_dict(doc, source=f"<{name}>"), log=False)
+            for name, doc in (("reference", _doc(80.0, schedule="fixed")),
+                              ("scheduled", _doc(100.0, schedule="scheduled", slow_down_fps=slow)),
+                              ("fixed", _doc(100.0, schedule="fixed", slow_down_fps=slow)))}
+    m = {name: _step_at_120(r) for name, r in runs.items()}
+    for name, r in runs.items():
+        assert r.terminated is None, name
+        k = int(119.0 / DT)
+        assert abs(r.data["vc_kts"][k] - 80.0) < 0.1, name   # slowed down before the step
+        print(f"{name}: settling {m[name].settling_time_s:.2f} s, "
+              f"overshoot {m[name].overshoot_pct:.2f} %")
+    ts_ref = m["reference"].settling_time_s
+    assert m["scheduled"].settling_time_s <= 1.15 * ts_ref
+    assert m["scheduled"].settling_time_s >= 0.85 * ts_ref
+    assert m["fixed"].settling_time_s is not None   # reported beside it, whatever it shows
+    # The schedule moved the inner loop: the flights differ after the slow-down.
+    assert not np.array_equal(runs["scheduled"].data["elevator"], runs["fixed"].data["elevator"])
+
+
+def test_schedule_is_logged_and_resimulated(design, tmp_path):
+    from autopilot.logread import read_run_log
+
+    _, _, t0, _, sched = design
+    doc = _doc(100.0, schedule="scheduled", slow_down_fps=-10.0, duration_s=8.0, step_t_s=6.0)
+    r = run_scenario(scenario_from_dict(doc, source="<log>"), log_path=tmp_path / "s.mcap")
+    log = read_run_log(r.log)
+    att = log.attachments["schedule.json"]
+    assert att["kcas"] == list(KCAS_GRID) and att["altitude_ft"] == list(ALTITUDE_GRID_FT)
+    np.testing.assert_array_equal(np.array(att["table"]), sched.table)
+    assert '"schedule": "scheduled"' in log.metadata["scenario_doc"]
+    p = run_cli("replay", str(r.log), "--resim")
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert p.stdout.startswith("identical: 960 frames of /frame")
