@@ -93,6 +93,8 @@ def build_schedule(profile, *, rate_hz: float, mass: Mapping[str, float] | None,
     """The profile's gain schedule, built once per (profile, rate, mass) in the process.
 
     ``configure`` is applied to every fresh session before its trim, as to the flown one.
+    Each node's models come through `linearised` under this thread's cache settings (a
+    campaign's disk cache); with the cache off (``--no-cache``) the grid is rebuilt too.
     """
     from autopilot.controllers import fast
     from autopilot.plant.cache import linearised
@@ -103,8 +105,11 @@ def build_schedule(profile, *, rate_hz: float, mass: Mapping[str, float] | None,
         {"profile": profile.text, "rate_hz": float(rate_hz).hex(),
          "mass": {k: float(v).hex() for k, v in sorted((mass or {}).items())}},
         sort_keys=True).encode()).hexdigest()
+    from autopilot.plant.cache import current_settings
+
+    use_cache = current_settings()[0]   # a campaign's --no-cache recomputes the grid too
     with _lock:
-        hit = _schedules.get(key)
+        hit = _schedules.get(key) if use_cache else None
     if hit is not None:
         return hit
     nh, nv = len(ALTITUDE_GRID_FT), len(KCAS_GRID)
@@ -147,8 +152,9 @@ def build_schedule(profile, *, rate_hz: float, mass: Mapping[str, float] | None,
     trimmed = ok.copy()
     trimmed.setflags(write=False)
     sched = GainSchedule(kcas=KCAS_GRID, altitude_ft=ALTITUDE_GRID_FT, table=table, trimmed=trimmed)
-    with _lock:
-        _schedules[key] = sched
+    if use_cache:
+        with _lock:
+            _schedules[key] = sched
     return sched
 
 
