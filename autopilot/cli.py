@@ -1,4 +1,4 @@
-"""The `autopilot` command: trim | design | run | replay | campaign | bench."""
+"""The `autopilot` command: trim | design | run | replay | campaign | paper | bench."""
 
 from __future__ import annotations
 
@@ -16,6 +16,7 @@ import numpy as np
 from autopilot.campaign import add_campaign_parser
 from autopilot.errors import AutopilotError, Terminated, interruption
 from autopilot.outputs import json_text, one_line
+from autopilot.paper import add_paper_parser
 from autopilot.replay import add_replay_parser
 
 __all__ = ["main"]
@@ -244,6 +245,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_replay_parser(sub)
     add_campaign_parser(sub)
+    add_paper_parser(sub)
 
     b = sub.add_parser("bench", help="raw JSBSim stepping against the closed loop, as a ratio")
     b.add_argument("--seconds", type=_bench_seconds, default=30.0, help="simulated seconds per measurement")
