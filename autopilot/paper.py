@@ -53,17 +53,39 @@ class Job:
     controller: str
     aircraft: str = "c172p"
     estimator: str | None = None   # None: the scenario's own
+    case: str = ""                 # a robustness case: its name
+    extra: tuple = ()              # and its dotted-key overrides, ((key, value), ...)
 
     @property
     def key(self) -> str:
-        return f"{self.scenario}/{self.controller}/{self.aircraft}/{self.estimator or '-'}"
+        k = f"{self.scenario}/{self.controller}/{self.aircraft}/{self.estimator or '-'}"
+        return k + (f"/{self.case}" if self.case else "")
 
     def overrides(self) -> dict[str, Any]:
         o: dict[str, Any] = {"scenario.controller": self.controller,
                              "scenario.aircraft": self.aircraft}
         if self.estimator is not None:
             o["scenario.estimator"] = self.estimator
+        o.update(dict(self.extra))
         return o
+
+
+#: The robustness cases (flown on controller_comparison): what changes from the paper's flight.
+#: Point mass 0 is the pilot's seat (180 lbs at 36 in on the c172p): its weight is replaced
+#: (0.01 lbs: the seat emptied, the lightest it allows) and its station moved along x.
+#: Design point off (the autopilot designed at one point, flown at another) is not here: the
+#: harness's [engage] flies a capture back to the design point's references, not the step.
+ROBUSTNESS = (
+    ("nominal", "c172p", ()),
+    ("mass +460 lbs (seat 640 lbs)", "c172p", (("mass.pointmass_lbs", 640.0),)),
+    ("mass -180 lbs (seat empty)", "c172p", (("mass.pointmass_lbs", 0.01),)),
+    ("CG forward (seat 400 lbs, 30 in forward)", "c172p", (("mass.pointmass_lbs", 400.0),
+                                                           ("mass.pointmass_x_in", -30.0))),
+    ("CG aft (seat 400 lbs, 30 in aft)", "c172p", (("mass.pointmass_lbs", 400.0),
+                                                   ("mass.pointmass_x_in", 30.0))),
+    ("actuator lag and hysteresis (c172x)", "c172x", ()),
+)
+ROBUST_CONTROLLERS = ("fpid-lqr", "fpid")
 
 
 def jobs(reduced: bool = False) -> list[Job]:
@@ -81,7 +103,38 @@ def jobs(reduced: bool = False) -> list[Job]:
                 out.append(Job(sc, c))
         if not reduced:
             out.append(Job(sc, *STOCK))
+    if not reduced:
+        for case, ac, extra in ROBUSTNESS[1:]:
+            for c in ROBUST_CONTROLLERS:
+                out.append(Job("controller_comparison", c, ac, case=case, extra=extra))
     return out
+
+
+def robustness_rows(runs: Runs) -> list[list[str]]:
+    rows = []
+    for case, ac, extra in ROBUSTNESS:
+        for c in ROBUST_CONTROLLERS:
+            key = Job("controller_comparison", c, ac, case="" if case == "nominal" else case,
+                      extra=() if case == "nominal" else extra).key
+            if key not in runs.results:
+                continue
+            d = runs.results[key][0]
+            seg = {g["signal"]: g for g in d["metrics"]["segments"]}
+            nil = {"metrics": {}, "held_max_abs_deviation": {}}
+            seg.setdefault("h_ft", nil)
+            seg.setdefault("vt_fps", nil)
+            h, v = seg["h_ft"]["metrics"], seg["vt_fps"]["metrics"]
+            rows.append([case, ac, c, _f(h.get("settling_time_s")), _f(h.get("overshoot_pct")),
+                         _f(h.get("steady_state_error"), 2), _f(v.get("settling_time_s")),
+                         _f(v.get("overshoot_pct")), _f(v.get("steady_state_error"), 2),
+                         _f(seg["vt_fps"]["held_max_abs_deviation"].get("h_ft"), 1),
+                         d["terminated"] or "-"])
+    return rows
+
+
+_ROBUST_HEAD = ["case", "aircraft", "controller", "+100 ft settling [s]", "overshoot [%]",
+                "error [ft]", "+15 ft/s settling [s]", "overshoot [%]", "error [ft/s]",
+                "altitude held [ft]", "terminated"]
 
 
 def scenario_path(name: str) -> Path:
@@ -351,14 +404,28 @@ def claims(runs: Runs) -> list[Claim]:
     # ---- abstract
     all_ok = all(d["terminated"] is None for d, _ in runs.results.values()
                  if d["controller"] == "fpid-lqr")
+    rob = [runs.results[j.key][0] for j in (Job("controller_comparison", "fpid-lqr", ac, case=case,
+                                                 extra=extra) for case, ac, extra in ROBUSTNESS[1:])
+           if j.key in runs.results]
+    settled = [d for d in rob if d["terminated"] is None and len(d["metrics"]["segments"]) == 2
+               and all(math.isfinite(_num(g["metrics"]["settling_time_s"]))
+                       for g in d["metrics"]["segments"])]
+    robust = ("" if not rob else
+              f"; robustness (mass, CG, actuator lag): "
+              f"{len(settled)} of {len(rob)} cases settle both steps in the run")
+    verdict = ("does not hold" if not all_ok else
+               "holds" if rob and len(settled) == len(rob) else "holds partly")
     add("A-1", "abstract", "-",
         "The inner feedback loop controller is a Linear Quadratic Regulator (LQR) to provide "
         "robust (adaptive) stability",
-        f"fpid-lqr flew every paper scenario to the end: {'yes' if all_ok else 'no'}; +100 ft "
-        f"overshoot {_f(fh['overshoot_pct'])} % against {_f(gh['overshoot_pct'])} % without the LQR (fpid)",
-        "holds partly" if all_ok else "does not hold",
-        "stable at the design point; robustness (mass, CG, off-design, actuator lag) is not "
-        "flown by this version")
+        f"fpid-lqr flew every scenario to the end: {'yes' if all_ok else 'no'}; +100 ft "
+        f"overshoot {_f(fh['overshoot_pct'])} % against {_f(gh['overshoot_pct'])} % without the "
+        f"LQR (fpid){robust}",
+        verdict,
+        ("stable and settled in every robustness case flown (the design point off by "
+         "10 KCAS / 2000 ft is not flown yet)" if verdict == "holds" else
+         "stable wherever flown, but not every robustness case settles both steps (see Robustness)"
+         if rob and all_ok else "robustness not flown in this set" if all_ok else "a run ended early"))
     ok = abs(_num(fh["steady_state_error"])) < 1.0 and abs(_num(fv["steady_state_error"])) < 0.5
     add("A-2", "abstract", "-",
         "the outer loop controller is based on Fuzzy-PID (Proportional, Integral, and Derivative) "
@@ -375,12 +442,13 @@ def claims(runs: Runs) -> list[Claim]:
         f"AUKF settles in {_f(_step(na, 'h_ft')['settling_time_s'])} s",
         "holds" if ra < rn else "does not hold",
         "the noise the autopilot sees is reduced" if ra < rn else "not reduced")
+    n_end = sum(d["terminated"] is None for d, _ in runs.results.values())
     add("A-4", "abstract", "-",
         "The stability and robustness of the system have been verified in a simulation experiment",
-        f"{sum(d['terminated'] is None for d, _ in runs.results.values())} of "
-        f"{len(runs.results)} runs flew to the end",
-        "holds partly",
-        "stability in the paper's experiments only; the robustness campaign is not flown yet")
+        f"{n_end} of {len(runs.results)} runs flew to the end{robust}",
+        verdict if n_end == len(runs.results) else "holds partly",
+        "the paper's experiments and the robustness cases of this report" if rob else
+        "the paper's experiments only (reduced set)")
     order = {"abstract": 0, "5.1": 1, "5.2": 2, "5.3": 3, "5.4": 4, "5.5": 5}
     out.sort(key=lambda c: (order[c.section], c.id))
     return out
@@ -623,6 +691,17 @@ def report_md(runs: Runs, cl: list[Claim], figs: list[tuple[str, str]], versions
               "deviation of the held one (ft or ft/s), the largest |nz - 1| and bank of the run.",
               "",
               _md_table(_COMPARISON_HEAD, comparison_rows(runs)),
+              ""]
+    rob = robustness_rows(runs)
+    if len(rob) > len(ROBUST_CONTROLLERS):
+        lines += ["## Robustness", "",
+                  "controller_comparison (+100 ft at 5 s, +15 ft/s at 40 s) flown off the paper's "
+                  "point: mass and centre of gravity through JSBSim's point mass 0 (the pilot's "
+                  "seat), and the c172x's elevator actuator lag and hysteresis. Not flown yet: "
+                  "the design point off by 10 KCAS / 2000 ft (the harness's [engage] flies a "
+                  "capture back to the design point, not a step about the flown point).", "",
+                  _md_table(_ROBUST_HEAD, rob)]
+    lines += [
               "", "## Figures", ""]
     for name, cap in figs:
         lines += [f"![{cap}]({name})", "", f"*{cap}*", ""]
@@ -631,6 +710,9 @@ def report_md(runs: Runs, cl: list[Claim], figs: list[tuple[str, str]], versions
 
 def _write(path: Path, text: str) -> None:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix="." + path.name)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.fchmod(fd, 0o666 & ~umask)        # as open() would make it, not mkstemp's 0600
     with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
         f.write(text)
     os.replace(tmp, path)

@@ -34,6 +34,8 @@ def test_every_paper_scenario_is_flown():
     assert flown == {p.stem for p in PAPER.glob("*.toml")}
     assert {j.controller for j in jobs()} >= {"fpid-lqr", "pid-lqr", "fpid", "pid", "tecs",
                                               "cascade-pid", "jsbsim-ap"}
+    assert {j.case for j in jobs()} > {""}          # the robustness cases
+    assert {j.case for j in jobs(reduced=True)} == {""}
 
 
 def test_two_runs_write_the_same_report(two_reports):
