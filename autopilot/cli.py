@@ -1,4 +1,4 @@
-"""The `autopilot` command: trim | design | run | replay | campaign | tune | bench."""
+"""The `autopilot` command: trim | design | run | replay | campaign | tune | paper | bench."""
 
 from __future__ import annotations
 
@@ -18,6 +18,7 @@ from pathlib import Path
 
 from autopilot.errors import AutopilotError, ConfigError, Terminated, interruption
 from autopilot.outputs import json_text, one_line
+from autopilot.paper import add_paper_parser
 from autopilot.replay import add_replay_parser
 
 __all__ = ["main"]
@@ -256,6 +257,7 @@ def build_parser() -> argparse.ArgumentParser:
     from autopilot.tune import add_tune_parser
 
     add_tune_parser(sub)
+    add_paper_parser(sub)
 
     b = sub.add_parser("bench", help="raw JSBSim stepping against the closed loop, as a ratio")
     b.add_argument("--seconds", type=_bench_seconds, default=30.0, help="simulated seconds per measurement")
