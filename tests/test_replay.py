@@ -210,7 +210,7 @@ def test_sigkilled_run_is_replayed_up_to_its_last_chunk(flown, tmp_path):
         f"autopilot: warning: run log '{out}' is truncated (no MCAP footer: the writer stopped "
         f"mid-run): {log.frames} frames in {log.chunks} complete chunks recovered, up to "
         f"t = {(log.frames - 1) / RATE_HZ:.3f} s of 600 s; each chunk holds {per_chunk} frames "
-        f"({per_chunk / RATE_HZ:.2f} s), at most one chunk after that was lost")
+        f"({per_chunk * r['sim_time_s'] / r['frames']:.2f} s), at most one chunk after that was lost")
     # The frames recovered are the first frames of the same seed's complete 60 s run.
     full = read_run_log(flown[0])
     assert compare_logs(log, full) is None
