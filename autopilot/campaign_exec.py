@@ -38,6 +38,7 @@ from typing import Any, Iterator, Mapping, TextIO
 from autopilot.campaign import OUTCOME_COLUMNS, RUN_COLUMNS, Campaign, CampaignRun
 from autopilot.campaign_worker import METRIC_COLUMNS, RunOutcome, RunTask, fly
 from autopilot.errors import CampaignError
+from autopilot.interfaces import RunStatus
 
 __all__ = ["CampaignReport", "Pool", "open_pool", "ResultsFile", "Progress", "run_campaign",
            "results_columns", "read_results", "RESULTS_FILE"]
@@ -530,13 +531,13 @@ def run_campaign(campaign: Campaign, *, out: str | Path, workers: int | None = N
     ids = {r.run_id for r in campaign.runs}
     last: dict[str, str] = {row["run_id"]: row["status"] for row in results.rows if row["run_id"] in ids}
     todo = [r for r in campaign.runs
-            if r.run_id not in last or (retry_failed and last[r.run_id] == "failed")]
+            if r.run_id not in last or (retry_failed and last[r.run_id] == RunStatus.FAILED)]
     skipped = len(campaign.runs) - len(todo)
     _write_if_changed(out / "campaign.toml", campaign.text)
     for r in todo:
         _write_if_changed(runs_dir / f"{r.run_id}.toml", r.toml)
 
-    failed_before = 0 if retry_failed else sum(1 for st in last.values() if st == "failed")
+    failed_before = 0 if retry_failed else sum(1 for st in last.values() if st == RunStatus.FAILED)
     bar = Progress(len(campaign.runs), already=skipped, failed=failed_before, enabled=progress,
                    stream=progress_stream)
     flown = retried = 0
@@ -565,7 +566,7 @@ def run_campaign(campaign: Campaign, *, out: str | Path, workers: int | None = N
 
     _, rows = read_results(out / RESULTS_FILE)
     final = {row["run_id"]: row for row in rows if row["run_id"] in ids}
-    ok = sum(1 for row in final.values() if row["status"] == "ok")
+    ok = sum(1 for row in final.values() if row["status"] == RunStatus.OK)
     summary = None
     if not interrupted:
         summary = summarize(campaign, list(final.values()), out=out)
@@ -624,12 +625,12 @@ def _fly_all(pool: Pool, todo: list[CampaignRun], runs_dir: Path, results: Resul
                         retried += 1
                         inflight[pool.submit(fly, t)] = (run, t, 2)
                         continue
-                    outcome = RunOutcome(run_id=run.run_id, status="failed",
+                    outcome = RunOutcome(run_id=run.run_id, status=RunStatus.FAILED,
                                          error=f"worker lost twice: {reason}",
                                          metrics=dict.fromkeys(METRIC_COLUMNS))
                 results.write(_row(run, outcome, attempt, log=log))
                 flown += 1
-                failed += outcome.status != "ok"
+                failed += outcome.status != RunStatus.OK
             bar.update(done=skipped + flown, failed=failed_before + failed)
     except KeyboardInterrupt:
         for fut in inflight:

@@ -24,6 +24,7 @@ import numpy as np
 
 from autopilot.campaign import Campaign
 from autopilot.campaign_worker import METRIC_COLUMNS, SIGNALS
+from autopilot.interfaces import RunStatus
 from autopilot.outputs import json_text
 
 __all__ = ["summarize", "group_stats", "format_summary", "SUMMARY_METRICS", "BOX_PLOT",
@@ -54,7 +55,7 @@ def _population(rows: Sequence[Mapping[str, str]], metric: str) -> tuple[list[fl
     values: list[float] = []
     missing = 0
     for r in rows:
-        if r["status"] != "ok":
+        if r["status"] != RunStatus.OK:
             continue
         if signal in SIGNALS:
             stepped = r.get(f"{signal}.stepped") == "true"
@@ -80,7 +81,7 @@ def _stats(rows: Sequence[Mapping[str, str]], metric: str) -> dict[str, Any]:
 
 def group_stats(rows: Sequence[Mapping[str, str]], *, metrics: Iterable[str] = SUMMARY_METRICS) -> dict[str, Any]:
     """Counts, success rate and per-metric ``{n, median, worst, not_reached}`` of some rows."""
-    ok = sum(1 for r in rows if r["status"] == "ok")
+    ok = sum(1 for r in rows if r["status"] == RunStatus.OK)
     terminated = Counter(r["terminated"] for r in rows if r.get("terminated"))
     errors = Counter(r["error"].split(":", 1)[0] for r in rows if r.get("error"))
     return {"runs": len(rows), "ok": ok, "failed": len(rows) - ok,
@@ -251,7 +252,7 @@ def _map_plot(rows: Sequence[Mapping[str, str]], metric: str, path: Path) -> boo
                 if vals:
                     z[i, j] = float(np.median(vals))
                 never[i, j] = missing > 0 and not vals
-                failed[i, j] = bool(cell) and all(r["status"] != "ok" for r in cell)
+                failed[i, j] = bool(cell) and all(r["status"] != RunStatus.OK for r in cell)
         grids.append((z, failed, never))
     finite = np.concatenate([z[np.isfinite(z)] for z, _, _ in grids]) if grids else np.array([])
     vmin, vmax = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+from autopilot.interfaces import RunStatus
 from autopilot.metrics import SIGNAL_METRIC_KEYS, EffortMetrics, FlownEnvelope, HandlingMetrics
 
 __all__ = ["RunTask", "RunOutcome", "fly", "dask_setup", "METRIC_COLUMNS", "SIGNALS", "COMMANDS"]
@@ -81,10 +82,11 @@ class RunOutcome:
 
     Attributes
     ----------
-    status : str
-        ``"ok"`` (flew its whole duration) or ``"failed"`` (terminated or raised).
+    status : RunStatus
+        ``RunStatus.OK`` (flew its whole duration) or ``RunStatus.FAILED`` (terminated or
+        raised); written to results.csv as ``"ok"`` or ``"failed"``.
     terminated : str
-        The termination reason (``autopilot.loop.Termination``), "" if none.
+        The termination reason (``autopilot.interfaces.Termination``), "" if none.
     error : str
         ``"<ExceptionType>: <message>"`` of a run that raised, "" if none.
     metrics : dict
@@ -149,10 +151,12 @@ def fly(task: RunTask) -> RunOutcome:
         if part is not None:
             part.unlink(missing_ok=True)
         msg = " ".join(str(exc).split()) or repr(exc)
-        return RunOutcome(run_id=task.run_id, status="failed", error=f"{type(exc).__name__}: {msg}",
+        return RunOutcome(run_id=task.run_id, status=RunStatus.FAILED,
+                          error=f"{type(exc).__name__}: {msg}",
                           wall_time_s=time.perf_counter() - t0, worker=worker,
                           metrics=dict.fromkeys(METRIC_COLUMNS))
-    return RunOutcome(run_id=task.run_id, status="failed" if r.terminated else "ok",
+    return RunOutcome(run_id=task.run_id,
+                      status=RunStatus.FAILED if r.terminated else RunStatus.OK,
                       terminated=r.terminated or "", frames=r.frames, sim_time_s=r.sim_time_s,
                       wall_time_s=time.perf_counter() - t0, worker=worker, metrics=_flat_metrics(r))
 

@@ -17,6 +17,7 @@ from autopilot.controllers.engage import engage
 from autopilot.controllers.shaping import Mode, Shaper
 from autopilot.design import LINEARISABLE, design_report
 from autopilot.errors import ConfigError, EstimatorError, interruption
+from autopilot.interfaces import Termination
 from autopilot.log import RunLogWriter
 from autopilot.metrics import FlightWarning, FlownEnvelope, RunMetrics
 from autopilot.plant.lateral import LateralModel, linearise_lateral
@@ -60,16 +61,6 @@ _READ = ("velocities/u-fps", "velocities/w-fps", "velocities/q-rad_sec", "attitu
          "velocities/v-fps", "velocities/p-rad_sec", "velocities/r-rad_sec", "attitude/phi-rad",
          "attitude/psi-rad", "aero/beta-rad", "accelerations/Nz", "velocities/h-dot-fps",
          "velocities/vc-kts")
-
-
-class Termination:
-    GROUND = "ground contact"
-    STALL = "stall"
-    NAN = "non-finite state"
-    NAN_COMMAND = "non-finite command"
-    OVERSPEED = "overspeed"
-    BANK = "bank limit"
-    LOAD = "load limit"
 
 
 @dataclass(frozen=True)
