@@ -23,7 +23,6 @@ Each run has an id, a hash of its scenario document (name and description left o
 
 from __future__ import annotations
 
-import argparse
 import copy
 import hashlib
 import itertools
@@ -38,13 +37,12 @@ import numpy as np
 
 from autopilot.config import Field, Table, check_table, fail, is_file, load_toml
 from autopilot.errors import ConfigError
-from autopilot.outputs import json_text
 from autopilot.scenario import (Scenario, apply_overrides, check_altitude_references, load_scenario,
                                 scenario_from_dict)
 
 __all__ = ["Axis", "Vary", "CampaignRun", "Campaign", "load_campaign", "campaign_from_dict",
            "run_id", "draw_seeds", "scenario_toml", "STANDARD_COLUMNS", "RUN_COLUMNS",
-           "OUTCOME_COLUMNS", "add_campaign_parser"]
+           "OUTCOME_COLUMNS"]
 
 #: Scenario keys every results row carries, swept or not (the summary groups by controller),
 #: and the Scenario attributes they are read from.
@@ -514,8 +512,6 @@ def campaign_from_dict(doc: Mapping[str, Any], *, source: str, text: str = "",
     root : path
         Folder the base scenario path is relative to (the campaign file's folder).
     """
-    from autopilot.campaign_worker import METRIC_COLUMNS
-
     d = check_table(source, doc, _SCHEMA)
     c = d["campaign"]
     base_path = Path(root) / c["base"]
@@ -550,7 +546,19 @@ def campaign_from_dict(doc: Mapping[str, Any], *, source: str, text: str = "",
 
     columns_known = set(STANDARD_COLUMNS) | swept | {v.key for v in vary} | \
         {a.name for a in axes if a.labels is not None}
-    sm = d.get("summary", {})
+    by, metrics, map_metric = _summary_options(source, d.get("summary", {}), columns_known)
+    runs = _expand_runs(source, c["name"], base, axes, grid, draws, profiles)
+    return Campaign(source=source, text=text, name=c["name"], description=c["description"],
+                    base=base_path, seed=c["seed"], overrides=overrides, axes=axes, count=count,
+                    vary=vary, summary_by=by, summary_metrics=metrics, map_metric=map_metric,
+                    runs=tuple(runs))
+
+
+def _summary_options(source: str, sm: Mapping[str, Any], columns_known: set[str]
+                     ) -> tuple[tuple[str, ...], tuple[str, ...], str]:
+    """``[summary]``'s (by, metrics, map_metric), each checked against the known columns."""
+    from autopilot.campaign_worker import METRIC_COLUMNS
+
     by = tuple(sm.get("by", []))
     for i, k in enumerate(by):
         if k not in columns_known:
@@ -563,10 +571,17 @@ def campaign_from_dict(doc: Mapping[str, Any], *, source: str, text: str = "",
     map_metric = sm.get("map_metric", "h_ft.settling_time_s")
     if map_metric not in METRIC_COLUMNS:
         raise fail(source, "summary.map_metric", map_metric, "a metric column such as 'h_ft.settling_time_s'")
+    return by, metrics, map_metric
 
+
+def _expand_runs(source: str, name: str, base: dict, axes: Sequence[Axis],
+                 grid: Sequence[Sequence[int]], draws: Sequence[tuple[int, dict]],
+                 profiles: dict) -> list[CampaignRun]:
+    """Every run, draw by draw and grid point by grid point, each scenario validated and no
+    two the same."""
     runs: list[CampaignRun] = []
     ids: dict[str, int] = {}
-    header = f"campaign {c['name']!r} ({source}), run {{index}}, draw {{draw}}: re-fly with\n" \
+    header = f"campaign {name!r} ({source}), run {{index}}, draw {{draw}}: re-fly with\n" \
              f"autopilot run <this file>"
     for draw, (seed, drawn) in enumerate(draws):
         for point in grid:
@@ -584,10 +599,7 @@ def campaign_from_dict(doc: Mapping[str, Any], *, source: str, text: str = "",
                                     params={**params, **{k: getattr(s, a) for k, a in _STANDARD.items()
                                                          if k not in params}},
                                     toml=toml, scenario=s))
-    return Campaign(source=source, text=text, name=c["name"], description=c["description"],
-                    base=base_path, seed=c["seed"], overrides=overrides, axes=axes, count=count,
-                    vary=vary, summary_by=by, summary_metrics=metrics, map_metric=map_metric,
-                    runs=tuple(runs))
+    return runs
 
 
 def _run_doc(base: dict, axes: Sequence[Axis], point: Sequence[int], draw: tuple[int, dict],
@@ -606,95 +618,3 @@ def _run_doc(base: dict, axes: Sequence[Axis], point: Sequence[int], draw: tuple
     changes["scenario.seed"] = seed
     doc = _apply(copy.deepcopy(base), changes, f"{source}: run {index} ({_fmt_params(params)})")
     return params, doc
-
-
-# ------------------------------------------------------------------------------ command line
-
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected at least 1 worker")
-    return v
-
-
-def add_campaign_parser(sub) -> argparse.ArgumentParser:
-    """Add `autopilot campaign` to the sub-parsers of the `autopilot` command."""
-    c = sub.add_parser("campaign", help="fly a campaign of sweeps and Monte Carlo draws in parallel",
-                       description="Fly every run of a campaign file on a local pool of worker "
-                                   "processes (default) or a Dask cluster; write DIR/results.csv, "
-                                   "DIR/runs/<id>.mcap and .toml, DIR/summary.json and plots.")
-    c.add_argument("campaign", help="campaign TOML file (see scenarios/campaigns/)")
-    c.add_argument("--workers", type=_positive_int,
-                   help="local worker processes (default: the cores this process may use)")
-    c.add_argument("--scheduler", metavar="tcp://HOST:PORT",
-                   help="run on this Dask scheduler's workers instead of a local pool")
-    c.add_argument("--out", metavar="DIR", help="output folder (default runs/<campaign file stem>)")
-    c.add_argument("--resume", action="store_true",
-                   help="finish the campaign in DIR: fly only the runs not yet in results.csv")
-    c.add_argument("--retry-failed", action="store_true",
-                   help="with --resume, fly again the runs recorded as failed")
-    c.add_argument("--no-log", action="store_true", help="no MCAP per run (metrics only)")
-    c.add_argument("--no-cache", action="store_true",
-                   help="recompute every run's trim and linearisation (no DIR/cache; same flights)")
-    c.add_argument("--check", action="store_true",
-                   help="validate and expand the campaign, print what would fly, fly nothing")
-    c.add_argument("--json", action="store_true", help="print the summary as JSON instead of a table")
-    c.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
-    c.set_defaults(func=_cmd_campaign)
-    return c
-
-
-def _cmd_campaign(a) -> int:
-    import signal
-    import sys
-
-    camp = load_campaign(a.campaign)
-    if a.check:
-        info = {"campaign": camp.name, "source": camp.source, "runs": len(camp.runs),
-                "grid_points": camp.grid_points, "draws": camp.count,
-                "axes": {ax.name: len(ax.values) for ax in camp.axes},
-                "vary": [v.key for v in camp.vary]}
-        if a.json:
-            print(json_text(info))
-        else:
-            axes = " x ".join(f"{ax.name} ({len(ax.values)})" for ax in camp.axes) or "no axes"
-            print(f"{camp.source}: {len(camp.runs)} runs = {camp.grid_points} grid points "
-                  f"[{axes}] x {camp.count} draws"
-                  + (f" [{', '.join(info['vary'])}]" if camp.vary else ""))
-        return 0
-    if a.workers is not None and a.scheduler is not None:
-        raise ConfigError("--workers sets the size of the local pool; with --scheduler the "
-                          "cluster's workers fly the runs: give one of them")
-    if a.retry_failed and not a.resume:
-        raise ConfigError("--retry-failed goes with --resume")
-    from autopilot.campaign_exec import run_campaign
-    from autopilot.campaign_summary import format_summary
-
-    out = Path(a.out) if a.out else Path("runs") / Path(a.campaign).stem
-    from autopilot.outputs import check_folder
-
-    check_folder("--out" if a.out else "--out (default)", out)
-
-    def _terminate(signum, frame):   # a batch system's SIGTERM stops like Ctrl-C
-        raise KeyboardInterrupt
-
-    old = signal.signal(signal.SIGTERM, _terminate)
-    try:
-        report = run_campaign(camp, out=out, workers=a.workers, scheduler=a.scheduler,
-                              resume=a.resume, retry_failed=a.retry_failed, log=not a.no_log,
-                              progress=not a.quiet, cache=not a.no_cache)
-    finally:
-        signal.signal(signal.SIGTERM, old)
-    if report.interrupted:
-        print(f"autopilot: interrupted: {report.done} of {report.total} runs are in "
-              f"{out / 'results.csv'}; finish with: autopilot campaign {a.campaign} --out {out} "
-              f"--resume", file=sys.stderr)
-        return 130
-    if a.json:
-        print(json_text(report.summary))
-    else:
-        print(format_summary(report.summary))
-    return 0

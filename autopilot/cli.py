@@ -13,7 +13,7 @@ import threading
 
 import numpy as np
 
-from autopilot.campaign import add_campaign_parser
+from autopilot.campaign_cli import add_campaign_parser
 from autopilot.errors import AutopilotError, Terminated, interruption
 from autopilot.outputs import json_text, one_line
 from autopilot.replay import add_replay_parser

@@ -25,7 +25,7 @@ from autopilot.plant.linearise import LongitudinalModel, linearise
 from autopilot.plant.session import JSBSimSession
 from autopilot.plant.trim import TrimPoint, set_state, trim
 from autopilot.profile import AircraftProfile, load_profile
-from autopilot.replay import command_limits, frame_envelope, frame_metrics, frame_warnings
+from autopilot.run_metrics import command_limits, frame_envelope, frame_metrics, frame_warnings
 from autopilot.scenario import Scenario, check_references_in_envelope
 
 __all__ = ["RunResult", "run_scenario", "FRAME_FIELDS", "FRAME_TOPIC", "reference_schedule",

@@ -2,7 +2,7 @@
 
 `autopilot replay` reads only the MCAP file: the frames give the same metrics as the run
 printed (same time base, same metric code, command limits from the logged profile and trim
-through the one `command_limits` that the closed loop also calls), `--csv` exports a table,
+through the one `autopilot.run_metrics.command_limits` that the closed loop also calls), `--csv` exports a table,
 `--compare` sets two runs side by side (the paper's Fig. 13-15), and `--resim` flies the
 logged scenario again and compares every message bit for bit.
 
@@ -36,11 +36,10 @@ from autopilot import __version__
 from autopilot.errors import ConfigError, LogError
 from autopilot.log import EVENTS_TOPIC
 from autopilot.logread import RunLog, read_run_log
-from autopilot.metrics import (FlightWarning, FlownEnvelope, RunMetrics, envelope_flown,
-                               flight_warnings, format_flight_lines, format_metrics_table,
-                               protection_warnings,
-                               run_metrics)
+from autopilot.metrics import (FlightWarning, FlownEnvelope, RunMetrics, format_flight_lines,
+                               format_metrics_table)
 from autopilot.outputs import json_text, one_line
+from autopilot.run_metrics import command_limits, frame_envelope, frame_metrics, frame_warnings
 
 __all__ = [
     "FRAME_TOPIC",
@@ -68,87 +67,7 @@ log alone does not need; a test pins the two equal)."""
 
 
 # --------------------------------------------------------------------------- shared with run
-
-
-def command_limits(
-    elevator_limits: tuple[float, float],
-    throttle_limits: tuple[float, float],
-    trim_elevator: float,
-    *,
-    aileron_limits: tuple[float, float] | None = None,
-    rudder_limits: tuple[float, float] | None = None,
-    trim_aileron: float = 0.0,
-    trim_rudder: float = 0.0,
-) -> dict[str, tuple[float, float]]:
-    """Limits of the logged command fields, for the effort metrics of a run and of its replay.
-
-    JSBSim trims through ``fcs/pitch-trim-cmd-norm``, so the logged ``elevator`` is the
-    deviation from the trimmed elevator: its limits are the profile's shifted by the trim.
-    The lateral hold's ``aileron`` and ``rudder`` are logged about their trim values too.
-    The throttle is logged as the absolute command.
-
-    Parameters
-    ----------
-    elevator_limits, throttle_limits : (float, float)
-        ``(min, max)`` of the normalised commands, from the aircraft profile.
-    trim_elevator : float
-        The trimmed elevator (pitch trim) of the run, ``TrimPoint.elevator``.
-    aileron_limits, rudder_limits : (float, float), optional
-        With ``trim_aileron``, ``trim_rudder``: the lateral commands, when the run logged them.
-
-    Returns
-    -------
-    dict
-        ``{"elevator": (min, max), "throttle": (min, max)}`` in logged units, plus
-        ``"aileron"`` and ``"rudder"`` when their limits are given.
-    """
-    out = {
-        "elevator": (elevator_limits[0] - trim_elevator, elevator_limits[1] - trim_elevator),
-        "throttle": (throttle_limits[0], throttle_limits[1]),
-    }
-    if aileron_limits is not None:
-        out["aileron"] = (aileron_limits[0] - trim_aileron, aileron_limits[1] - trim_aileron)
-    if rudder_limits is not None:
-        out["rudder"] = (rudder_limits[0] - trim_rudder, rudder_limits[1] - trim_rudder)
-    return out
-
-
-def frame_metrics(
-    data: Mapping[str, np.ndarray], *, commands: Mapping[str, tuple[float, float]]
-) -> RunMetrics | None:
-    """The metrics `autopilot run` and `autopilot replay` print: None for under 3 frames.
-
-    Parameters
-    ----------
-    data : Mapping[str, (n,) ndarray]
-        Frame columns by field name with ``"t_s"`` (the frame clock ``k / rate_hz``).
-    commands : Mapping[str, (float, float)]
-        From `command_limits`.
-    """
-    if len(data["t_s"]) <= 2:
-        return None
-    return run_metrics(data, commands=commands)
-
-
-def frame_envelope(data: Mapping[str, np.ndarray]) -> FlownEnvelope | None:
-    """The envelope as flown that `run` and `replay` report: None under 2 frames, or for a
-    log from before the whole aircraft was logged."""
-    if len(data["t_s"]) < 2 or "phi_rad" not in data:
-        return None
-    return envelope_flown(data)
-
-
-def frame_warnings(
-    data: Mapping[str, np.ndarray], *, commands: Mapping[str, tuple[float, float]],
-    saturation_warn_s: float, lateral_hold: bool,
-) -> tuple[FlightWarning, ...]:
-    """The warnings `autopilot run` logs and `autopilot replay` shows (none under 2 frames)."""
-    if len(data["t_s"]) < 2:
-        return ()
-    out = flight_warnings(data, commands=commands, saturation_warn_s=saturation_warn_s,
-                          lateral_hold=lateral_hold)
-    out += protection_warnings(data, warn_s=saturation_warn_s)
-    return tuple(sorted(out, key=lambda w: (w.t_s, w.kind, w.detail)))
+# command_limits, frame_metrics, frame_envelope, frame_warnings: autopilot.run_metrics.
 
 
 def logged_command_limits(log: RunLog) -> dict[str, tuple[float, float]]:
