@@ -489,6 +489,33 @@ def _remove_orphan_parts(runs: Path) -> None:
             os.close(fd)
 
 
+def _runs_to_fly(campaign: Campaign, results: ResultsFile, *, retry_failed: bool
+                 ) -> tuple[list[CampaignRun], int]:
+    """(the runs not yet in results.csv, or failed there with ``retry_failed``; the failed
+    rows kept as they are, which the progress bar starts from)."""
+    ids = {r.run_id for r in campaign.runs}
+    last: dict[str, str] = {row["run_id"]: row["status"] for row in results.rows if row["run_id"] in ids}
+    todo = [r for r in campaign.runs
+            if r.run_id not in last or (retry_failed and last[r.run_id] == RunStatus.FAILED)]
+    failed_before = 0 if retry_failed else sum(1 for st in last.values() if st == RunStatus.FAILED)
+    return todo, failed_before
+
+
+def _final_rows(campaign: Campaign, out: Path, ids: set[str], *, interrupted: bool
+                ) -> tuple[dict[str, dict[str, str]], int, dict | None]:
+    """(the campaign's last row of every run in results.csv, how many are ok, the summary,
+    None when interrupted)."""
+    from autopilot.campaign_summary import summarize
+
+    _, rows = read_results(out / RESULTS_FILE)
+    final = {row["run_id"]: row for row in rows if row["run_id"] in ids}
+    ok = sum(1 for row in final.values() if row["status"] == RunStatus.OK)
+    summary = None
+    if not interrupted:
+        summary = summarize(campaign, list(final.values()), out=out)
+    return final, ok, summary
+
+
 def run_campaign(campaign: Campaign, *, out: str | Path, workers: int | None = None,
                  scheduler: str | None = None, resume: bool = False, retry_failed: bool = False,
                  log: bool = True, progress: bool = True,
@@ -520,8 +547,6 @@ def run_campaign(campaign: Campaign, *, out: str | Path, workers: int | None = N
     CampaignError
         ``out`` unusable or already used, the cluster unreachable or inconsistent.
     """
-    from autopilot.campaign_summary import summarize
-
     wall0 = time.perf_counter()
     out = Path(out).resolve()
     _check_identity(out, campaign)
@@ -529,15 +554,12 @@ def run_campaign(campaign: Campaign, *, out: str | Path, workers: int | None = N
     columns = results_columns(campaign)
     results = ResultsFile(out / RESULTS_FILE, columns, resume=resume)
     ids = {r.run_id for r in campaign.runs}
-    last: dict[str, str] = {row["run_id"]: row["status"] for row in results.rows if row["run_id"] in ids}
-    todo = [r for r in campaign.runs
-            if r.run_id not in last or (retry_failed and last[r.run_id] == RunStatus.FAILED)]
+    todo, failed_before = _runs_to_fly(campaign, results, retry_failed=retry_failed)
     skipped = len(campaign.runs) - len(todo)
     _write_if_changed(out / "campaign.toml", campaign.text)
     for r in todo:
         _write_if_changed(runs_dir / f"{r.run_id}.toml", r.toml)
 
-    failed_before = 0 if retry_failed else sum(1 for st in last.values() if st == RunStatus.FAILED)
     bar = Progress(len(campaign.runs), already=skipped, failed=failed_before, enabled=progress,
                    stream=progress_stream)
     flown = retried = 0
@@ -564,12 +586,7 @@ def run_campaign(campaign: Campaign, *, out: str | Path, workers: int | None = N
         # Runs the closing pool cut short leave their .part; --resume flies them again.
         _remove_orphan_parts(runs_dir)
 
-    _, rows = read_results(out / RESULTS_FILE)
-    final = {row["run_id"]: row for row in rows if row["run_id"] in ids}
-    ok = sum(1 for row in final.values() if row["status"] == RunStatus.OK)
-    summary = None
-    if not interrupted:
-        summary = summarize(campaign, list(final.values()), out=out)
+    final, ok, summary = _final_rows(campaign, out, ids, interrupted=interrupted)
     return CampaignReport(out=out, total=len(campaign.runs), done=len(final), flown=flown,
                           skipped=skipped, ok=ok, failed=len(final) - ok, retried=retried,
                           interrupted=interrupted, wall_time_s=time.perf_counter() - wall0,

@@ -579,6 +579,28 @@ class RunLogWriter:
         self._emit(MAGIC)
         library = f"autopilot {__version__} run log {LOG_FORMAT_VERSION}"
         self._emit(_record(Header(profile="", library=library)))
+        self._register(checked)
+        for record in (*self._schemas, *self._channels):
+            self._emit(_record(record))
+
+        own = {
+            "log_format_version": LOG_FORMAT_VERSION,
+            "autopilot_version": __version__,
+            "jsbsim_version": _dist_version("jsbsim"),
+            "mcap_version": _dist_version("mcap"),
+            "frame_topic": self._topics[0],
+        }
+        data = _record(Metadata(name=METADATA_NAME, metadata={**own, **run_metadata}))
+        self._metadata_indexes.append(
+            MetadataIndex(offset=self._pos, length=len(data), name=METADATA_NAME)
+        )
+        self._emit(data)
+
+        self._write_attachments(blobs)
+        self._file.flush()
+
+    def _register(self, checked: list[tuple[str, tuple[str, ...]]]) -> None:
+        """The schema and channel of every topic and of the events, kept for the summary."""
         # Schemas and channels go outside the chunks so that a reader of a crashed file
         # meets them before any chunk; the summary repeats them.
         for topic, fields in checked:
@@ -617,22 +639,9 @@ class RunLogWriter:
                 schema_id=self._events_id,
             )
         )
-        for record in (*self._schemas, *self._channels):
-            self._emit(_record(record))
 
-        own = {
-            "log_format_version": LOG_FORMAT_VERSION,
-            "autopilot_version": __version__,
-            "jsbsim_version": _dist_version("jsbsim"),
-            "mcap_version": _dist_version("mcap"),
-            "frame_topic": self._topics[0],
-        }
-        data = _record(Metadata(name=METADATA_NAME, metadata={**own, **run_metadata}))
-        self._metadata_indexes.append(
-            MetadataIndex(offset=self._pos, length=len(data), name=METADATA_NAME)
-        )
-        self._emit(data)
-
+    def _write_attachments(self, blobs: list[tuple[str, str, bytes]]) -> None:
+        """Each attachment record, indexed for the summary."""
         for name, media_type, content in blobs:
             data = _record(
                 Attachment(create_time=0, log_time=0, name=name, media_type=media_type,
@@ -650,7 +659,6 @@ class RunLogWriter:
                 )
             )
             self._emit(data)
-        self._file.flush()
 
     def _close_chunk(self) -> None:
         """Compress the buffered messages into one Chunk, index it and flush it."""
@@ -809,6 +817,48 @@ class LogCost:
     chunk_size_bytes: int
 
 
+def _bench_frames(checked: list[tuple[str, tuple[str, ...]]], frames: int, seed: int
+                  ) -> tuple[list[int], list[tuple[tuple[float, ...], ...]]]:
+    """(log times in ns at 120 Hz, each frame's row of every topic): smooth signals plus
+    noise from ``numpy.random.default_rng(seed)``."""
+    rng = np.random.default_rng(seed)
+    t_s = np.arange(frames) / 120.0
+    t_ns = [int(k * 1_000_000_000 // 120) for k in range(frames)]
+    columns = []
+    for _, fields in checked:
+        n = len(fields)
+        phase = rng.uniform(0, 2 * np.pi, n)
+        scale = rng.uniform(0.1, 1000.0, n)
+        signal = scale * np.sin(0.05 * t_s[:, None] * (1 + np.arange(n)) + phase)
+        noisy = signal + rng.normal(0.0, 1e-3, signal.shape)
+        columns.append([tuple(row) for row in noisy.tolist()])
+    return t_ns, [tuple(col[k] for col in columns) for k in range(frames)]
+
+
+def _mcap_writer_us(path: Path, checked: list[tuple[str, tuple[str, ...]]], t_ns: list[int],
+                    per_frame: list, *, compression: Compression, chunk_size_bytes: int) -> float:
+    """Microseconds a frame of the mcap library's writer doing `measure_frame_cost`'s work."""
+    from mcap.writer import CompressionType, Writer
+
+    kind = {Compression.NONE: CompressionType.NONE, Compression.LZ4: CompressionType.LZ4,
+            Compression.ZSTD: CompressionType.ZSTD}[compression]
+    with open(path, "wb") as stream:
+        writer = Writer(stream, chunk_size=chunk_size_bytes, compression=kind)
+        writer.start()
+        encoders = []
+        for topic, fields in checked:
+            sid = writer.register_schema(schema_name(topic), SchemaEncoding.ROS2,
+                                         ros2msg_schema(fields).encode())
+            cid = writer.register_channel(topic, MessageEncoding.CDR, sid)
+            encoders.append((cid, struct.Struct(f"<4s{len(fields)}d").pack))
+        begin = time.perf_counter_ns()
+        for t, rows in zip(t_ns, per_frame):
+            for (cid, pack), row in zip(encoders, rows):
+                writer.add_message(cid, t, pack(_CDR_LE, *row), t)
+        writer.finish()
+        return (time.perf_counter_ns() - begin) / 1e3 / len(t_ns)
+
+
 def measure_frame_cost(
     *,
     topics: Mapping[str, Sequence[str]] = BENCH_TOPICS,
@@ -832,19 +882,8 @@ def measure_frame_cost(
         mcap library's writer doing the same work.
     """
     checked = _check_topics(topics)
-    rng = np.random.default_rng(seed)
-    t_s = np.arange(frames) / 120.0
-    t_ns = [int(k * 1_000_000_000 // 120) for k in range(frames)]
-    columns = []
-    for _, fields in checked:
-        n = len(fields)
-        phase = rng.uniform(0, 2 * np.pi, n)
-        scale = rng.uniform(0.1, 1000.0, n)
-        signal = scale * np.sin(0.05 * t_s[:, None] * (1 + np.arange(n)) + phase)
-        noisy = signal + rng.normal(0.0, 1e-3, signal.shape)
-        columns.append([tuple(row) for row in noisy.tolist()])
+    t_ns, per_frame = _bench_frames(checked, frames, seed)
     ids = list(range(1, len(checked) + 1))
-    per_frame = [tuple(col[k] for col in columns) for k in range(frames)]
 
     def run_loop() -> float:
         # The benchmark's own iteration, without any call: subtracted from both figures.
@@ -865,27 +904,6 @@ def measure_frame_cost(
             log.finish()
             return (time.perf_counter_ns() - begin) / 1e3 / frames
 
-    def run_mcap(path: Path) -> float:
-        from mcap.writer import CompressionType, Writer
-
-        kind = {Compression.NONE: CompressionType.NONE, Compression.LZ4: CompressionType.LZ4,
-                Compression.ZSTD: CompressionType.ZSTD}[compression]
-        with open(path, "wb") as stream:
-            writer = Writer(stream, chunk_size=chunk_size_bytes, compression=kind)
-            writer.start()
-            encoders = []
-            for topic, fields in checked:
-                sid = writer.register_schema(schema_name(topic), SchemaEncoding.ROS2,
-                                             ros2msg_schema(fields).encode())
-                cid = writer.register_channel(topic, MessageEncoding.CDR, sid)
-                encoders.append((cid, struct.Struct(f"<4s{len(fields)}d").pack))
-            begin = time.perf_counter_ns()
-            for t, rows in zip(t_ns, per_frame):
-                for (cid, pack), row in zip(encoders, rows):
-                    writer.add_message(cid, t, pack(_CDR_LE, *row), t)
-            writer.finish()
-            return (time.perf_counter_ns() - begin) / 1e3 / frames
-
     with tempfile.TemporaryDirectory(prefix="autopilot-bench-log-") as folder:
         ours_path = Path(folder) / "ours.mcap"
         loop = min(run_loop() for _ in range(repeats))
@@ -897,7 +915,9 @@ def measure_frame_cost(
             summary = make_reader(stream).get_summary()
         chunks = summary.statistics.chunk_count if summary and summary.statistics else 0
         theirs = (
-            min(run_mcap(Path(folder) / "mcap.mcap") for _ in range(repeats)) - loop
+            min(_mcap_writer_us(Path(folder) / "mcap.mcap", checked, t_ns, per_frame,
+                                compression=compression, chunk_size_bytes=chunk_size_bytes)
+                for _ in range(repeats)) - loop
             if compare_mcap_writer
             else float("nan")
         )

@@ -256,33 +256,8 @@ def _topic_data(path: Path, channel: Channel, schema: Schema | None, parts: _Col
     )
 
 
-def read_run_log(path: str | Path, *, required_topics: Iterable[str] = ()) -> RunLog:
-    """Read a run log written by `autopilot.log.RunLogWriter`.
-
-    A file without its footer (the writer was killed) is read up to its last complete
-    chunk and returned with ``truncated=True``; one killed before its first chunk gives
-    ``frames == 0`` with its metadata and attachments.
-
-    Parameters
-    ----------
-    path : str or Path
-    required_topics : iterable of str
-        Topics the caller needs; a log without one of them raises `LogError`.
-
-    Returns
-    -------
-    RunLog
-
-    Raises
-    ------
-    LogError
-        With one line: the file does not exist, is empty, is not MCAP, is corrupt, is an
-        MCAP file from another tool, has another log format version, or lacks a required
-        topic.
-    """
-    path = Path(path)
-    if isinstance(required_topics, str):
-        required_topics = [required_topics]
+def _read_blob(path: Path) -> bytes:
+    """The file's bytes, refused in one line unless it at least starts as an MCAP file."""
     if "\x00" in str(path):
         raise LogError(f"run log {str(path)!r}: a path cannot hold a NUL byte")
     try:
@@ -299,7 +274,12 @@ def read_run_log(path: str | Path, *, required_topics: Iterable[str] = ()) -> Ru
         raise LogError(f"'{path}' is not an MCAP file: it does not start with the MCAP magic")
     if len(blob) <= len(MAGIC):
         raise LogError(f"run log '{path}' ends inside its MCAP header ({len(blob)} bytes)")
+    return blob
 
+
+def _scan(path: Path, blob: bytes):
+    """(parts, header, metadata, attachments, statistics, chunks, truncated, damaged): every
+    record up to the footer, a torn end or the first damage."""
     parts = _Collector()
     header: Header | None = None
     metadata: dict[str, str] | None = None
@@ -360,6 +340,13 @@ def read_run_log(path: str | Path, *, required_topics: Iterable[str] = ()) -> Ru
             statistics = record
         elif isinstance(record, Footer):
             truncated = False
+    return parts, header, metadata, attachments, statistics, chunks, truncated, damaged
+
+
+def _check_run_metadata(path: Path, blob: bytes, header: Header | None,
+                        metadata: dict[str, str] | None, *, truncated: bool,
+                        damaged: str | None) -> str:
+    """The log format version, once the header and the run metadata are known good."""
     if header is None or (metadata is None and damaged):
         raise LogError(f"run log '{path}' is damaged before its run metadata: {damaged}"
                        if damaged else
@@ -380,7 +367,11 @@ def read_run_log(path: str | Path, *, required_topics: Iterable[str] = ()) -> Ru
             f"run log '{path}' has log format version {version!r}; this reader reads "
             f"version {LOG_FORMAT_VERSION!r}"
         )
+    return version
 
+
+def _topics_and_events(path: Path, parts: _Collector) -> tuple[dict[str, TopicData], list[LogEvent]]:
+    """The CDR topics, decoded, and the JSON events in time order."""
     topics: dict[str, TopicData] = {}
     events: list[LogEvent] = []
     for cid, channel in parts.channels.items():
@@ -400,8 +391,12 @@ def read_run_log(path: str | Path, *, required_topics: Iterable[str] = ()) -> Ru
             topics[channel.topic] = _topic_data(
                 path, channel, parts.schemas.get(channel.schema_id), parts
             )
+    return topics, events
 
-    if statistics is not None and not truncated:
+
+def _check_statistics(path: Path, parts: _Collector, statistics: Statistics | None) -> None:
+    """A finished log's message counts agree with what its chunks hold."""
+    if statistics is not None:
         for cid, count in statistics.channel_message_counts.items():
             found = len(parts.data.get(cid, ()))
             if found != count:
@@ -410,6 +405,43 @@ def read_run_log(path: str | Path, *, required_topics: Iterable[str] = ()) -> Ru
                     f"run log '{path}' is corrupt: its statistics count {count} messages "
                     f"on {topic!r} but its chunks hold {found}"
                 )
+
+
+def read_run_log(path: str | Path, *, required_topics: Iterable[str] = ()) -> RunLog:
+    """Read a run log written by `autopilot.log.RunLogWriter`.
+
+    A file without its footer (the writer was killed) is read up to its last complete
+    chunk and returned with ``truncated=True``; one killed before its first chunk gives
+    ``frames == 0`` with its metadata and attachments.
+
+    Parameters
+    ----------
+    path : str or Path
+    required_topics : iterable of str
+        Topics the caller needs; a log without one of them raises `LogError`.
+
+    Returns
+    -------
+    RunLog
+
+    Raises
+    ------
+    LogError
+        With one line: the file does not exist, is empty, is not MCAP, is corrupt, is an
+        MCAP file from another tool, has another log format version, or lacks a required
+        topic.
+    """
+    path = Path(path)
+    if isinstance(required_topics, str):
+        required_topics = [required_topics]
+    blob = _read_blob(path)
+    parts, header, metadata, attachments, statistics, chunks, truncated, damaged = \
+        _scan(path, blob)
+    version = _check_run_metadata(path, blob, header, metadata, truncated=truncated,
+                                  damaged=damaged)
+    topics, events = _topics_and_events(path, parts)
+    if not truncated:
+        _check_statistics(path, parts, statistics)
 
     missing = [t for t in required_topics if t not in topics]
     if missing:

@@ -467,6 +467,20 @@ def _first_crossing(tau: NDArray, x: NDArray, level: float) -> float:
 # --------------------------------------------------------------------------- step
 
 
+def _settling_time(tau: NDArray, x: NDArray, band: float) -> float:
+    """Interpolated time after the last sample of the normalised response ``x`` with
+    ``|x - 1| >= band``; ``tau[0]`` if none is outside, NaN if the last one is."""
+    dev = np.abs(x - 1.0)
+    outside = np.flatnonzero(dev >= band)
+    if outside.size == 0:
+        return float(tau[0])
+    if outside[-1] == x.size - 1:
+        return _NAN
+    j = int(outside[-1])
+    d0, d1 = dev[j], dev[j + 1]
+    return float(tau[j] + (d0 - band) / (d0 - d1) * (tau[j + 1] - tau[j]))
+
+
 def step_metrics(
     t_s: ArrayLike,
     y: ArrayLike,
@@ -572,16 +586,7 @@ def step_metrics(
     t_hi = _first_crossing(tau, x, hi)
     rise_time = t_hi - t_lo  # NaN propagates when the upper fraction is never reached
 
-    dev = np.abs(x - 1.0)
-    outside = np.flatnonzero(dev >= settling_band)
-    if outside.size == 0:
-        settling_time = float(tau[0])
-    elif outside[-1] == x.size - 1:
-        settling_time = _NAN
-    else:
-        j = int(outside[-1])
-        d0, d1 = dev[j], dev[j + 1]
-        settling_time = float(tau[j] + (d0 - settling_band) / (d0 - d1) * (tau[j + 1] - tau[j]))
+    settling_time = _settling_time(tau, x, settling_band)
 
     x_max = float(np.max(x))
     overshoot = 100.0 * max(0.0, x_max - 1.0)
@@ -1090,6 +1095,33 @@ def _window_step(
     )
 
 
+def _segments(t: NDArray, data: Mapping[str, tuple[NDArray, NDArray]],
+              changes: Mapping[str, tuple[NDArray, NDArray]], window_end, *,
+              settling_band: float, final_window_s: float, basis: StepBasis
+              ) -> list[SegmentMetrics]:
+    """`run_metrics`' segments: every change of every tracked reference, measured up to
+    ``window_end(k)``, with the other signals' largest deviation beside it, in time order."""
+    segments: list[SegmentMetrics] = []
+    for name, (y, r) in data.items():
+        for k, last in zip(*changes[name]):
+            k, last = int(k), int(last)
+            k_end = window_end(k)
+            m = _window_step(t, y, r, k=k, k_end=k_end, ramp=last > k,
+                             settling_band=settling_band, final_window_s=final_window_s,
+                             basis=basis)
+            held = {
+                other: float(np.max(np.abs(yo[k:k_end] - ro[k:k_end])))
+                for other, (yo, ro) in data.items() if other != name
+            }
+            segments.append(SegmentMetrics(
+                signal=name, t_s=float(t[k]), t_end_s=float(t[k_end - 1]),
+                change=float(r[last] - r[k - 1]), metrics=m, held_max_abs_deviation=held,
+            ))
+    order = list(data)
+    segments.sort(key=lambda g: (g.t_s, order.index(g.signal)))
+    return segments
+
+
 def run_metrics(
     frames: Mapping[str, ArrayLike],
     *,
@@ -1155,24 +1187,8 @@ def run_metrics(
     def window_end(k: int) -> int:
         return int(bounds[np.searchsorted(bounds, k, side="right")])
 
-    segments: list[SegmentMetrics] = []
-    for name, (y, r) in data.items():
-        for k, last in zip(*changes[name]):
-            k, last = int(k), int(last)
-            k_end = window_end(k)
-            m = _window_step(t, y, r, k=k, k_end=k_end, ramp=last > k,
-                             settling_band=settling_band, final_window_s=final_window_s,
-                             basis=basis)
-            held = {
-                other: float(np.max(np.abs(yo[k:k_end] - ro[k:k_end])))
-                for other, (yo, ro) in data.items() if other != name
-            }
-            segments.append(SegmentMetrics(
-                signal=name, t_s=float(t[k]), t_end_s=float(t[k_end - 1]),
-                change=float(r[last] - r[k - 1]), metrics=m, held_max_abs_deviation=held,
-            ))
-    order = list(data)
-    segments.sort(key=lambda g: (g.t_s, order.index(g.signal)))
+    segments = _segments(t, data, changes, window_end, settling_band=settling_band,
+                         final_window_s=final_window_s, basis=basis)
 
     first_steps = [t[first[0]] for first, _ in changes.values() if first.size]
     t_event = min(first_steps) if first_steps else None
@@ -1354,6 +1370,11 @@ def format_metrics_table(
 
         block(f"{sig} @ {t_s:g} s", specs, get)
 
+    return _render_table(rows, labels, width)
+
+
+def _render_table(rows: list[tuple[str, str, list[str]]], labels: list[str], width: int) -> str:
+    """`format_metrics_table`'s rows under a header, columns as wide as their widest cell."""
     w_name = max([len("signal")] + [len(r[0]) for r in rows])
     w_metric = max([len("metric")] + [len(r[1]) for r in rows])
     w_val = max([width] + [len(lbl) for lbl in labels])

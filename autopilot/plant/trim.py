@@ -183,20 +183,7 @@ def trim(session: JSBSimSession, *, altitude_ft: float, airspeed_kts: float,
     if failed:
         cause = _which_side(session, said, altitude_ft, airspeed_kts, gamma_deg, da_ft, agl_ft)
         raise TrimError(f"JSBSim cannot trim the {where}: {cause}")
-    t = TrimPoint(
-        aircraft=p.name, altitude_ft=float(altitude_ft), airspeed_kts=float(airspeed_kts),
-        gamma_deg=float(gamma_deg),
-        throttle=fdm[p.throttle_cmd], elevator=fdm[p.pitch_trim_cmd],
-        theta_rad=fdm["attitude/theta-rad"], alpha_rad=fdm["aero/alpha-rad"],
-        u_fps=fdm["velocities/u-fps"], w_fps=fdm["velocities/w-fps"],
-        q_rad_s=fdm["velocities/q-rad_sec"], h_ft=fdm["position/h-sl-ft"],
-        vt_fps=fdm["velocities/vt-fps"], rpm=fdm["propulsion/engine/engine-rpm"],
-        udot_ft_s2=fdm["accelerations/udot-ft_sec2"], wdot_ft_s2=fdm["accelerations/wdot-ft_sec2"],
-        qdot_rad_s2=fdm["accelerations/qdot-rad_sec2"],
-        aileron=fdm[p.aileron_cmd], rudder=fdm[p.rudder_cmd],
-        psi_rad=math.remainder(fdm["attitude/psi-rad"], 2 * math.pi) % (2 * math.pi),
-        mixture=fdm[_MIXTURE_POS], density_altitude_ft=fdm["atmosphere/density-altitude"],
-    )
+    t = _trim_point(p, fdm, altitude_ft, airspeed_kts, gamma_deg)
     # A trim is only as good as its residuals: never hand on a silent bad trim.
     if (abs(t.udot_ft_s2) > _UDOT_TOL or abs(t.wdot_ft_s2) > _WDOT_TOL
             or abs(t.qdot_rad_s2) > _QDOT_TOL or not all(map(math.isfinite, t.x))):
@@ -212,6 +199,25 @@ def trim(session: JSBSimSession, *, altitude_ft: float, airspeed_kts: float,
         raise TrimError(f"the trim of the {where} needs throttle {t.throttle:.3f}, below "
                         f"throttle_min {lo:g}: too steep a descent for idle power")
     return t
+
+
+def _trim_point(p: AircraftProfile, fdm, altitude_ft: float, airspeed_kts: float,
+                gamma_deg: float) -> TrimPoint:
+    """The TrimPoint JSBSim holds after `do_trim`."""
+    return TrimPoint(
+        aircraft=p.name, altitude_ft=float(altitude_ft), airspeed_kts=float(airspeed_kts),
+        gamma_deg=float(gamma_deg),
+        throttle=fdm[p.throttle_cmd], elevator=fdm[p.pitch_trim_cmd],
+        theta_rad=fdm["attitude/theta-rad"], alpha_rad=fdm["aero/alpha-rad"],
+        u_fps=fdm["velocities/u-fps"], w_fps=fdm["velocities/w-fps"],
+        q_rad_s=fdm["velocities/q-rad_sec"], h_ft=fdm["position/h-sl-ft"],
+        vt_fps=fdm["velocities/vt-fps"], rpm=fdm["propulsion/engine/engine-rpm"],
+        udot_ft_s2=fdm["accelerations/udot-ft_sec2"], wdot_ft_s2=fdm["accelerations/wdot-ft_sec2"],
+        qdot_rad_s2=fdm["accelerations/qdot-rad_sec2"],
+        aileron=fdm[p.aileron_cmd], rudder=fdm[p.rudder_cmd],
+        psi_rad=math.remainder(fdm["attitude/psi-rad"], 2 * math.pi) % (2 * math.pi),
+        mixture=fdm[_MIXTURE_POS], density_altitude_ft=fdm["atmosphere/density-altitude"],
+    )
 
 
 class _ListHandler(logging.Handler):
