@@ -131,9 +131,6 @@ def long_functions(root: Path = REPO) -> list[tuple[str, str, int]]:
     return out
 
 
-@pytest.mark.xfail(strict=True, reason="being split: campaign_from_dict, run_campaign, shape_step, "
-                   "tecs_step, RunLogWriter._write_start, measure_frame_cost, read_run_log, "
-                   "step_metrics, flight_warnings, run_metrics, format_metrics_table, trim")
 def test_no_function_is_longer_than_80_lines_but_the_frame_loop():
     assert long_functions() == []
 

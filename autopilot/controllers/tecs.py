@@ -88,47 +88,25 @@ def _clip(x, lo, hi):
 
 
 @njit(cache=True)
-def tecs_step(st, pa, u, w, q, theta, h, vt, h_ref, vt_ref):
-    """One frame of the TECS law: returns (elevator, throttle, 6 gains).
+def _init_state(st, pa, theta, h, vt, hdot):
+    """The first frame: filters and demands start at the flown state, throttle at trim."""
+    st[INIT] = 1.0
+    st[VT_F] = vt
+    st[VDOT] = 0.0
+    st[STE_F] = hdot
+    st[H_DEM] = h
+    st[HDOT_DEM] = hdot
+    st[VT_DEM] = vt
+    st[PITCH_DEM] = theta
+    st[PITCH_UNC] = theta
+    st[THR_CMD] = pa[THR0]
+    st[CLIMB_SCALE] = 1.0
+    st[SINK_SCALE] = 1.0
 
-    st : (N_STATE,) float64, updated in place; pa : (N_PARAMS,) float64.
-    A non-finite input gives NaN commands and leaves the state as it was.
-    """
-    g6 = (pa[ALT_GAIN], pa[PITCH_KI], pa[PITCH_DAMP], pa[TAS_GAIN], pa[THR_KI], pa[THR_DAMP])
-    s = u + w + q + theta + h + vt + h_ref + vt_ref
-    if s - s != 0.0:
-        return (np.nan, np.nan, g6[0], g6[1], g6[2], g6[3], g6[4], g6[5])
-    dt = pa[DT]
-    hdot = u * math.sin(theta) - w * math.cos(theta)
-    if st[INIT] == 0.0:
-        st[INIT] = 1.0
-        st[VT_F] = vt
-        st[VDOT] = 0.0
-        st[STE_F] = hdot
-        st[H_DEM] = h
-        st[HDOT_DEM] = hdot
-        st[VT_DEM] = vt
-        st[PITCH_DEM] = theta
-        st[PITCH_UNC] = theta
-        st[THR_CMD] = pa[THR0]
-        st[CLIMB_SCALE] = 1.0
-        st[SINK_SCALE] = 1.0
 
-    # Airspeed and its rate: second-order filter on vt (no accelerometer in the interface).
-    om = pa[SPD_OMEGA]
-    e_v = vt - st[VT_F]
-    st[VDOT] += e_v * om * om * dt
-    st[VT_F] += (st[VDOT] + e_v * om * 1.4142135623730951) * dt
-    vdot = st[VDOT]
-    v = vt if vt > 1.0 else 1.0
-
-    # Energy rate limits (per g): the throttle range spans ste_min..ste_max.
-    ste_max = pa[STE_MAX]
-    ste_min = pa[STE_MIN]
-
-    # Underspeed (AP_TECS): enter below 0.9 TASmin at 95 % throttle; stay while below the
-    # demanded height; leave above 1.15 TASmin once 3 s have passed since last below 0.9.
-    tas_min = pa[TAS_MIN]
+@njit(cache=True)
+def _underspeed(st, pa, vt, h, tas_min, dt):
+    """1.0 while underspeed (AP_TECS), else 0.0; kept in st[UNDERSPEED]."""
     us = st[UNDERSPEED]
     st[US_TIME] += dt
     if us != 0.0 and vt >= 1.15 * tas_min and st[US_TIME] > pa[US_HOLD]:
@@ -140,18 +118,12 @@ def tecs_step(st, pa, u, w, q, theta, h, vt, h_ref, vt_ref):
     else:
         us = 0.0
     st[UNDERSPEED] = us
+    return us
 
-    # Speed demand: clipped to [TASmin, TASmax], TASmin in underspeed. Not rate-limited: the
-    # acceleration set point below is clipped instead (PX4); AP_TECS's extra rate limit on
-    # the demand made the speed recovery lag the climb.
-    vd = _clip(tas_min if us != 0.0 else vt_ref, tas_min, pa[TAS_MAX])
-    st[VT_DEM] = vd
-    # Acceleration limits: half the total energy rate available, over V (AP_TECS and PX4).
-    up = 0.5 * ste_max * G_FPS2 / v
-    dn = 0.5 * ste_min * G_FPS2 / v
 
-    # Height reference: second order, rate and acceleration limited; the climb (sink) limit
-    # winds down while the aircraft cannot follow (AP_TECS's climb and sink scalers).
+@njit(cache=True)
+def _height_demand(st, pa, h_ref, dt):
+    """The height reference's rate this frame (step 1); st[H_DEM] moved on by it."""
     a = pa[REF_ALPHA]
     climb_sat = st[PITCH_UNC] > pa[PITCH_MAX] or st[THR_SAT] > 0.0
     sink_sat = st[PITCH_UNC] < pa[PITCH_MIN] or st[THR_SAT] < 0.0
@@ -170,19 +142,14 @@ def tecs_step(st, pa, u, w, q, theta, h, vt, h_ref, vt_ref):
     hd_dem = _clip(st[HDOT_DEM] + acc * dt, -sink_lim, climb_lim)
     st[HDOT_DEM] = hd_dem
     st[H_DEM] += hd_dem * dt
+    return hd_dem
 
-    # Rate set points (PX4): height and speed errors through their time constants.
-    hdot_sp = _clip((st[H_DEM] - h) * pa[ALT_GAIN] + pa[ALT_FF] * hd_dem, -pa[SINK_MAX], pa[CLIMB_MAX])
-    vdot_sp = _clip((vd - vt) * pa[TAS_GAIN], dn, up)
 
-    spe_sp = hdot_sp
-    ske_sp = v * vdot_sp / G_FPS2
-    spe = hdot
-    ske = v * vdot / G_FPS2
-
-    # Throttle: STE rate.
-    st[STE_F] += pa[STE_ALPHA] * (spe + ske - st[STE_F])
-    ste_sp = _clip(spe_sp + ske_sp, ste_min, ste_max)
+@njit(cache=True)
+def _throttle(st, pa, ste_sp_raw, ste, us, ste_min, ste_max, dt):
+    """The throttle from the total energy rate (step 3)."""
+    st[STE_F] += pa[STE_ALPHA] * (ste - st[STE_F])
+    ste_sp = _clip(ste_sp_raw, ste_min, ste_max)
     ste_err = ste_sp - st[STE_F]
     to_thr = 1.0 / (ste_max - ste_min)
     thr0 = pa[THR0]
@@ -210,8 +177,12 @@ def tecs_step(st, pa, u, w, q, theta, h, vt, h_ref, vt_ref):
     else:
         st[THR_SAT] = 0.0
     st[THR_CMD] = thr
+    return thr
 
-    # Pitch: SEB rate, with speed weighting (2 in underspeed).
+
+@njit(cache=True)
+def _pitch_and_elevator(st, pa, theta, q, spe_sp, ske_sp, spe, ske, v, us, dt):
+    """The pitch demand from the energy balance rate (step 4) and its elevator (step 5)."""
     k = 2.0 if us != 0.0 else pa[SPD_WEIGHT]
     w_v = k if k < 1.0 else 1.0
     w_h = 2.0 - k if 2.0 - k < 1.0 else 1.0
@@ -242,6 +213,68 @@ def tecs_step(st, pa, u, w, q, theta, h, vt, h_ref, vt_ref):
         st[EL_SAT] = -1.0
     else:
         st[EL_SAT] = 0.0
+    return el
+
+
+@njit(cache=True)
+def tecs_step(st, pa, u, w, q, theta, h, vt, h_ref, vt_ref):
+    """One frame of the TECS law: returns (elevator, throttle, 6 gains).
+
+    st : (N_STATE,) float64, updated in place; pa : (N_PARAMS,) float64.
+    A non-finite input gives NaN commands and leaves the state as it was.
+    """
+    g6 = (pa[ALT_GAIN], pa[PITCH_KI], pa[PITCH_DAMP], pa[TAS_GAIN], pa[THR_KI], pa[THR_DAMP])
+    s = u + w + q + theta + h + vt + h_ref + vt_ref
+    if s - s != 0.0:
+        return (np.nan, np.nan, g6[0], g6[1], g6[2], g6[3], g6[4], g6[5])
+    dt = pa[DT]
+    hdot = u * math.sin(theta) - w * math.cos(theta)
+    if st[INIT] == 0.0:
+        _init_state(st, pa, theta, h, vt, hdot)
+
+    # Airspeed and its rate: second-order filter on vt (no accelerometer in the interface).
+    om = pa[SPD_OMEGA]
+    e_v = vt - st[VT_F]
+    st[VDOT] += e_v * om * om * dt
+    st[VT_F] += (st[VDOT] + e_v * om * 1.4142135623730951) * dt
+    vdot = st[VDOT]
+    v = vt if vt > 1.0 else 1.0
+
+    # Energy rate limits (per g): the throttle range spans ste_min..ste_max.
+    ste_max = pa[STE_MAX]
+    ste_min = pa[STE_MIN]
+
+    # Underspeed (AP_TECS): enter below 0.9 TASmin at 95 % throttle; stay while below the
+    # demanded height; leave above 1.15 TASmin once 3 s have passed since last below 0.9.
+    tas_min = pa[TAS_MIN]
+    us = _underspeed(st, pa, vt, h, tas_min, dt)
+
+    # Speed demand: clipped to [TASmin, TASmax], TASmin in underspeed. Not rate-limited: the
+    # acceleration set point below is clipped instead (PX4); AP_TECS's extra rate limit on
+    # the demand made the speed recovery lag the climb.
+    vd = _clip(tas_min if us != 0.0 else vt_ref, tas_min, pa[TAS_MAX])
+    st[VT_DEM] = vd
+    # Acceleration limits: half the total energy rate available, over V (AP_TECS and PX4).
+    up = 0.5 * ste_max * G_FPS2 / v
+    dn = 0.5 * ste_min * G_FPS2 / v
+
+    # Height reference: second order, rate and acceleration limited; the climb (sink) limit
+    # winds down while the aircraft cannot follow (AP_TECS's climb and sink scalers).
+    hd_dem = _height_demand(st, pa, h_ref, dt)
+
+    # Rate set points (PX4): height and speed errors through their time constants.
+    hdot_sp = _clip((st[H_DEM] - h) * pa[ALT_GAIN] + pa[ALT_FF] * hd_dem, -pa[SINK_MAX], pa[CLIMB_MAX])
+    vdot_sp = _clip((vd - vt) * pa[TAS_GAIN], dn, up)
+
+    spe_sp = hdot_sp
+    ske_sp = v * vdot_sp / G_FPS2
+    spe = hdot
+    ske = v * vdot / G_FPS2
+
+    # Throttle: STE rate.
+    thr = _throttle(st, pa, spe_sp + ske_sp, spe + ske, us, ste_min, ste_max, dt)
+    # Pitch: SEB rate, with speed weighting (2 in underspeed).
+    el = _pitch_and_elevator(st, pa, theta, q, spe_sp, ske_sp, spe, ske, v, us, dt)
     return (el, thr, g6[0], g6[1], g6[2], g6[3], g6[4], g6[5])
 
 
