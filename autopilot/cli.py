@@ -13,9 +13,9 @@ import threading
 
 import numpy as np
 
-from autopilot.campaign import add_campaign_parser
 from pathlib import Path
 
+from autopilot.campaign_cli import add_campaign_parser
 from autopilot.errors import AutopilotError, ConfigError, Terminated, interruption
 from autopilot.outputs import json_text, one_line
 from autopilot.paper import add_paper_parser

@@ -17,6 +17,7 @@ from autopilot.controllers.engage import engage
 from autopilot.controllers.shaping import Mode, Shaper
 from autopilot.design import LINEARISABLE, design_report
 from autopilot.errors import ConfigError, EstimatorError, interruption
+from autopilot.interfaces import Termination
 from autopilot.log import RunLogWriter
 from autopilot.metrics import FlightWarning, FlownEnvelope, RunMetrics
 from autopilot.plant.lateral import LateralModel, linearise_lateral
@@ -24,7 +25,7 @@ from autopilot.plant.linearise import LongitudinalModel, linearise
 from autopilot.plant.session import JSBSimSession
 from autopilot.plant.trim import TrimPoint, set_state, trim
 from autopilot.profile import AircraftProfile, load_profile
-from autopilot.replay import command_limits, frame_envelope, frame_metrics, frame_warnings
+from autopilot.run_metrics import command_limits, frame_envelope, frame_metrics, frame_warnings
 from autopilot.scenario import Scenario, check_references_in_envelope
 
 __all__ = ["RunResult", "run_scenario", "FRAME_FIELDS", "FRAME_TOPIC", "reference_schedule",
@@ -60,16 +61,6 @@ _READ = ("velocities/u-fps", "velocities/w-fps", "velocities/q-rad_sec", "attitu
          "velocities/v-fps", "velocities/p-rad_sec", "velocities/r-rad_sec", "attitude/phi-rad",
          "attitude/psi-rad", "aero/beta-rad", "accelerations/Nz", "velocities/h-dot-fps",
          "velocities/vc-kts")
-
-
-class Termination:
-    GROUND = "ground contact"
-    STALL = "stall"
-    NAN = "non-finite state"
-    NAN_COMMAND = "non-finite command"
-    OVERSPEED = "overspeed"
-    BANK = "bank limit"
-    LOAD = "load limit"
 
 
 @dataclass(frozen=True)
