@@ -35,7 +35,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from autopilot.config import Field, Table, check_table, fail, is_file, load_toml
+from autopilot.config import scenario_toml, Field, Table, check_table, fail, is_file, load_toml
 from autopilot.errors import ConfigError
 from autopilot.scenario import (Scenario, apply_overrides, check_altitude_references, load_scenario,
                                 scenario_from_dict)
@@ -264,67 +264,7 @@ def _draw_values(campaign_seed: int, count: int, vary: Sequence[Vary]) -> list[t
     return out
 
 
-# ------------------------------------------------------------------------------ TOML out
-
-_BARE_KEY = re.compile(r"^[A-Za-z0-9_-]+$")
-
-
-def _toml_key(k: str) -> str:
-    return k if _BARE_KEY.match(k) else json.dumps(k)
-
-
-def _toml_value(v: Any, where: str) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        if math.isnan(v):
-            return "nan"
-        if math.isinf(v):
-            return "inf" if v > 0 else "-inf"
-        return repr(v)      # shortest repr: reads back to the same double
-    if isinstance(v, str):
-        return json.dumps(v)   # a JSON string is a TOML basic string (\uXXXX escapes)
-    if isinstance(v, list) and not any(isinstance(x, dict) for x in v):
-        return "[" + ", ".join(_toml_value(x, where) for x in v) + "]"
-    raise ConfigError(f"{where} = {v!r}: expected a number, string, boolean or list of them")
-
-
-def _toml_table(lines: list[str], path: list[str], table: Mapping[str, Any]) -> None:
-    scalars = [(k, v) for k, v in table.items() if not isinstance(v, dict) and not _is_table_list(v)]
-    if path and (scalars or not table):
-        lines.append("[" + ".".join(_toml_key(p) for p in path) + "]")
-    for k, v in scalars:
-        lines.append(f"{_toml_key(k)} = {_toml_value(v, '.'.join(path + [k]))}")
-    if scalars:
-        lines.append("")
-    for k, v in table.items():
-        if isinstance(v, dict):
-            _toml_table(lines, path + [k], v)
-        elif _is_table_list(v):
-            for item in v:
-                lines.append("[[" + ".".join(_toml_key(p) for p in path + [k]) + "]]")
-                for ik, iv in item.items():
-                    lines.append(f"{_toml_key(ik)} = {_toml_value(iv, '.'.join(path + [k, ik]))}")
-                lines.append("")
-
-
-def _is_table_list(v: Any) -> bool:
-    return isinstance(v, list) and bool(v) and all(isinstance(x, dict) for x in v)
-
-
-def scenario_toml(doc: Mapping[str, Any], *, header: str = "") -> str:
-    """A scenario document as TOML that ``tomllib`` reads back to the same document.
-
-    Tables and arrays of tables of scalars and scalar lists (what a scenario holds); floats
-    are written with their shortest round-trip repr, so a re-flown run is bit-identical.
-    """
-    lines = [f"# {line}" if line else "#" for line in header.splitlines()]
-    if lines:
-        lines.append("")
-    _toml_table(lines, [], doc)
-    return "\n".join(lines).rstrip("\n") + "\n"
+# scenario_toml (TOML out) lives in autopilot.config, below the profile that uses it too.
 
 
 # ------------------------------------------------------------------------------ loading

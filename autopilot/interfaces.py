@@ -135,3 +135,8 @@ class RunStatus(enum.StrEnum):
 
     OK = "ok"
     FAILED = "failed"
+
+
+#: The controllers whose inner loop has a linear design that ``scenario.schedule =
+#: "scheduled"`` can interpolate across the envelope (autopilot/controllers/schedule.py).
+SCHEDULABLE = ("fpid-lqr", "pid-lqr")

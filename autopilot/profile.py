@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
-from autopilot.config import Field, Table, check_table, is_file, load_toml
+from autopilot.config import scenario_toml, Field, Table, check_table, is_file, load_toml
 from autopilot.errors import ConfigError
 
 __all__ = ["AircraftProfile", "LoopGains", "LateralGains", "ShapingLimits", "MixtureSchedule",
@@ -424,8 +424,6 @@ def load_profile(name_or_path: str | Path, *,
         else:
             overlay, gsource = load_gains(gains), str(gains)
         if overlay:
-            from autopilot.campaign import scenario_toml
-
             doc = apply_gains(doc, overlay, source=gsource, profile=str(path))
             text = scenario_toml(doc, header=f"profile {path} with the gains overlay of {gsource}")
             source = f"{path} with gains {gsource}"

@@ -25,6 +25,7 @@ __all__ = ["SHAPINGS", "Scenario", "Reference", "Override", "Disturbance", "load
 CONTROLLERS = ("fpid-lqr", "pid-lqr", "fpid", "pid", "jsbsim-ap", "tecs", "cascade-pid")
 ESTIMATORS = ("none", "ukf", "aukf")
 SHAPINGS = ("autopilot", "none")
+from autopilot.interfaces import SCHEDULABLE  # noqa: E402 - the controllers that can be scheduled
 _SIGNALS = ("h_ft", "vt_fps")
 _INPUTS = ("elevator", "throttle")
 _DISTURBANCES = ("elevator_pulse", "vertical_gust")
@@ -370,8 +371,10 @@ def scenario_from_dict(doc: Mapping[str, Any], *, source: str, text: str = "") -
     if sc["controller"] == "jsbsim-ap" and _jsbsim_model(sc["aircraft"]) != "c172x":
         raise ConfigError(f"{source}: scenario.controller = 'jsbsim-ap': JSBSim's stock altitude "
                           f"hold exists only on the c172x, not on {sc['aircraft']!r}")
-    from autopilot.controllers.schedule import check_schedulable
-    check_schedulable(source, sc["controller"], sc["schedule"])
+    if sc["schedule"] == "scheduled" and sc["controller"] not in SCHEDULABLE:
+        raise ConfigError(f"{source}: scenario.schedule = 'scheduled': gain scheduling applies "
+                          f"only to the controllers with an LQR inner loop ({', '.join(SCHEDULABLE)}),"
+                          f" not to {sc['controller']!r}")
     sensors = d.get("sensors", {})
     lat = d.get("lateral", {})
     heading = lat.get("heading_deg")

@@ -38,7 +38,7 @@ __all__ = ["KCAS_GRID", "ALTITUDE_GRID_FT", "GainSchedule", "build_schedule", "S
 KCAS_GRID = (70.0, 80.0, 90.0, 100.0, 110.0, 120.0)
 ALTITUDE_GRID_FT = (1000.0, 3000.0, 5000.0, 7000.0, 9000.0, 11000.0)
 #: The controllers with a model-based inner loop, the only ones a schedule applies to.
-SCHEDULABLE = ("fpid-lqr", "pid-lqr")
+from autopilot.interfaces import SCHEDULABLE  # noqa: E402 - one list, at the bottom layer
 SCHEDULES = ("fixed", "scheduled")
 
 
