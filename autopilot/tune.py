@@ -645,7 +645,7 @@ def _budget(text: str) -> int:
 
 def add_tune_parser(sub) -> argparse.ArgumentParser:
     """Add `autopilot tune` to the sub-parsers of the `autopilot` command."""
-    from autopilot.campaign import _positive_int
+    from autopilot.campaign_cli import _positive_int
 
     t = sub.add_parser("tune", help="tune a controller's gains on a training campaign",
                        description="Tune the [tune.<controller>] keys of the profile with a "
