@@ -79,6 +79,7 @@ _PANELS: tuple[_Panel, ...] = (
         (
             _Line("vt_fps", "vt"),
             _Line("vt_ref_fps", "vt ref", style="--"),
+            _Line("vt_shaped_fps", "vt shaped", style=":", optional=True),
             _estimate("vt_fps", "vt estimate", ":"),
         ),
     ),
@@ -87,6 +88,7 @@ _PANELS: tuple[_Panel, ...] = (
         (
             _Line("h_ft", "h"),
             _Line("h_ref_ft", "h ref", style="--"),
+            _Line("h_shaped_ft", "h shaped", style=":", optional=True),
             _estimate("h_ft", "h estimate", ":"),
         ),
     ),
