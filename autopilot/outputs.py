@@ -154,7 +154,9 @@ def check_output(what: str, path: str | os.PathLike, *, inputs: Iterable[str | o
     return p
 
 
-_KINDS = {"--plot": {"suffix": ".png", "create_folder": False, "noun": "plot"},
+# --plot gets its folder made, like --out: the README's first command plots into runs/ before
+# the run has made it. A folder that cannot be made is still refused before the flight.
+_KINDS = {"--plot": {"suffix": ".png", "create_folder": True, "noun": "plot"},
           "--csv": {"create_folder": False, "noun": "csv"}}
 
 
@@ -162,8 +164,8 @@ def check_outputs(outputs: Mapping[str, str | os.PathLike | None], *,
                   inputs: Iterable[str | os.PathLike | None] = ()) -> None:
     """`check_output` for each (option -> path) given, and no two options on one file.
 
-    ``--plot`` must end in .png and ``--plot``/``--csv`` need an existing folder, as their
-    writers do; any other option (``--out``) gets its folder created.
+    ``--plot`` must end in .png; ``--csv`` needs an existing folder, as its writer does; any
+    other option (``--out``, ``--plot``) gets its folder created.
     """
     inputs = [i for i in inputs if i is not None]
     seen: dict[str, Path] = {}

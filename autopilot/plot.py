@@ -301,8 +301,11 @@ def _save(fig: Figure, path: str | os.PathLike) -> Path:
     p = Path(path)
     if p.suffix.lower() != ".png":
         raise ConfigError(f"plot path {str(p)!r} must end in .png")
-    if not p.parent.is_dir():
-        raise ConfigError(f"plot path {str(p)!r}: folder {str(p.parent)!r} does not exist")
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ConfigError(f"plot path {str(p)!r}: cannot make folder {str(p.parent)!r}: "
+                          f"{err.strerror or err}") from None
     fig.savefig(p, format="png")
     return p
 

@@ -51,10 +51,16 @@ def test_run_out_and_plot_on_one_file_is_refused(scenario, tmp_path, capsys):
 def test_bad_plot_is_found_before_the_flight(scenario, tmp_path, capsys):
     rc = main(["run", str(scenario), "--out", str(tmp_path / "r.mcap"), "--plot", str(tmp_path / "p.jpg")])
     _one_line(capsys, rc, r"--plot = .*p\.jpg'.*ending in \.png")
+    # A folder that cannot be made (a file stands where it would be) is found before the
+    # flight; a missing folder is made, as the README's first command needs (runs/).
+    (tmp_path / "afile").write_text("x")
     rc = main(["run", str(scenario), "--out", str(tmp_path / "r.mcap"),
-               "--plot", str(tmp_path / "nowhere" / "p.png")])
-    _one_line(capsys, rc, r"--plot = .*folder .*nowhere' does not exist")
+               "--plot", str(tmp_path / "afile" / "p.png")])
+    _one_line(capsys, rc, r"--plot = .*afile.*is a file, expected a folder")
     assert not (tmp_path / "r.mcap").exists()
+    rc = main(["run", str(scenario), "--out", str(tmp_path / "r.mcap"),
+               "--plot", str(tmp_path / "new" / "p.png")])
+    assert rc == 0 and (tmp_path / "new" / "p.png").read_bytes()[:4] == b"\x89PNG"
 
 
 def test_replay_csv_onto_the_log_is_refused(tmp_path, capsys):

@@ -85,8 +85,12 @@ def test_unequal_lengths_and_bad_paths_raise(tmp_path):
     f["h_ft"] = f["h_ft"][:-1]
     with pytest.raises(LogError, match=r"must have 100 samples like t_s; found \{'h_ft': 99\}"):
         run_figure(f, title="x")
-    with pytest.raises(ConfigError, match=r"does not exist"):
-        plot_run(_frames(n=100), title="x", path=tmp_path / "no" / "run.png")
+    # A missing folder is made (the README's first command plots into runs/); one that cannot
+    # be made, under a file, is one error.
+    assert plot_run(_frames(n=100), title="x", path=tmp_path / "no" / "run.png").exists()
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(ConfigError, match=r"cannot make folder"):
+        plot_run(_frames(n=100), title="x", path=tmp_path / "afile" / "run.png")
     with pytest.raises(ConfigError, match=r"must end in .png"):
         plot_run(_frames(n=100), title="x", path=tmp_path / "run.pdf")
 
