@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from autopilot.plant.linearise import suspended_accelerations
 from autopilot.plant.session import JSBSimSession, native_stdout_to_log
 from autopilot.plant.trim import TrimPoint, set_state
 
@@ -91,21 +92,7 @@ def _accel(session: JSBSimSession, t: TrimPoint, xl: np.ndarray, ul: np.ndarray)
     fdm[p.throttle_cmd] = t.throttle
     fdm[p.aileron_cmd] = t.aileron + ul[0]
     fdm[p.rudder_cmd] = t.rudder + ul[1]
-    fdm.set_trim_status(True)
-    fdm.run_ic()
-    fdm.suspend_integration()
-    prev = None
-    try:
-        for _ in range(30):
-            fdm.run()
-            a = np.array([fdm[n] for n in _ACCEL])
-            if prev is not None and np.all(np.abs(a - prev) <= 1e-12 * (1 + np.abs(a))):
-                break
-            prev = a
-    finally:
-        fdm.resume_integration()
-        fdm.set_trim_status(False)
-    return a
+    return suspended_accelerations(fdm, _ACCEL)
 
 
 def linearise_lateral(session: JSBSimSession, t: TrimPoint) -> LateralModel:

@@ -162,6 +162,32 @@ def longitudinal_modes(eigenvalues) -> dict[str, Mode]:
     return out
 
 
+def suspended_accelerations(fdm, names, *, iterations: int = 30,
+                            history: list | None = None) -> np.ndarray:
+    """The properties `names` (accelerations) at the state and inputs just written as initial
+    conditions: JSBSim run with integration suspended and the trim flag set (actuators pass
+    their input through, as in trim), repeated until the values converge, since JSBSim takes
+    alpha-dot (and beta-dot) from the previous frame. `history` receives (alpha-dot, values)
+    of every iterate (the w-dot derivatives are identified from them)."""
+    fdm.set_trim_status(True)
+    fdm.run_ic()
+    fdm.suspend_integration()
+    prev = None
+    try:
+        for _ in range(iterations):
+            fdm.run()
+            a = np.array([fdm[n] for n in names])
+            if history is not None:
+                history.append((fdm["aero/alphadot-rad_sec"], a))
+            if prev is not None and np.all(np.abs(a - prev) <= 1e-12 * (1 + np.abs(a))):
+                break
+            prev = a
+    finally:
+        fdm.resume_integration()
+        fdm.set_trim_status(False)
+    return a
+
+
 class _Probe:
     """Evaluates JSBSim's state derivative at a given state and input."""
 
@@ -180,25 +206,8 @@ class _Probe:
 
     def accel(self, x, u, *, iterations: int = 30, history: list | None = None) -> np.ndarray:
         """x' = f(x, u) at the fixed point of JSBSim's alpha-dot iteration, engine rpm frozen."""
-        fdm = self.fdm
         self._apply(x, u)
-        fdm.set_trim_status(True)
-        fdm.run_ic()
-        fdm.suspend_integration()
-        prev = None
-        try:
-            for _ in range(iterations):
-                fdm.run()
-                a = np.array([fdm[n] for n in _ACCEL])
-                if history is not None:
-                    history.append((fdm["aero/alphadot-rad_sec"], a))
-                if prev is not None and np.all(np.abs(a - prev) <= 1e-12 * (1 + np.abs(a))):
-                    break
-                prev = a
-        finally:
-            fdm.resume_integration()
-            fdm.set_trim_status(False)
-        return a
+        return suspended_accelerations(self.fdm, _ACCEL, iterations=iterations, history=history)
 
     def settle_engine(self, x, u, *, steps: int = 200, dt_s: float = 0.05) -> None:
         """Run the engine to its steady state at (x, u) with the airframe held at x."""
