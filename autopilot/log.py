@@ -325,6 +325,9 @@ def _record(record: Any) -> bytes:
     return builder.end()
 
 
+_HELD = {signal.SIGINT, signal.SIGTERM}   # the signals a chunk or the footer is written through
+
+
 class RunLogWriter:
     """Writes one closed-loop run to an MCAP file, a chunk at a time.
 
@@ -483,7 +486,14 @@ class RunLogWriter:
         try:
             if topic_id == 1:
                 if len(buf) >= self._chunk_size_bytes:
-                    self._close_chunk()
+                    # A Ctrl-C or SIGTERM between the chunk on disk and its index and counts
+                    # would leave a summary that disagrees with the chunks: hold them meanwhile
+                    # (two system calls a chunk, every 0.5 s of flight).
+                    old = signal.pthread_sigmask(signal.SIG_BLOCK, _HELD)
+                    try:
+                        self._close_chunk()
+                    finally:
+                        signal.pthread_sigmask(signal.SIG_SETMASK, old)
                 self._frame += 1
             record = self._pack[topic_id](
                 self._prefix[topic_id], self._frame, t_ns, t_ns, _CDR_LE, *values
@@ -542,8 +552,7 @@ class RunLogWriter:
             return
         # A second Ctrl-C or a SIGTERM while the summary is written would tear the log that
         # the first one is finishing: the signals wait until the footer is on disk.
-        held = {signal.SIGINT, signal.SIGTERM}
-        old = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+        old = signal.pthread_sigmask(signal.SIG_BLOCK, _HELD)
         try:
             if self._buf:
                 self._close_chunk()
