@@ -506,6 +506,11 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None) 
         warnings = frame_warnings(data, commands=limits, saturation_warn_s=profile.saturation_warn_s,
                                   lateral_hold=hold is not None)
         if writer is not None:
+            if engage_miss is not None:
+                # How exactly the first frame took over the engage trim's commands.
+                writer.event(0, "engage", f"first-frame commands within {engage_miss:.3g} of the "
+                                          f"engage trim's (elevator {el0:+.4f}, throttle "
+                                          f"{start.throttle:.4f})")
             for kc, mc in mode_changes:
                 writer.event(t_ns[kc], "mode", Mode(int(mc)).name.lower())
             for wng in warnings:
