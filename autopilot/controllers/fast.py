@@ -22,11 +22,11 @@ Layouts (float64 arrays, slots named below):
 from __future__ import annotations
 
 import math
-import types
 
 import numpy as np
 from numba import njit
-from numba.core.registry import CPUDispatcher
+
+from autopilot.kernel_reference import reference_of
 
 __all__ = ["LOOP_PARAMS", "LOOP_STATE", "surface_lookup", "pid_step", "dual_step",
            "direct_step", "throttle_pi_step", "schedule_step", "reference", "NO_SURFACE"]
@@ -366,27 +366,6 @@ def throttle_pi_step(st, pa, tab, vt, vt_ref):
             st[SPD_S + KI], st[SPD_S + KD])
 
 
-def _pure_kernels(namespace: dict) -> dict:
-    """Copies of the module's kernels as plain Python, each calling the others' copies."""
-    pure: dict = dict(namespace)
-    for name, obj in namespace.items():
-        if isinstance(obj, CPUDispatcher) and obj.py_func.__module__ == namespace["__name__"]:
-            f = obj.py_func
-            pure[name] = types.FunctionType(f.__code__, pure, f.__name__, f.__defaults__,
-                                            f.__closure__)
-    return pure
-
-
-_PURE: dict | None = None
-
-
-def reference(kernel):
-    """The plain-Python version of one of this module's kernels, callees included.
-
-    The same source as the compiled kernel (its ``py_func``), with every kernel it calls
-    plain Python too: what ``NUMBA_DISABLE_JIT=1`` would run.
-    """
-    global _PURE
-    if _PURE is None:
-        _PURE = _pure_kernels(globals())
-    return _PURE[kernel.__name__] if isinstance(kernel, CPUDispatcher) else kernel
+#: The plain-Python version of one of this module's kernels, callees included: the same
+#: source as the compiled kernel, what ``NUMBA_DISABLE_JIT=1`` would run.
+reference = reference_of(globals())

@@ -24,12 +24,12 @@ Buffers (built by ukf.py and aukf.py; views cut by `model_views`, `state_views`,
 from __future__ import annotations
 
 import math
-import types
 from enum import IntEnum
 
 import numpy as np
 from numba import njit
-from numba.core.registry import CPUDispatcher
+
+from autopilot.kernel_reference import reference_of
 
 __all__ = ["Status", "STATUS_MESSAGES", "Q_RATE", "THETA", "VT", "H", "ALPHA",
            "h_into", "add_h", "h_dev_into", "h_rows", "h_dev_rows", "ukf_frame",
@@ -542,24 +542,6 @@ def aukf_frame(z, u, x, x_new, state, model, ints, fuzzy, memory, ring
     return OK
 
 
-def _pure_kernels(namespace: dict) -> dict:
-    """Copies of the module's kernels as plain Python, each calling the others' copies."""
-    pure: dict = dict(namespace)
-    for name, obj in namespace.items():
-        if isinstance(obj, CPUDispatcher) and obj.py_func.__module__ == namespace["__name__"]:
-            f = obj.py_func
-            pure[name] = types.FunctionType(f.__code__, pure, f.__name__, f.__defaults__,
-                                            f.__closure__)
-    return pure
-
-
-_PURE: dict | None = None
-
-
-def reference(kernel):
-    """The plain-Python version of one of this module's kernels, callees included: the same
-    source as the compiled kernel, what ``NUMBA_DISABLE_JIT=1`` would run."""
-    global _PURE
-    if _PURE is None:
-        _PURE = _pure_kernels(globals())
-    return _PURE[kernel.__name__] if isinstance(kernel, CPUDispatcher) else kernel
+#: The plain-Python version of one of this module's kernels, callees included: the same
+#: source as the compiled kernel, what ``NUMBA_DISABLE_JIT=1`` would run.
+reference = reference_of(globals())
