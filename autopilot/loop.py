@@ -373,6 +373,7 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None) 
     phi_max = math.radians(profile.bank_max_deg)
     nz_lo, nz_hi = profile.nz_limits_g
     thr0 = t0.throttle
+    ail0, rud0 = t0.aileron, t0.rudder          # the logged aileron and rudder are about these
     run = fdm.run
     step = ap.step
     rows: list[tuple] = []
@@ -486,8 +487,8 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None) 
             if ap_el is not None:
                 el = ap_el()
             row = (u, w, q, th, h, vt, al, el, thr, h_ref[k], v_ref[k], out[2], out[3], out[4],
-                   out[5], out[6], out[7], phi, psi, g_beta(), p, r, nz, g_hdot(), ail - t0.aileron,
-                   rud - t0.rudder, phr, vc, hr, hds, vr, mode)
+                   out[5], out[6], out[7], phi, psi, g_beta(), p, r, nz, g_hdot(), ail - ail0,
+                   rud - rud0, phr, vc, hr, hds, vr, mode)
             append(row)
             if write is not None:
                 write(1, t_ns[k], row)
