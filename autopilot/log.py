@@ -325,6 +325,26 @@ def _record(record: Any) -> bytes:
     return builder.end()
 
 
+def _frame_layout(checked: list[tuple[str, tuple[str, ...]]], ids: Mapping[str, int]):
+    """A whole frame of `RunLogWriter.write_rows` (one message of every data topic, in topic
+    order) as one packed numpy record, the same bytes as the `write` calls of a frame:
+    (message length by channel id, the record's dtype, ((channel id, offset), ...))."""
+    lengths, layout, parts, off = {}, [], [], 0
+    for topic, fields in checked:
+        cid = ids[topic]
+        lengths[cid] = _MESSAGE_FIXED + len(_CDR_LE) + 8 * len(fields)
+        parts.append((f"m{cid}", np.dtype([
+            ("op", "u1"), ("length", "<u8"), ("channel", "<u2"), ("sequence", "<u4"),
+            ("log_time", "<u8"), ("publish_time", "<u8"), ("cdr", "u1", (4,)),
+            ("values", "<f8", (len(fields),))])))
+        layout.append((cid, off))
+        off += 9 + lengths[cid]        # opcode and record length, then the message
+    dtype = np.dtype(parts)
+    if dtype.itemsize != off:
+        raise LogError(f"internal: a packed frame is {dtype.itemsize} bytes, expected {off}")
+    return lengths, dtype, tuple(layout)
+
+
 _HELD = {signal.SIGINT, signal.SIGTERM}   # the signals a chunk or the footer is written through
 
 
@@ -417,6 +437,8 @@ class RunLogWriter:
             size = _MESSAGE_FIXED + len(_CDR_LE) + 8 * len(fields)
             self._pack[cid] = struct.Struct(f"<11sIQQ4s{len(fields)}d").pack
             self._prefix[cid] = struct.pack("<BQH", Opcode.MESSAGE, size, cid)
+        self._msg_length, self._frame_dtype, self._frame_layout = _frame_layout(checked, self._ids)
+        self._frame_bytes = self._frame_dtype.itemsize
         n_channels = self._events_id
         self._index: dict[int, list[int]] = {cid: [] for cid in range(1, n_channels + 1)}
         self._counts = {cid: 0 for cid in range(1, n_channels + 1)}
@@ -486,14 +508,7 @@ class RunLogWriter:
         try:
             if topic_id == 1:
                 if len(buf) >= self._chunk_size_bytes:
-                    # A Ctrl-C or SIGTERM between the chunk on disk and its index and counts
-                    # would leave a summary that disagrees with the chunks: hold them meanwhile
-                    # (two system calls a chunk, every 0.5 s of flight).
-                    old = signal.pthread_sigmask(signal.SIG_BLOCK, _HELD)
-                    try:
-                        self._close_chunk()
-                    finally:
-                        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+                    self._close_held()
                 self._frame += 1
             record = self._pack[topic_id](
                 self._prefix[topic_id], self._frame, t_ns, t_ns, _CDR_LE, *values
@@ -504,6 +519,84 @@ class RunLogWriter:
         index.append(t_ns)
         index.append(len(buf))
         buf += record
+
+    def frames_per_chunk(self) -> int:
+        """Frames in a full chunk when every frame writes each data topic once (and no event
+        is written between): a chunk closes at the first frame past `chunk_size_bytes`."""
+        return -(-self._chunk_size_bytes // self._frame_bytes)
+
+    def write_rows(self, t_ns: np.ndarray, rows: Sequence[np.ndarray], *,
+                   more: bool = False) -> None:
+        """Append m whole frames at once, packed in one vectorised step a chunk.
+
+        The same bytes as m frames of `write` calls, one message of every data topic a
+        frame in topic order: ``t_ns`` (m,) int64 simulated times; ``rows`` one (m, n_fields)
+        float64 array per data topic. ``more``: another frame follows, so a full chunk is
+        closed now (where the next frame's `write` would close it) and a crash loses at most
+        the chunk in progress.
+        """
+        if self._finished:
+            raise LogError(f"run log '{self._path}' is finished; no more messages")
+        t_ns = np.asarray(t_ns, dtype=np.int64)
+        m = t_ns.shape[0]
+        shapes = [np.shape(r) for r in rows]
+        if shapes != self._row_shapes(m):
+            raise LogError(f"write_rows: expected one ({m}, n_fields) array per topic "
+                           f"{dict(self._fields)}; got shapes {shapes}")
+        if m and (t_ns[0] < 0 or bool((t_ns[1:] < t_ns[:-1]).any())):
+            raise LogError("write_rows: t_ns must be non-negative integer nanoseconds, in order")
+        # Held throughout: an interruption never leaves part of a block in the chunk.
+        old = signal.pthread_sigmask(signal.SIG_BLOCK, _HELD)
+        try:
+            i = 0
+            while i < m:
+                if len(self._buf) >= self._chunk_size_bytes:
+                    self._close_chunk()
+                room = self._chunk_size_bytes - len(self._buf)
+                j = min(m, i + max(1, -(-room // self._frame_bytes)))
+                self._pack_rows(t_ns[i:j], [r[i:j] for r in rows])
+                i = j
+            if more and len(self._buf) >= self._chunk_size_bytes:
+                self._close_chunk()
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+    def _row_shapes(self, m: int) -> list[tuple[int, int]]:
+        return [(m, len(self._fields[topic])) for topic in self._topics]
+
+    def _pack_rows(self, t_ns: np.ndarray, rows: Sequence[np.ndarray]) -> None:
+        """Pack whole frames into the chunk in progress (one structured array)."""
+        m = t_ns.shape[0]
+        block = np.zeros(m, dtype=self._frame_dtype)
+        seq = np.arange(self._frame + 1, self._frame + 1 + m, dtype=np.uint32)
+        base = len(self._buf)
+        for (cid, off), r in zip(self._frame_layout, rows):
+            msg = block[f"m{cid}"]
+            msg["op"] = Opcode.MESSAGE
+            msg["length"] = self._msg_length[cid]
+            msg["channel"] = cid
+            msg["sequence"] = seq
+            msg["log_time"] = t_ns
+            msg["publish_time"] = t_ns
+            msg["cdr"] = np.frombuffer(_CDR_LE, dtype=np.uint8)
+            msg["values"] = r
+            index = self._index[cid]
+            pairs = np.empty((m, 2), dtype=np.int64)
+            pairs[:, 0] = t_ns
+            pairs[:, 1] = base + off + self._frame_bytes * np.arange(m)
+            index.extend(pairs.ravel().tolist())
+        self._buf += block.tobytes()
+        self._frame += m
+
+    def _close_held(self) -> None:
+        """Close the chunk in progress. A Ctrl-C or SIGTERM between the chunk on disk and its
+        index and counts would leave a summary that disagrees with the chunks: they are held
+        meanwhile (two system calls a chunk, every 0.5 s of flight)."""
+        old = signal.pthread_sigmask(signal.SIG_BLOCK, _HELD)
+        try:
+            self._close_chunk()
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
     def event(self, t_ns: int, kind: str, detail: str = "") -> None:
         """Append one event on `EVENTS_TOPIC` (JSON ``{"t_s", "kind", "detail"}``).

@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from autopilot import frame
 from autopilot.controllers.autopilots import GAIN_FIELDS, JSBSimAltitudeHold, build_autopilot
 from autopilot.controllers.lateral import LateralHold
 from autopilot.controllers.engage import engage
@@ -45,6 +46,8 @@ LATERAL_FIELDS = ("phi_rad", "psi_rad", "beta_rad", "p_rad_s", "r_rad_s", "nz_g"
 SHAPING_FIELDS = ("h_shaped_ft", "hdot_ref_fps", "vt_shaped_fps", "mode")
 FRAME_FIELDS = (TRUTH_FIELDS + ("elevator", "throttle", "h_ref_ft", "vt_ref_fps") + GAIN_FIELDS
                 + LATERAL_FIELDS + SHAPING_FIELDS)
+if FRAME_FIELDS != frame.COLUMNS:   # the compiled frame writes its rows in this order
+    raise ImportError("autopilot.loop.FRAME_FIELDS and autopilot.frame.COLUMNS disagree")
 MEASUREMENT_TOPIC = "/measurement"
 ESTIMATE_TOPIC = "/estimate"
 MEASUREMENT_FIELDS = ("q_rad_s", "theta_rad", "vt_fps", "h_ft")
@@ -56,6 +59,12 @@ ESTIMATE_FIELDS = ("u_fps", "w_fps", "q_rad_s", "theta_rad", "h_ft", "vt_fps", "
 # positive-definite R even for a noise-free sensor.
 DEFAULT_PROCESS_NOISE = (0.05 ** 2, 0.05 ** 2, 0.002 ** 2, 1e-4 ** 2, 0.02 ** 2)
 SIGMA_FLOOR = {"q_rad_s": 1e-3, "theta_rad": 1e-3, "vt_fps": 0.1, "h_ft": 0.5}
+_TERMINATION = {frame.Code.NAN: Termination.NAN, frame.Code.GROUND: Termination.GROUND,
+                frame.Code.STALL: Termination.STALL, frame.Code.OVERSPEED: Termination.OVERSPEED,
+                frame.Code.BANK: Termination.BANK, frame.Code.LOAD: Termination.LOAD,
+                frame.Code.NAN_COMMAND: Termination.NAN_COMMAND}
+_ELEVATOR = FRAME_FIELDS.index("elevator")
+_H_SHAPED = FRAME_FIELDS.index("h_shaped_ft")
 _READ = ("velocities/u-fps", "velocities/w-fps", "velocities/q-rad_sec", "attitude/theta-rad",
          "position/h-sl-ft", "velocities/vt-fps", "aero/alpha-rad", "position/h-agl-ft",
          "velocities/v-fps", "velocities/p-rad_sec", "velocities/r-rad_sec", "attitude/phi-rad",
@@ -95,7 +104,7 @@ class RunResult:
                 "lateral": self.lateral_mode, "wall_time_s": self.wall_time_s}
 
 
-def reference_schedule(s: Scenario, t0: TrimPoint, n: int, dt: float) -> tuple[list[float], list[float]]:
+def reference_schedule(s: Scenario, t0: TrimPoint, n: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """Per-frame altitude and airspeed references (ft, ft/s TAS) from the scenario's steps and ramps."""
     t = np.arange(n) * dt
     h = np.full(n, t0.h_ft)
@@ -106,10 +115,10 @@ def reference_schedule(s: Scenario, t0: TrimPoint, n: int, dt: float) -> tuple[l
             target += np.where(t >= r.t_s, r.change, 0.0)
         else:
             target += r.change * np.clip((t - r.t_s) / r.ramp_s, 0.0, 1.0)
-    return h.tolist(), v.tolist()
+    return h, v
 
 
-def vs_schedule(s: Scenario, profile: AircraftProfile, n: int, dt: float) -> list[float]:
+def vs_schedule(s: Scenario, profile: AircraftProfile, n: int, dt: float) -> np.ndarray:
     """Per-frame selected vertical speed (ft/s) of the altitude change in progress: the
     reference's ``vs_fpm``, or the profile's ``shaping.vs_default_fpm``."""
     t = np.arange(n) * dt
@@ -117,10 +126,10 @@ def vs_schedule(s: Scenario, profile: AircraftProfile, n: int, dt: float) -> lis
     for r in s.references:
         if r.signal == "h_ft":
             vs[t >= r.t_s] = (r.vs_fpm or profile.shaping.vs_default_fpm) / 60.0
-    return vs.tolist()
+    return vs
 
 
-def _input_schedule(s: Scenario, name: str, n: int, dt: float) -> list[float] | None:
+def _input_schedule(s: Scenario, name: str, n: int, dt: float) -> np.ndarray | None:
     """Per-frame held value (change from trim) of an input, NaN where not overridden."""
     ovs = [o for o in s.overrides if o.input == name]
     if not ovs:
@@ -129,10 +138,10 @@ def _input_schedule(s: Scenario, name: str, n: int, dt: float) -> list[float] | 
     out = np.full(n, np.nan)
     for o in ovs:
         out[(t >= o.t_s) & (t < o.end_s)] = o.value
-    return out.tolist()
+    return out
 
 
-def _disturbance_schedule(s: Scenario, kind: str, n: int, dt: float) -> list[float] | None:
+def _disturbance_schedule(s: Scenario, kind: str, n: int, dt: float) -> np.ndarray | None:
     ds = [d for d in s.disturbances if d.kind == kind]
     if not ds:
         return None
@@ -140,7 +149,7 @@ def _disturbance_schedule(s: Scenario, kind: str, n: int, dt: float) -> list[flo
     out = np.zeros(n)
     for d in ds:
         out[(t >= d.t_s) & (t < d.t_s + d.duration_s)] += d.amplitude
-    return out.tolist()
+    return out
 
 
 def _configure(session: JSBSimSession, s: Scenario) -> None:
@@ -328,10 +337,6 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None) 
         shaper = Shaper(profile, dt=dt, h_ft=fdm["position/h-sl-ft"],
                         hdot_fps=fdm["velocities/h-dot-fps"], vt_fps=fdm["velocities/vt-fps"],
                         elevator=el0, throttle=start.throttle)
-        shape = shaper.shape
-        limit = shaper.limit
-    mode = float(Mode.NONE)
-    hds = 0.0
     engage_miss = None
     if te is not None:
         # Bumpless: the integrators take the values that make the first frame command what
@@ -343,18 +348,17 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None) 
         if hasattr(ap, "start_at"):
             ap.start_at(x0[5])
         engage_miss = engage(ap, x0 + refs, el0, te.throttle)
-    mode_changes: list[tuple[int, float]] = []
-    el_hold = _input_schedule(s, "elevator", n, dt)
-    thr_hold = _input_schedule(s, "throttle", n, dt)
-    el_pulse = _disturbance_schedule(s, "elevator_pulse", n, dt)
-    gust = _disturbance_schedule(s, "vertical_gust", n, dt)
+    sensors, est = build_estimation(s, model, dt)
+    plan = frame.FramePlan(s, profile, t0, start, dt, n, ap=ap, hold=hold, shaper=shaper,
+                           vs_sel=vs_sel if shaper is not None else None, h_ref=h_ref,
+                           v_ref=v_ref, sched=sched,
+                           el_hold=_input_schedule(s, "elevator", n, dt),
+                           thr_hold=_input_schedule(s, "throttle", n, dt),
+                           el_pulse=_disturbance_schedule(s, "elevator_pulse", n, dt))
     base_wind = s.atmosphere.get("wind_down_fps", 0.0)
     if base_wind:
         fdm["atmosphere/wind-down-fps"] = base_wind
-
-    sensors, est = build_estimation(s, model, dt)
-    ca, sa = math.cos(t0.alpha_rad), math.sin(t0.alpha_rad)
-
+    gust = _disturbance_schedule(s, "vertical_gust", n, dt)
     nodes = [session.node(p) for p in _READ]
     (g_u, g_w, g_q, g_th, g_h, g_vt, g_al, g_agl, g_v, g_p, g_r, g_phi, g_psi, g_beta, g_nz,
      g_hdot, g_vc) = [nd.get_double_value for nd in nodes]
@@ -362,23 +366,20 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None) 
     set_thr = session.node(profile.throttle_cmd).set_double_value
     set_ail = session.node(profile.aileron_cmd).set_double_value
     set_rud = session.node(profile.rudder_cmd).set_double_value
-    lat_step = hold.step if hold is not None else None
-    ail = start.aileron
-    rud = start.rudder
-    ap_el = session.node("ap/elevator_cmd").get_double_value if isinstance(ap, JSBSimAltitudeHold) else None
-    set_wind = session.node("atmosphere/wind-down-fps").set_double_value if gust else None
-    alpha_max = math.radians(profile.alpha_max_deg)
-    vt_max = profile.vt_max_fps
-    h_min = profile.h_min_agl_ft
-    phi_max = math.radians(profile.bank_max_deg)
-    nz_lo, nz_hi = profile.nz_limits_g
-    thr0 = t0.throttle
-    ail0, rud0 = t0.aileron, t0.rudder          # the logged aileron and rudder are about these
+    jsbsim_ap = isinstance(ap, JSBSimAltitudeHold)
+    ap_el = session.node("ap/elevator_cmd").get_double_value if jsbsim_ap else None
+    set_wind = session.node("atmosphere/wind-down-fps").set_double_value if gust is not None else None
     run = fdm.run
-    step = ap.step
-    rows: list[tuple] = []
-    append = rows.append
-    t_ns = [int(round(k * 1e9 / s.rate_hz)) for k in range(n)]
+    t_ns = np.rint(np.arange(n) * 1e9 / s.rate_hz).astype(np.int64)   # as round(k * 1e9 / rate)
+    cols = plan.cols
+    st, pa, tab, aux, stab, sched_cols = plan.args
+    if sensors is None:
+        kernel = frame.frame_truth
+        extra = ()
+    else:
+        kernel = frame.frame_sensed
+        extra = plan.sensed(sensors, est)
+    lat = hold is not None
 
     writer = None
     path = None
@@ -392,117 +393,45 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None) 
             topics[ESTIMATE_TOPIC] = ESTIMATE_FIELDS
         writer = RunLogWriter(path, topics=topics, metadata=_metadata(s),
                               attachments=_attachments(s, profile, t0, model, ap, hold, lateral, te))
+    per_chunk = writer.frames_per_chunk() if writer is not None else n + 1
+    logged = 0          # frames handed to the writer
     terminated = None
+    frames = 0
     k = 0
-    truth = np.zeros(5)
-    u_applied = np.array([el0, start.throttle])
-    meas_rows: list[tuple] = []
-    est_rows: list[tuple] = []
     try:
-        write = writer.write if writer is not None else None
         for k in range(n):
-            u = g_u(); w = g_w(); q = g_q(); th = g_th(); h = g_h(); vt = g_vt(); al = g_al()
-            v = g_v(); p = g_p(); r = g_r(); phi = g_phi(); psi = g_psi(); nz = g_nz()
-            if u != u or w != w or q != q or th != th or h != h or phi != phi or nz != nz:
-                terminated = Termination.NAN
+            code, el, thr, ail, rud = kernel(
+                st, pa, tab, aux, stab, sched_cols, cols, k, g_u(), g_w(), g_q(), g_th(), g_h(),
+                g_vt(), g_al(), g_agl(), g_v(), g_p(), g_r(), g_phi(), g_psi(), g_beta(), g_nz(),
+                g_hdot(), g_vc(), *extra)
+            if code:
+                terminated = (plan.estimator_failure(int(el), k, est) if code == frame.Code.ESTIMATOR
+                              else _TERMINATION[code])
                 break
-            if g_agl() < h_min:
-                terminated = Termination.GROUND
-                break
-            if al > alpha_max:
-                terminated = Termination.STALL
-                break
-            if vt > vt_max:
-                terminated = Termination.OVERSPEED
-                break
-            if phi > phi_max or phi < -phi_max:
-                terminated = Termination.BANK
-                break
-            if nz > nz_hi or nz < nz_lo:
-                terminated = Termination.LOAD
-                break
-            hr = h_ref[k]
-            vr = v_ref[k]
-            vc = g_vc()
-            if sched is not None:
-                sched(vc, h)
-            if shaper is not None:
-                m = mode
-                hr, hds, vr, mode = shape(hr, vs_sel[k], vr, vc, h)
-                if mode != m:
-                    mode_changes.append((k, mode))
-            if sensors is None:
-                out = step(u, w, q, th, h, vt, hr, vr, hds)
-            else:
-                truth[0] = u; truth[1] = w; truth[2] = q; truth[3] = th; truth[4] = h
-                z = sensors.measure(truth)
-                if est is None:
-                    # Raw measurements: u, w from the measured airspeed at the trim's alpha.
-                    zq, zth, zvt, zh = z.tolist()
-                    out = step(zvt * ca, zvt * sa, zq, zth, zh, zvt, hr, vr, hds)
-                    mrow = (zq, zth, zvt, zh)
-                else:
-                    try:
-                        xh = est.step(z, u_applied).tolist()
-                    except EstimatorError as exc:
-                        terminated = f"estimator failure: {exc}"
-                        break
-                    vth = math.hypot(xh[0], xh[1])
-                    out = step(xh[0], xh[1], xh[2], xh[3], xh[4], vth, hr, vr, hds)
-                    mrow = tuple(z.tolist())
-                    inn = est.innovation.tolist()
-                    erow = (xh[0], xh[1], xh[2], xh[3], xh[4], vth, est.adaptive_factor,
-                            est.fading_factor, inn[0], inn[1], inn[2], inn[3])
-                    est_rows.append(erow)
-            el = out[0]
-            thr = out[1]
-            if shaper is not None:
-                el, thr = limit(el, thr)
-            if el_hold is not None and el_hold[k] == el_hold[k]:
-                el = el_hold[k]
-            if thr_hold is not None and thr_hold[k] == thr_hold[k]:
-                thr = thr0 + thr_hold[k]
-            if el_pulse is not None:
-                el += el_pulse[k]
-            if lat_step is not None:
-                # The harness's lateral hold flies on the true lateral state (the estimator
-                # is longitudinal, like the paper's).
-                ail, rud, phr = lat_step(v, p, r, phi, psi)
-            else:
-                phr = 0.0
-            if el != el or thr != thr or ail != ail or rud != rud:
-                terminated = Termination.NAN_COMMAND
-                break
-            if est is not None:
-                # What the filter knows it applied: the command, not the unknown upset.
-                u_applied[0] = el - (el_pulse[k] if el_pulse is not None else 0.0)
-                u_applied[1] = thr
+            frames = k + 1
             set_el(el)
             set_thr(thr)
-            if lat_step is not None:
+            if lat:
                 set_ail(ail)
                 set_rud(rud)
             if set_wind is not None:
                 set_wind(base_wind + gust[k])
-            if ap_el is not None:
-                el = ap_el()
-            row = (u, w, q, th, h, vt, al, el, thr, h_ref[k], v_ref[k], out[2], out[3], out[4],
-                   out[5], out[6], out[7], phi, psi, g_beta(), p, r, nz, g_hdot(), ail - ail0,
-                   rud - rud0, phr, vc, hr, hds, vr, mode)
-            append(row)
-            if write is not None:
-                write(1, t_ns[k], row)
-                if sensors is not None:
-                    write(2, t_ns[k], mrow)
-                    if est is not None:
-                        write(3, t_ns[k], erow)
-            if sensors is not None:
-                meas_rows.append(mrow)
+            if jsbsim_ap:
+                ap.fdm["ap/altitude_setpoint"] = cols[k, _H_SHAPED] - ap.terrain_ft
+                cols[k, _ELEVATOR] = ap_el()
+            if k - logged == per_chunk:
+                # Row k opens the next chunk: the full one goes to disk now, packed at once.
+                writer.write_rows(t_ns[logged:k], plan.rows(logged, k), more=True)
+                logged = k
             run()
         else:
             k = n
-        frames = len(rows)
-        data = _columns(rows, dt)
+        if writer is not None and frames > logged:
+            writer.write_rows(t_ns[logged:frames], plan.rows(logged, frames))
+            logged = frames
+        if est is not None:
+            est.frame = frames
+        data = plan.columns(frames, dt)
         limits = _command_limits(profile, t0, True)
         warnings = frame_warnings(data, commands=limits, saturation_warn_s=profile.saturation_warn_s,
                                   lateral_hold=hold is not None)
@@ -512,26 +441,23 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None) 
                 writer.event(0, "engage", f"first-frame commands within {engage_miss:.3g} of the "
                                           f"engage trim's (elevator {el0:+.4f}, throttle "
                                           f"{start.throttle:.4f})")
-            for kc, mc in mode_changes:
-                writer.event(t_ns[kc], "mode", Mode(int(mc)).name.lower())
+            if shaper is not None:
+                for kc, mc in _mode_changes(data["mode"]):
+                    writer.event(int(t_ns[kc]), "mode", Mode(int(mc)).name.lower())
             for wng in warnings:
                 writer.event(int(round(wng.t_s * 1e9)), "warning", f"{wng.kind}: {wng.detail}")
             if terminated is not None:
-                writer.event(t_ns[min(k, n - 1)], "terminated", terminated)
+                writer.event(int(t_ns[min(k, n - 1)]), "terminated", terminated)
     except KeyboardInterrupt as exc:   # Ctrl-C, or SIGTERM through the CLI's handler
         if writer is not None:
-            writer.event(t_ns[min(k, n - 1)] if n else 0, "interrupted", interruption(exc))
+            logged = writer.frames
+            if frames > logged:   # every frame flown so far goes into the log
+                writer.write_rows(t_ns[logged:frames], plan.rows(logged, frames))
+            writer.event(int(t_ns[min(k, n - 1)]) if n else 0, "interrupted", interruption(exc))
         raise
     finally:
         if writer is not None:
             writer.finish()
-    # Same-frame measurement and estimate columns, prefixed as the plots and replay expect.
-    for prefix, fields, rws in (("measurement", MEASUREMENT_FIELDS, meas_rows),
-                                ("estimate", ESTIMATE_FIELDS, est_rows)):
-        if rws:
-            arr = np.array(rws[:frames], dtype=float)
-            for i, name in enumerate(fields):
-                data[f"/{prefix}/{name}"] = arr[:, i]
     metrics = frame_metrics(data, commands=limits)
     return RunResult(scenario=s.name, controller=s.controller, estimator=s.estimator,
                      aircraft=s.aircraft, seed=s.seed, frames=frames, sim_time_s=frames * dt,
@@ -541,12 +467,10 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None) 
                      lateral_mode="hold" if hold is not None else "free")
 
 
-def _columns(rows: list[tuple], dt: float) -> dict[str, np.ndarray]:
-    arr = np.array(rows, dtype=float).reshape(len(rows), len(FRAME_FIELDS))
-    data = {"t_s": np.arange(len(rows)) * dt}
-    for i, name in enumerate(FRAME_FIELDS):
-        data[name] = arr[:, i]
-    return data
+def _mode_changes(mode: np.ndarray) -> list[tuple[int, float]]:
+    """(frame, mode) at every change of the shaping mode, the first frame's included."""
+    prev = np.concatenate([[float(Mode.NONE)], mode[:-1]])
+    return [(int(k), float(mode[k])) for k in np.flatnonzero(mode != prev)]
 
 
 def _metadata(s: Scenario) -> dict[str, str]:

@@ -274,10 +274,8 @@ class SensorModel:
                 scale = step_scale
         return scale
 
-    def _refill(self) -> None:
-        # A fresh block each time (never overwritten), so the rows handed out stay valid.
-        k0 = self.frame
-        n = self._block_frames
+    def _noise(self, k0: int, n: int) -> np.ndarray:
+        """Noise and bias of frames k0 .. k0 + n - 1, (n, m): the next n rows of the stream."""
         block = self._rng.standard_normal((n, self._m))
         scale = np.ones(n)
         frames = np.arange(k0, k0 + n)
@@ -285,8 +283,24 @@ class SensorModel:
             scale[frames >= first_frame] = step_scale
         block *= scale[:, None] * self.sigma[None, :]
         block += self.bias[None, :]
-        self._block = block
+        return block
+
+    def _refill(self) -> None:
+        # A fresh block each time (never overwritten), so the rows handed out stay valid.
+        self._block = self._noise(self.frame, self._block_frames)
         self._row = 0
+
+    def noise_rows(self, n: int) -> np.ndarray:
+        """The noise and bias of the next n frames at once, (n, m): what n calls of `measure`
+        would add to h(truth) (a Generator fills arrays sequentially, so the values do not
+        depend on how the frames are grouped). For a model not yet measured from; the
+        compiled closed loop (autopilot/frame.py) adds h(truth) itself."""
+        if self.frame or self._row != self._block.shape[0]:
+            raise EstimatorError("noise_rows: the sensor model has already measured; "
+                                 "expected a fresh model")
+        rows = self._noise(0, n)
+        self.frame = n
+        return rows
 
     def measure(self, truth: np.ndarray) -> np.ndarray:
         """One frame of sensor outputs z = h(truth) + bias + noise (eq. 9).

@@ -1,0 +1,418 @@
+"""One frame of the closed loop as one compiled call (issue 14): the envelope checks, the gain
+schedule, the command shaping, the controller, the command limits, the scenario's holds and
+pulses, the lateral hold, and (for `frame_sensed`) the sensors and the estimator.
+
+Python's part of a frame (autopilot/loop.py) is: read the JSBSim properties through cached
+nodes, make this call, write the commands, ``fdm.run()``. The call writes the frame's row
+into preallocated columns (``cols``, one row a frame, `autopilot.loop.FRAME_FIELDS` order;
+the sensed kernel also the measurement and estimate rows), so a run keeps no per-frame
+Python objects and the log packs a chunk of rows at a time.
+
+The laws are called, not copied: `autopilot.controllers.fast` (fpid-lqr, pid-lqr, fpid, pid,
+jsbsim-ap's throttle and the gain schedule), `autopilot.controllers.tecs`,
+`autopilot.controllers.cascade`, `autopilot.controllers.lateral`,
+`autopilot.controllers.shaping` and `autopilot.estimation.kernels`. A kernel here is cached
+on disk keyed by the source of every one of those modules (`autopilot.kernel_cache`), so a
+change to a callee is never served a stale compiled frame. ``NUMBA_DISABLE_JIT=1`` runs the
+same source as plain Python.
+
+Layout of ``aux`` (float64): the frame's own slots below, then the lateral hold's parameters
+and state (`LAT_P`, `LAT_S`) and the shaper's (`SH_P`, `SH_S`); the loop binds the
+`LateralHold` and `Shaper` objects' arrays to those views, so they read the run's state.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from autopilot.controllers import fast, lateral, shaping
+from autopilot.controllers.cascade import cascade_step
+from autopilot.controllers.tecs import tecs_step
+from autopilot.estimation import kernels
+from autopilot.kernel_cache import cache_on_sources
+
+__all__ = ["frame_truth", "frame_sensed", "Kind", "Code", "AUX_SLOTS", "COLUMNS", "SCHEDULE",
+           "LAT_P", "LAT_S", "SH_P", "SH_S", "NO_TABLE"]
+
+
+class Kind:
+    """Which controller kernel the frame calls (slot KIND)."""
+
+    DUAL = 0         # fpid-lqr, pid-lqr: fast.dual_step
+    DIRECT = 1       # fpid, pid: fast.direct_step
+    THROTTLE_PI = 2  # jsbsim-ap: fast.throttle_pi_step (the elevator is JSBSim's own hold)
+    TECS = 3
+    CASCADE = 4
+
+
+class Code:
+    """What a frame returns first: 0 to fly on, else why the run ends here (the loop maps
+    these to `autopilot.interfaces.Termination`; ESTIMATOR carries the filter's status)."""
+
+    OK = 0
+    NAN = 1
+    GROUND = 2
+    STALL = 3
+    OVERSPEED = 4
+    BANK = 5
+    LOAD = 6
+    NAN_COMMAND = 7
+    ESTIMATOR = 8
+
+
+# The frame's own slots of aux: envelope limits, the trim the logged commands are about, the
+# raw-measurement alpha, what is on, and the state carried from frame to frame.
+(ALPHA_MAX, VT_MAX, H_MIN, PHI_MAX, NZ_LO, NZ_HI, THR0, AIL0, RUD0, COS_A, SIN_A, KIND,
+ HAS_SCHED, HAS_SHAPER, HAS_LAT, HAS_EL_HOLD, HAS_THR_HOLD, HAS_PULSE,
+ MODE, HDS, AIL, RUD, U_EL, U_THR) = range(24)
+LAT_P = 24
+LAT_S = LAT_P + lateral.P_SLOTS
+SH_P = LAT_S + lateral.S_SLOTS
+SH_S = SH_P + shaping.P_SLOTS
+AUX_SLOTS = SH_S + shaping.S_SLOTS
+
+# Columns of the per-frame schedule ``sched`` (n, 6): the scenario's targets, the selected
+# vertical speed, and the held elevator, held throttle offset (NaN: not held) and pulse.
+(S_H_REF, S_V_REF, S_VS, S_EL_HOLD, S_THR_HOLD, S_PULSE) = range(6)
+SCHEDULE = 6
+
+#: The columns of a frame row: FRAME_FIELDS of autopilot.loop, in order (checked there).
+COLUMNS = ("u_fps", "w_fps", "q_rad_s", "theta_rad", "h_ft", "vt_fps", "alpha_rad", "elevator",
+           "throttle", "h_ref_ft", "vt_ref_fps", "alt_kp", "alt_ki", "alt_kd", "spd_kp",
+           "spd_ki", "spd_kd", "phi_rad", "psi_rad", "beta_rad", "p_rad_s", "r_rad_s", "nz_g",
+           "hdot_fps", "aileron", "rudder", "phi_ref_rad", "vc_kts", "h_shaped_ft",
+           "hdot_ref_fps", "vt_shaped_fps", "mode")
+
+#: The table argument of a frame without a gain schedule (never read).
+NO_TABLE = np.zeros((1, fast.SCHED_COLS))
+NO_TABLE.flags.writeable = False
+
+
+@njit(cache=True)
+def _envelope(aux, u, w, q, th, h, vt, al, agl, phi, nz):
+    """The termination code of this state (Code.OK inside the envelope)."""
+    if u != u or w != w or q != q or th != th or h != h or phi != phi or nz != nz:
+        return 1
+    if agl < aux[H_MIN]:
+        return 2
+    if al > aux[ALPHA_MAX]:
+        return 3
+    if vt > aux[VT_MAX]:
+        return 4
+    if phi > aux[PHI_MAX] or phi < -aux[PHI_MAX]:
+        return 5
+    if nz > aux[NZ_HI] or nz < aux[NZ_LO]:
+        return 6
+    return 0
+
+
+@njit(cache=True)
+def _references(st, pa, aux, stab, sched, k, vc, h):
+    """The gain schedule at this flight condition, and the references the controller flies:
+    (h, hdot, vt) shaped, or the scenario's targets."""
+    if aux[HAS_SCHED] != 0.0:
+        fast.schedule_step(pa, stab, vc, h)
+    hr = sched[k, S_H_REF]
+    vr = sched[k, S_V_REF]
+    if aux[HAS_SHAPER] != 0.0:
+        hr, hds, vr, mode = shaping.shape_step(aux[SH_S:AUX_SLOTS], aux[SH_P:SH_S], hr,
+                                               sched[k, S_VS], vr, vc, h)
+        aux[HDS] = hds
+        aux[MODE] = mode
+    return hr, aux[HDS], vr
+
+
+@njit(cache=True)
+def _control(st, pa, tab, aux, u, w, q, th, h, vt, hr, hds, vr):
+    """The controller of slot KIND on these inputs: (elevator, throttle, the six gains)."""
+    kind = int(aux[KIND])
+    if kind == 0:
+        return fast.dual_step(st, pa, tab, u, w, q, th, h, vt, hr, vr, hds)
+    if kind == 1:
+        return fast.direct_step(st, pa, tab, u, w, q, th, h, vt, hr, vr, hds)
+    if kind == 2:
+        return fast.throttle_pi_step(st, pa, tab, vt, vr)
+    if kind == 3:
+        return tecs_step(st, pa, u, w, q, th, h, vt, hr, vr)
+    return cascade_step(st, pa, u, w, q, th, h, vt, hr, vr, hds)
+
+
+@njit(cache=True)
+def _actuate(aux, sched, cols, k, out, hr, hds, vr, u, w, q, th, h, vt, al, v, p, r, phi,
+             psi, beta, nz, hdot, vc):
+    """The command limits, holds and pulse, the lateral hold, the non-finite-command check
+    and the frame's row: returns (code, elevator, throttle, aileron, rudder)."""
+    el = out[0]
+    thr = out[1]
+    if aux[HAS_SHAPER] != 0.0:
+        el, thr = shaping.limit_step(aux[SH_S:AUX_SLOTS], aux[SH_P:SH_S], el, thr)
+    if aux[HAS_EL_HOLD] != 0.0:
+        held = sched[k, S_EL_HOLD]
+        if held == held:
+            el = held
+    if aux[HAS_THR_HOLD] != 0.0:
+        held = sched[k, S_THR_HOLD]
+        if held == held:
+            thr = aux[THR0] + held
+    pulse = 0.0
+    if aux[HAS_PULSE] != 0.0:
+        pulse = sched[k, S_PULSE]
+        el += pulse
+    if aux[HAS_LAT] != 0.0:
+        # The harness's lateral hold flies on the true lateral state (the estimator is
+        # longitudinal, like the paper's).
+        ail, rud, phr = lateral.lateral_step(aux[LAT_S:SH_P], aux[LAT_P:LAT_S], v, p, r, phi, psi)
+        aux[AIL] = ail
+        aux[RUD] = rud
+    else:
+        ail = aux[AIL]
+        rud = aux[RUD]
+        phr = 0.0
+    if el != el or thr != thr or ail != ail or rud != rud:
+        return 7, el, thr, ail, rud
+    # What an estimator knows was applied: the command, not the unknown upset.
+    aux[U_EL] = el - pulse
+    aux[U_THR] = thr
+    row = cols[k]
+    row[0] = u
+    row[1] = w
+    row[2] = q
+    row[3] = th
+    row[4] = h
+    row[5] = vt
+    row[6] = al
+    row[7] = el
+    row[8] = thr
+    row[9] = sched[k, S_H_REF]
+    row[10] = sched[k, S_V_REF]
+    for i in range(6):
+        row[11 + i] = out[2 + i]
+    row[17] = phi
+    row[18] = psi
+    row[19] = beta
+    row[20] = p
+    row[21] = r
+    row[22] = nz
+    row[23] = hdot
+    row[24] = ail - aux[AIL0]
+    row[25] = rud - aux[RUD0]
+    row[26] = phr
+    row[27] = vc
+    row[28] = hr
+    row[29] = hds
+    row[30] = vr
+    row[31] = aux[MODE]
+    return 0, el, thr, ail, rud
+
+
+@cache_on_sources
+@njit(cache=True)
+def frame_truth(st, pa, tab, aux, stab, sched, cols, k, u, w, q, th, h, vt, al, agl, v, p, r,
+                phi, psi, beta, nz, hdot, vc):
+    """One frame on the true state: returns (code, elevator, throttle, aileron, rudder).
+
+    st, pa, tab: the controller's state, parameters and fuzzy table; aux: this module's
+    layout; stab: the gain schedule's table (`NO_TABLE` without one); sched: (n, SCHEDULE);
+    cols: (n, len(COLUMNS)), row k written unless the code is not OK; then JSBSim's values.
+    """
+    code = _envelope(aux, u, w, q, th, h, vt, al, agl, phi, nz)
+    if code != 0:
+        return code, 0.0, 0.0, 0.0, 0.0
+    hr, hds, vr = _references(st, pa, aux, stab, sched, k, vc, h)
+    out = _control(st, pa, tab, aux, u, w, q, th, h, vt, hr, hds, vr)
+    return _actuate(aux, sched, cols, k, out, hr, hds, vr, u, w, q, th, h, vt, al, v, p, r,
+                    phi, psi, beta, nz, hdot, vc)
+
+
+@cache_on_sources
+@njit(cache=True)
+def frame_sensed(st, pa, tab, aux, stab, sched, cols, k, u, w, q, th, h, vt, al, agl, v, p,
+                 r, phi, psi, beta, nz, hdot, vc, noise, codes, mcols, ecols, x, x_new,
+                 est_state, est_model, est_ints, est_fuzzy, est_memory, est_ring, estimator):
+    """One frame through the sensors (and the estimator): as `frame_truth`, plus
+
+    noise: (n, m) the run's noise and bias (`SensorModel.noise_rows`), codes its channels;
+    mcols (n, m) and ecols (n, 12): the measurement and estimate rows; x, x_new, est_*: the
+    filter's buffers (`autopilot.estimation.ukf`); estimator 0 none (the controller flies
+    the raw measurements), 1 the UKF, 2 the AUKF. A failing filter returns Code.ESTIMATOR
+    and its status as the elevator; the measurement row k is then already written.
+    """
+    code = _envelope(aux, u, w, q, th, h, vt, al, agl, phi, nz)
+    if code != 0:
+        return code, 0.0, 0.0, 0.0, 0.0
+    hr, hds, vr = _references(st, pa, aux, stab, sched, k, vc, h)
+    z = mcols[k]
+    for i in range(z.shape[0]):
+        z[i] = noise[k, i]
+    truth = np.empty(5)
+    truth[0] = u
+    truth[1] = w
+    truth[2] = q
+    truth[3] = th
+    truth[4] = h
+    kernels.add_h(truth, codes, z)
+    if estimator == 0:
+        # Raw measurements: u, w from the measured airspeed at the trim's alpha.
+        zvt = z[2]
+        out = _control(st, pa, tab, aux, zvt * aux[COS_A], zvt * aux[SIN_A], z[0], z[1], z[3],
+                       zvt, hr, hds, vr)
+    else:
+        ua = np.empty(2)
+        ua[0] = aux[U_EL]
+        ua[1] = aux[U_THR]
+        if estimator == 1:
+            status = kernels.ukf_frame(z, ua, x, x_new, est_state, est_model, est_ints)
+        else:
+            status = kernels.aukf_frame(z, ua, x, x_new, est_state, est_model, est_ints,
+                                        est_fuzzy, est_memory, est_ring)
+        if status != 0:
+            return 8, float(status), 0.0, 0.0, 0.0
+        for i in range(x.shape[0]):
+            x[i] = x_new[i]
+        vth = math.hypot(x[0], x[1])
+        out = _control(st, pa, tab, aux, x[0], x[1], x[2], x[3], x[4], vth, hr, hds, vr)
+        _, _, _, v_inn, _ = kernels.state_views(est_state, est_ints)
+        e = ecols[k]
+        for i in range(5):
+            e[i] = x[i]
+        e[5] = vth
+        if estimator == 2:
+            e[6] = est_memory[0]
+            e[7] = est_memory[1]
+        else:
+            e[6] = 1.0
+            e[7] = 1.0
+        for i in range(4):
+            e[8 + i] = v_inn[i]
+    return _actuate(aux, sched, cols, k, out, hr, hds, vr, u, w, q, th, h, vt, al, v, p, r,
+                    phi, psi, beta, nz, hdot, vc)
+
+
+# -- the Python side: a run's arrays, laid out for the kernels ---------------------------------
+
+#: The controller kernel of each autopilot (slot KIND).
+KINDS = {"fpid-lqr": Kind.DUAL, "pid-lqr": Kind.DUAL, "fpid": Kind.DIRECT, "pid": Kind.DIRECT,
+         "jsbsim-ap": Kind.THROTTLE_PI, "tecs": Kind.TECS, "cascade-pid": Kind.CASCADE}
+
+
+
+class FramePlan:
+    """One run's preallocated arrays for `frame_truth` / `frame_sensed`.
+
+    ``cols`` is (n, len(COLUMNS)) in column order (Fortran), so a field of the flown frames
+    is a contiguous view; the lateral hold's and the shaper's arrays become views of
+    ``aux``, so those objects read the run's state.
+    """
+
+    def __init__(self, s, profile, t0, start, dt: float, n: int, *, ap, hold, shaper, vs_sel,
+                 h_ref, v_ref, sched, el_hold, thr_hold, el_pulse) -> None:
+        import math as _m
+
+        self.n = n
+        # At least 2 rows: a (1, k) array would be typed C-contiguous, another compilation.
+        self.cols = np.empty((max(n, 2), len(COLUMNS)), order="F")
+        sc = np.empty((n, SCHEDULE))
+        sc[:, S_H_REF] = h_ref
+        sc[:, S_V_REF] = v_ref
+        sc[:, S_VS] = vs_sel if vs_sel is not None else 0.0
+        sc[:, S_EL_HOLD] = el_hold if el_hold is not None else np.nan
+        sc[:, S_THR_HOLD] = thr_hold if thr_hold is not None else np.nan
+        sc[:, S_PULSE] = el_pulse if el_pulse is not None else 0.0
+        aux = np.zeros(AUX_SLOTS)
+        aux[ALPHA_MAX] = _m.radians(profile.alpha_max_deg)
+        aux[VT_MAX] = profile.vt_max_fps
+        aux[H_MIN] = profile.h_min_agl_ft
+        aux[PHI_MAX] = _m.radians(profile.bank_max_deg)
+        aux[NZ_LO], aux[NZ_HI] = profile.nz_limits_g
+        aux[THR0] = t0.throttle
+        aux[AIL0], aux[RUD0] = t0.aileron, t0.rudder   # the logged aileron and rudder are about these
+        aux[COS_A], aux[SIN_A] = _m.cos(t0.alpha_rad), _m.sin(t0.alpha_rad)
+        aux[KIND] = KINDS[ap.name]
+        aux[HAS_SCHED] = float(sched is not None)
+        aux[HAS_SHAPER] = float(shaper is not None)
+        aux[HAS_LAT] = float(hold is not None)
+        aux[HAS_EL_HOLD] = float(el_hold is not None)
+        aux[HAS_THR_HOLD] = float(thr_hold is not None)
+        aux[HAS_PULSE] = float(el_pulse is not None)
+        aux[MODE] = 0.0                     # Mode.NONE
+        aux[AIL], aux[RUD] = start.aileron, start.rudder
+        aux[U_EL], aux[U_THR] = start.elevator - t0.elevator, start.throttle
+        if hold is not None:
+            aux[LAT_P:LAT_S] = hold.params
+            aux[LAT_S:SH_P] = hold.state
+            hold.params, hold.state = aux[LAT_P:LAT_S], aux[LAT_S:SH_P]
+        if shaper is not None:
+            aux[SH_P:SH_S] = shaper.params
+            aux[SH_S:AUX_SLOTS] = shaper.state
+            shaper.params, shaper.state = aux[SH_P:SH_S], aux[SH_S:AUX_SLOTS]
+        self.aux = aux
+        tab = getattr(ap, "_tab", None)
+        stab = ap._sched_table if sched is not None else NO_TABLE
+        self.args = (ap._st, ap._pa, fast.NO_SURFACE if tab is None else tab, aux, stab, sc)
+        self.mcols = None
+        self.ecols = None
+
+    def sensed(self, sensors, est) -> tuple:
+        """The trailing arguments of `frame_sensed` for these sensors and estimator."""
+        n = self.n
+        noise = sensors.noise_rows(n)
+        self.mcols = np.empty((max(n, 2), noise.shape[1]), order="F")
+        # Stand-ins of the filter's buffers where there is none: writable, of the real ones'
+        # types, so the three estimator cases are one compiled signature.
+        floats = np.zeros(1)
+        ints = np.zeros(1, dtype=np.int64)
+        if est is None:
+            return (noise, sensors._codes, self.mcols, np.empty((2, 12), order="F"), floats,
+                    floats, floats, floats, ints, floats, floats, ints, 0)
+        self.ecols = np.empty((max(n, 2), 12), order="F")
+        x = np.array(est._x, dtype=np.float64)
+        est._x = x                           # the kernel updates the estimate in place
+        adaptive = getattr(est, "adaptive", False)
+        fuzzy = (est._fuzzy, est._memory, est._ring) if adaptive else (floats, floats, ints)
+        return (noise, sensors._codes, self.mcols, self.ecols, x, np.empty_like(x), est._state,
+                est._model, est._ints, *fuzzy, 2 if adaptive else 1)
+
+    def rows(self, a: int, b: int) -> list[np.ndarray]:
+        """Frames a .. b - 1 of every logged topic (frame, measurement, estimate)."""
+        out = [self.cols[a:b]]
+        if self.mcols is not None:
+            out.append(self.mcols[a:b])
+        if self.ecols is not None:
+            out.append(self.ecols[a:b])
+        return out
+
+    def columns(self, frames: int, dt: float) -> dict[str, np.ndarray]:
+        """The flown frames as named columns (views): ``t_s``, every field of `COLUMNS`, and
+        the measurement and estimate fields prefixed by their topic."""
+        from autopilot.estimation.sensors import DEFAULT_CHANNELS
+
+        data = {"t_s": np.arange(frames) * dt}
+        for i, name in enumerate(COLUMNS):
+            data[name] = self.cols[:frames, i]
+        for prefix, fields, arr in (("measurement", DEFAULT_CHANNELS, self.mcols),
+                                    ("estimate", ESTIMATE_COLUMNS, self.ecols)):
+            if arr is not None and frames:
+                for i, name in enumerate(fields):
+                    data[f"/{prefix}/{name}"] = arr[:frames, i]
+        return data
+
+    def estimator_failure(self, status: int, k: int, est) -> str:
+        """The termination text of a filter that failed at frame k (its own message)."""
+        from autopilot.errors import EstimatorError
+
+        est.frame = k
+        try:
+            est._raise(status, z=self.mcols[k].copy(),
+                       u=np.array([self.aux[U_EL], self.aux[U_THR]]))
+        except EstimatorError as exc:
+            return f"estimator failure: {exc}"
+        raise AssertionError("unreachable")
+
+
+#: The fields of an estimate row (autopilot.loop.ESTIMATE_FIELDS).
+ESTIMATE_COLUMNS = ("u_fps", "w_fps", "q_rad_s", "theta_rad", "h_ft", "vt_fps", "adaptive_factor",
+                    "fading_factor", "innovation_q_rad_s", "innovation_theta_rad",
+                    "innovation_vt_fps", "innovation_h_ft")

@@ -1,0 +1,93 @@
+"""numba's disk cache for a kernel that calls kernels of other modules, never stale.
+
+numba keys a cached kernel on its own source file only: a kernel that calls a kernel of
+another module would be served the old machine code after that module changed. A kernel
+decorated with `cache_on_sources` is keyed instead on the contents of its own file and of
+every file of the package whose kernels it can reach (its globals, their modules' kernels,
+and so on), so a change anywhere along the chain recompiles it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import inspect
+import types
+from pathlib import Path
+
+from numba.core.caching import CompileResultCacheImpl, FunctionCache, InTreeCacheLocator
+from numba.core.registry import CPUDispatcher
+
+__all__ = ["cache_on_sources", "kernel_sources", "sources_stamp"]
+
+_PACKAGE = __name__.split(".")[0]
+
+
+def _package_file(obj) -> str | None:
+    name = getattr(obj, "__module__", None) if not isinstance(obj, types.ModuleType) else obj.__name__
+    if not name or name.split(".")[0] != _PACKAGE:
+        return None
+    try:
+        return inspect.getfile(obj)
+    except TypeError:
+        return None
+
+
+def kernel_sources(dispatcher) -> tuple[str, ...]:
+    """The source files of this package that the kernel's machine code can depend on:
+    its own, and those of every kernel and module of the package reachable from it."""
+    seen: set[str] = set()
+    done: set[int] = set()
+    todo = [dispatcher]
+    while todo:
+        obj = todo.pop()
+        if id(obj) in done:
+            continue
+        done.add(id(obj))
+        if isinstance(obj, CPUDispatcher):
+            f = _package_file(obj.py_func)
+            if f is None:
+                continue
+            seen.add(f)
+            todo.extend(v for v in obj.py_func.__globals__.values()
+                        if isinstance(v, (CPUDispatcher, types.ModuleType)))
+        elif isinstance(obj, types.ModuleType):
+            f = _package_file(obj)
+            if f is None:
+                continue
+            seen.add(f)
+            todo.extend(v for v in vars(obj).values() if isinstance(v, CPUDispatcher))
+    return tuple(sorted(seen))
+
+
+def sources_stamp(files) -> str:
+    """SHA-256 over the files' names and contents, in the order given."""
+    h = hashlib.sha256()
+    for f in files:
+        h.update(str(Path(f).name).encode() + b"\0")
+        h.update(Path(f).read_bytes())
+    return h.hexdigest()
+
+
+def cache_on_sources(dispatcher):
+    """Give a ``@njit(cache=True)`` kernel a disk cache keyed on `kernel_sources` (applied
+    above ``@njit``, after the imports of every module the kernel calls into). Under
+    ``NUMBA_DISABLE_JIT=1`` the plain function is returned as it is."""
+    if not isinstance(dispatcher, CPUDispatcher):
+        return dispatcher
+    sources = kernel_sources(dispatcher)
+
+    class Locator(InTreeCacheLocator):
+        def get_source_stamp(self):
+            return sources_stamp(sources)
+
+    class Impl(CompileResultCacheImpl):
+        # Ours first; numba's own where __pycache__ is not writable (an installed package,
+        # whose files do not change without a reinstall).
+        _locator_classes = [Locator, *CompileResultCacheImpl._locator_classes]
+
+    class Cache(FunctionCache):
+        _impl_class = Impl
+
+    dispatcher._cache = Cache(dispatcher.py_func)
+    dispatcher.kernel_sources = sources
+    return dispatcher

@@ -1,0 +1,192 @@
+"""The compiled frame (issue 14): one numba call a frame, rows into preallocated columns, the log
+packed a chunk at a time, and a disk cache that a change to any callee invalidates."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from autopilot.errors import LogError
+from autopilot.log import RunLogWriter
+from tests.conftest import REPO
+
+TOPICS = {"/frame": ("a", "b", "c"), "/measurement": ("q", "h"), "/estimate": tuple("uvwxyz")}
+
+
+def _rows(rng, m, topics):
+    return [rng.standard_normal((m, len(f))) for f in topics.values()]
+
+
+@pytest.mark.parametrize("ntopics", [1, 2, 3])
+@pytest.mark.parametrize("chunk", [1024, 1500, 16 * 1024])
+def test_write_rows_gives_the_bytes_of_frame_by_frame_writes(tmp_path, ntopics, chunk):
+    """Blocks of any size, closed early or not, with events after them: the same file as
+    the `write` calls of every frame."""
+    topics = dict(list(TOPICS.items())[:ntopics])
+    rng = np.random.default_rng(ntopics * 7 + chunk)
+    n = 700
+    rows = _rows(rng, n, topics)
+    t = np.rint(np.arange(n) * 1e9 / 120).astype(np.int64)
+    with RunLogWriter(tmp_path / "one.mcap", topics=topics, chunk_size_bytes=chunk) as w:
+        for k in range(n):
+            for cid, r in enumerate(rows, start=1):
+                w.write(cid, int(t[k]), r[k].tolist())
+        w.event(int(t[3]), "mode", "climb")
+    with RunLogWriter(tmp_path / "block.mcap", topics=topics, chunk_size_bytes=chunk) as w:
+        cuts = np.unique(np.concatenate([[0, n], rng.integers(0, n, 12)]))
+        for a, b in zip(cuts[:-1], cuts[1:]):
+            w.write_rows(t[a:b], [r[a:b] for r in rows], more=bool(b < n))
+        w.event(int(t[3]), "mode", "climb")
+    assert (tmp_path / "one.mcap").read_bytes() == (tmp_path / "block.mcap").read_bytes()
+
+
+def test_the_loop_closes_a_full_chunk_as_soon_as_the_next_frame_exists(tmp_path):
+    """`frames_per_chunk` frames a chunk, and ``more`` closes a full one at once: a crash
+    loses at most the chunk in progress."""
+    with RunLogWriter(tmp_path / "x.mcap", topics=TOPICS) as w:
+        f = w.frames_per_chunk()
+        rows = _rows(np.random.default_rng(1), f, TOPICS)
+        t = np.arange(f, dtype=np.int64)
+        w.write_rows(t, rows, more=True)
+        assert len(w._chunk_indexes) == 1 and not w._buf
+        w.write_rows(t[:1] + f, [r[:1] for r in rows])
+        assert len(w._chunk_indexes) == 1 and w._buf
+
+
+@pytest.mark.parametrize("bad", ["shape", "topics", "order", "negative"])
+def test_write_rows_refuses_what_is_not_whole_frames(tmp_path, bad):
+    rng = np.random.default_rng(2)
+    rows = _rows(rng, 4, TOPICS)
+    t = np.arange(4, dtype=np.int64)
+    if bad == "shape":
+        rows[1] = rows[1][:, :1]
+    elif bad == "topics":
+        rows = rows[:2]
+    elif bad == "order":
+        t = t[::-1].copy()
+    else:
+        t = t - 2
+    with RunLogWriter(tmp_path / "x.mcap", topics=TOPICS) as w:
+        with pytest.raises(LogError, match="write_rows"):
+            w.write_rows(t, rows)
+        assert w.frames == 0
+
+
+def test_sensor_noise_rows_are_what_measure_adds(tmp_path):
+    from autopilot.estimation.sensors import NoiseStep, SensorModel, ideal_measurement
+
+    def model():
+        return SensorModel(sigma={"q_rad_s": 0.01, "theta_rad": 0.02, "vt_fps": 1.0, "h_ft": 3.0},
+                           rng=np.random.default_rng(5), dt_s=1 / 120, bias={"h_ft": 2.0},
+                           noise_steps=(NoiseStep(10.0, 2.0),), block_frames=100)
+
+    x = np.array([168.0, 4.0, 0.01, 0.03, 5000.0])
+    a = model()
+    per_frame = np.array([a.measure(x) for _ in range(2500)]) - ideal_measurement(x)
+    b = model()
+    np.testing.assert_allclose(b.noise_rows(2500), per_frame, rtol=0, atol=1e-9)
+    with pytest.raises(Exception, match="already measured"):
+        a.noise_rows(3)
+
+
+_FLY = """
+import hashlib, sys
+from pathlib import Path
+from autopilot.loop import run_scenario
+from autopilot.scenario import load_scenario
+s = load_scenario(sys.argv[1]).with_options(**{"scenario.duration_s": 1.5})
+for c, e in (("fpid-lqr", "aukf"), ("tecs", "none")):
+    r = run_scenario(s, controller=c, estimator=e, log_path=Path(sys.argv[2]) / f"{c}-{e}.mcap")
+    print(c, e, r.frames, hashlib.sha256(Path(r.log).read_bytes()).hexdigest())
+"""
+
+
+def test_the_frame_compiled_and_as_plain_python_write_the_same_log(tmp_path):
+    """NUMBA_DISABLE_JIT=1 runs frame.py and every law it calls as the Python they are
+    written in: the logs are the same bytes (the sensed frame with the AUKF, and the truth
+    frame with shaping, both C172 controllers' kinds)."""
+    scen = tmp_path / "s.toml"
+    scen.write_text(textwrap.dedent("""
+        [scenario]
+        name = "frame-nojit"
+        seed = 9
+        duration_s = 2
+        [trim]
+        altitude_ft = 5000
+        airspeed_kts = 100
+        [sensors.noise_std]
+        q_rad_s = 0.002
+        theta_rad = 0.002
+        vt_fps = 0.5
+        h_ft = 2.0
+        [[reference]]
+        signal = "h_ft"
+        kind = "step"
+        t_s = 0.2
+        change = 50
+    """))
+    out = {}
+    for jit in ("0", "1"):
+        d = tmp_path / f"jit{jit}"
+        d.mkdir()
+        env = dict(os.environ, PYTHONPATH=str(REPO))
+        if jit == "1":
+            env["NUMBA_DISABLE_JIT"] = "1"
+        p = subprocess.run([sys.executable, "-c", _FLY, str(scen), str(d)], env=env, cwd=REPO,
+                           capture_output=True, text=True, timeout=600)
+        assert p.returncode == 0, p.stderr[-2000:]
+        out[jit] = p.stdout.split("\n")
+    assert out["0"] == out["1"]
+    assert all(int(line.split()[2]) == 180 for line in out["0"] if line)
+
+
+_CALLEE = """
+from numba import njit
+@njit(cache=True)
+def f(x):
+    return x + {delta}
+"""
+_CALLER = """
+from numba import njit
+from autopilot.kernel_cache import cache_on_sources
+import {pkg}.callee as callee
+@cache_on_sources
+@njit(cache=True)
+def g(x):
+    return callee.f(x) * 2.0
+print(g(1.0), g.stats.cache_hits)
+"""
+
+
+def test_a_change_to_a_callee_in_another_file_recompiles_the_caller(tmp_path):
+    """numba alone keys a cached kernel on its own file; `cache_on_sources` on every file of
+    the package it reaches. The package here is a copy named like ours, so the walk sees it."""
+    # kernel_sources follows modules of the package autopilot.kernel_cache belongs to: make
+    # the probe a subpackage of it through a path entry of its own.
+    root = tmp_path / "root" / "autopilot"
+    root.mkdir(parents=True)
+    for name in ("__init__.py", "kernel_cache.py"):
+        (root / name).write_text((REPO / "autopilot" / name).read_text())
+    probe = root / "probe"
+    probe.mkdir()
+    (probe / "__init__.py").write_text("")
+    (probe / "caller.py").write_text(_CALLER.format(pkg="autopilot.probe"))
+    env = dict(os.environ, PYTHONPATH=str(tmp_path / "root"))
+    env.pop("NUMBA_DISABLE_JIT", None)
+
+    def run(delta):
+        (probe / "callee.py").write_text(_CALLEE.format(delta=delta))
+        p = subprocess.run([sys.executable, "-c", "import autopilot.probe.caller"], env=env,
+                           cwd=tmp_path, capture_output=True, text=True, timeout=300)
+        assert p.returncode == 0, p.stderr[-2000:]
+        value, hits = p.stdout.split(None, 1)
+        return float(value), hits.strip()
+
+    assert run(1.0)[0] == 4.0
+    assert run(1.0) == (4.0, "Counter({(float64,): 1})")     # served from the disk cache
+    assert run(2.0)[0] == 6.0                                # not the stale 4.0
