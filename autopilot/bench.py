@@ -41,8 +41,11 @@ def trim_linearise_s(*, aircraft: str = "c172p") -> float:
 
 
 def closed_loop_steps_per_s(seconds: float, *, controller: str = "fpid-lqr", estimator: str = "none",
-                            log: bool = True, tmpdir: str | None = None) -> float:
-    """Steps per second of the frame loop alone (trim and linearisation excluded)."""
+                            log: bool = True, tmpdir: str | None = None,
+                            frames_only: bool = False) -> float:
+    """Steps per second of a flight (trim and linearisation excluded; the log's header and
+    attachments and the run's metrics included), or with ``frames_only`` of its frames alone
+    (the frame loop and the log's chunks: the steady cost a longer flight tends to)."""
     import tempfile
     from pathlib import Path
 
@@ -65,7 +68,66 @@ def closed_loop_steps_per_s(seconds: float, *, controller: str = "fpid-lqr", est
             elapsed = time.perf_counter() - start
         finally:
             session.close()
-    return r.frames / elapsed
+    return r.frames / (r.frame_loop_s if frames_only else elapsed)
+
+
+def frame_profile_us(frames: int = 20000, repeats: int = 5) -> dict[str, float]:
+    """Where a frame's microseconds go (fpid-lqr on the true state, a trimmed c172p): each part
+    of the loop timed alone, best of ``repeats`` means over ``frames`` calls."""
+    from autopilot import frame, loop
+    from autopilot.controllers.autopilots import build_autopilot
+
+    s = _bench_scenario(frames / 120.0)
+    profile, t0, model, lateral, session = loop.prepare(s)
+    try:
+        gets = [session.node(p).get_double_value for p in loop._READ]
+        g = tuple(gets)
+        sets = [session.node(p).set_double_value for p in (profile.elevator_cmd, profile.throttle_cmd,
+                                                          profile.aileron_cmd, profile.rudder_cmd)]
+        ap = build_autopilot("fpid-lqr", profile, model, dt=session.dt_s)
+        h_ref, v_ref = loop.reference_schedule(s, t0, frames, session.dt_s)
+        plan = frame.FramePlan(s, profile, t0, t0, session.dt_s, frames, ap=ap, hold=None,
+                               shaper=None, vs_sel=None, h_ref=h_ref, v_ref=v_ref, sched=None,
+                               el_hold=None, thr_hold=None, el_pulse=None)
+        st, pa, tab, aux, stab, sc = plan.args
+        cols = plan.cols
+        x = [f() for f in gets]
+        kern = frame.frame_truth
+        run = session.fdm.run
+
+        def reads():
+            for _ in range(frames):
+                for f in g:
+                    f()
+
+        def call():
+            for k in range(frames):
+                kern(st, pa, tab, aux, stab, sc, cols, k, *x)
+
+        def writes():
+            v = x[0] * 0.0
+            for _ in range(frames):
+                for f in sets:
+                    f(v)
+
+        def step():
+            for _ in range(frames):
+                run()
+
+        import time as _t
+
+        out = {}
+        for name, fn in (("17 property reads", reads), ("the compiled frame call", call),
+                         ("4 command writes", writes), (RUN, step)):
+            best = math.inf
+            for _ in range(repeats):
+                t = _t.perf_counter()
+                fn()
+                best = min(best, (_t.perf_counter() - t) / frames)
+            out[name] = best * 1e6
+        return out
+    finally:
+        session.close()
 
 
 def _paper_noise() -> dict:
@@ -127,6 +189,9 @@ def _only(cache):
     return key, lin
 
 
+#: The part of `frame_profile_us` that is JSBSim's own step.
+RUN = "JSBSim's run()"
+
 #: The long flight of the memory figure: 30 simulated minutes, logging on.
 RSS_FLIGHT_S = 1800.0
 
@@ -187,7 +252,9 @@ def run_bench(*, seconds: float = 30.0, repeats: int = 3, rss: bool = True) -> i
 
     configs = (("closed loop fpid-lqr, no logging", dict(log=False)),
                ("closed loop fpid-lqr, MCAP logging on", dict(log=True)),
-               ("closed loop fpid-lqr + sensors + AUKF, logging on", dict(estimator="aukf", log=True)))
+               ("closed loop fpid-lqr + sensors + AUKF, logging on", dict(estimator="aukf", log=True)),
+               ("  the same, its frames alone", dict(estimator="aukf", log=True, frames_only=True)),
+               ("fpid-lqr, logging on, its frames alone", dict(log=True, frames_only=True)))
     for _, kw in configs:          # warm: the compiled kernels load on a process's first frame
         closed_loop_steps_per_s(2.0, **kw)
     raws: list[float] = []
@@ -220,6 +287,14 @@ def run_bench(*, seconds: float = 30.0, repeats: int = 3, rss: bool = True) -> i
               f"{m['flight']:.0f} MB; a 1 s flight {m['baseline_1s']:.0f} MB; so "
               f"{(m['flight'] - m['baseline_1s']) / (m['duration_s'] / 60):.1f} MB per simulated minute "
               f"(children's ru_maxrss {m['children_ru_maxrss_mb']:.0f} MB)")
+    prof = frame_profile_us()
+    print("one frame, part by part (fpid-lqr on the true state, each part timed alone):")
+    for name, us in prof.items():
+        print(f"  {name + ':':28s} {us:6.2f} us")
+    over = sum(prof.values()) - prof[RUN]
+    print(f"  on top of JSBSim's step:     {over:6.2f} us, a ceiling of "
+          f"{prof[RUN] / sum(prof.values()):.3f} for the ratio "
+          f"before the loop's own bookkeeping")
     print(f"closed/raw ratio (fpid-lqr, logging on): {med[configs[1][0]]:.3f}")
     return 0
 

@@ -92,6 +92,7 @@ class RunResult:
     warnings: tuple[FlightWarning, ...] = ()
     envelope: FlownEnvelope | None = None
     lateral_mode: str = "hold"
+    frame_loop_s: float = 0.0     # wall time of the frames alone (autopilot bench), not in as_dict
 
     def as_dict(self) -> dict[str, Any]:
         return {"scenario": self.scenario, "controller": self.controller,
@@ -398,6 +399,7 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None) 
     terminated = None
     frames = 0
     k = 0
+    loop0 = time.perf_counter()
     try:
         for k in range(n):
             code, el, thr, ail, rud = kernel(
@@ -429,6 +431,7 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None) 
         if writer is not None and frames > logged:
             writer.write_rows(t_ns[logged:frames], plan.rows(logged, frames))
             logged = frames
+        loop_s = time.perf_counter() - loop0
         if est is not None:
             est.frame = frames
         data = plan.columns(frames, dt)
@@ -464,7 +467,7 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None) 
                      terminated=terminated, log=str(path) if path else None, metrics=metrics,
                      trim=t0, wall_time_s=time.perf_counter() - wall0, data=data,
                      warnings=tuple(warnings), envelope=frame_envelope(data),
-                     lateral_mode="hold" if hold is not None else "free")
+                     lateral_mode="hold" if hold is not None else "free", frame_loop_s=loop_s)
 
 
 def _mode_changes(mode: np.ndarray) -> list[tuple[int, float]]:
