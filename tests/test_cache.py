@@ -244,3 +244,63 @@ def test_an_entry_whose_trim_differs_from_the_sessions_is_stale_and_recomputed(t
     assert t1 == t0 and model1.trim == t0
     _assert_lin_equal(pc.Linearisation(t1, model1, lateral1), pc.Linearisation(t0, model, lateral))
     assert LinearisationCache(tmp_path).get(key).trim == t0     # the file was put right too
+
+
+def _scaled_gains(profile, factor: float) -> dict:
+    """An overlay that moves every number of every controller table by ``factor``."""
+    from autopilot.profile import flatten_keys
+
+    flat = {k: v * factor for k, v in flatten_keys(profile.doc).items()
+            if k.split(".")[0] in pc.PLANT_BLIND_TABLES and k.split(".")[0] != "tune"
+            and isinstance(v, float) and np.isfinite(v) and v != 0.0
+            and not k.endswith(("out_min", "out_max", "_min_kcas", "_max_kcas", "_deg",
+                                "min_fps"))}
+    out: dict = {}
+    for key, v in flat.items():
+        node = out
+        *tables, leaf = key.split(".")
+        for t in tables:
+            node = node.setdefault(t, {})
+        node[leaf] = v
+    return out
+
+
+def test_overlays_of_controller_gains_share_a_key_and_would_compute_the_same_models():
+    # Issue 11: a tune's candidates differ only in gains; they must share trims and models
+    # (else every candidate re-linearises), and sharing must never hand back another model.
+    shipped = load_profile("c172p")
+    a = load_profile("c172p", gains=_scaled_gains(shipped, 1.3))
+    b = load_profile("c172p", gains=_scaled_gains(shipped, 0.7))
+    for table in ("fpid_lqr", "fpid", "tecs", "cascade_pid"):
+        assert a.doc[table] != b.doc[table] != shipped.doc[table], table
+    assert _key(profile=a) == _key(profile=b)
+    moved = {"envelope": {"h_min_agl_ft": 450.0}, "commands": {"elevator_max": 0.9},
+             "lqr": {"r": [2.0, 2.0]}, "shaping": {"lead_max_ft": 90.0}}
+    keys = {name: _key(profile=load_profile("c172p", gains={**_scaled_gains(shipped, 1.3),
+                                                             name: table}))
+            for name, table in moved.items()}
+    assert _key(profile=a) not in keys.values() and len(set(keys.values())) == len(keys)
+    # The models themselves, computed afresh (no cache) under each profile: the same bits.
+    lins = []
+    for gains in (None, a.gains, b.gains):
+        s = _scenario(**({"gains": gains} if gains else {}))
+        _, t0, model, lateral, session = loop.prepare(s, cache=False)
+        session.close()
+        lins.append(pc.Linearisation(t0, model, lateral))
+    _assert_lin_equal(lins[0], lins[1])
+    _assert_lin_equal(lins[0], lins[2])
+
+
+def test_the_plant_reads_no_table_the_key_leaves_out():
+    import ast
+
+    from autopilot.tune import CONTROLLER_TABLES
+
+    assert set(CONTROLLER_TABLES.values()) | {"tune"} == set(pc.PLANT_BLIND_TABLES)
+    # AircraftProfile attributes built from those tables (or holding them whole).
+    blind_attributes = {"loops", "baselines", "tune", "doc", "gains"}
+    plant = Path(pc.__file__).parent
+    for name in ("session.py", "trim.py", "linearise.py", "lateral.py"):
+        tree = ast.parse((plant / name).read_text())
+        read = {n.attr for n in ast.walk(tree) if isinstance(n, ast.Attribute)}
+        assert not read & blind_attributes, (name, read & blind_attributes)

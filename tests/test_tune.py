@@ -223,6 +223,9 @@ def test_one_seed_gives_one_overlay_whose_reported_cost_is_reproduced_when_reflo
     assert Path(rep["convergence_plot"]).stat().st_size > 1000
     assert "| training, tuned |" in a.report_path.read_text()
     assert _cost_reflown(path, a.overlay_path, tmp_path / "re") == a.cost_after   # exactly
+    # One trim point: one linearisation for the shipped profile and one that every candidate
+    # (and the held-out overlay) shares, gains not being in the key (autopilot.plant.cache).
+    assert len(list((tmp_path / "a" / "cache").glob("*.npz"))) == 2
 
 
 def test_ctrl_c_keeps_the_best_point_so_far_and_exits_130(tmp_path):

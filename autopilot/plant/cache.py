@@ -4,7 +4,11 @@ A campaign flies thousands of runs at a handful of operating points; each run's 
 linearisation of both axes cost about 85 ms, most of a 60 s run's fixed cost. The
 linearisation is a pure function of
 
-- the aircraft profile's text and JSBSim's version (the model),
+- the aircraft profile's text and JSBSim's version (the model); for a profile with a gains
+  overlay (``autopilot tune``'s candidates, ``--gains``), whose text is the merged document,
+  the merged document without the controller tables (`PLANT_BLIND_TABLES`): trim and
+  linearisation never read a gain, so every candidate of a tune shares the shipped gains'
+  trims and models (checked bit for bit in tests/test_cache.py),
 - the harness's version and the source of its plant modules (the method),
 - the operating point (altitude, calibrated airspeed, flight-path angle), the frame rate and
   the scenario's ``[mass]`` (point mass weight and position: mass and CG),
@@ -55,12 +59,18 @@ from autopilot.plant.trim import TrimPoint, trim
 from autopilot.profile import AircraftProfile
 
 __all__ = ["Linearisation", "LinearisationCache", "CacheWarning", "cache_key", "linearised",
-           "settings", "current_settings", "CACHE_FORMAT", "trim_and_linearise"]
+           "settings", "current_settings", "CACHE_FORMAT", "trim_and_linearise",
+           "PLANT_BLIND_TABLES"]
 
 #: Bumped when the file layout changes; part of the key, so old files are never read.
 CACHE_FORMAT = 1
 _PLANT_SOURCES = ("trim.py", "linearise.py", "lateral.py", "session.py")
 _TRIM_FLOATS = tuple(f.name for f in dataclasses.fields(TrimPoint) if f.name != "aircraft")
+#: Profile tables that no plant module (session, trim, linearise, lateral) reads: the
+#: controllers' gains and the tune bounds. The plant sees [aircraft], [commands], [envelope]
+#: and [mixture]; every other table stays in the key, needed or not, so that a table the
+#: plant comes to read can never give a wrong hit.
+PLANT_BLIND_TABLES = ("fpid_lqr", "fpid", "jsbsim_ap", "tecs", "cascade_pid", "tune")
 
 
 class CacheWarning(UserWarning):
@@ -89,10 +99,23 @@ def _harness_digest() -> str:
 _HARNESS: str | None = None
 
 
+def _profile_identity(profile: AircraftProfile) -> dict[str, Any]:
+    """What of the profile goes into the key: its text, or for a profile with a gains
+    overlay, its merged document without the `PLANT_BLIND_TABLES` (JSON with sorted keys;
+    floats as their repr, which round-trips exactly)."""
+    if not profile.gains:
+        return {"profile_text": profile.text}
+    seen = {k: v for k, v in profile.doc.items() if k not in PLANT_BLIND_TABLES}
+    return {"profile_doc_seen_by_plant": json.dumps(seen, sort_keys=True)}
+
+
 def cache_key(profile: AircraftProfile, *, altitude_ft: float, airspeed_kts: float,
               gamma_deg: float, rate_hz: float, mass: Mapping[str, float] | None = None,
               jsbsim_version: str | None = None, harness: str | None = None) -> str:
     """SHA-256 (hex) of everything that determines a trim and its linearisations.
+
+    Controller gains do not: a profile with a gains overlay is keyed by what the plant sees of
+    it (`PLANT_BLIND_TABLES` left out), so overlays that differ only in gains share a key.
 
     ``jsbsim_version`` and ``harness`` default to the running ones (they are parameters so
     that tests can show the key moves with them).
@@ -102,7 +125,7 @@ def cache_key(profile: AircraftProfile, *, altitude_ft: float, airspeed_kts: flo
         if _HARNESS is None:
             _HARNESS = _harness_digest()
         harness = _HARNESS
-    doc = {"format": CACHE_FORMAT, "profile_text": profile.text, "model": profile.model,
+    doc = {"format": CACHE_FORMAT, **_profile_identity(profile), "model": profile.model,
            "jsbsim": jsbsim.__version__ if jsbsim_version is None else jsbsim_version,
            "harness": harness,
            "altitude_ft": float(altitude_ft).hex(), "airspeed_kts": float(airspeed_kts).hex(),
