@@ -50,6 +50,7 @@ batch, as the "before" figure. A budget below 5 evaluates the initial population
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import json
 import math
@@ -59,7 +60,7 @@ import sys
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 
@@ -392,6 +393,165 @@ def _holdout_metrics(rows: Sequence[Mapping[str, str]], runs: Sequence[CampaignR
     return out
 
 
+@dataclass(frozen=True)
+class _Plan:
+    """What a tune flies: the training (and held-out) runs, the tuned parameters, and the
+    optimiser's population and generations (`budget_plan`)."""
+
+    train: Campaign
+    runs: tuple[CampaignRun, ...]
+    hold: Campaign | None
+    hold_runs: tuple[CampaignRun, ...] | None
+    params: tuple[Parameter, ...]
+    population: int
+    generations: int
+
+    @property
+    def evaluations(self) -> int:
+        """Evaluations the optimiser spends (the shipped profile's "before" not counted)."""
+        return self.population * (self.generations + 1)
+
+    @property
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """(low, high), one entry per parameter."""
+        return (np.array([p.low for p in self.params]), np.array([p.high for p in self.params]))
+
+
+def _plan(campaign_path: str | Path, *, controller: str, budget: int,
+          holdout: str | Path | None) -> _Plan:
+    """Check the request and load what it names; every ConfigError comes before any flight."""
+    if controller not in CONTROLLERS:
+        raise ConfigError(f"--controller {controller!r}: expected one of {', '.join(CONTROLLERS)}")
+    if budget < 1:
+        raise ConfigError(f"--budget {budget}: expected at least 1 evaluation")
+    camp = load_campaign(campaign_path)
+    runs = _training_runs(camp, controller)
+    hold = hold_runs = None
+    if holdout is not None:
+        hold = load_campaign(holdout)
+        hold_runs = _training_runs(hold, controller)
+    params = tune_parameters(_campaign_profile(runs), controller)
+    S, gens = budget_plan(budget, len(params))
+    return _Plan(train=camp, runs=runs, hold=hold, hold_runs=hold_runs, params=params,
+                 population=S, generations=gens)
+
+
+def _initial_population(plan: _Plan, rng: np.random.Generator) -> np.ndarray:
+    """(S, n) seeded Latin hypercube within the bounds, its first member the shipped gains
+    (clipped into the bounds), a key with low == high pinned there."""
+    from scipy.stats import qmc
+
+    lo, hi = plan.bounds
+    S = plan.population
+    shipped = np.clip(np.array([p.shipped for p in plan.params]), lo, hi)
+    init = qmc.scale(qmc.LatinHypercube(d=len(plan.params), rng=rng).random(S), lo, hi) \
+        if np.all(hi > lo) else np.tile(lo, (S, 1))
+    init = np.where(hi > lo, init, lo)
+    init[0] = shipped
+    return init
+
+
+def _optimise(ev: "_Evaluator", plan: _Plan, init: np.ndarray, rng: np.random.Generator) -> None:
+    """Spend the budget: differential evolution, each generation one batch (module docstring);
+    a population below 5 is flown once."""
+    from scipy.optimize import differential_evolution
+
+    if plan.population < 5:
+        ev.batch(list(init))
+        return
+    lo, hi = plan.bounds
+    differential_evolution(
+        lambda x: math.nan, list(zip(lo, hi)), strategy="best1bin", maxiter=plan.generations,
+        popsize=1, init=init, tol=0.0, atol=0.0, mutation=(0.5, 1.0),
+        recombination=0.7, rng=rng, polish=False, updating="deferred",
+        workers=lambda func, xs: ev.batch(list(xs)))
+
+
+@contextlib.contextmanager
+def _sigterm_interrupts() -> Iterator[None]:
+    """SIGTERM stops a tune as Ctrl-C does (the best point so far is kept)."""
+    def _terminate(signum, frame):
+        raise KeyboardInterrupt
+
+    old = None
+    try:
+        old = signal.signal(signal.SIGTERM, _terminate)
+    except ValueError:      # not the main thread
+        pass
+    try:
+        yield
+    finally:
+        if old is not None:
+            signal.signal(signal.SIGTERM, old)
+
+
+@dataclass
+class _Search:
+    """What a tune has reached, kept as it goes so that an interruption keeps it."""
+
+    ev: "_Evaluator | None" = None
+    before: dict | None = None
+    hold_before: dict | None = None
+    hold_after: dict | None = None
+    interrupted: bool = False
+
+
+def _search(state: _Search, plan: _Plan, *, pool, folder: Path, bar, controller: str,
+            init: np.ndarray, rng: np.random.Generator) -> None:
+    """Fly the shipped profile, the optimisation and the held-out runs on one pool."""
+    ev = state.ev = _Evaluator(train=plan.train, runs=plan.runs, controller=controller,
+                               params=plan.params, pool=pool, folder=folder, bar=bar)
+    bar.update(done=0, failed=0, force=True)
+    # The shipped profile (no overlay), once, for the "before" figure.
+    state.before = ev.fly([None], label="shipped")[0]
+    bar.shipped = state.before["cost"]
+    _optimise(ev, plan, init, rng)
+    bar.close()
+    best = ev.best()
+    if plan.hold_runs is not None and best is not None:
+        hev = _Evaluator(train=plan.hold, runs=plan.hold_runs, controller=controller,
+                         params=plan.params, pool=pool, folder=folder,
+                         bar=_progress_class()(2, len(plan.hold_runs), enabled=False))
+        hev.batches = ev.batches
+        state.hold_before, state.hold_after = hev.fly([None, ev.overlay(best[0])],
+                                                      label="holdout", metrics=True)
+
+
+def _evaluations_dir(out: Path, controller: str) -> Path:
+    """DIR/tune-<controller>-evaluations, emptied of an earlier tune's batches."""
+    folder = out / f"tune-{controller}-evaluations"
+    folder.mkdir(parents=True, exist_ok=True)
+    for old in folder.glob("*.csv"):
+        old.unlink()
+    return folder
+
+
+def _report(state: _Search, plan: _Plan, tuned: Mapping[str, float], after: Mapping[str, Any],
+            *, campaign_path, holdout, seed: int, budget: int, wall_time_s: float) -> dict:
+    """The report tune-<controller>.json holds (before the output paths are added)."""
+    ev = state.ev
+    return {
+        "controller": ev.controller, "training_campaign": str(campaign_path),
+        "training_runs": len(plan.runs), "holdout_campaign": str(holdout) if holdout else None,
+        "holdout_runs": len(plan.hold_runs) if plan.hold_runs else 0,
+        "optimiser": {"method": "scipy.optimize.differential_evolution", "strategy": "best1bin",
+                      "population": plan.population, "generations": plan.generations,
+                      "seed": seed, "budget": budget, "evaluations_planned": plan.evaluations,
+                      "evaluations": len(ev.history), "mutation": [0.5, 1.0],
+                      "recombination": 0.7, "updating": "deferred", "polish": False},
+        "cost_definition": {"h_scale_ft": H_SCALE_FT, "vt_scale_fps": VT_SCALE_FPS,
+                            "effort_weight": EFFORT_WEIGHT, "load_free_g": LOAD_FREE_G,
+                            "load_weight_per_g": LOAD_WEIGHT_PER_G, "fail_cost": FAIL_COST},
+        "before": state.before, "after": after,
+        "parameters": [{"key": p.key, "low": p.low, "high": p.high, "shipped": p.shipped,
+                        "tuned": tuned[p.key]} for p in plan.params],
+        "holdout_before": state.hold_before, "holdout_after": state.hold_after,
+        "history": [c["cost"] for _, c in ev.history],
+        "interrupted": state.interrupted, "wall_time_s": wall_time_s,
+        "pool": ev.pool.description,
+    }
+
+
 def tune(campaign_path: str | Path, *, controller: str, budget: int = 200, seed: int = 0,
          out: str | Path = "runs/tune", workers: int | None = None, scheduler: str | None = None,
          holdout: str | Path | None = None, progress: bool = True,
@@ -403,115 +563,39 @@ def tune(campaign_path: str | Path, *, controller: str, budget: int = 200, seed:
     ConfigError
         Bad budget, campaign, holdout campaign, tune bounds (before anything flies).
     """
-    from scipy.optimize import differential_evolution
-    from scipy.stats import qmc
-
     from autopilot.campaign_exec import open_pool
 
     wall0 = time.perf_counter()
-    if controller not in CONTROLLERS:
-        raise ConfigError(f"--controller {controller!r}: expected one of {', '.join(CONTROLLERS)}")
-    if budget < 1:
-        raise ConfigError(f"--budget {budget}: expected at least 1 evaluation")
-    camp = load_campaign(campaign_path)
-    runs = _training_runs(camp, controller)
-    hold = hold_runs = None
-    if holdout is not None:
-        hold = load_campaign(holdout)
-        hold_runs = _training_runs(hold, controller)
-    profile = _campaign_profile(runs)
-    params = tune_parameters(profile, controller)
-    S, gens = budget_plan(budget, len(params))
-    spent = S * (gens + 1)
-    lo = np.array([p.low for p in params])
-    hi = np.array([p.high for p in params])
-    shipped = np.clip(np.array([p.shipped for p in params]), lo, hi)
+    plan = _plan(campaign_path, controller=controller, budget=budget, holdout=holdout)
     rng = np.random.default_rng(np.random.SeedSequence(seed))
-    init = qmc.scale(qmc.LatinHypercube(d=len(params), rng=rng).random(S), lo, hi) \
-        if np.all(hi > lo) else np.tile(lo, (S, 1))
-    init = np.where(hi > lo, init, lo)     # a key with low == high is pinned
-    init[0] = shipped
-
+    init = _initial_population(plan, rng)
     out = Path(out).resolve()
-    evals_dir = out / f"tune-{controller}-evaluations"
-    evals_dir.mkdir(parents=True, exist_ok=True)
-    for old in evals_dir.glob("*.csv"):
-        old.unlink()
-    bar = _progress_class()(spent + 1, len(runs), enabled=progress, stream=progress_stream)
-    interrupted = False
-    before = None
-    hold_before = hold_after = None
-    ev = None
-
-    def _terminate(signum, frame):
-        raise KeyboardInterrupt
-
-    old_handler = None
-    try:
-        old_handler = signal.signal(signal.SIGTERM, _terminate)
-    except ValueError:      # not the main thread
-        pass
-    try:
-        with open_pool(workers=workers, scheduler=scheduler) as pool:
-            ev = _Evaluator(train=camp, runs=runs, controller=controller, params=params,
-                            pool=pool, folder=evals_dir, bar=bar)
-            bar.update(done=0, failed=0, force=True)
-            # The shipped profile (no overlay), once, for the "before" figure.
-            before = ev.fly([None], label="shipped")[0]
-            bar.shipped = before["cost"]
-            if S < 5:
-                ev.batch(list(init))
-            else:
-                differential_evolution(
-                    lambda x: math.nan, list(zip(lo, hi)), strategy="best1bin", maxiter=gens,
-                    popsize=1, init=init, tol=0.0, atol=0.0, mutation=(0.5, 1.0),
-                    recombination=0.7, rng=rng, polish=False, updating="deferred",
-                    workers=lambda func, xs: ev.batch(list(xs)))
+    folder = _evaluations_dir(out, controller)
+    bar = _progress_class()(plan.evaluations + 1, len(plan.runs), enabled=progress,
+                            stream=progress_stream)
+    state = _Search()
+    with _sigterm_interrupts():
+        try:
+            with open_pool(workers=workers, scheduler=scheduler) as pool:
+                _search(state, plan, pool=pool, folder=folder, bar=bar, controller=controller,
+                        init=init, rng=rng)
+        except (_Interrupted, KeyboardInterrupt):
+            state.interrupted = True
+        finally:
             bar.close()
-            best = ev.best()
-            if hold_runs is not None and best is not None:
-                hev = _Evaluator(train=hold, runs=hold_runs, controller=controller,
-                                 params=params, pool=pool, folder=evals_dir,
-                                 bar=_progress_class()(2, len(hold_runs), enabled=False))
-                hev.batches = ev.batches
-                hold_before, hold_after = hev.fly([None, ev.overlay(best[0])], label="holdout",
-                                                  metrics=True)
-    except (_Interrupted, KeyboardInterrupt):
-        interrupted = True
-    finally:
-        if old_handler is not None:
-            signal.signal(signal.SIGTERM, old_handler)
-        bar.close()
-    best = ev.best() if ev is not None else None
+    best = state.ev.best() if state.ev is not None else None
     wall = time.perf_counter() - wall0
     if best is None:
-        return TuneResult(controller, None, None, None, math.nan, math.nan, {}, 0, interrupted,
-                          wall, {})
+        return TuneResult(controller, None, None, None, math.nan, math.nan, {}, 0,
+                          state.interrupted, wall, {})
     x_best, c_best = best
-    tuned = {p.key: float(v) for p, v in zip(params, x_best)}
-    report = {
-        "controller": controller, "training_campaign": str(campaign_path),
-        "training_runs": len(runs), "holdout_campaign": str(holdout) if holdout else None,
-        "holdout_runs": len(hold_runs) if hold_runs else 0,
-        "optimiser": {"method": "scipy.optimize.differential_evolution", "strategy": "best1bin",
-                      "population": S, "generations": gens, "seed": seed, "budget": budget,
-                      "evaluations_planned": spent, "evaluations": len(ev.history),
-                      "mutation": [0.5, 1.0], "recombination": 0.7, "updating": "deferred",
-                      "polish": False},
-        "cost_definition": {"h_scale_ft": H_SCALE_FT, "vt_scale_fps": VT_SCALE_FPS,
-                            "effort_weight": EFFORT_WEIGHT, "load_free_g": LOAD_FREE_G,
-                            "load_weight_per_g": LOAD_WEIGHT_PER_G, "fail_cost": FAIL_COST},
-        "before": before, "after": c_best,
-        "parameters": [{"key": p.key, "low": p.low, "high": p.high, "shipped": p.shipped,
-                        "tuned": tuned[p.key]} for p in params],
-        "holdout_before": hold_before, "holdout_after": hold_after,
-        "history": [c["cost"] for _, c in ev.history],
-        "interrupted": interrupted, "wall_time_s": wall, "pool": ev.pool.description,
-    }
+    tuned = {p.key: float(v) for p, v in zip(plan.params, x_best)}
+    report = _report(state, plan, tuned, c_best, campaign_path=campaign_path, holdout=holdout,
+                     seed=seed, budget=budget, wall_time_s=wall)
     paths = _write_outputs(out, controller, tuned, report)
-    return TuneResult(controller, paths[0], paths[1], paths[2],
-                      before["cost"] if before else math.nan, c_best["cost"], tuned,
-                      len(ev.history), interrupted, wall, report)
+    before = state.before["cost"] if state.before else math.nan
+    return TuneResult(controller, paths[0], paths[1], paths[2], before, c_best["cost"], tuned,
+                      len(state.ev.history), state.interrupted, wall, report)
 
 
 def evaluate(campaign_path: str | Path, *, controller: str,
