@@ -28,6 +28,7 @@ from autopilot.plant.trim import TrimPoint, set_state, trim
 from autopilot.profile import AircraftProfile, load_profile
 from autopilot.run_metrics import command_limits, frame_envelope, frame_metrics, frame_warnings
 from autopilot.scenario import Scenario, check_references_in_envelope
+from autopilot.plant import properties as jp
 
 __all__ = ["RunResult", "run_scenario", "FRAME_FIELDS", "FRAME_TOPIC", "reference_schedule",
            "Termination", "prepare", "MEASUREMENT_TOPIC", "ESTIMATE_TOPIC", "MEASUREMENT_FIELDS",
@@ -65,11 +66,11 @@ _TERMINATION = {frame.Code.NAN: Termination.NAN, frame.Code.GROUND: Termination.
                 frame.Code.NAN_COMMAND: Termination.NAN_COMMAND}
 _ELEVATOR = FRAME_FIELDS.index("elevator")
 _H_SHAPED = FRAME_FIELDS.index("h_shaped_ft")
-_READ = ("velocities/u-fps", "velocities/w-fps", "velocities/q-rad_sec", "attitude/theta-rad",
-         "position/h-sl-ft", "velocities/vt-fps", "aero/alpha-rad", "position/h-agl-ft",
-         "velocities/v-fps", "velocities/p-rad_sec", "velocities/r-rad_sec", "attitude/phi-rad",
-         "attitude/psi-rad", "aero/beta-rad", "accelerations/Nz", "velocities/h-dot-fps",
-         "velocities/vc-kts")
+_READ = (jp.VELOCITIES_U_FPS, jp.VELOCITIES_W_FPS, jp.VELOCITIES_Q_RAD_SEC, jp.ATTITUDE_THETA_RAD,
+         jp.POSITION_H_SL_FT, jp.VELOCITIES_VT_FPS, jp.AERO_ALPHA_RAD, jp.POSITION_H_AGL_FT,
+         jp.VELOCITIES_V_FPS, jp.VELOCITIES_P_RAD_SEC, jp.VELOCITIES_R_RAD_SEC, jp.ATTITUDE_PHI_RAD,
+         jp.ATTITUDE_PSI_RAD, jp.AERO_BETA_RAD, jp.ACCELERATIONS_NZ, jp.VELOCITIES_H_DOT_FPS,
+         jp.VELOCITIES_VC_KTS)
 
 
 @dataclass(frozen=True)
@@ -162,9 +163,9 @@ def _configure(session: JSBSimSession, s: Scenario) -> None:
     """
     fdm = session.fdm
     if s.mass.get("pointmass_lbs", 0.0) > 0.0:
-        fdm["inertia/pointmass-weight-lbs"] = s.mass["pointmass_lbs"]
-        fdm["inertia/pointmass-location-X-inches"] = s.mass.get("pointmass_x_in", 0.0) + \
-            fdm["inertia/pointmass-location-X-inches"]
+        fdm[jp.INERTIA_POINTMASS_WEIGHT_LBS] = s.mass["pointmass_lbs"]
+        fdm[jp.INERTIA_POINTMASS_LOCATION_X_INCHES] = s.mass.get("pointmass_x_in", 0.0) + \
+            fdm[jp.INERTIA_POINTMASS_LOCATION_X_INCHES]
 
 
 def _turbulence(session: JSBSimSession, s: Scenario) -> None:
@@ -172,11 +173,11 @@ def _turbulence(session: JSBSimSession, s: Scenario) -> None:
     the finite differences would make the derivatives, and the LQR designed on them, noise."""
     if s.atmosphere.get("turbulence_severity", 0):
         fdm = session.fdm
-        fdm["atmosphere/turb-type"] = 3   # Milspec Tustin
-        fdm["atmosphere/turbulence/milspec/severity"] = s.atmosphere["turbulence_severity"]
-        fdm["atmosphere/turbulence/milspec/windspeed_at_20ft_AGL-fps"] = \
+        fdm[jp.ATMOSPHERE_TURB_TYPE] = 3   # Milspec Tustin
+        fdm[jp.ATMOSPHERE_TURBULENCE_MILSPEC_SEVERITY] = s.atmosphere["turbulence_severity"]
+        fdm[jp.ATMOSPHERE_TURBULENCE_MILSPEC_WINDSPEED_AT_20FT_AGL_FPS] = \
             s.atmosphere.get("windspeed_20ft_fps", 15.0)
-        fdm["atmosphere/randomseed"] = int(s.seed) & 0x7FFFFFFF
+        fdm[jp.ATMOSPHERE_RANDOMSEED] = int(s.seed) & 0x7FFFFFFF
 
 
 def build_estimation(s: Scenario, model: LongitudinalModel, dt: float):
@@ -251,9 +252,9 @@ def _engage_trim(session: JSBSimSession, s: Scenario, profile: AircraftProfile,
 
     e = s.engage
     fdm = session.fdm
-    fdm["ic/h-sl-ft"] = e["altitude_ft"]
-    fdm["ic/vc-kts"] = e["airspeed_kts"]
-    vt = fdm["ic/vt-fps"]
+    fdm[jp.IC_H_SL_FT] = e["altitude_ft"]
+    fdm[jp.IC_VC_KTS] = e["airspeed_kts"]
+    vt = fdm[jp.IC_VT_FPS]
     gamma = math.degrees(math.asin(max(-1.0, min(1.0, e["climb_fpm"] / 60.0 / vt)))) if vt > 0 else 0.0
     check_operating_point(profile, altitude_ft=e["altitude_ft"], airspeed_kts=e["airspeed_kts"],
                           gamma_deg=gamma, source=s.source, prefix="engage.")
@@ -314,7 +315,7 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None) 
     if s.schedule == "scheduled":   # issue 10: K, N and trim from the flight condition, each frame
         from autopilot.controllers.schedule import attach_schedule
         sched = attach_schedule(ap, s, profile, configure=lambda probe: _configure(probe, s),
-                                vc_kts=fdm["velocities/vc-kts"], h_ft=fdm["position/h-sl-ft"])
+                                vc_kts=fdm[jp.VELOCITIES_VC_KTS], h_ft=fdm[jp.POSITION_H_SL_FT])
     te = getattr(session, "engage_trim", None)
     start = te if te is not None else t0      # the steady flight the run starts in
     el0 = start.elevator - t0.elevator         # its elevator, about the design trim's
@@ -335,16 +336,16 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None) 
     shaper = None
     if s.shaping == "autopilot":
         vs_sel = vs_schedule(s, profile, n, dt)
-        shaper = Shaper(profile, dt=dt, h_ft=fdm["position/h-sl-ft"],
-                        hdot_fps=fdm["velocities/h-dot-fps"], vt_fps=fdm["velocities/vt-fps"],
+        shaper = Shaper(profile, dt=dt, h_ft=fdm[jp.POSITION_H_SL_FT],
+                        hdot_fps=fdm[jp.VELOCITIES_H_DOT_FPS], vt_fps=fdm[jp.VELOCITIES_VT_FPS],
                         elevator=el0, throttle=start.throttle)
     engage_miss = None
     if te is not None:
         # Bumpless: the integrators take the values that make the first frame command what
         # the aircraft is flying with (autopilot/controllers/engage.py).
-        x0 = (fdm["velocities/u-fps"], fdm["velocities/w-fps"], fdm["velocities/q-rad_sec"],
-              fdm["attitude/theta-rad"], fdm["position/h-sl-ft"], fdm["velocities/vt-fps"])
-        refs = ((x0[4], x0[5], fdm["velocities/h-dot-fps"]) if shaper is not None
+        x0 = (fdm[jp.VELOCITIES_U_FPS], fdm[jp.VELOCITIES_W_FPS], fdm[jp.VELOCITIES_Q_RAD_SEC],
+              fdm[jp.ATTITUDE_THETA_RAD], fdm[jp.POSITION_H_SL_FT], fdm[jp.VELOCITIES_VT_FPS])
+        refs = ((x0[4], x0[5], fdm[jp.VELOCITIES_H_DOT_FPS]) if shaper is not None
                 else (h_ref[0], v_ref[0], 0.0))
         if hasattr(ap, "start_at"):
             ap.start_at(x0[5])
@@ -358,7 +359,7 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None) 
                            el_pulse=_disturbance_schedule(s, "elevator_pulse", n, dt))
     base_wind = s.atmosphere.get("wind_down_fps", 0.0)
     if base_wind:
-        fdm["atmosphere/wind-down-fps"] = base_wind
+        fdm[jp.ATMOSPHERE_WIND_DOWN_FPS] = base_wind
     gust = _disturbance_schedule(s, "vertical_gust", n, dt)
     nodes = [session.node(p) for p in _READ]
     (g_u, g_w, g_q, g_th, g_h, g_vt, g_al, g_agl, g_v, g_p, g_r, g_phi, g_psi, g_beta, g_nz,
@@ -368,8 +369,9 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None) 
     set_ail = session.node(profile.aileron_cmd).set_double_value
     set_rud = session.node(profile.rudder_cmd).set_double_value
     jsbsim_ap = isinstance(ap, JSBSimAltitudeHold)
-    ap_el = session.node("ap/elevator_cmd").get_double_value if jsbsim_ap else None
-    set_wind = session.node("atmosphere/wind-down-fps").set_double_value if gust is not None else None
+    ap_el = session.node(jp.AP_ELEVATOR_CMD).get_double_value if jsbsim_ap else None
+    set_wind = (session.node(jp.ATMOSPHERE_WIND_DOWN_FPS).set_double_value if gust is not None
+                else None)
     run = fdm.run
     t_ns = np.rint(np.arange(n) * 1e9 / s.rate_hz).astype(np.int64)   # as round(k * 1e9 / rate)
     cols = plan.cols
@@ -419,7 +421,7 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None) 
             if set_wind is not None:
                 set_wind(base_wind + gust[k])
             if jsbsim_ap:
-                ap.fdm["ap/altitude_setpoint"] = cols[k, _H_SHAPED] - ap.terrain_ft
+                ap.fdm[jp.AP_ALTITUDE_SETPOINT] = cols[k, _H_SHAPED] - ap.terrain_ft
                 cols[k, _ELEVATOR] = ap_el()
             if k - logged == per_chunk:
                 # Row k opens the next chunk: the full one goes to disk now, packed at once.

@@ -148,3 +148,16 @@ def test_the_length_rule_sees_a_long_function(tmp_path):
     (tmp_path / "autopilot" / "m.py").write_text(
         f"def documented():\n{doc}\n    pass\n\n\ndef long():\n{body}\n")
     assert long_functions(tmp_path) == [("autopilot/m.py", "long", MAX_FUNCTION_LINES + 1)]
+
+
+def test_every_jsbsim_property_is_named_in_plant_properties():
+    """Issue 13: a JSBSim property path is written once, in autopilot/plant/properties.py (the
+    aircraft's command properties are the profile's [commands])."""
+    import re
+
+    pat = re.compile(r'"(?:velocities|attitude|position|aero|accelerations|atmosphere|ic|'
+                     r'propulsion|inertia|simulation|gear|ap)/[A-Za-z0-9_/-]+"')
+    where = [f"{p.relative_to(REPO)}:{i}" for p in sorted((REPO / "autopilot").rglob("*.py"))
+             if p.name != "properties.py"
+             for i, line in enumerate(p.read_text().splitlines(), start=1) if pat.search(line)]
+    assert where == []

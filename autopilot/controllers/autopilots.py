@@ -42,6 +42,7 @@ from autopilot.controllers.pid import PID, PIDGains
 from autopilot.errors import ConfigError
 from autopilot.plant.linearise import LongitudinalModel
 from autopilot.profile import AircraftProfile, LoopGains
+from autopilot.plant import properties as jp
 
 __all__ = ["build_autopilot", "DualLQRFuzzyPID", "DirectFuzzyPID", "JSBSimAltitudeHold",
            "GAIN_FIELDS"]
@@ -261,7 +262,7 @@ class JSBSimAltitudeHold(_Base):
     ENGAGE_OUTPUTS = (1,)
 
     name = "jsbsim-ap"
-    PROPERTIES = ("ap/altitude_hold", "ap/altitude_setpoint", "ap/elevator_cmd")
+    PROPERTIES = (jp.AP_ALTITUDE_HOLD, jp.AP_ALTITUDE_SETPOINT, jp.AP_ELEVATOR_CMD)
 
     def __init__(self, profile: AircraftProfile, model: LongitudinalModel, *, dt: float) -> None:
         if "jsbsim_ap" not in profile.loops:
@@ -280,15 +281,15 @@ class JSBSimAltitudeHold(_Base):
     def attach(self, fdm) -> None:
         self.fdm = fdm
         # The stock hold compares its setpoint with position/h-agl-ft: convert from MSL.
-        self.terrain_ft = fdm["position/h-sl-ft"] - fdm["position/h-agl-ft"]
-        fdm["ap/altitude_hold"] = 1.0
+        self.terrain_ft = fdm[jp.POSITION_H_SL_FT] - fdm[jp.POSITION_H_AGL_FT]
+        fdm[jp.AP_ALTITUDE_HOLD] = 1.0
 
     def step(self, u, w, q, theta, h, vt, h_ref, vt_ref, hdot_ref=0.0):
-        self.fdm["ap/altitude_setpoint"] = h_ref - self.terrain_ft
+        self.fdm[jp.AP_ALTITUDE_SETPOINT] = h_ref - self.terrain_ft
         return self._kernel(self._st, self._pa, self._tab, vt, vt_ref)
 
     def step_reference(self, u, w, q, theta, h, vt, h_ref, vt_ref, hdot_ref=0.0):
-        self.fdm["ap/altitude_setpoint"] = h_ref - self.terrain_ft
+        self.fdm[jp.AP_ALTITUDE_SETPOINT] = h_ref - self.terrain_ft
         return fast.reference(self._kernel)(self._st, self._pa, self._tab, vt, vt_ref)
 
 

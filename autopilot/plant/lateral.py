@@ -24,6 +24,7 @@ import numpy as np
 from autopilot.plant.linearise import suspended_accelerations
 from autopilot.plant.session import JSBSimSession, native_stdout_to_log
 from autopilot.plant.trim import TrimPoint, set_state
+from autopilot.plant import properties as jp
 
 __all__ = ["LateralModel", "linearise_lateral", "LATERAL_STATES", "LATERAL_STATE_UNITS",
            "LATERAL_INPUTS"]
@@ -34,9 +35,9 @@ LATERAL_INPUTS = ("aileron", "rudder")
 
 _DX = np.array([0.5, 0.005, 0.005, 0.005])   # v, p, r, phi (psi: no derivative depends on it)
 _DU = np.array([0.01, 0.01])
-_ACCEL = ("accelerations/vdot-ft_sec2", "accelerations/pdot-rad_sec2",
-          "accelerations/rdot-rad_sec2", "velocities/phidot-rad_sec",
-          "velocities/psidot-rad_sec")
+_ACCEL = (jp.ACCELERATIONS_VDOT_FT_SEC2, jp.ACCELERATIONS_PDOT_RAD_SEC2,
+          jp.ACCELERATIONS_RDOT_RAD_SEC2, jp.VELOCITIES_PHIDOT_RAD_SEC,
+          jp.VELOCITIES_PSIDOT_RAD_SEC)
 
 
 @dataclass(frozen=True)

@@ -35,6 +35,7 @@ import numpy as np
 from autopilot.errors import TrimError
 from autopilot.plant.session import JSBSimSession, native_stdout_to_log
 from autopilot.plant.trim import TrimPoint, set_state, trim as trim_at
+from autopilot.plant import properties as jp
 
 __all__ = ["LongitudinalModel", "Mode", "linearise", "STATES", "STATE_UNITS", "INPUTS",
            "INPUT_UNITS", "OUTPUTS"]
@@ -50,8 +51,8 @@ OUTPUTS = ("q", "theta", "vt", "h")
 # Perturbation sizes for the central differences, per state and input.
 _DX = np.array([0.5, 0.5, 0.005, 0.002, 20.0])
 _DU = np.array([0.01, 0.01])
-_ACCEL = ("accelerations/udot-ft_sec2", "accelerations/wdot-ft_sec2",
-          "accelerations/qdot-rad_sec2", "velocities/thetadot-rad_sec", "velocities/h-dot-fps")
+_ACCEL = (jp.ACCELERATIONS_UDOT_FT_SEC2, jp.ACCELERATIONS_WDOT_FT_SEC2,
+          jp.ACCELERATIONS_QDOT_RAD_SEC2, jp.VELOCITIES_THETADOT_RAD_SEC, jp.VELOCITIES_H_DOT_FPS)
 
 
 @dataclass(frozen=True)
@@ -178,7 +179,7 @@ def suspended_accelerations(fdm, names, *, iterations: int = 30,
             fdm.run()
             a = np.array([fdm[n] for n in names])
             if history is not None:
-                history.append((fdm["aero/alphadot-rad_sec"], a))
+                history.append((fdm[jp.AERO_ALPHADOT_RAD_SEC], a))
             if prev is not None and np.all(np.abs(a - prev) <= 1e-12 * (1 + np.abs(a))):
                 break
             prev = a
@@ -262,8 +263,8 @@ def _linearise(session: JSBSimSession, t: TrimPoint) -> LongitudinalModel:
     vt2 = t.u_fps ** 2 + t.w_fps ** 2
     d_accel_d_wdot = d_accel_d_alphadot * t.u_fps / vt2
 
-    mass = session.fdm["inertia/mass-slugs"]
-    iyy = session.fdm["inertia/iyy-slugs_ft2"]
+    mass = session.fdm[jp.INERTIA_MASS_SLUGS]
+    iyy = session.fdm[jp.INERTIA_IYY_SLUGS_FT2]
     x_wdot = mass * d_accel_d_wdot[0]
     z_wdot = mass * d_accel_d_wdot[1]
     m_wdot = iyy * d_accel_d_wdot[2]

@@ -15,6 +15,7 @@ import jsbsim
 
 from autopilot.errors import ConfigError
 from autopilot.profile import AircraftProfile
+from autopilot.plant import properties as jp
 
 __all__ = ["JSBSimSession", "route_jsbsim_logging", "native_stdout_to_log", "DEFAULT_RATE_HZ"]
 
@@ -147,7 +148,7 @@ class JSBSimSession:
         fdm.disable_output()
         fdm.set_dt(self.dt_s)
         if seed is not None:
-            fdm["simulation/randomseed"] = int(seed) & 0x7FFFFFFF
+            fdm[jp.SIMULATION_RANDOMSEED] = int(seed) & 0x7FFFFFFF
         self.fdm = fdm
         self.check_commands({"commands.elevator": profile.elevator_cmd,
                              "commands.throttle": profile.throttle_cmd,

@@ -14,6 +14,7 @@ import jsbsim
 from autopilot.errors import ConfigError, TrimError
 from autopilot.plant.session import JSBSimSession, native_stdout_to_log
 from autopilot.profile import AircraftProfile
+from autopilot.plant import properties as jp
 
 __all__ = ["TrimPoint", "trim", "check_operating_point", "set_state", "apply_mixture_schedule",
            "full_throttle_power_hp", "best_power_mixture"]
@@ -114,16 +115,16 @@ def set_state(fdm, x, *, phi_rad: float = 0.0, psi_rad: float = 0.0, v_fps: floa
     lateral-directional state v, p, r, phi, psi is given)."""
     u, w, q, theta, h = x
     # Attitude first, then body velocities: the IC keeps body u, w when they come last.
-    fdm["ic/phi-rad"] = phi_rad
-    fdm["ic/theta-rad"] = theta
-    fdm["ic/psi-true-rad"] = psi_rad
-    fdm["ic/h-sl-ft"] = h
-    fdm["ic/u-fps"] = u
-    fdm["ic/v-fps"] = v_fps
-    fdm["ic/w-fps"] = w
-    fdm["ic/p-rad_sec"] = p_rad_s
-    fdm["ic/q-rad_sec"] = q
-    fdm["ic/r-rad_sec"] = r_rad_s
+    fdm[jp.IC_PHI_RAD] = phi_rad
+    fdm[jp.IC_THETA_RAD] = theta
+    fdm[jp.IC_PSI_TRUE_RAD] = psi_rad
+    fdm[jp.IC_H_SL_FT] = h
+    fdm[jp.IC_U_FPS] = u
+    fdm[jp.IC_V_FPS] = v_fps
+    fdm[jp.IC_W_FPS] = w
+    fdm[jp.IC_P_RAD_SEC] = p_rad_s
+    fdm[jp.IC_Q_RAD_SEC] = q
+    fdm[jp.IC_R_RAD_SEC] = r_rad_s
 
 
 def trim(session: JSBSimSession, *, altitude_ft: float, airspeed_kts: float,
@@ -155,20 +156,20 @@ def trim(session: JSBSimSession, *, altitude_ft: float, airspeed_kts: float,
                           gamma_deg=gamma_deg)
     fdm = session.fdm
     p = session.profile
-    fdm["ic/h-sl-ft"] = altitude_ft
-    fdm["ic/vc-kts"] = airspeed_kts
-    fdm["ic/gamma-deg"] = gamma_deg
-    fdm["ic/phi-deg"] = 0.0
-    fdm["ic/beta-deg"] = 0.0
+    fdm[jp.IC_H_SL_FT] = altitude_ft
+    fdm[jp.IC_VC_KTS] = airspeed_kts
+    fdm[jp.IC_GAMMA_DEG] = gamma_deg
+    fdm[jp.IC_PHI_DEG] = 0.0
+    fdm[jp.IC_BETA_DEG] = 0.0
     fdm.run_ic()
-    fdm["propulsion/set-running"] = -1
+    fdm[jp.PROPULSION_SET_RUNNING] = -1
     # After set-running, which leaves the mixture full rich: the schedule's value at this
     # density altitude, held through the trim and the run.
     mixture = apply_mixture_schedule(session)
-    da_ft = fdm["atmosphere/density-altitude"]
-    agl_ft = fdm["position/h-agl-ft"] if fdm["gear/wow"] > 0 else None   # the gear on the ground
+    da_ft = fdm[jp.ATMOSPHERE_DENSITY_ALTITUDE]
+    agl_ft = fdm[jp.POSITION_H_AGL_FT] if fdm[jp.GEAR_WOW] > 0 else None   # the gear on the ground
     where = f"{p.name} at {altitude_ft:g} ft, {airspeed_kts:g} KCAS, gamma {gamma_deg:g} deg"
-    agl = fdm["position/h-agl-ft"]
+    agl = fdm[jp.POSITION_H_AGL_FT]
     if agl < p.h_min_agl_ft - 1e-6:     # at the floor itself (50 ft MSL gives 49.99999...) is allowed
         raise ConfigError(f"operating point: altitude_ft = {altitude_ft!r}: {agl:g} ft above the "
                           f"ground there, below the {p.name} ground-contact floor "
@@ -208,15 +209,16 @@ def _trim_point(p: AircraftProfile, fdm, altitude_ft: float, airspeed_kts: float
         aircraft=p.name, altitude_ft=float(altitude_ft), airspeed_kts=float(airspeed_kts),
         gamma_deg=float(gamma_deg),
         throttle=fdm[p.throttle_cmd], elevator=fdm[p.pitch_trim_cmd],
-        theta_rad=fdm["attitude/theta-rad"], alpha_rad=fdm["aero/alpha-rad"],
-        u_fps=fdm["velocities/u-fps"], w_fps=fdm["velocities/w-fps"],
-        q_rad_s=fdm["velocities/q-rad_sec"], h_ft=fdm["position/h-sl-ft"],
-        vt_fps=fdm["velocities/vt-fps"], rpm=fdm["propulsion/engine/engine-rpm"],
-        udot_ft_s2=fdm["accelerations/udot-ft_sec2"], wdot_ft_s2=fdm["accelerations/wdot-ft_sec2"],
-        qdot_rad_s2=fdm["accelerations/qdot-rad_sec2"],
+        theta_rad=fdm[jp.ATTITUDE_THETA_RAD], alpha_rad=fdm[jp.AERO_ALPHA_RAD],
+        u_fps=fdm[jp.VELOCITIES_U_FPS], w_fps=fdm[jp.VELOCITIES_W_FPS],
+        q_rad_s=fdm[jp.VELOCITIES_Q_RAD_SEC], h_ft=fdm[jp.POSITION_H_SL_FT],
+        vt_fps=fdm[jp.VELOCITIES_VT_FPS], rpm=fdm[jp.PROPULSION_ENGINE_ENGINE_RPM],
+        udot_ft_s2=fdm[jp.ACCELERATIONS_UDOT_FT_SEC2],
+        wdot_ft_s2=fdm[jp.ACCELERATIONS_WDOT_FT_SEC2],
+        qdot_rad_s2=fdm[jp.ACCELERATIONS_QDOT_RAD_SEC2],
         aileron=fdm[p.aileron_cmd], rudder=fdm[p.rudder_cmd],
-        psi_rad=math.remainder(fdm["attitude/psi-rad"], 2 * math.pi) % (2 * math.pi),
-        mixture=fdm[_MIXTURE_POS], density_altitude_ft=fdm["atmosphere/density-altitude"],
+        psi_rad=math.remainder(fdm[jp.ATTITUDE_PSI_RAD], 2 * math.pi) % (2 * math.pi),
+        mixture=fdm[_MIXTURE_POS], density_altitude_ft=fdm[jp.ATMOSPHERE_DENSITY_ALTITUDE],
     )
 
 
@@ -257,7 +259,7 @@ def apply_mixture_schedule(session: JSBSimSession) -> float | None:
     sched = session.profile.mixture
     if sched is None:
         return None
-    m = sched.at(session.fdm["atmosphere/density-altitude"])
+    m = sched.at(session.fdm[jp.ATMOSPHERE_DENSITY_ALTITUDE])
     session.fdm[sched.command] = m
     return m
 
@@ -274,8 +276,8 @@ def _check_mixture_held(session: JSBSimSession, mixture: float | None) -> None:
                           f"{held:.3f} during the trim)")
 
 
-_MIXTURE_CMD = "fcs/mixture-cmd-norm"
-_MIXTURE_POS = "fcs/mixture-pos-norm"
+_MIXTURE_CMD = jp.FCS_MIXTURE_CMD_NORM
+_MIXTURE_POS = jp.FCS_MIXTURE_POS_NORM
 
 
 def full_throttle_power_hp(session: JSBSimSession, *, altitude_ft: float, airspeed_kts: float,
@@ -293,16 +295,16 @@ def full_throttle_power_hp(session: JSBSimSession, *, altitude_ft: float, airspe
     cmd = p.mixture.command if p.mixture is not None else _MIXTURE_CMD
 
     def at_point():
-        fdm["ic/h-sl-ft"] = altitude_ft
-        fdm["ic/vc-kts"] = airspeed_kts
-        fdm["ic/gamma-deg"] = 0.0
-        fdm["ic/phi-deg"] = 0.0
-        fdm["ic/beta-deg"] = 0.0
+        fdm[jp.IC_H_SL_FT] = altitude_ft
+        fdm[jp.IC_VC_KTS] = airspeed_kts
+        fdm[jp.IC_GAMMA_DEG] = 0.0
+        fdm[jp.IC_PHI_DEG] = 0.0
+        fdm[jp.IC_BETA_DEG] = 0.0
 
     with native_stdout_to_log():
         at_point()
         fdm.run_ic()
-        fdm["propulsion/set-running"] = -1
+        fdm[jp.PROPULSION_SET_RUNNING] = -1
         fdm.set_dt(dt_s)
         try:
             for _ in range(int(round(duration_s / dt_s))):
@@ -314,7 +316,7 @@ def full_throttle_power_hp(session: JSBSimSession, *, altitude_ft: float, airspe
                 fdm.run()
         finally:
             fdm.set_dt(session.dt_s)
-    return fdm["propulsion/engine/power-hp"]
+    return fdm[jp.PROPULSION_ENGINE_POWER_HP]
 
 
 def best_power_mixture(session: JSBSimSession, *, altitude_ft: float,
@@ -341,13 +343,13 @@ def _trims_with_mixture(session: JSBSimSession, mixture: float, altitude_ft: flo
                         airspeed_kts: float, gamma_deg: float) -> bool:
     fdm = session.fdm
     cmd = session.profile.mixture.command if session.profile.mixture is not None else _MIXTURE_CMD
-    fdm["ic/h-sl-ft"] = altitude_ft
-    fdm["ic/vc-kts"] = airspeed_kts
-    fdm["ic/gamma-deg"] = gamma_deg
-    fdm["ic/phi-deg"] = 0.0
-    fdm["ic/beta-deg"] = 0.0
+    fdm[jp.IC_H_SL_FT] = altitude_ft
+    fdm[jp.IC_VC_KTS] = airspeed_kts
+    fdm[jp.IC_GAMMA_DEG] = gamma_deg
+    fdm[jp.IC_PHI_DEG] = 0.0
+    fdm[jp.IC_BETA_DEG] = 0.0
     fdm.run_ic()
-    fdm["propulsion/set-running"] = -1
+    fdm[jp.PROPULSION_SET_RUNNING] = -1
     fdm[cmd] = mixture
     try:
         with native_stdout_to_log():
@@ -392,7 +394,7 @@ def _which_side(session: JSBSimSession, said: list[str], altitude_ft: float,
             and _trims_with_mixture(session, m_best, altitude_ft, airspeed_kts, gamma_deg)):
         return (f"mixture: {what}; the best-power mixture {m_best:.2f} makes {hp_best:.0f} hp and trims "
                 f"here (lean the engine: [mixture] in {p.path.name})")
-    weight_lbs = fdm["inertia/weight-lbs"]
+    weight_lbs = fdm[jp.INERTIA_WEIGHT_LBS]
     best = (f"; even the best-power mixture {m_best:.2f} makes only {hp_best:.0f} hp"
             if hp_best > 1.05 * hp + 5.0 else "")
     steep = ""
