@@ -200,18 +200,22 @@ def build_estimation(s: Scenario, model: LongitudinalModel, dt: float):
     return sensors, est
 
 
-def prepare(s: Scenario, *, cache=None) -> tuple[AircraftProfile, TrimPoint, LongitudinalModel,
-                                                 LateralModel, JSBSimSession]:
+def prepare(s: Scenario, *, cache=None,
+            fuzzy_rules_text: str | None = None) -> tuple[AircraftProfile, TrimPoint,
+                                                          LongitudinalModel, LateralModel,
+                                                          JSBSimSession]:
     """Load the profile, trim and linearise both axes: the session is left trimmed, ready to fly.
 
     The session is trimmed once and never linearised: both axes' models come from
     `autopilot.plant.cache.linearised` (a hit, or a separate session on a miss), so hit,
     miss and ``cache=False`` fly from the same bits. ``cache``: None for the process's
     settings (`autopilot.plant.cache.settings`), False to compute, or a LinearisationCache.
+    ``fuzzy_rules_text``: the profile's fuzzy.rules file's contents, instead of reading the
+    file (`load_profile`; replay --resim passes the log's).
     """
     from autopilot.plant.cache import linearised
 
-    profile = load_profile(s.aircraft, gains=s.gains or None)
+    profile = load_profile(s.aircraft, gains=s.gains or None, fuzzy_rules_text=fuzzy_rules_text)
     session = JSBSimSession(profile, rate_hz=s.rate_hz, seed=s.seed)
     try:
         _configure(session, s)
@@ -264,7 +268,8 @@ def default_log_path(s: Scenario, controller: str) -> Path:
 
 
 def run_scenario(s: Scenario, *, controller: str | None = None, estimator: str | None = None,
-                 log_path: str | Path | None = None, log: bool = True) -> RunResult:
+                 log_path: str | Path | None = None, log: bool = True,
+                 fuzzy_rules_text: str | None = None) -> RunResult:
     """Fly scenario s on JSBSim and return what happened (metrics from the flown frames).
 
     Parameters
@@ -275,6 +280,8 @@ def run_scenario(s: Scenario, *, controller: str | None = None, estimator: str |
         Where the MCAP goes (default runs/<scenario>-<controller>-seed<seed>.mcap).
     log : bool
         False skips the MCAP (benchmarks of the loop without logging).
+    fuzzy_rules_text : str, optional
+        The profile's fuzzy.rules file's contents, instead of the file (`prepare`).
     """
     wall0 = time.perf_counter()
     if controller is not None or estimator is not None:
@@ -284,7 +291,7 @@ def run_scenario(s: Scenario, *, controller: str | None = None, estimator: str |
         if estimator is not None:
             changes["scenario.estimator"] = estimator
         s = s.with_options(**changes)
-    profile, t0, model, lateral, session = prepare(s)
+    profile, t0, model, lateral, session = prepare(s, fuzzy_rules_text=fuzzy_rules_text)
     try:
         return _fly(s, profile, t0, model, session, log_path=log_path, log=log, wall0=wall0,
                     lateral=lateral)
@@ -559,6 +566,9 @@ def _metadata(s: Scenario) -> dict[str, str]:
 def _attachments(s, profile, t0, model, ap, hold, lateral, te=None) -> dict[str, Any]:
     out = {"scenario.toml": s.text, "profile.toml": profile.text, "trim.json": t0.as_dict(),
            "model.json": model.as_dict()}
+    if profile.fuzzy is not None and profile.fuzzy.rules_text is not None:
+        # The profile's fuzzy.rules file as flown: replay --resim flies these rules again.
+        out["fuzzy_rules.txt"] = profile.fuzzy.rules_text
     design = getattr(ap, "design", None)
     if design is not None:
         out["lqr.json"] = design.as_dict()

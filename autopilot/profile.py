@@ -6,10 +6,13 @@ import copy
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import TYPE_CHECKING, Any, Mapping
 
 from autopilot.config import scenario_toml, Field, Table, check_table, is_file, load_toml
 from autopilot.errors import ConfigError
+
+if TYPE_CHECKING:
+    from autopilot.controllers.fuzzy import FuzzyConfig
 
 __all__ = ["AircraftProfile", "LoopGains", "LateralGains", "ShapingLimits", "MixtureSchedule",
            "AirspeedByAltitude", "load_profile", "profile_path", "AIRCRAFT_DIR", "available_profiles",
@@ -63,6 +66,21 @@ _CASCADE = _numbers(
                                   "k_theta_per_rad", "k_q_s_per_rad", "spd_kp_per_fps",
                                   "spd_ki_per_ft")},
     vs_max_fps={"positive": True})
+
+# [fuzzy]: the fuzzy inference of every fuzzy-PID loop (autopilot/controllers/fuzzy.py);
+# each variable's sets and corners are checked by fuzzy.partition_from_corners.
+_FUZZY_SETS = Table({
+    "sets": Field(list, item=str, doc="set names in universe order, as the rules file uses them"),
+    "corners": Field(list, item=list, doc="[a, b, c, d] of each set's trapezoid"),
+}, required=False)
+_FUZZY = Table({
+    "rules": Field(str, required=False,
+                   doc="a rules file laid out like Table 3, relative to the profile "
+                       "(default: the package's autopilot/data/table3.txt)"),
+    "grid_points": Field(int, required=False, default=401, lo=11, hi=2001,
+                         doc="points per axis of the precomputed surface"),
+    "e": _FUZZY_SETS, "de": _FUZZY_SETS, "output": _FUZZY_SETS,
+}, required=False)
 
 _SCHEMA = Table({
     "aircraft": Table({
@@ -141,6 +159,7 @@ _SCHEMA = Table({
     "fpid_lqr": Table({"altitude": _GAINS, "airspeed": _GAINS}),
     "fpid": Table({"altitude": _GAINS, "airspeed": _GAINS}),
     "jsbsim_ap": Table({"airspeed": _GAINS}, required=False),
+    "fuzzy": _FUZZY,
     "tecs": _TECS,
     "cascade_pid": _CASCADE,
     "mixture": Table({
@@ -280,6 +299,48 @@ def _airspeed_by_altitude(path: Path, t: dict[str, Any], e: dict[str, Any]) -> A
     return AirspeedByAltitude(tuple(hs), tuple(lo), tuple(hi))
 
 
+def _fuzzy_config(path: Path, source: str, f: dict[str, Any],
+                  rules_text: str | None) -> "FuzzyConfig":
+    """Build [fuzzy]: each variable's sets (the default ones where a table is absent) and the
+    rules file, read relative to the profile, in those sets' names.
+
+    ``rules_text`` replaces the file's contents (``replay --resim`` flies the rules stored in
+    the log): the file need not exist then.
+    """
+    from autopilot.controllers.fuzzy import (DEFAULT_PARTITION, FuzzyConfig, load_rule_table,
+                                             parse_rule_table, partition_from_corners)
+
+    parts = {}
+    for var in ("e", "de", "output"):
+        t = f.get(var)
+        parts[var] = (DEFAULT_PARTITION if t is None else
+                      partition_from_corners(t["sets"], t["corners"], where=f"{source}: fuzzy.{var}"))
+    labels = {"e_labels": parts["e"].labels, "de_labels": parts["de"].labels,
+              "out_labels": parts["output"].labels}
+    named = f.get("rules")
+    rules_path = None
+    try:
+        if named is None:
+            rules = load_rule_table(**labels)
+        else:
+            rp = Path(named) if Path(named).is_absolute() else path.parent / named
+            rules_path = str(rp)
+            if rules_text is None:
+                if not is_file(rp):
+                    raise ConfigError(f"expected a rules file laid out like Table 3 ({rp} "
+                                      "does not exist or is not a file)")
+                try:
+                    rules_text = rp.read_text(encoding="utf-8")
+                except (OSError, UnicodeDecodeError) as exc:
+                    raise ConfigError(f"expected a readable rules file ({exc})") from None
+            rules = parse_rule_table(rules_text, source=str(rp), **labels)
+    except ConfigError as exc:
+        shown = "(absent: the package's Table 3)" if named is None else repr(named)
+        raise ConfigError(f"{source}: fuzzy.rules = {shown}: {exc}") from None
+    return FuzzyConfig(e=parts["e"], de=parts["de"], output=parts["output"], rules=rules,
+                       grid_points=f["grid_points"], rules_path=rules_path, rules_text=rules_text)
+
+
 def _mixture_schedule(path: Path, m: dict[str, Any]) -> MixtureSchedule:
     """Check the [mixture] table's shape: same lengths, increasing altitudes, leaning with altitude."""
     xs, ys = m["density_altitude_ft"], m["mixture"]
@@ -343,6 +404,18 @@ class AircraftProfile:
     doc: dict[str, Any] = field(default_factory=dict)
     # The gains overlay applied at load (a nested table mirroring the profile), {} if none.
     gains: dict[str, Any] = field(default_factory=dict)
+    # The [fuzzy] table as built (sets, rules and the rules file's text), or None: the
+    # package's default sets and Table 3 (`autopilot.controllers.fuzzy.default_surface`).
+    fuzzy: "FuzzyConfig | None" = None
+
+    def identity(self) -> dict[str, str]:
+        """What the caches key on besides the operating point: the profile's text and, when
+        ``fuzzy.rules`` names a file, that file's contents (a separate file the text does
+        not hold). A profile without one keys on its text alone, as before."""
+        out = {"profile_text": self.text}
+        if self.fuzzy is not None and self.fuzzy.rules_text is not None:
+            out["fuzzy_rules"] = self.fuzzy.rules_text
+        return out
 
 
 def profile_path(name_or_path: str | Path) -> Path:
@@ -400,7 +473,8 @@ def apply_gains(doc: Mapping[str, Any], gains: Mapping[str, Any], *, source: str
 
 
 def load_profile(name_or_path: str | Path, *,
-                 gains: str | Path | Mapping[str, Any] | None = None) -> AircraftProfile:
+                 gains: str | Path | Mapping[str, Any] | None = None,
+                 fuzzy_rules_text: str | None = None) -> AircraftProfile:
     """Load and validate an aircraft profile; ConfigError names the file and the key.
 
     Parameters
@@ -410,6 +484,9 @@ def load_profile(name_or_path: str | Path, *,
         ``scenario.gains``): TOML tables mirroring the profile whose keys replace the
         profile's. The profile's ``text`` is then the merged document as TOML (what the log's
         profile.toml attachment holds), its ``gains`` the overlay.
+    fuzzy_rules_text : str, optional
+        The contents of the ``fuzzy.rules`` file, used instead of reading it (a log's
+        ``fuzzy_rules.txt`` attachment, for ``replay --resim``).
     """
     path = profile_path(name_or_path)
     if not is_file(path) and path.parent == AIRCRAFT_DIR:
@@ -487,6 +564,7 @@ def load_profile(name_or_path: str | Path, *,
                               if "by_altitude" in e else None),
         tune={k: dict(v) for k, v in d.get("tune", {}).items() if isinstance(v, Mapping)},
         doc=d, gains=overlay,
+        fuzzy=_fuzzy_config(path, path_for_errors, d["fuzzy"], fuzzy_rules_text) if "fuzzy" in d else None,
     )
 
 

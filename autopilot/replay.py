@@ -644,14 +644,30 @@ def resimulate(path: str | os.PathLike, *, log: RunLog | None = None) -> ResimRe
                            text=log.metadata.get("scenario_text", ""))
     warnings = _version_warnings(log)
     logged_profile = log.attachments.get("profile.toml")
-    current = load_profile(s.aircraft, gains=s.gains or None)
+    # The profile's fuzzy.rules file is a separate file: the log keeps its contents, and
+    # those rules fly again, whatever the file holds now (or if it is gone).
+    logged_rules = log.attachments.get("fuzzy_rules.txt")
+    if not isinstance(logged_rules, str):
+        logged_rules = None
+    current = load_profile(s.aircraft, gains=s.gains or None, fuzzy_rules_text=logged_rules)
     if isinstance(logged_profile, str) and logged_profile != current.text:
         warnings.append(
             f"the aircraft profile {s.aircraft!r} ({current.path}) differs from the "
             f"profile.toml stored in '{log.path}': a difference may come from it"
         )
+    if logged_rules is not None and current.fuzzy is not None and current.fuzzy.rules_path:
+        try:
+            now = Path(current.fuzzy.rules_path).read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError):
+            now = None
+        if now != logged_rules:
+            warnings.append(
+                f"the fuzzy rules file {current.fuzzy.rules_path} "
+                f"{'is gone or unreadable' if now is None else 'differs from the one'} "
+                f"stored in '{log.path}' (fuzzy_rules.txt): re-simulated with the stored rules"
+            )
     with tempfile.TemporaryDirectory(prefix="autopilot-resim-") as tmp:
-        run_scenario(s, log_path=Path(tmp) / "resim.mcap")
+        run_scenario(s, log_path=Path(tmp) / "resim.mcap", fuzzy_rules_text=logged_rules)
         again = read_run_log(Path(tmp) / "resim.mcap", required_topics=(FRAME_TOPIC,))
     diff = metadata_difference(log, again) or compare_logs(log, again)
     stop = interrupted_frame(log)

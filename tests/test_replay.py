@@ -376,3 +376,35 @@ def test_terminated_run_replays_its_reason_and_resimulates(tmp_path, capsys):
     out = json.loads(capsys.readouterr().out)
     assert out == {"identical": True, "difference": None, "frames_compared": r.frames,
                    "topics": ["/frame"], "warnings": []}
+
+
+def test_resim_flies_the_fuzzy_rules_stored_in_the_log(tmp_path):
+    """A profile's fuzzy.rules file is not in its text: the log keeps its contents, and
+    --resim flies those rules again bit for bit, once the file has changed or gone (issue 12)."""
+    from tests.test_fuzzy_profile import RULES, _fuzzy_toml, _profile
+
+    prof = _profile(tmp_path, _fuzzy_toml())
+    scenario = tmp_path / "s.toml"
+    text = SCENARIO.read_text().replace('aircraft = "c172p"', f'aircraft = "{prof}"')
+    scenario.write_text(text.replace("duration_s = 60.0", "duration_s = 20.0"))
+    log = tmp_path / "custom.mcap"
+    p = run_cli("run", str(scenario), "--out", str(log), cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    assert read_run_log(log).attachments["fuzzy_rules.txt"] == RULES
+    p = run_cli("replay", str(log), "--resim", cwd=tmp_path)
+    assert p.returncode == 0 and p.stdout.startswith("identical: 2400 frames"), p.stdout + p.stderr
+    assert p.stderr == ""
+    # Other rules fly otherwise ...
+    (tmp_path / "rules.txt").write_text(RULES.replace("Z,Z,NB", "PB,Z,NB"))
+    other = tmp_path / "other.mcap"
+    assert run_cli("run", str(scenario), "--out", str(other), cwd=tmp_path).returncode == 0
+    assert compare_logs(read_run_log(log), read_run_log(other)) is not None
+    # ... but --resim flies the log's, and says the file differs.
+    p = run_cli("replay", str(log), "--resim", cwd=tmp_path)
+    assert p.returncode == 0 and p.stdout.startswith("identical: 2400 frames"), p.stdout + p.stderr
+    (line,) = p.stderr.splitlines()
+    assert "differs from the one stored" in line and "re-simulated with the stored rules" in line
+    (tmp_path / "rules.txt").unlink()
+    p = run_cli("replay", str(log), "--resim", cwd=tmp_path)
+    assert p.returncode == 0 and p.stdout.startswith("identical: 2400 frames"), p.stdout + p.stderr
+    assert "is gone or unreadable" in p.stderr

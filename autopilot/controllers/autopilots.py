@@ -44,7 +44,7 @@ from autopilot.plant.linearise import LongitudinalModel
 from autopilot.profile import AircraftProfile, LoopGains
 
 __all__ = ["build_autopilot", "DualLQRFuzzyPID", "DirectFuzzyPID", "JSBSimAltitudeHold",
-           "GAIN_FIELDS"]
+           "GAIN_FIELDS", "profile_surface"]
 
 GAIN_FIELDS = ("alt_kp", "alt_ki", "alt_kd", "spd_kp", "spd_ki", "spd_kd")
 
@@ -141,7 +141,8 @@ def _feedforward(model: LongitudinalModel) -> np.ndarray:
 class DualLQRFuzzyPID(_Base):
     """fpid-lqr (fuzzy=True) and pid-lqr (fuzzy=False): see the module docstring.
 
-    ``surface``: the fuzzy surface of both loops (default: Table 3's, `default_surface`).
+    ``surface``: the fuzzy surface of both loops (default: Table 3's, `default_surface`;
+    `build_autopilot` passes the profile's [fuzzy] one).
     """
 
     #: Bumpless engagement (controllers/engage.py): the outer integrators carry the steady
@@ -308,14 +309,31 @@ def _design(profile, model) -> LQRDesign:
                           "solution (q >= 0 with the states observable through it, r > 0)") from None
 
 
+def profile_surface(profile: AircraftProfile) -> FuzzySurface | None:
+    """The fuzzy surface of the profile's [fuzzy] table (built once a process per table), or
+    None for a profile without one: the loops then take `default_surface`, Table 3 on the
+    default sets, the very same surface as before [fuzzy] existed."""
+    fz = getattr(profile, "fuzzy", None)
+    return None if fz is None else fz.surface()
+
+
 def build_autopilot(name: str, profile: AircraftProfile, model: LongitudinalModel, *, dt: float):
-    """The autopilot called `name` for this profile and linearised model."""
-    if name == "fpid-lqr":
-        return DualLQRFuzzyPID(profile, model, dt=dt, fuzzy=True)
+    """The autopilot called `name` for this profile and linearised model (the fuzzy loops fly
+    the profile's [fuzzy] surface, `profile_surface`)."""
+    if name in ("fpid-lqr", "fpid"):
+        cls = DualLQRFuzzyPID if name == "fpid-lqr" else DirectFuzzyPID
+        surface = profile_surface(profile)
+        try:
+            return cls(profile, model, dt=dt, fuzzy=True, surface=surface)
+        except ConfigError as exc:
+            if surface is None:
+                raise
+            # A custom output partition moves the range of dK the spans were chosen for.
+            raise ConfigError(f"{profile.path}: the [fuzzy] output sets give dK in "
+                              f"[{surface.output_range[0]:.4g}, {surface.output_range[1]:.4g}]: "
+                              f"{exc}") from None
     if name == "pid-lqr":
         return DualLQRFuzzyPID(profile, model, dt=dt, fuzzy=False)
-    if name == "fpid":
-        return DirectFuzzyPID(profile, model, dt=dt, fuzzy=True)
     if name == "pid":
         return DirectFuzzyPID(profile, model, dt=dt, fuzzy=False)
     if name == "jsbsim-ap":

@@ -102,7 +102,9 @@ def build_schedule(profile, *, rate_hz: float, mass: Mapping[str, float] | None,
     from autopilot.plant.trim import trim
 
     key = hashlib.sha256(json.dumps(
-        {"profile": profile.text, "rate_hz": float(rate_hz).hex(),
+        {"profile": profile.text, **{k: v for k, v in profile.identity().items()
+                                     if k != "profile_text"},
+         "rate_hz": float(rate_hz).hex(),
          "mass": {k: float(v).hex() for k, v in sorted((mass or {}).items())}},
         sort_keys=True).encode()).hexdigest()
     from autopilot.plant.cache import current_settings

@@ -4,7 +4,9 @@ A campaign flies thousands of runs at a handful of operating points; each run's 
 linearisation of both axes cost about 85 ms, most of a 60 s run's fixed cost. The
 linearisation is a pure function of
 
-- the aircraft profile's text and JSBSim's version (the model),
+- the aircraft profile's text (with the contents of a ``fuzzy.rules`` file it names: the key
+  covers everything the profile says, whether or not the plant depends on it) and JSBSim's
+  version (the model),
 - the harness's version and the source of its plant modules (the method),
 - the operating point (altitude, calibrated airspeed, flight-path angle), the frame rate and
   the scenario's ``[mass]`` (point mass weight and position: mass and CG),
@@ -102,7 +104,8 @@ def cache_key(profile: AircraftProfile, *, altitude_ft: float, airspeed_kts: flo
         if _HARNESS is None:
             _HARNESS = _harness_digest()
         harness = _HARNESS
-    doc = {"format": CACHE_FORMAT, "profile_text": profile.text, "model": profile.model,
+    # profile.identity(): the profile's text, and a fuzzy.rules file's contents if it names one.
+    doc = {"format": CACHE_FORMAT, **profile.identity(), "model": profile.model,
            "jsbsim": jsbsim.__version__ if jsbsim_version is None else jsbsim_version,
            "harness": harness,
            "altitude_ft": float(altitude_ft).hex(), "airspeed_kts": float(airspeed_kts).hex(),
