@@ -225,11 +225,52 @@ def prepare(s: Scenario, *, cache=None,
                          configure=lambda probe: _configure(probe, s), cache=cache)
         model, lateral = lin.longitudinal, lin.lateral
         session.engage_trim = _engage_trim(session, s, profile, t0) if s.engage else None
+        if s.design_point is not None:
+            # [design]: the autopilot's model (LQR, feedforward, trim references) from the
+            # design point; the flown session stays trimmed at [trim] and becomes the steady
+            # flight the autopilot takes over (the engage path of _fly, bumpless); the lateral
+            # hold keeps the flown point's model.
+            model = _design_model(s, profile, cache)
+            session.engage_trim = _fly_off_design(session, profile, model.trim, t0)
+            t0 = model.trim
         _turbulence(session, s)
     except BaseException:
         session.close()
         raise
     return profile, t0, model, lateral, session
+
+
+def _design_model(s: Scenario, profile: AircraftProfile, cache) -> LongitudinalModel:
+    """The longitudinal model at the scenario's [design] point: a fresh session, configured
+    and trimmed there as the flown one is at [trim], linearised through the cache."""
+    from autopilot.errors import TrimError
+    from autopilot.plant.cache import linearised
+    from autopilot.plant.trim import check_operating_point
+
+    h, v, g = s.design_point
+    check_operating_point(profile, altitude_ft=h, airspeed_kts=v, gamma_deg=g, source=s.source,
+                          prefix="design.")
+    with JSBSimSession(profile, rate_hz=s.rate_hz, seed=s.seed) as probe:
+        _configure(probe, s)
+        try:
+            td = trim(probe, altitude_ft=h, airspeed_kts=v, gamma_deg=g)
+        except TrimError as exc:
+            raise ConfigError(f"{s.source}: design.altitude_ft = {h!r}, design.airspeed_kts = "
+                              f"{v!r}, design.gamma_deg = {g!r}: the autopilot cannot be designed "
+                              f"there, the aircraft does not trim ({exc})") from None
+    return linearised(profile, td, rate_hz=s.rate_hz, mass=s.mass,
+                      configure=lambda probe: _configure(probe, s), cache=cache).longitudinal
+
+
+def _fly_off_design(session: JSBSimSession, profile: AircraftProfile, td: TrimPoint,
+                    t0: TrimPoint) -> TrimPoint:
+    """The flown session, trimmed at t0, flown by an autopilot designed at td: the pitch trim
+    becomes td's (the autopilot's elevator is about it), the elevator command carries the
+    difference, so the aircraft flies on exactly as trimmed (as `_engage_trim` does)."""
+    fdm = session.fdm
+    fdm[profile.pitch_trim_cmd] = td.elevator
+    fdm[profile.elevator_cmd] = t0.elevator - td.elevator
+    return t0
 
 
 def _engage_trim(session: JSBSimSession, s: Scenario, profile: AircraftProfile,
@@ -328,7 +369,8 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None) 
         x[3] += s.initial.get("dtheta_rad", 0.0)
         set_state(fdm, x, psi_rad=start.psi_rad)
         fdm.run_ic()
-    h_ref, v_ref = reference_schedule(s, t0, n, dt)
+    # [design] (issue 12): the steps are about the flown trim, the autopilot is about t0.
+    h_ref, v_ref = reference_schedule(s, start if s.design_point is not None else t0, n, dt)
     shaper = None
     if s.shaping == "autopilot":
         vs_sel = vs_schedule(s, profile, n, dt)
@@ -581,6 +623,9 @@ def _attachments(s, profile, t0, model, ap, hold, lateral, te=None) -> dict[str,
         out["lateral_model.json"] = lateral.as_dict()
     if s.engage:
         out["engage.json"] = {"engage": dict(s.engage), "trim": te.as_dict() if te is not None else None}
+    if s.design_point is not None:
+        # trim.json is the design trim (the pitch trim the commands are about); this the flown one.
+        out["design_point.json"] = {"design": dict(s.design), "flown_trim": te.as_dict()}
     if hold is not None:
         out["lateral.json"] = {**hold.design.as_dict(), "heading_rad": hold.heading_rad,
                                "heading_kp": profile.lateral.heading_kp,

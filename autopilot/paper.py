@@ -41,7 +41,7 @@ STOCK = ("jsbsim-ap", "c172x")
 COMPARED = ("airspeed_step", "altitude_step", "controller_comparison")
 TIMING_PREFIX = "Timing:"
 _KEEP = ("t_s", "vt_fps", "h_ft", "theta_rad", "elevator", "throttle", "h_ref_ft", "vt_ref_fps",
-         "/estimate/theta_rad", "/measurement/theta_rad")
+         "/estimate/theta_rad", "/measurement/theta_rad", "alt_kd", "spd_kd")
 _DPI = 72
 
 
@@ -73,8 +73,9 @@ class Job:
 #: The robustness cases (flown on controller_comparison): what changes from the paper's flight.
 #: Point mass 0 is the pilot's seat (180 lbs at 36 in on the c172p): its weight is replaced
 #: (0.01 lbs: the seat emptied, the lightest it allows) and its station moved along x.
-#: Design point off (the autopilot designed at one point, flown at another) is not here: the
-#: harness's [engage] flies a capture back to the design point's references, not the step.
+#: Design point off: the scenario's [design] table (autopilot/loop.py): the LQR, feedforward
+#: and trim references designed at another point, the aircraft trimmed and stepped at the
+#: paper's 5000 ft / 100 KCAS, engaged bumplessly (autopilot/controllers/engage.py).
 ROBUSTNESS = (
     ("nominal", "c172p", ()),
     ("mass +460 lbs (seat 640 lbs)", "c172p", (("mass.pointmass_lbs", 640.0),)),
@@ -83,9 +84,31 @@ ROBUSTNESS = (
                                                            ("mass.pointmass_x_in", -30.0))),
     ("CG aft (seat 400 lbs, 30 in aft)", "c172p", (("mass.pointmass_lbs", 400.0),
                                                    ("mass.pointmass_x_in", 30.0))),
+    ("designed at 110 KCAS (+10 KCAS)", "c172p", (("design.airspeed_kts", 110.0),)),
+    ("designed at 90 KCAS (-10 KCAS)", "c172p", (("design.airspeed_kts", 90.0),)),
+    ("designed at 7000 ft (+2000 ft)", "c172p", (("design.altitude_ft", 7000.0),)),
+    ("designed at 3000 ft (-2000 ft)", "c172p", (("design.altitude_ft", 3000.0),)),
     ("actuator lag and hysteresis (c172x)", "c172x", ()),
 )
 ROBUST_CONTROLLERS = ("fpid-lqr", "fpid")
+
+#: Table 3's Kd column (issue 12): fpid-lqr flies kd = 0 in both loops; these flights show what
+#: kd > 0 (kd_span = kd / 3, the other spans' ratio, so that the column schedules it) does.
+#: The paper's raw steps and the altitude step with the harness's command shaping.
+_SHAPED = (("scenario.shaping", "autopilot"), ("scenario.duration_s", 90.0))
+
+
+def _kd(loop: str, kd: float) -> tuple:
+    return ((f"gains.fpid_lqr.{loop}.kd", kd), (f"gains.fpid_lqr.{loop}.kd_span", kd / 3.0))
+
+
+KD_CASES = (
+    ("altitude_step", "kd 0.0005", _kd("altitude", 0.0005)),
+    ("altitude_step", "kd 0.001", _kd("altitude", 0.001)),
+    ("altitude_step", "shaped", _SHAPED),
+    ("altitude_step", "shaped, kd 0.001", _SHAPED + _kd("altitude", 0.001)),
+    ("airspeed_step", "kd 0.5", _kd("airspeed", 0.5)),
+)
 
 
 def jobs(reduced: bool = False) -> list[Job]:
@@ -107,6 +130,8 @@ def jobs(reduced: bool = False) -> list[Job]:
         for case, ac, extra in ROBUSTNESS[1:]:
             for c in ROBUST_CONTROLLERS:
                 out.append(Job("controller_comparison", c, ac, case=case, extra=extra))
+        for sc, case, extra in KD_CASES:
+            out.append(Job(sc, "fpid-lqr", case=case, extra=extra))
     return out
 
 
@@ -128,13 +153,74 @@ def robustness_rows(runs: Runs) -> list[list[str]]:
                          _f(h.get("steady_state_error"), 2), _f(v.get("settling_time_s")),
                          _f(v.get("overshoot_pct")), _f(v.get("steady_state_error"), 2),
                          _f(seg["vt_fps"]["held_max_abs_deviation"].get("h_ft"), 1),
-                         d["terminated"] or "-"])
+                         *_flight(d)])
     return rows
 
 
+def _flight(d: dict) -> list[str]:
+    """The whole flight beside the step figures: load factor, alpha, bank, time at a command
+    limit, the warnings and how it ended (a run that left the envelope says so)."""
+    hnd = d["metrics"].get("handling") or {}
+    env = d.get("envelope") or {}
+    eff = d["metrics"].get("effort") or {}
+    sat = sum((eff.get(a) or {}).get("saturation_time_s") or 0.0 for a in ("elevator", "throttle"))
+    warn = "; ".join(sorted({w["kind"] for w in d.get("warnings", [])})) or "-"
+    return [_f(hnd.get("dnz_max_g"), 3), _f(env.get("alpha_max_deg"), 1),
+            _f(env.get("bank_max_deg"), 2), _f(sat, 1), warn, d["terminated"] or "-"]
+
+
+_FLIGHT_HEAD = ["max abs(nz-1) [g]", "max alpha [deg]", "max bank [deg]",
+                "at a command limit [s]", "warnings", "terminated"]
 _ROBUST_HEAD = ["case", "aircraft", "controller", "+100 ft settling [s]", "overshoot [%]",
                 "error [ft]", "+15 ft/s settling [s]", "overshoot [%]", "error [ft/s]",
-                "altitude held [ft]", "terminated"]
+                "altitude held [ft]", *_FLIGHT_HEAD]
+
+
+def kd_rows(runs: Runs) -> list[list[str]]:
+    """fpid-lqr with and without a derivative gain (KD_CASES), on the stepped signal."""
+    rows = []
+    cases = [("altitude_step", "", ()), *KD_CASES[:4], ("airspeed_step", "", ()), KD_CASES[4]]
+    for sc, case, extra in cases:
+        key = Job(sc, "fpid-lqr", case=case, extra=extra).key
+        if key not in runs.results:
+            continue
+        d, cols = runs.results[key]
+        sig, loop = ("h_ft", "alt_kd") if sc == "altitude_step" else ("vt_fps", "spd_kd")
+        m = d["metrics"][sig]
+        kd = cols[loop]
+        rows.append([sc, case or "as shipped", f"{float(kd.min()):.3g} to {float(kd.max()):.3g}",
+                     _f(m["rise_time_s"]), _f(m["settling_time_s"]), _f(m["overshoot_pct"]),
+                     _f(m["steady_state_error"], 2), *_flight(d)])
+    return rows
+
+
+_KD_HEAD = ["scenario", "fpid-lqr", "kd flown", "rise [s]", "settling 2 % [s]", "overshoot [%]",
+            "steady-state error", *_FLIGHT_HEAD]
+
+
+def _kd_text(runs: Runs) -> str:
+    """What the Kd flights show, from their numbers."""
+    def get(sc: str, case: str) -> dict | None:
+        extra = next((e for s_, c, e in KD_CASES if (s_, c) == (sc, case)), ())
+        r = runs.results.get(Job(sc, "fpid-lqr", case=case, extra=extra).key)
+        return None if r is None else r[0]["metrics"]["h_ft" if sc == "altitude_step" else "vt_fps"]
+
+    a0, a1 = get("altitude_step", ""), get("altitude_step", "kd 0.0005")
+    s0, s1 = get("altitude_step", "shaped"), get("altitude_step", "shaped, kd 0.001")
+    v0, v1 = get("airspeed_step", ""), get("airspeed_step", "kd 0.5")
+    if None in (a0, a1, s0, s1, v0, v1):
+        return ""
+    d = lambda a, b, k: _num(b[k]) - _num(a[k])   # noqa: E731
+    return (f"On the paper's raw altitude step, kd = 0.0005 changes the overshoot by "
+            f"{_f(d(a0, a1, 'overshoot_pct'))} points and the settling by "
+            f"{_f(d(a0, a1, 'settling_time_s'))} s; with the harness's command shaping, kd = 0.001 "
+            f"changes the settling by {_f(d(s0, s1, 'settling_time_s'))} s; on the airspeed step, "
+            f"kd = 0.5 changes the rise time by {_f(d(v0, v1, 'rise_time_s'))} s. The altitude "
+            "loop's derivative is on the measured climb rate, and gamma is about h' / V: a flight "
+            "path the LQR already tracks, so kd mostly softens the PI (a PI softened by "
+            "1 / (1 + 2 kd V) flies about the same figures: README, `python tools/kd_sweep.py`). "
+            "fpid-lqr ships with kd = 0; the Kd column schedules fpid's altitude loop, whose "
+            "kd = 0.02 damps the pitch where there is no LQR.")
 
 
 def scenario_path(name: str) -> Path:
@@ -411,7 +497,7 @@ def claims(runs: Runs) -> list[Claim]:
                and all(math.isfinite(_num(g["metrics"]["settling_time_s"]))
                        for g in d["metrics"]["segments"])]
     robust = ("" if not rob else
-              f"; robustness (mass, CG, actuator lag): "
+              f"; robustness (mass, CG, design point, actuator lag): "
               f"{len(settled)} of {len(rob)} cases settle both steps in the run")
     verdict = ("does not hold" if not all_ok else
                "holds" if rob and len(settled) == len(rob) else "holds partly")
@@ -422,8 +508,8 @@ def claims(runs: Runs) -> list[Claim]:
         f"overshoot {_f(fh['overshoot_pct'])} % against {_f(gh['overshoot_pct'])} % without the "
         f"LQR (fpid){robust}",
         verdict,
-        ("stable and settled in every robustness case flown (the design point off by "
-         "10 KCAS / 2000 ft is not flown yet)" if verdict == "holds" else
+        ("stable and settled in every robustness case flown (mass, CG, the design point off by "
+         "10 KCAS / 2000 ft, actuator lag)" if verdict == "holds" else
          "stable wherever flown, but not every robustness case settles both steps (see Robustness)"
          if rob and all_ok else "robustness not flown in this set" if all_ok else "a run ended early"))
     ok = abs(_num(fh["steady_state_error"])) < 1.0 and abs(_num(fv["steady_state_error"])) < 0.5
@@ -516,7 +602,8 @@ _STYLE = {"fpid-lqr": ("C0", "-"), "pid-lqr": ("C1", "--"), "fpid": ("C3", "-"),
 
 def figures(runs: Runs, out: Path) -> list[tuple[str, str]]:
     """Write every figure; return ``[(file name, caption)]`` in the paper's order."""
-    from autopilot.controllers.fuzzy import DEFAULT_PARTITION, LABELS, FuzzyEngine, load_rule_table
+    from autopilot.controllers.fuzzy import FuzzyConfig
+    from autopilot.profile import load_profile
 
     made: list[tuple[str, str]] = []
 
@@ -525,16 +612,17 @@ def figures(runs: Runs, out: Path) -> list[tuple[str, str]]:
         made.append((name, caption))
 
     x = np.linspace(-1.0, 1.0, 801)
-    eng = FuzzyEngine(load_rule_table())
-    for num, name, part, vars_, cap in (
-            (4, "fig04_input_membership.png", eng.partition, ("e", "de"),
+    # The sets the c172p flies: its profile's [fuzzy] table, or the default ones.
+    eng = (load_profile("c172p").fuzzy or FuzzyConfig()).engine()
+    for num, name, parts, vars_, cap in (
+            (4, "fig04_input_membership.png", (eng.partition, eng.de_partition), ("e", "de"),
              "Fig. 4. The membership functions of the inputs e and de (normalised), from the code's partition"),
-            (5, "fig05_output_membership.png", eng.output_partition, ("dKp", "dKi", "dKd"),
+            (5, "fig05_output_membership.png", (eng.output_partition,) * 3, ("dKp", "dKi", "dKd"),
              "Fig. 5. The membership functions of the outputs dKp, dKi, dKd (normalised), from the code's partition")):
         fig, axes = _figure(len(vars_), 6.4, 1.9 * len(vars_))
-        mu = part.membership(x)
-        for ax, v in zip(axes, vars_):
-            for k, lab in enumerate(LABELS):
+        for ax, v, part in zip(axes, vars_, parts):
+            mu = part.membership(x)
+            for k, lab in enumerate(part.labels):
                 ax.plot(x, mu[:, k], label=lab)
             ax.set_ylabel(f"mu({v})")
             ax.set_ylim(-0.05, 1.35)
@@ -697,10 +785,22 @@ def report_md(runs: Runs, cl: list[Claim], figs: list[tuple[str, str]], versions
         lines += ["## Robustness", "",
                   "controller_comparison (+100 ft at 5 s, +15 ft/s at 40 s) flown off the paper's "
                   "point: mass and centre of gravity through JSBSim's point mass 0 (the pilot's "
-                  "seat), and the c172x's elevator actuator lag and hysteresis. Not flown yet: "
-                  "the design point off by 10 KCAS / 2000 ft (the harness's [engage] flies a "
-                  "capture back to the design point, not a step about the flown point).", "",
+                  "seat); the design point off by 10 KCAS and 2000 ft (the scenario's [design] "
+                  "table: the LQR, its feedforward and trim references designed there, the "
+                  "aircraft trimmed and stepped at 5000 ft / 100 KCAS, engaged without a bump); "
+                  "and the c172x's elevator actuator lag and hysteresis. fpid has no model: its "
+                  "integrators take up the trim it is engaged at, so the design point does not "
+                  "move it. Beside the steps, the whole flight: the largest |nz - 1|, alpha and "
+                  "bank, the time a command sat at its limit, the warnings and how it ended.", "",
                   _md_table(_ROBUST_HEAD, rob)]
+    kd = kd_rows(runs)
+    if len(kd) > 2:
+        lines += ["", "## Table 3's Kd column", "",
+                  "fpid-lqr flies kd = 0 in both loops, so Table 3's Kd column schedules nothing "
+                  "there. Flown with kd > 0 (kd_span = kd / 3, the other spans' ratio, so the "
+                  "column schedules it; the derivative on the measurement: the climb rate for "
+                  "altitude, the filtered speed-error rate for airspeed):", "",
+                  _md_table(_KD_HEAD, kd), "", _kd_text(runs)]
     lines += [
               "", "## Figures", ""]
     for name, cap in figs:

@@ -144,6 +144,15 @@ _SCHEMA = Table({
         "climb_fpm": Field(float, required=False, default=0.0, lo=-2000.0, hi=2000.0,
                            doc="its steady climb (negative: descent) at engagement, ft/min"),
     }, required=False),
+    # Robustness (issue 12): the autopilot designed at another point than the one flown.
+    "design": Table({
+        "altitude_ft": Field(float, required=False,
+                             doc="altitude the autopilot is designed at (default: [trim]'s)"),
+        "airspeed_kts": Field(float, required=False,
+                              doc="calibrated airspeed it is designed at, knots (default: [trim]'s)"),
+        "gamma_deg": Field(float, required=False,
+                           doc="flight-path angle it is designed at (default: [trim]'s)"),
+    }, required=False),
     "lateral": Table({
         "mode": Field(str, required=False, default="hold", choices=("hold", "free"),
                       doc="hold: the harness holds wings level and heading; free: hands off"),
@@ -220,10 +229,21 @@ class Scenario:
     schedule: str = "fixed"
     engage: dict = field(default_factory=dict)
     gains: dict = field(default_factory=dict)
+    design: dict = field(default_factory=dict)
 
     @property
     def frames(self) -> int:
         return int(round(self.duration_s * self.rate_hz))
+
+    @property
+    def design_point(self) -> tuple[float, float, float] | None:
+        """(altitude_ft, airspeed_kts, gamma_deg) the autopilot is designed at, when the
+        scenario's [design] table moves it off [trim]; None otherwise (designed where flown).
+        """
+        if not self.design:
+            return None
+        d = (self.design["altitude_ft"], self.design["airspeed_kts"], self.design["gamma_deg"])
+        return None if d == (self.altitude_ft, self.airspeed_kts, self.gamma_deg) else d
 
     def with_options(self, **changes: Any) -> "Scenario":
         """The same scenario with dotted keys changed (e.g. scenario.controller='pid')."""
@@ -382,6 +402,17 @@ def scenario_from_dict(doc: Mapping[str, Any], *, source: str, text: str = "") -
         raise ConfigError(f"{source}: lateral.heading_deg = {heading!r}: expected a heading in "
                           f"[0, 360) deg")
     tr = d["trim"]
+    design = {}
+    if "design" in d:
+        if d.get("engage"):
+            raise ConfigError(f"{source}: [design] and [engage] both given: expected one of them "
+                              "([design]: the autopilot designed elsewhere, flown at [trim]; "
+                              "[engage]: designed at [trim], engaged elsewhere)")
+        if ovs:
+            raise ConfigError(f"{source}: [design] with override[0] (input "
+                              f"{ovs[0].input!r}): expected no [[override]]: an open-loop input "
+                              "is about the flown trim, the autopilot's commands about its design")
+        design = {k: d["design"].get(k, tr[k]) for k in ("altitude_ft", "airspeed_kts", "gamma_deg")}
     return Scenario(
         source=source, text=text, doc=copy.deepcopy(dict(doc)), name=sc["name"],
         description=sc["description"], aircraft=sc["aircraft"], controller=sc["controller"],
@@ -398,6 +429,7 @@ def scenario_from_dict(doc: Mapping[str, Any], *, source: str, text: str = "") -
         schedule=sc["schedule"],
         engage=dict(d.get("engage", {})),
         gains=copy.deepcopy(d.get("gains", {})),
+        design=design,
     )
 
 

@@ -266,3 +266,76 @@ def test_turbulence_does_not_corrupt_the_design(estimator):
     assert abs(r.data["h_ft"][-1] - r.data["h_ref_ft"][-1]) < 20.0
     calm = run_scenario(load_scenario(PAPER / "altitude_step.toml"), log=False)
     assert not np.array_equal(r.data["q_rad_s"], calm.data["q_rad_s"])   # the air did move
+
+
+# --- [design]: the autopilot designed at another point than the one flown (issue 12) ----------
+
+
+def _short(**options):
+    return load_scenario(PAPER / "altitude_step.toml").with_options(
+        **{"scenario.duration_s": 20.0, **options})
+
+
+@pytest.mark.parametrize("controller", ["fpid-lqr", "pid-lqr"])
+def test_design_point_off_flies_the_flown_trim_without_a_bump(tmp_path, controller):
+    """Designed at 110 KCAS, flown at 100: from zero integrators the first frame would ask for
+    full throttle (the design trim's forward speed is 18 ft/s faster); engaged, it commands the
+    flown trim's elevator and throttle, the aircraft stays in trim until the step at 5 s, and
+    the +100 ft step is about the flown trim."""
+    from autopilot.replay import resimulate
+
+    nominal = run_scenario(_short(**{"scenario.controller": controller}),
+                           log_path=tmp_path / "nominal.mcap")
+    t_fly = nominal.trim
+    r = run_scenario(_short(**{"scenario.controller": controller, "design.airspeed_kts": 110.0}),
+                     log_path=tmp_path / "design.mcap")
+    td, d = r.trim, r.data
+    assert td.airspeed_kts == 110.0 and td.altitude_ft == t_fly.altitude_ft
+    assert td.vt_fps - t_fly.vt_fps > 15.0
+    # The autopilot's design is the 110 KCAS one; the references are about the flown trim.
+    log = read_run_log(tmp_path / "design.mcap")
+    assert log.attachments["trim.json"]["airspeed_kts"] == 110.0
+    assert log.attachments["design_point.json"]["flown_trim"]["airspeed_kts"] == 100.0
+    k_nominal = read_run_log(tmp_path / "nominal.mcap").attachments["lqr.json"]["K"]
+    assert np.abs(np.subtract(log.attachments["lqr.json"]["K"], k_nominal)).max() > 1e-3
+    assert d["h_ref_ft"][0] == t_fly.h_ft and d["vt_ref_fps"][0] == t_fly.vt_fps
+    assert d["h_ref_ft"][-1] == t_fly.h_ft + 100.0 and d["vt_ref_fps"][-1] == t_fly.vt_fps
+    # Bumpless: the first frame's commands are the flown trim's (about the design pitch trim).
+    assert abs(d["elevator"][0] - (t_fly.elevator - td.elevator)) < 1e-9
+    assert abs(d["throttle"][0] - t_fly.throttle) < 1e-9
+    assert any(e.kind == "engage" for e in log.events)
+    before = d["t_s"] < 5.0
+    assert np.abs(d["q_rad_s"][before]).max() < 1e-3
+    assert np.ptp(d["h_ft"][before]) < 0.05 and np.ptp(d["vt_fps"][before]) < 0.05
+    h = r.metrics.to_dict()["h_ft"]
+    assert r.terminated is None and abs(h["steady_state_error"]) < 2.0
+    # replay --resim flies the [design] scenario again, bit for bit.
+    assert resimulate(tmp_path / "design.mcap").identical
+
+
+def test_a_design_point_equal_to_trim_is_the_nominal_flight_bit_for_bit():
+    a = run_scenario(_short(), log=False).data
+    b = run_scenario(_short(**{"design.airspeed_kts": 100.0, "design.altitude_ft": 5000.0}),
+                     log=False).data
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+@pytest.mark.parametrize("extra,match", [
+    ("[design]\nairspeed_kts = 200.0\n", "design.airspeed_kts = 200.0: too fast for the c172p"),
+    ("[design]\naltitude_ft = 20000.0\n", "design.altitude_ft = 20000.0: above the c172p envelope"),
+    ("[design]\nairspeed_kts = 110.0\n[engage]\naltitude_ft = 5000.0\nairspeed_kts = 110.0\n",
+     "[design] and [engage] both given: expected one of them"),
+    ("[design]\nairspeed_kts = 110.0\n[[override]]\ninput = 'throttle'\nt_s = 1.0\nvalue = 0.1\n",
+     "[design] with override[0] (input 'throttle'): expected no [[override]]"),
+    ("[design]\nairspeed = 110.0\n", "unknown key design.airspeed: expected one of airspeed_kts"),
+])
+def test_bad_design_tables_are_one_line(tmp_path, capsys, extra, match):
+    from autopilot.cli import main
+
+    f = tmp_path / "d.toml"
+    f.write_text((PAPER / "altitude_step.toml").read_text() + "\n" + extra)
+    assert main(["run", str(f), "--out", str(tmp_path / "d.mcap")]) == 2
+    (line,) = capsys.readouterr().err.splitlines()
+    assert line.startswith(f"autopilot: error: {f}: ") and match in line, line
+    assert not (tmp_path / "d.mcap").exists()

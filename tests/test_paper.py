@@ -6,6 +6,7 @@ import csv
 import io
 import json
 
+import numpy as np
 import pytest
 
 from autopilot.paper import TIMING_PREFIX, _f, build_paper, jobs
@@ -88,3 +89,23 @@ def test_out_in_an_unwritable_place_is_one_line(tmp_path):
     r = run_cli("paper", "--out", "/proc/autopilot-paper")
     assert r.returncode == 2
     assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_the_design_point_cases_are_designed_off_and_flown_at_the_papers_point():
+    """The robustness table's design point rows (issue 12): each [design] case is flown from the
+    paper's trim (the same first frame as the nominal run), bumplessly, and flies otherwise."""
+    from autopilot.paper import fly_job
+
+    cases = [j for j in jobs() if j.case.startswith("designed at")]
+    assert sorted(dict(j.extra).popitem() for j in cases if j.controller == "fpid-lqr") == [
+        ("design.airspeed_kts", 90.0), ("design.airspeed_kts", 110.0),
+        ("design.altitude_ft", 3000.0), ("design.altitude_ft", 7000.0)]
+    assert {j.controller for j in cases} == {"fpid-lqr", "fpid"}
+    job = next(j for j in cases if j.controller == "fpid-lqr" and "110 KCAS" in j.case)
+    d, cols = fly_job(job)
+    _, nominal = fly_job(next(j for j in jobs() if j.scenario == "controller_comparison"
+                              and j.controller == "fpid-lqr" and not j.case))
+    assert d["terminated"] is None
+    assert cols["vt_fps"][0] == nominal["vt_fps"][0] and cols["h_ft"][0] == nominal["h_ft"][0]
+    assert cols["throttle"][0] == pytest.approx(nominal["throttle"][0], abs=1e-9)
+    assert np.abs(cols["h_ft"] - nominal["h_ft"]).max() > 0.1

@@ -148,6 +148,8 @@ class DualLQRFuzzyPID(_Base):
     #: Bumpless engagement (controllers/engage.py): the outer integrators carry the steady
     #: flight-path and forward-speed offsets, so they carry the steady commands.
     ENGAGE_SLOTS = (fast.ALT_S + fast.INTEG, fast.SPD_S + fast.INTEG)
+    #: The command limits engage may lift while it solves (when one binds at the start).
+    ENGAGE_LIMITS = ((fast.D_EL_MIN, fast.D_EL_MAX), (fast.D_THR_MIN, fast.D_THR_MAX))
 
     def __init__(self, profile: AircraftProfile, model: LongitudinalModel, *, dt: float,
                  fuzzy: bool = True, surface: FuzzySurface | None = None) -> None:
@@ -230,6 +232,7 @@ class DirectFuzzyPID(_Base):
 
     #: The altitude integrator carries the steady elevator, the airspeed one the throttle.
     ENGAGE_SLOTS = (fast.ALT_S + fast.INTEG, fast.SPD_S + fast.INTEG)
+    ENGAGE_LIMITS = ((fast.F_EL_MIN, fast.F_EL_MAX), (fast.F_THR_MIN, fast.F_THR_MAX))
 
     def __init__(self, profile: AircraftProfile, model: LongitudinalModel, *, dt: float,
                  fuzzy: bool = True, surface: FuzzySurface | None = None) -> None:

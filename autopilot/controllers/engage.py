@@ -11,6 +11,15 @@ autopilot's own compiled step, evaluated on copies of its state: it is affine wh
 output limit binds, so a Newton step with a finite-difference Jacobian lands on the target
 in one iteration (a second confirms it); nothing about a controller's internals is repeated
 here.
+
+Where a limit binds at the integrators' starting values (an autopilot designed at another
+point than the one flown, [design]: its first frame from zero integrators asks for full
+throttle), the clipped command does not move with the integrator and the Newton step cannot
+leave the limit. An autopilot that declares ``ENGAGE_LIMITS`` (pairs of parameter slots, low
+and high, of its command limits) is then solved again with those limits lifted, where the map
+is affine, and the solution is checked on the limited law: the targets are inside the limits,
+so the limited law gives them too. A solve that met its target the first time is kept as it
+was (engagements that worked before are bit for bit what they were).
 """
 
 from __future__ import annotations
@@ -52,25 +61,40 @@ def engage(ap, inputs: tuple[float, ...], elevator: float, throttle: float,
         return np.array(out[:2], dtype=float)
 
     outputs = list(getattr(ap, "ENGAGE_OUTPUTS", (0, 1)[:len(slots)]))
-    values = base[slots].copy()
-    residual = np.inf
-    for _ in range(iterations if slots else 0):
-        r = commands(values)[outputs] - target[outputs]
-        residual = float(np.max(np.abs(r)))
-        if residual < 1e-12:
-            break
-        J = np.zeros((len(outputs), len(slots)))
-        for j in range(len(slots)):
-            h = 1e-6 * max(1.0, abs(values[j]))
-            dv = values.copy()
-            dv[j] += h
-            J[:, j] = (commands(dv)[outputs] - target[outputs] - r) / h
-        try:
-            step = np.linalg.lstsq(J, r, rcond=None)[0]
-        except np.linalg.LinAlgError:
-            break
-        values = values - step
+
+    def solve(values: np.ndarray) -> np.ndarray:
+        for _ in range(iterations if slots else 0):
+            r = commands(values)[outputs] - target[outputs]
+            if float(np.max(np.abs(r))) < 1e-12:
+                break
+            J = np.zeros((len(outputs), len(slots)))
+            for j in range(len(slots)):
+                h = 1e-6 * max(1.0, abs(values[j]))
+                dv = values.copy()
+                dv[j] += h
+                J[:, j] = (commands(dv)[outputs] - target[outputs] - r) / h
+            try:
+                step = np.linalg.lstsq(J, r, rcond=None)[0]
+            except np.linalg.LinAlgError:
+                break
+            values = values - step
+        return values
+
+    values = solve(base[slots].copy())
     final = commands(values) - target
+    limits = [k for pair in getattr(ap, "ENGAGE_LIMITS", ()) for k in pair]
+    if slots and limits and float(np.max(np.abs(final[outputs]))) > 1e-9:
+        pa = ap._pa
+        held = pa[limits].copy()
+        pa[limits[0::2]] = -np.inf
+        pa[limits[1::2]] = np.inf
+        try:
+            lifted = solve(base[slots].copy())
+        finally:
+            pa[limits] = held
+        again = commands(lifted) - target
+        if float(np.max(np.abs(again[outputs]))) < float(np.max(np.abs(final[outputs]))):
+            values, final = lifted, again
     st[:] = base
     st[slots] = values
     return float(np.max(np.abs(final)))
