@@ -602,7 +602,7 @@ _STYLE = {"fpid-lqr": ("C0", "-"), "pid-lqr": ("C1", "--"), "fpid": ("C3", "-"),
 
 def figures(runs: Runs, out: Path) -> list[tuple[str, str]]:
     """Write every figure; return ``[(file name, caption)]`` in the paper's order."""
-    from autopilot.controllers.fuzzy import FuzzyConfig
+    from autopilot.controllers.fuzzy import FuzzyConfig, config_engine
     from autopilot.profile import load_profile
 
     made: list[tuple[str, str]] = []
@@ -613,7 +613,7 @@ def figures(runs: Runs, out: Path) -> list[tuple[str, str]]:
 
     x = np.linspace(-1.0, 1.0, 801)
     # The sets the c172p flies: its profile's [fuzzy] table, or the default ones.
-    eng = (load_profile("c172p").fuzzy or FuzzyConfig()).engine()
+    eng = config_engine(load_profile("c172p").fuzzy or FuzzyConfig())
     for num, name, parts, vars_, cap in (
             (4, "fig04_input_membership.png", (eng.partition, eng.de_partition), ("e", "de"),
              "Fig. 4. The membership functions of the inputs e and de (normalised), from the code's partition"),

@@ -12,7 +12,7 @@ from autopilot.config import scenario_toml, Field, Table, check_table, is_file, 
 from autopilot.errors import ConfigError
 
 if TYPE_CHECKING:
-    from autopilot.controllers.fuzzy import FuzzyConfig
+    from autopilot.fuzzy_sets import FuzzyConfig
 
 __all__ = ["AircraftProfile", "LoopGains", "LateralGains", "ShapingLimits", "MixtureSchedule",
            "AirspeedByAltitude", "load_profile", "profile_path", "AIRCRAFT_DIR", "available_profiles",
@@ -307,8 +307,8 @@ def _fuzzy_config(path: Path, source: str, f: dict[str, Any],
     ``rules_text`` replaces the file's contents (``replay --resim`` flies the rules stored in
     the log): the file need not exist then.
     """
-    from autopilot.controllers.fuzzy import (DEFAULT_PARTITION, FuzzyConfig, load_rule_table,
-                                             parse_rule_table, partition_from_corners)
+    from autopilot.fuzzy_sets import (DEFAULT_PARTITION, FuzzyConfig, load_rule_table,
+                                      parse_rule_table, partition_from_corners)
 
     parts = {}
     for var in ("e", "de", "output"):
@@ -472,8 +472,7 @@ def apply_gains(doc: Mapping[str, Any], gains: Mapping[str, Any], *, source: str
     return out
 
 
-def load_profile(name_or_path: str | Path, *,
-                 gains: str | Path | Mapping[str, Any] | None = None,
+def load_profile(name_or_path: str | Path, *, gains: str | Path | Mapping[str, Any] | None = None,
                  fuzzy_rules_text: str | None = None) -> AircraftProfile:
     """Load and validate an aircraft profile; ConfigError names the file and the key.
 

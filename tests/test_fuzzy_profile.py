@@ -18,6 +18,7 @@ from autopilot.controllers.fuzzy import (
     DEFAULT_PARTITION,
     GAINS,
     LABELS,
+    config_engine,
     default_surface,
 )
 from autopilot.errors import ConfigError
@@ -125,7 +126,7 @@ def test_custom_sets_and_rules_are_read_as_written(custom):
     assert [list(fz.output.trapezoid(k)) for k in range(7)] == OUT_CORNERS
     assert fz.rules.cells[2][1] == ("Z", "Z", "NB") and fz.rules_text == RULES
     # At (0, 0) only the rule (Z, Z) -> (Z, Z, NB) fires, fully: the centroids of those sets.
-    engine = fz.engine()
+    engine = config_engine(fz)
     np.testing.assert_allclose(engine.evaluate(0.0, 0.0),
                                [0.0, 0.0, _trapezoid_centroid(*OUT_CORNERS[0])], atol=1e-15)
     # The surface is not the default one.
@@ -142,7 +143,7 @@ def test_custom_engine_and_surface_agree_with_skfuzzy(custom):
     tests/test_fuzzy.py's oracle (its error argument holds: ramps here are 0.1 wide or more).
     """
     fz = custom.fuzzy
-    engine = fz.engine()
+    engine = config_engine(fz)
     u_in = np.linspace(-1.0, 1.0, 201)
     u_out = np.linspace(-1.0, 1.0, 2001)
     e = ctrl.Antecedent(u_in, "e")
@@ -302,7 +303,7 @@ def test_the_spans_against_custom_output_sets_name_the_profile(tmp_path):
     p.write_text(text + fz)
     (tmp_path / "rules.txt").write_text(RULES)
     prof = load_profile(p)
-    assert prof.fuzzy.engine().output_range[0] < -0.95
+    assert config_engine(prof.fuzzy).output_range[0] < -0.95
     _, model = trimmed_model("c172p", 5000.0, 100.0)
     with pytest.raises(ConfigError, match=re.escape(f"{p}: the [fuzzy] output sets give dK in [")
                        + r".*fpid-lqr altitude ki: K0 \+ s \* dK reaches"):

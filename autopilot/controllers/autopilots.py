@@ -35,7 +35,7 @@ import functools
 import numpy as np
 
 from autopilot.controllers import fast
-from autopilot.controllers.fuzzy import FuzzySurface
+from autopilot.controllers.fuzzy import FuzzySurface, config_surface
 from autopilot.controllers.fuzzy_pid import FuzzyPID
 from autopilot.controllers.lqr import LQRDesign, design_inner_loop
 from autopilot.controllers.pid import PID, PIDGains
@@ -317,7 +317,7 @@ def profile_surface(profile: AircraftProfile) -> FuzzySurface | None:
     None for a profile without one: the loops then take `default_surface`, Table 3 on the
     default sets, the very same surface as before [fuzzy] existed."""
     fz = getattr(profile, "fuzzy", None)
-    return None if fz is None else fz.surface()
+    return None if fz is None else config_surface(fz)
 
 
 def build_autopilot(name: str, profile: AircraftProfile, model: LongitudinalModel, *, dt: float):
