@@ -8,7 +8,9 @@ linearisation is a pure function of
   overlay (``autopilot tune``'s candidates, ``--gains``), whose text is the merged document,
   the merged document without the controller tables (`PLANT_BLIND_TABLES`): trim and
   linearisation never read a gain, so every candidate of a tune shares the shipped gains'
-  trims and models (checked bit for bit in tests/test_cache.py),
+  trims and models (checked bit for bit in tests/test_cache.py); either way with the
+  contents of a ``fuzzy.rules`` file the profile names (conservative: the plant never reads
+  it, but the key covers what the profile says outside its gains),
 - the harness's version and the source of its plant modules (the method),
 - the operating point (altitude, calibrated airspeed, flight-path angle), the frame rate and
   the scenario's ``[mass]`` (point mass weight and position: mass and CG),
@@ -103,10 +105,14 @@ def _profile_identity(profile: AircraftProfile) -> dict[str, Any]:
     """What of the profile goes into the key: its text, or for a profile with a gains
     overlay, its merged document without the `PLANT_BLIND_TABLES` (JSON with sorted keys;
     floats as their repr, which round-trips exactly)."""
+    ident = profile.identity()     # the text, and a fuzzy.rules file's contents if it names one
     if not profile.gains:
-        return {"profile_text": profile.text}
+        return ident
     seen = {k: v for k, v in profile.doc.items() if k not in PLANT_BLIND_TABLES}
-    return {"profile_doc_seen_by_plant": json.dumps(seen, sort_keys=True)}
+    out = {"profile_doc_seen_by_plant": json.dumps(seen, sort_keys=True)}
+    if "fuzzy_rules" in ident:
+        out["fuzzy_rules"] = ident["fuzzy_rules"]
+    return out
 
 
 def cache_key(profile: AircraftProfile, *, altitude_ft: float, airspeed_kts: float,
