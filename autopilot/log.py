@@ -50,6 +50,8 @@ __all__ = [
     "SCHEMA_PACKAGE",
     "RESERVED_METADATA_KEYS",
     "DEFAULT_CHUNK_SIZE_BYTES",
+    "METADATA_CRC_KEY",
+    "metadata_crc32",
     "MAGIC",
     "BENCH_TOPICS",
     "Compression",
@@ -78,8 +80,12 @@ RESERVED_METADATA_KEYS = (
     "jsbsim_version",
     "mcap_version",
     "frame_topic",
+    "metadata_crc32",
 )
 """Keys the writer fills in itself; a caller's metadata may not use them."""
+
+METADATA_CRC_KEY = "metadata_crc32"
+"""The metadata key holding `metadata_crc32` of the other keys (MCAP gives Metadata no CRC)."""
 
 DEFAULT_CHUNK_SIZE_BYTES = 16 * 1024
 """A chunk closes at the first frame that starts past this size.
@@ -231,6 +237,18 @@ def _check_metadata(metadata: Mapping[str, str] | None) -> dict[str, str]:
                 f"reserved keys are {list(RESERVED_METADATA_KEYS)}"
             )
     return dict(metadata)
+
+
+def metadata_crc32(metadata: Mapping[str, str]) -> str:
+    """CRC-32 of the run metadata, every key but `METADATA_CRC_KEY`, as 8 hex digits.
+
+    An MCAP Metadata record carries no CRC (chunks and attachments do, the summary has one):
+    without this, one flipped bit in the stored scenario text or seed reads back as a valid
+    value. The keys are sorted, so the figure does not depend on the writer's key order.
+    """
+    items = sorted((k, v) for k, v in metadata.items() if k != METADATA_CRC_KEY)
+    text = json.dumps(items, ensure_ascii=False, separators=(",", ":"))
+    return f"{zlib.crc32(text.encode('utf-8', 'surrogatepass')):08x}"
 
 
 def _jsonable(value: Any) -> Any:
@@ -599,7 +617,9 @@ class RunLogWriter:
             "mcap_version": _dist_version("mcap"),
             "frame_topic": self._topics[0],
         }
-        data = _record(Metadata(name=METADATA_NAME, metadata={**own, **run_metadata}))
+        items = {**own, **run_metadata}
+        items[METADATA_CRC_KEY] = metadata_crc32(items)
+        data = _record(Metadata(name=METADATA_NAME, metadata=items))
         self._metadata_indexes.append(
             MetadataIndex(offset=self._pos, length=len(data), name=METADATA_NAME)
         )

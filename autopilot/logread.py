@@ -30,6 +30,7 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 
 from autopilot.errors import LogError
 from autopilot.log import EVENTS_TOPIC, LOG_FORMAT_VERSION, MAGIC, METADATA_NAME
+from autopilot.logscan import Scanned, scan_log
 
 __all__ = ["TopicData", "LogEvent", "RunLog", "read_run_log", "parse_ros2msg_fields", "time_base",
            "frame_clock_ns"]
@@ -137,6 +138,12 @@ class RunLog:
     damaged: str | None = None
     """Why the log is damaged (a chunk or record that does not read, a time base that
     disagrees with the metadata), or None; what came before the damage is here."""
+    frames_written: int | None = None
+    """Frames the writer wrote, from the summary's statistics; None without a summary (a log
+    cut short) or one that fails its CRC. Above `frames` when frames were lost."""
+    frames_lost: bool = False
+    """True when frames the writer wrote may be missing: the log is cut short, or a damaged
+    chunk ended the frames early (compare `frames` with `frames_written`)."""
 
     def __getitem__(self, topic: str) -> TopicData:
         try:
@@ -257,7 +264,8 @@ def _topic_data(path: Path, channel: Channel, schema: Schema | None, parts: _Col
 
 
 def _read_blob(path: Path) -> bytes:
-    """The file's bytes, refused in one line unless it at least starts as an MCAP file."""
+    """The file's bytes, refused in one line unless it is an MCAP file (its magic, or a
+    damaged magic before an autopilot header record)."""
     if "\x00" in str(path):
         raise LogError(f"run log {str(path)!r}: a path cannot hold a NUL byte")
     try:
@@ -270,104 +278,73 @@ def _read_blob(path: Path) -> bytes:
         raise LogError(f"cannot read run log '{path}': {err.strerror}") from None
     if not blob:
         raise LogError(f"run log '{path}' is empty (0 bytes): the writer never started")
-    if not blob.startswith(MAGIC[: len(blob)]):
+    ours = blob[len(MAGIC):len(MAGIC) + 1] == b"\x01" and b"autopilot " in blob[8:80]
+    if not blob.startswith(MAGIC[: len(blob)]) and not ours:
         raise LogError(f"'{path}' is not an MCAP file: it does not start with the MCAP magic")
     if len(blob) <= len(MAGIC):
         raise LogError(f"run log '{path}' ends inside its MCAP header ({len(blob)} bytes)")
     return blob
 
 
-def _scan(path: Path, blob: bytes):
-    """(parts, header, metadata, attachments, statistics, chunks, truncated, damaged): every
-    record up to the footer, a torn end or the first damage."""
-    parts = _Collector()
-    header: Header | None = None
-    metadata: dict[str, str] | None = None
-    attachments: dict[str, Any] = {}
-    statistics: Statistics | None = None
-    chunks = 0
-    truncated = True
-    damaged: str | None = None
-    stream = io.BytesIO(blob)
-    records = StreamReader(stream, emit_chunks=True).records
-    while True:
-        # The torn end of a killed writer shows up as EndOfFile or a short struct read:
-        # everything before it is whole (a chunk is yielded only once all its bytes are in).
-        # Anything else (a record that does not parse, text that is not UTF-8, a length
-        # that runs off the end of a file whose footer is intact) is damage: what came
-        # before it is kept and the log is marked damaged.
-        at = stream.tell()
-        try:
-            record = next(records)
-        except StopIteration:
-            break
-        except RecordLengthLimitExceeded as err:
-            if metadata is None:
-                raise LogError(f"'{path}' is not a valid MCAP file: {err}") from None
-            damaged = f"a record at byte {at} does not parse ({err})"
-            break
-        except (McapError, struct.error, UnicodeDecodeError, ValueError) as err:
-            torn = isinstance(err, (EndOfFile, struct.error)) and not blob.endswith(MAGIC)
-            if not torn:
-                damaged = f"a record at byte {at} does not parse ({' '.join(str(err).split())})"
-            break
-        if isinstance(record, Chunk):
-            try:
-                inner = list(breakup_chunk(record, validate_crc=True))
-            except Exception as err:  # CRC, zstd or lz4: a whole chunk that is damaged
-                if chunks == 0:
-                    raise LogError(
-                        f"run log '{path}' is corrupt: chunk {chunks + 1} cannot be read ({err})"
-                    ) from None
-                damaged = f"chunk {chunks + 1} (at byte {at}) cannot be read ({err})"
-                break
-            for r in inner:
-                parts.add(r)
-            chunks += 1
-        elif isinstance(record, (Message, Schema, Channel)):
-            parts.add(record)
-        elif isinstance(record, Header):
-            header = record
-        elif isinstance(record, Metadata):
-            if record.name == METADATA_NAME and metadata is None:
-                metadata = dict(record.metadata)
-        elif isinstance(record, Attachment):
-            try:
-                attachments[record.name] = _decode_attachment(record)
-            except UnicodeDecodeError:
-                damaged = f"attachment {record.name!r} is not UTF-8 text"
-        elif isinstance(record, Statistics):
-            statistics = record
-        elif isinstance(record, Footer):
-            truncated = False
-    return parts, header, metadata, attachments, statistics, chunks, truncated, damaged
+def _format_version(path: Path, blob: bytes, scanned: Scanned) -> str:
+    """The log format version, once the file is known to be a run log; else one line.
 
-
-def _check_run_metadata(path: Path, blob: bytes, header: Header | None,
-                        metadata: dict[str, str] | None, *, truncated: bool,
-                        damaged: str | None) -> str:
-    """The log format version, once the header and the run metadata are known good."""
-    if header is None or (metadata is None and damaged):
-        raise LogError(f"run log '{path}' is damaged before its run metadata: {damaged}"
-                       if damaged else
-                       f"run log '{path}' is truncated before its MCAP header record")
-    if metadata is None and truncated:
-        raise LogError(
-            f"run log '{path}' is truncated after {len(blob)} bytes, before its run "
-            "metadata: the writer stopped as it started"
-        )
-    if metadata is None or "log_format_version" not in metadata:
-        raise LogError(
-            f"'{path}' is an MCAP file but not an autopilot run log: it has no "
-            f"'{METADATA_NAME}' metadata record (written by {header.library!r})"
-        )
-    version = metadata["log_format_version"]
-    if version != LOG_FORMAT_VERSION:
+    Without its run metadata a file is still a run log when its header says so
+    (``autopilot <version> run log <format>``) and something was lost to damage; one cut
+    before its metadata holds nothing of the run and is refused.
+    """
+    header, metadata = scanned.header, scanned.metadata
+    if metadata is not None:
+        version = metadata.get("log_format_version")
+        if version is None:
+            raise LogError(
+                f"'{path}' is an MCAP file but not an autopilot run log: its "
+                f"'{METADATA_NAME}' metadata has no log_format_version")
+    else:
+        words = header.library.split() if header is not None else []
+        ours = words[:1] == ["autopilot"] and words[-3:-1] == ["run", "log"]
+        damaged = bool(scanned.problems)
+        if scanned.truncated and not damaged:
+            where = "its MCAP header record" if header is None else "its run metadata"
+            raise LogError(f"run log '{path}' is truncated after {len(blob)} bytes, before "
+                           f"{where}: the writer stopped as it started")
+        if header is not None and not ours:
+            raise LogError(
+                f"'{path}' is an MCAP file but not an autopilot run log: it has no "
+                f"'{METADATA_NAME}' metadata record (written by {header.library!r})")
+        if not ours:
+            raise LogError(f"run log '{path}' is damaged before its run metadata: "
+                           f"{scanned.problems[0] if damaged else 'no header record'}")
+        version = words[-1]
+    if version != LOG_FORMAT_VERSION and not scanned.metadata_damaged:
         raise LogError(
             f"run log '{path}' has log format version {version!r}; this reader reads "
             f"version {LOG_FORMAT_VERSION!r}"
         )
-    return version
+    return LOG_FORMAT_VERSION if scanned.metadata_damaged else version
+
+
+def _collect(path: Path, scanned: Scanned) -> tuple[_Collector, dict[str, Any]]:
+    """(the messages by channel, the attachments decoded); problems go to `scanned`."""
+    parts = _Collector()
+    for record in (*scanned.schemas.values(), *scanned.channels.values()):
+        parts.add(record)
+    orphans: dict[int, int] = {}
+    for m in scanned.messages:
+        if m.channel_id in parts.channels:
+            parts.add(m)
+        else:
+            orphans[m.channel_id] = orphans.get(m.channel_id, 0) + 1
+    for cid, n in orphans.items():
+        scanned.problems.append(f"{n} messages on channel {cid}, whose channel record is lost, "
+                                "are not read")
+    attachments: dict[str, Any] = {}
+    for a in scanned.attachments:
+        try:
+            attachments[a.name] = _decode_attachment(a)
+        except UnicodeDecodeError:
+            scanned.problems.append(f"attachment {a.name!r} is not UTF-8 text")
+    return parts, attachments
 
 
 def _topics_and_events(path: Path, parts: _Collector) -> tuple[dict[str, TopicData], list[LogEvent]]:
@@ -394,25 +371,46 @@ def _topics_and_events(path: Path, parts: _Collector) -> tuple[dict[str, TopicDa
     return topics, events
 
 
-def _check_statistics(path: Path, parts: _Collector, statistics: Statistics | None) -> None:
-    """A finished log's message counts agree with what its chunks hold."""
-    if statistics is not None:
-        for cid, count in statistics.channel_message_counts.items():
-            found = len(parts.data.get(cid, ()))
-            if found != count:
-                topic = parts.channels[cid].topic if cid in parts.channels else f"#{cid}"
-                raise LogError(
-                    f"run log '{path}' is corrupt: its statistics count {count} messages "
-                    f"on {topic!r} but its chunks hold {found}"
-                )
+def _check_statistics(parts: _Collector, scanned: Scanned) -> None:
+    """A finished log's message counts agree with what its chunks hold; else a problem."""
+    statistics = scanned.summary.statistics if scanned.summary is not None else None
+    if statistics is None or scanned.problems or scanned.truncated:
+        return
+    for cid, count in statistics.channel_message_counts.items():
+        found = len(parts.data.get(cid, ()))
+        if found != count:
+            topic = parts.channels[cid].topic if cid in parts.channels else f"#{cid}"
+            scanned.problems.append(f"its statistics count {count} messages on {topic!r} but "
+                                    f"its chunks hold {found}")
+            return
+
+
+def _frames_written(scanned: Scanned, frame_topic: str) -> int | None:
+    """The frame count the summary gives (what the writer wrote), or None without one."""
+    summary = scanned.summary
+    if summary is None or summary.statistics is None:
+        return None
+    cid = next((c.id for c in summary.channels.values() if c.topic == frame_topic), None)
+    return summary.statistics.channel_message_counts.get(cid) if cid is not None else None
+
+
+def _damage_text(problems: list[str]) -> str | None:
+    """The problems on one line: the first two, and how many more."""
+    if not problems:
+        return None
+    more = f"; and {len(problems) - 2} more" if len(problems) > 2 else ""
+    return "; ".join(problems[:2]) + more
 
 
 def read_run_log(path: str | Path, *, required_topics: Iterable[str] = ()) -> RunLog:
-    """Read a run log written by `autopilot.log.RunLogWriter`.
+    """Read a run log written by `autopilot.log.RunLogWriter`, whole, cut short or damaged.
 
     A file without its footer (the writer was killed) is read up to its last complete
     chunk and returned with ``truncated=True``; one killed before its first chunk gives
-    ``frames == 0`` with its metadata and attachments.
+    ``frames == 0`` with its metadata and attachments. A damaged file (`autopilot.logscan`)
+    gives what can be recovered, with ``damaged`` saying what is wrong: the metadata and the
+    attachments, which precede the chunks, and the frames up to the first one lost, also
+    none. What is returned is what was written, or ``damaged`` says otherwise.
 
     Parameters
     ----------
@@ -427,47 +425,59 @@ def read_run_log(path: str | Path, *, required_topics: Iterable[str] = ()) -> Ru
     Raises
     ------
     LogError
-        With one line: the file does not exist, is empty, is not MCAP, is corrupt, is an
-        MCAP file from another tool, has another log format version, or lacks a required
-        topic.
+        With one line: the file does not exist, is empty, is not MCAP, is an MCAP file from
+        another tool, has another log format version, is cut or damaged before anything of
+        the run (its run metadata), or lacks a required topic.
     """
     path = Path(path)
     if isinstance(required_topics, str):
         required_topics = [required_topics]
     blob = _read_blob(path)
-    parts, header, metadata, attachments, statistics, chunks, truncated, damaged = \
-        _scan(path, blob)
-    version = _check_run_metadata(path, blob, header, metadata, truncated=truncated,
-                                  damaged=damaged)
+    scanned = scan_log(blob)
+    version = _format_version(path, blob, scanned)
+    metadata = scanned.metadata
+    if metadata is None:
+        metadata = {}
+        scanned.problems.append("its run metadata is lost: scenario, seed and controller are "
+                                "unknown (the scenario text may be in the scenario.toml "
+                                "attachment)")
+    parts, attachments = _collect(path, scanned)
     topics, events = _topics_and_events(path, parts)
-    if not truncated:
-        _check_statistics(path, parts, statistics)
+    _check_statistics(parts, scanned)
 
     missing = [t for t in required_topics if t not in topics]
     if missing:
         raise LogError(
             f"run log '{path}' has no topic {missing[0]!r}; it has {list(topics)}"
+            + (f" ({_damage_text(scanned.problems)})" if scanned.problems else "")
         )
     frame_topic = metadata.get("frame_topic", next(iter(topics), ""))
+    if frame_topic not in topics and scanned.metadata_damaged and topics:
+        frame_topic = next(iter(topics))   # the writer's first topic is the frame topic
     times = [max(t) for t in parts.times.values() if t]
     rate_hz, clock = time_base(metadata.get("rate_hz"), topics.get(frame_topic))
-    if clock is not None:
-        damaged = clock if damaged is None else f"{damaged}; {clock}"
+    if clock is not None and scanned.metadata is not None:   # lost metadata is said already
+        scanned.problems.append(clock)
+    frames = len(topics[frame_topic]) if frame_topic in topics else 0
+    written = _frames_written(scanned, frame_topic)
     return RunLog(
         path=path,
         format_version=version,
-        library=header.library,
+        library=scanned.header.library if scanned.header is not None else "",
         frame_topic=frame_topic,
         topics=MappingProxyType(topics),
         metadata=MappingProxyType(metadata),
         attachments=MappingProxyType(attachments),
         events=tuple(events),
-        truncated=truncated,
-        frames=len(topics[frame_topic]) if frame_topic in topics else 0,
-        chunks=chunks,
+        truncated=scanned.truncated,
+        frames=frames,
+        chunks=scanned.chunks,
         last_t_s=max(times) / 1e9 if times else None,
         rate_hz=rate_hz,
-        damaged=damaged,
+        damaged=_damage_text(scanned.problems),
+        frames_written=written,
+        frames_lost=(scanned.truncated or scanned.chunks_lost > 0
+                     or (written is not None and written != frames)),
     )
 
 

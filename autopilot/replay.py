@@ -34,7 +34,7 @@ import numpy as np
 
 from autopilot import __version__
 from autopilot.errors import ConfigError, LogError
-from autopilot.log import EVENTS_TOPIC
+from autopilot.log import EVENTS_TOPIC, METADATA_CRC_KEY
 from autopilot.logread import RunLog, read_run_log
 from autopilot.metrics import (FlightWarning, FlownEnvelope, RunMetrics, format_flight_lines,
                                format_metrics_table)
@@ -155,14 +155,38 @@ def _meta(log: RunLog, key: str) -> str:
 
 
 def _frame_dt(log: RunLog) -> float:
-    text = _meta(log, "rate_hz")
+    text = log.metadata.get("rate_hz") if log.damaged else _meta(log, "rate_hz")
     # The reader's time base: the metadata rate checked against the frames' own log times
     # (autopilot.logread.time_base); a disagreement is in log.damaged, said by the caller.
     rate_hz = log.rate_hz
     if rate_hz is None or not (math.isfinite(rate_hz) and rate_hz > 0):
+        if log.damaged and log.frames < 2:
+            return math.nan   # no frames to take a rate from, and no metadata to read it in
         raise LogError(f"run log '{log.path}': rate_hz = {text!r}; expected a positive rate in Hz")
     # The same expression as JSBSimSession.dt_s, so that t_s is the run's to the bit.
     return 1.0 / rate_hz
+
+
+def _known(log: RunLog, key: str, kind: type) -> Any:
+    """A metadata value as `kind`; None where the metadata of a damaged log lost it."""
+    if log.damaged and key not in log.metadata:
+        return None
+    try:
+        return kind(_meta(log, key))
+    except ValueError as err:
+        if log.damaged:
+            return None
+        raise LogError(f"run log '{log.path}': {key} is not a number ({err})") from None
+
+
+def _limits(log: RunLog) -> tuple[dict | None, str | None]:
+    """(the logged command limits, or None with the reason where a damaged log lost them)."""
+    try:
+        return logged_command_limits(log), None
+    except LogError as err:
+        if not (log.damaged or log.truncated):
+            raise
+        return None, str(err)
 
 
 def _frame_rows(log: RunLog) -> int:
@@ -285,11 +309,11 @@ class ReplayResult:
     one seed gives one file); `terminated` comes from the ``/events`` topic.
     """
 
-    scenario: str
-    controller: str
-    estimator: str
-    aircraft: str
-    seed: int
+    scenario: str | None
+    controller: str | None
+    estimator: str | None
+    aircraft: str | None
+    seed: int | None
     frames: int
     sim_time_s: float
     terminated: str | None
@@ -298,7 +322,7 @@ class ReplayResult:
     truncated: bool
     chunks: int
     last_t_s: float | None
-    duration_s: float
+    duration_s: float | None
     wall_time_s: float
     data: dict = field(repr=False, default_factory=dict)
     run_log: RunLog | None = field(repr=False, default=None)
@@ -306,6 +330,18 @@ class ReplayResult:
     envelope: FlownEnvelope | None = None
     lateral_mode: str = "hold"
     damaged: str | None = None
+    frames_written: int | None = None
+    """The frames the writer wrote (from the log's summary), None when it has none."""
+
+    @property
+    def ended(self) -> str:
+        """How the logged run ended, as far as the log can say."""
+        if self.damaged and self.run_log is not None and self.run_log.frames_lost:
+            of = "" if self.frames_written is None else f" of {self.frames_written}"
+            return f"damaged: {self.frames}{of} frames read, the rest lost"
+        if self.truncated:
+            return "truncated"
+        return "terminated: " + self.terminated if self.terminated else "ran to the end"
 
     def as_dict(self) -> dict[str, Any]:
         return {"scenario": self.scenario, "controller": self.controller,
@@ -317,12 +353,14 @@ class ReplayResult:
                 "warnings": [w.to_dict() for w in self.warnings],
                 "lateral": self.lateral_mode,
                 "wall_time_s": self.wall_time_s, "truncated": self.truncated,
-                "chunks": self.chunks, "last_t_s": self.last_t_s, "damaged": self.damaged}
+                "chunks": self.chunks, "last_t_s": self.last_t_s, "damaged": self.damaged,
+                "frames_written": self.frames_written}
 
     def damage_note(self) -> str:
         """One line on what is damaged in the log and what was read."""
-        return (f"run log '{self.log}' is damaged: {self.damaged}; read: {self.frames} frames "
-                f"in {self.chunks} chunk{'s' if self.chunks != 1 else ''}"
+        of = f" of {self.frames_written}" if self.frames_written is not None else ""
+        return (f"run log '{self.log}' is damaged: {self.damaged}; read: {self.frames}{of} "
+                f"frames in {self.chunks} chunk{'s' if self.chunks != 1 else ''}"
                 + (f", up to t = {self.last_t_s:.3f} s" if self.last_t_s is not None else ""))
 
     def truncation_note(self) -> str:
@@ -364,39 +402,38 @@ def replay_log(path: str | os.PathLike) -> ReplayResult:
     log = read_run_log(path, required_topics=(FRAME_TOPIC,))
     data = frame_columns(log)
     terminated = log_termination(log)
-    limits = logged_command_limits(log)
-    try:
-        metrics = frame_metrics(data, commands=limits)
-    except (ConfigError, LogError):
-        if not log.truncated:
-            raise
-        metrics = None   # a record cut before it can be measured: say so, keep the rest
+    limits, _ = _limits(log)
+    metrics = None
+    if limits is not None:
+        try:
+            metrics = frame_metrics(data, commands=limits)
+        except (ConfigError, LogError):
+            if not (log.truncated or log.damaged):
+                raise
+            # A record cut (or damaged) before it can be measured: say so, keep the rest.
     # The whole aircraft (issue 9), from logs that have it: recomputed from the frames with the
     # run's own function and limits, so that replay and run agree to the bit.
     lateral_hold = "lateral.json" in log.attachments
     has_lateral = "phi_rad" in data
     warnings: tuple[FlightWarning, ...] = ()
     envelope = None
-    if has_lateral:
+    if has_lateral and limits is not None and len(data["t_s"]):
         warnings = frame_warnings(data, commands=limits,
                                   saturation_warn_s=logged_saturation_warn_s(log),
                                   lateral_hold=lateral_hold)
         envelope = frame_envelope(data)
-    try:
-        seed = int(_meta(log, "seed"))
-        duration_s = float(_meta(log, "duration_s"))
-    except ValueError as err:
-        raise LogError(f"run log '{log.path}': seed or duration_s is not a number ({err})") from None
     n = len(data["t_s"])
+    dt = _frame_dt(log)
     return ReplayResult(
-        scenario=_meta(log, "scenario_name"), controller=_meta(log, "controller"),
-        estimator=_meta(log, "estimator"), aircraft=_meta(log, "aircraft"), seed=seed,
-        frames=n, sim_time_s=n * _frame_dt(log), terminated=terminated, log=str(path),
+        scenario=_known(log, "scenario_name", str), controller=_known(log, "controller", str),
+        estimator=_known(log, "estimator", str), aircraft=_known(log, "aircraft", str),
+        seed=_known(log, "seed", int), frames=n, sim_time_s=n * dt if n else 0.0,
+        terminated=terminated, log=str(path),
         metrics=metrics, truncated=log.truncated, chunks=log.chunks, last_t_s=log.last_t_s,
-        duration_s=duration_s, wall_time_s=time.perf_counter() - wall0, data=data,
-        run_log=log, warnings=warnings, envelope=envelope,
+        duration_s=_known(log, "duration_s", float), wall_time_s=time.perf_counter() - wall0,
+        data=data, run_log=log, warnings=warnings, envelope=envelope,
         lateral_mode="hold" if lateral_hold else "free",
-        damaged=log.damaged,
+        damaged=log.damaged, frames_written=log.frames_written,
     )
 
 
@@ -487,7 +524,8 @@ def metadata_difference(logged: RunLog, resim: RunLog) -> FrameDifference | None
     """The first run metadata key (rate, duration, seed, scenario) where a log and its
     re-simulation differ, versions aside: a damaged ``rate_hz`` would otherwise rescale every
     time metric of a log whose messages re-simulate identically."""
-    skip = {"autopilot_version", "jsbsim_version", "mcap_version"}
+    # The metadata CRC covers the versions too, and logs from before it have none.
+    skip = {"autopilot_version", "jsbsim_version", "mcap_version", METADATA_CRC_KEY}
     for key in sorted(set(logged.metadata) | set(resim.metadata)):
         if key not in skip and logged.metadata.get(key) != resim.metadata.get(key):
             return FrameDifference(0, 0.0, "metadata", key, logged.metadata.get(key, "(absent)"),
@@ -515,7 +553,8 @@ def compare_logs(logged: RunLog, resim: RunLog) -> FrameDifference | None:
         The earliest frame that differs; within a frame, topics in channel order.
     """
     dt = _frame_dt(logged)
-    n_frames = logged.frames if logged.truncated else None
+    lost = logged.frames_lost    # cut short or damaged: compare the frames it holds
+    n_frames = logged.frames if lost else None
     stop = interrupted_frame(logged)
     if stop is not None:
         # Frames before the one the signal landed in are whole; that one may be half logged,
@@ -532,7 +571,7 @@ def compare_logs(logged: RunLog, resim: RunLog) -> FrameDifference | None:
         d = _first_topic_difference(topic, logged.topics[topic], resim.topics[topic], dt, n_frames)
         if d is not None:
             found.append((d.frame, order, d))
-    last = logged.last_t_s if logged.truncated else None
+    last = (logged.last_t_s if logged.last_t_s is not None else -1.0) if lost else None
 
     def kept(e) -> bool:
         return ((last is None or e.t_s <= last) and e.kind != "interrupted"
@@ -636,8 +675,12 @@ def resimulate(path: str | os.PathLike, *, log: RunLog | None = None) -> ResimRe
 
     if log is None:
         log = read_run_log(path, required_topics=(FRAME_TOPIC,))
+    if log.damaged and "scenario_doc" not in log.metadata:
+        raise LogError(f"run log '{log.path}' is damaged: its run metadata, which holds the "
+                       "scenario to fly again, is lost; expected a log with its metadata")
+    text = _meta(log, "scenario_doc")
     try:
-        doc = json.loads(_meta(log, "scenario_doc"))
+        doc = json.loads(text)
     except ValueError as err:
         raise LogError(f"run log '{log.path}': scenario_doc metadata is not JSON ({err})") from None
     s = scenario_from_dict(doc, source=log.metadata.get("scenario_source", str(path)),
@@ -668,15 +711,20 @@ def _warn(text: str) -> None:
     print(f"autopilot: warning: {one_line(text)}", file=sys.stderr)
 
 
+def _or(value: Any, unknown: str = "?") -> str:
+    """A metadata value as shown, or `unknown` where a damaged log lost it."""
+    return unknown if value is None else str(value)
+
+
 def _replay_one(a: argparse.Namespace) -> int:
     r = replay_log(a.log)
-    if r.damaged:
-        _warn(r.damage_note())
-    elif r.truncated:
-        _warn(r.truncation_note())
-    if r.metrics is None and r.frames > 2:
+    unmeasured = r.metrics is None and r.frames > 2
+    note = r.damage_note() if r.damaged else r.truncation_note() if r.truncated else None
+    if note is not None:   # one line for the log, also when it cannot be measured
+        _warn(note + ("; its frames cannot be measured (metrics null)" if unmeasured else ""))
+    elif unmeasured:
         _warn(f"run log '{r.log}': its {r.frames} frames cannot be measured (metrics null)")
-    title = f"{r.scenario} ({r.controller}, {r.aircraft})"
+    title = f"{_or(r.scenario)} ({_or(r.controller)}, {_or(r.aircraft)})"
     if a.plot:
         from autopilot.plot import plot_run
         plot_run(r.data, title=title, path=a.plot)
@@ -688,11 +736,10 @@ def _replay_one(a: argparse.Namespace) -> int:
         d["csv"] = a.csv
         print(json_text(d))
         return 0
-    print(f"{r.scenario}: {r.controller} on {r.aircraft}, estimator {r.estimator}, seed {r.seed}")
-    end = ("truncated" if r.truncated else
-           "terminated: " + r.terminated if r.terminated else "ran to the end")
+    print(f"{_or(r.scenario, '(scenario unknown)')}: {_or(r.controller)} on {_or(r.aircraft)}, "
+          f"estimator {_or(r.estimator)}, seed {_or(r.seed)}")
     print(f"  {r.frames} frames, {r.sim_time_s:.2f} s simulated (replayed from the log in "
-          f"{r.wall_time_s:.2f} s); {end}")
+          f"{r.wall_time_s:.2f} s); {r.ended}")
     print(f"  log: {r.log}")
     if a.csv:
         print(f"  csv: {a.csv}")
@@ -731,10 +778,8 @@ def _replay_compare(a: argparse.Namespace) -> int:
         print(json_text(out))
         return 0
     for lbl, r in zip(labels, runs):
-        end = ("truncated" if r.truncated else
-               "terminated: " + r.terminated if r.terminated else "ran to the end")
-        print(f"{lbl}: {r.scenario}, {r.controller} on {r.aircraft}, seed {r.seed}, "
-              f"{r.frames} frames ({r.sim_time_s:.2f} s), {end}; log {r.log}")
+        print(f"{lbl}: {_or(r.scenario)}, {_or(r.controller)} on {_or(r.aircraft)}, seed {_or(r.seed)}, "
+              f"{r.frames} frames ({r.sim_time_s:.2f} s), {r.ended}; log {r.log}")
     measured = {lbl: r.metrics for lbl, r in zip(labels, runs) if r.metrics is not None}
     if measured:
         print(format_metrics_table(measured))

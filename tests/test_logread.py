@@ -4,6 +4,7 @@ import io
 import os
 import signal
 import struct
+import zlib
 import subprocess
 import sys
 import time
@@ -292,15 +293,23 @@ def test_bad_logs_raise_one_clear_line(tmp_path):
     damaged = bytearray(blob)
     damaged[first.chunk_start_offset + first.chunk_length - 20] ^= 0xFF
     (tmp_path / "damaged.mcap").write_bytes(bytes(damaged))
-    with pytest.raises(LogError, match=r"is corrupt: chunk 1 cannot be read"):
-        read_run_log(tmp_path / "damaged.mcap")
+    # Issue 15: a damaged first chunk no longer refuses the log: the metadata and attachments
+    # before it are read, no frame is, and the log says so.
+    log = read_run_log(tmp_path / "damaged.mcap")
+    assert log.damaged.startswith(f"chunk 1 at byte {first.chunk_start_offset} does not read "
+                                  "(it fails its CRC): the frames end there")
+    assert log.frames == 0 and log.frames_written == 200 and log.frames_lost
+    whole = read_run_log(path)
+    assert dict(log.metadata) == dict(whole.metadata)
+    assert dict(log.attachments) == dict(whole.attachments)
 
 
-def test_statistics_that_disagree_with_the_chunks_are_corruption(tmp_path):
+def test_statistics_that_disagree_with_the_chunks_are_damage(tmp_path):
     path = tmp_path / "run.mcap"
     write(path, make_rows(50))
     blob = bytearray(path.read_bytes())
-    _, _, _, offsets_start, _ = struct.unpack_from("<BQQQI", blob, len(blob) - 8 - 29)
+    footer_at = len(blob) - 8 - 29
+    _, _, summary_start, offsets_start, _ = struct.unpack_from("<BQQQI", blob, footer_at)
     offsets = StreamReader(io.BytesIO(bytes(blob[offsets_start:])), skip_magic=True).records
     statistics_start = next(o.group_start for o in offsets
                             if isinstance(o, SummaryOffset) and o.group_opcode == 0x0B)
@@ -310,6 +319,13 @@ def test_statistics_that_disagree_with_the_chunks_are_corruption(tmp_path):
     assert count == 50
     struct.pack_into("<Q", blob, first_count, 51)
     path.write_bytes(bytes(blob))
-    with pytest.raises(LogError, match=r"is corrupt: its statistics count 51 messages on "
-                                       r"'/frame' but its chunks hold 50"):
-        read_run_log(path)
+    log = read_run_log(path)          # the summary's CRC no longer holds: it is not used
+    assert log.frames == 50 and log.frames_written is None
+    assert log.damaged.startswith("its summary fails its CRC (the summary is not used)")
+    # With the CRC made to agree, the count itself is the damage (a writer bug, not bit rot).
+    crc = zlib.crc32(bytes(blob[summary_start:footer_at + 1 + 8 + 8 + 8]))
+    struct.pack_into("<I", blob, footer_at + 1 + 8 + 8 + 8, crc)
+    path.write_bytes(bytes(blob))
+    log = read_run_log(path)
+    assert log.frames == 50
+    assert log.damaged.startswith("its statistics count 51 messages on '/frame' but its chunks hold 50")
