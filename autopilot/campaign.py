@@ -37,7 +37,7 @@ import numpy as np
 
 from autopilot.config import scenario_toml, Field, Table, check_table, fail, is_file, load_toml
 from autopilot.errors import ConfigError
-from autopilot.scenario import (Scenario, apply_overrides, check_altitude_references, load_scenario,
+from autopilot.scenario import (Scenario, apply_overrides, check_scenario_envelope, load_scenario,
                                 scenario_from_dict)
 
 __all__ = ["Axis", "Vary", "CampaignRun", "Campaign", "load_campaign", "campaign_from_dict",
@@ -304,19 +304,7 @@ def _check_envelope(s: Scenario, where: str, profiles: dict) -> None:
     The airspeed references need the trim's TAS/CAS ratio: they are checked when the run
     trims (autopilot.scenario.check_references_in_envelope).
     """
-    from autopilot.plant.trim import check_operating_point
-    from autopilot.profile import load_profile
-
-    key = (s.aircraft, json.dumps(s.gains, sort_keys=True, default=str))
-    try:
-        if key not in profiles:
-            profiles[key] = load_profile(s.aircraft, gains=s.gains or None)
-    except ConfigError as exc:
-        raise ConfigError(f"{where}: scenario.aircraft = {s.aircraft!r}: {exc}") from None
-    p = profiles[key]
-    check_operating_point(p, altitude_ft=s.altitude_ft, airspeed_kts=s.airspeed_kts,
-                          gamma_deg=s.gamma_deg, source=where, prefix="trim.")
-    check_altitude_references(s, p, source=where)
+    check_scenario_envelope(s, source=where, profiles=profiles)
 
 
 def _scenario(doc: dict, where: str, profiles: dict) -> Scenario:

@@ -82,8 +82,9 @@ def _cmd_campaign(a) -> int:
     from autopilot.campaign_exec import run_campaign    # only when a campaign flies, as before
     from autopilot.campaign_summary import format_summary
 
-    out = Path(a.out) if a.out else Path("runs") / Path(a.campaign).stem
-    check_folder("--out" if a.out else "--out (default)", out)
+    given = a.out is not None   # an empty --out is a mistake, not the default
+    out = check_folder("--out" if given else "--out (default)",
+                       a.out if given else Path("runs") / Path(a.campaign).stem)
 
     def _terminate(signum, frame):   # a batch system's SIGTERM stops like Ctrl-C
         raise KeyboardInterrupt

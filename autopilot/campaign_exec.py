@@ -39,6 +39,7 @@ from autopilot.campaign import OUTCOME_COLUMNS, RUN_COLUMNS, Campaign, CampaignR
 from autopilot.campaign_worker import METRIC_COLUMNS, RunOutcome, RunTask, fly
 from autopilot.errors import CampaignError
 from autopilot.interfaces import RunStatus
+from autopilot.outputs import folder_lock, write_output
 
 __all__ = ["CampaignReport", "Pool", "open_pool", "ResultsFile", "Progress", "run_campaign",
            "results_columns", "read_results", "RESULTS_FILE", "fly_runs"]
@@ -417,9 +418,7 @@ def _write_if_changed(path: Path, text: str) -> None:
             return
     except OSError:
         pass
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
+    write_output(None, path, text)   # whole or not at all, one writer at a time
 
 
 IDENTITY_FILE = "campaign.id"
@@ -546,9 +545,28 @@ def run_campaign(campaign: Campaign, *, out: str | Path, workers: int | None = N
     ------
     CampaignError
         ``out`` unusable or already used, the cluster unreachable or inconsistent.
+    ConfigError
+        Another campaign is writing into ``out`` (`autopilot.outputs.folder_lock`).
     """
-    wall0 = time.perf_counter()
     out = Path(out).resolve()
+    if out.exists() and not out.is_dir():
+        raise CampaignError(f"--out {out}: is a file, expected a folder for the campaign")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise CampaignError(f"--out {out}: cannot create the folder: {exc}") from None
+    # One campaign at a time in a folder: two would interleave their rows in results.csv.
+    with folder_lock("--out", out):
+        return _run_locked(campaign, out=out, workers=workers, scheduler=scheduler,
+                           resume=resume, retry_failed=retry_failed, log=log,
+                           progress=progress, progress_stream=progress_stream, cache=cache)
+
+
+def _run_locked(campaign: Campaign, *, out: Path, workers: int | None, scheduler: str | None,
+                resume: bool, retry_failed: bool, log: bool, progress: bool,
+                progress_stream: TextIO | None, cache: bool) -> CampaignReport:
+    """`run_campaign` in a folder it holds."""
+    wall0 = time.perf_counter()
     _check_identity(out, campaign)
     runs_dir = _prepare_dir(out)
     columns = results_columns(campaign)

@@ -25,7 +25,7 @@ import numpy as np
 from autopilot.campaign import Campaign
 from autopilot.campaign_worker import METRIC_COLUMNS, SIGNALS
 from autopilot.interfaces import RunStatus
-from autopilot.outputs import json_text
+from autopilot.outputs import json_text, write_output
 
 __all__ = ["summarize", "group_stats", "format_summary", "SUMMARY_METRICS", "BOX_PLOT",
            "map_plot_name"]
@@ -125,9 +125,7 @@ def summarize(campaign: Campaign, rows: Sequence[Mapping[str, str]], *, out: str
         name = map_plot_name(campaign.map_metric)
         if _map_plot(rows, campaign.map_metric, out / name):
             summary["plots"].append(name)
-        tmp = out / "summary.json.tmp"
-        tmp.write_text(json_text(summary, indent=1) + "\n", encoding="utf-8")
-        tmp.replace(out / "summary.json")
+        write_output(None, out / "summary.json", json_text(summary, indent=1) + "\n")
     return summary
 
 
@@ -221,7 +219,7 @@ def _box_plot(rows: Sequence[Mapping[str, str]], path: Path) -> bool:
         ax.set_ylabel(label)
         ax.grid(True, axis="y", alpha=0.3)
     fig.suptitle("settling time (2 %) and overshoot per controller, runs that flew to the end")
-    fig.savefig(path)
+    write_output(None, path, lambda f: fig.savefig(f, format="png"))
     return True
 
 
@@ -279,5 +277,5 @@ def _map_plot(rows: Sequence[Mapping[str, str]], metric: str, path: Path) -> boo
     if mesh is not None:
         fig.colorbar(mesh, ax=list(axes[:len(panels)]), label=f"median {metric}")
     fig.suptitle(f"median {metric} over the trim points (runs that flew to the end)")
-    fig.savefig(path)
+    write_output(None, path, lambda f: fig.savefig(f, format="png"))
     return True

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import math
@@ -17,7 +18,7 @@ from pathlib import Path
 
 from autopilot.campaign_cli import add_campaign_parser
 from autopilot.errors import AutopilotError, ConfigError, Terminated, interruption
-from autopilot.outputs import json_text, one_line
+from autopilot.outputs import OutputFile, json_text, one_line
 from autopilot.paper import add_paper_parser
 from autopilot.replay import add_replay_parser
 
@@ -41,8 +42,15 @@ def _finite_float(text: str) -> float:
 
 def _bench_seconds(text: str) -> float:
     v = _finite_float(text)
-    if v < 0.1:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected at least 0.1 simulated seconds")
+    if not 0.1 <= v <= 3600.0:   # the longest flight a scenario may ask for (duration_s)
+        raise argparse.ArgumentTypeError(f"{text!r}: expected 0.1 to 3600 simulated seconds")
+    return v
+
+
+def _positive_float(text: str) -> float:
+    v = _finite_float(text)
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a number > 0")
     return v
 
 
@@ -181,14 +189,19 @@ def _check_run_outputs(a, s) -> str:
 def _cmd_run(a) -> int:
     from autopilot.loop import run_scenario
     from autopilot.metrics import format_flight_lines, format_metrics_table
-    from autopilot.scenario import load_scenario
+    from autopilot.scenario import check_scenario_envelope, load_scenario
 
     s = load_scenario(a.scenario, gains=a.gains)
+    check_scenario_envelope(s)      # the aircraft and trim point, named by file and key
     out = _check_run_outputs(a, s)
-    r = run_scenario(s, controller=a.controller, estimator=a.estimator, log_path=out)
-    if a.plot:
-        from autopilot.plot import plot_run
-        plot_run(r.data, title=f"{r.scenario} ({r.controller}, {r.aircraft})", path=a.plot)
+    with contextlib.ExitStack() as held:
+        # The plot is reserved before the flight: a second run onto the same --plot is
+        # refused now, not after both have flown (the log has its own lock, autopilot.log).
+        plot = held.enter_context(OutputFile("--plot", a.plot)) if a.plot else None
+        r = run_scenario(s, controller=a.controller, estimator=a.estimator, log_path=out)
+        if plot is not None:
+            from autopilot.plot import plot_run
+            plot_run(r.data, title=f"{r.scenario} ({r.controller}, {r.aircraft})", path=plot)
     if a.json:
         d = r.as_dict()
         d["plot"] = a.plot
@@ -232,7 +245,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="calibrated airspeed, knots (default: the profile's design_point, 100 KCAS)")
     d.add_argument("--controller", default="fpid-lqr",
                    choices=("fpid-lqr", "pid-lqr", "fpid", "pid", "jsbsim-ap"))
-    d.add_argument("--elevator-lag-rad-s", type=_finite_float, default=None,
+    d.add_argument("--elevator-lag-rad-s", type=_positive_float, default=None,
                    help="add a first-order elevator actuator a/(s+a) (the c172x's is 60 rad/s); default none")
     d.add_argument("--gains", metavar="FILE",
                    help="a gains overlay (autopilot tune's tuned-<controller>.toml) on the profile")

@@ -1,28 +1,44 @@
-"""Output paths checked before any work starts: never onto an input, a non-file, or nowhere.
+"""Output files: checked before any work starts, reserved, and written whole or not at all.
 
 `run`, `replay` and `campaign` call `check_outputs` with every path they will write and every
 path they read, before a flight (or a replay) begins, so that a bad ``--out``, ``--plot`` or
 ``--csv`` costs one line and exit 2 instead of a finished flight thrown away, an input
 overwritten, or a symlink, FIFO or device replaced by a file.
+
+Every file the command line writes (plots, CSV, JSON, TOML, Markdown; not the run log, which
+is streamed in place under its own lock so that a killed run leaves a readable log) goes
+through `OutputFile`: the file is written beside itself as a hidden ``.NAME.autopilot-part``
+held under an exclusive lock, then renamed over NAME, so that a reader sees the old file or
+the new one and never half of one, and a second writer of NAME is refused with one line while
+the first holds it. The commands that write into a folder (a campaign's, a tune's, the
+paper's DIR) hold `folder_lock` on it for as long as they run. A path the user names as an
+output (or the command's documented default) is replaced; nothing else is written over.
 """
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import fcntl
+import io
 import json
 import math
 import os
 import stat
 import tempfile
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 
 from autopilot.errors import ConfigError
 
-__all__ = ["check_output", "check_outputs", "check_folder", "finite_json", "json_text", "one_line"]
+__all__ = ["check_output", "check_outputs", "check_folder", "finite_json", "json_text", "one_line",
+           "OutputFile", "write_output", "text_writer", "folder_lock", "PART_SUFFIX"]
+
+PART_SUFFIX = ".autopilot-part"
+"""The hidden file ``.NAME.autopilot-part`` is NAME being written (under a lock)."""
 
 
 def _same(a: Path, b: Path) -> bool:
@@ -45,9 +61,10 @@ def _writable_folder(what: str, path: Path, folder: Path, *, create: bool = True
         probe = probe.parent
     if probe.exists() and not probe.is_dir():
         raise ConfigError(f"{what} = {str(path)!r}: {str(probe)!r} is a file, expected a folder")
-    if not create and not folder.is_dir():   # the words of write_csv's and the plot's own check
-        raise ConfigError(f"{what} = {str(path)!r}: {noun or 'output'} path {str(path)!r}: "
-                          f"folder {str(folder)!r} does not exist")
+    if not create and not folder.is_dir():
+        raise ConfigError(f"{what} = {str(path)!r}: folder {str(folder)!r} does not exist; "
+                          f"expected an existing folder (a {noun or 'output'} file's folder is "
+                          "not made)")
     # A missing folder is not made here (a run refused later would leave it behind): the
     # nearest existing one is probed instead, where the writer's mkdir will start.
     where = folder if folder.is_dir() else probe
@@ -82,17 +99,17 @@ def _not_locked(what: str, p: Path) -> None:
 
 def check_folder(what: str, path: str | os.PathLike) -> Path:
     """An output folder (a campaign's DIR): a folder, or creatable, and writable."""
-    p = Path(_text(what, path))
+    p = Path(_text(what, path, "folder"))
     if p.exists() and not p.is_dir():
         raise ConfigError(f"{what} = {str(p)!r}: is a file, expected a folder")
     _writable_folder(what, p, p)
     return p
 
 
-def _text(what: str, path: str | os.PathLike) -> str:
+def _text(what: str, path: str | os.PathLike, noun: str = "file") -> str:
     text = os.fspath(path)
     if not text:
-        raise ConfigError(f"{what} = '': expected a file path")
+        raise ConfigError(f"{what} = '': expected a {noun} path")
     if "\x00" in text:
         raise ConfigError(f"{what} = {text!r}: a path cannot hold a NUL byte")
     return text
@@ -205,3 +222,229 @@ def json_text(value: Any, **kwargs: Any) -> str:
 def one_line(text: str) -> str:
     """`text` on one line: line breaks (from a file name, a key or a value) shown escaped."""
     return text.replace("\r", "\\r").replace("\n", "\\n")
+
+
+def _named(what: str | None, path: Path) -> str:
+    """How a message names an output: the option and its value, or the file alone."""
+    return f"{what} = {str(path)!r}" if what else repr(str(path))
+
+
+def _busy(what: str | None, path: Path) -> ConfigError:
+    return ConfigError(f"{_named(what, path)}: another autopilot process is writing it; "
+                       "expected a file no other run is using")
+
+
+def _lock(fd: int) -> bool:
+    """Take the exclusive lock without waiting; False when another process holds it. Where
+    the file system has no locks (some network mounts), the file is written unlocked."""
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return False
+    except OSError as err:
+        if err.errno not in (errno.ENOLCK, errno.EOPNOTSUPP, errno.EINVAL):
+            raise
+    return True
+
+
+def _part_name(name: str) -> str:
+    """``.NAME.autopilot-part``; for a name near the 255-byte limit, a digest of it instead
+    (the same for every writer of NAME, so that they still meet on one lock)."""
+    part = f".{name}{PART_SUFFIX}"
+    if len(os.fsencode(part)) <= 255:
+        return part
+    import hashlib
+
+    return f".{hashlib.sha256(os.fsencode(name)).hexdigest()[:32]}{PART_SUFFIX}"
+
+
+class OutputFile:
+    """One output file, reserved now and written whole later, or not at all.
+
+    Reserving makes the folder if need be (removed again by `discard` if it was made for
+    nothing), and creates and locks the hidden part file beside `path`: while this object
+    holds it, another `OutputFile` of the same path, in any process, is refused with one line.
+    `commit` fills the part, flushes it to disk and renames it over `path` (``os.replace``),
+    checking once more that `path` is not a link, folder, FIFO or device.
+
+    Parameters
+    ----------
+    what : str or None
+        The option as the user typed it (``"--plot"``), for the messages; None for a file
+        inside an output folder, named by its path alone.
+    path : path
+        The file to write.
+
+    Raises
+    ------
+    ConfigError
+        Another process is writing `path`, or its folder cannot be made or written in.
+
+    Examples
+    --------
+    >>> with OutputFile("--plot", "runs/a.png") as out:    # reserved before the flight
+    ...     fly()
+    ...     out.commit(lambda f: fig.savefig(f, format="png"))
+    """
+
+    def __init__(self, what: str | None, path: str | os.PathLike) -> None:
+        self.what = what
+        self.path = Path(_text(what or "output", path))
+        self.part = self.path.with_name(_part_name(self.path.name))
+        self._made = self._make_folder()
+        try:
+            self._fd: int | None = self._reserve()
+        except BaseException:
+            self._remove_made()
+            raise
+
+    def _make_folder(self) -> list[Path]:
+        made = []
+        folder = self.path.parent
+        while not folder.exists() and folder != folder.parent:
+            made.append(folder)
+            folder = folder.parent
+        if not folder.is_dir():
+            raise ConfigError(f"{_named(self.what, self.path)}: cannot make folder "
+                              f"{str(self.path.parent)!r}: {str(folder)!r} is a file, expected "
+                              "a folder")
+        for f in reversed(made):
+            try:
+                f.mkdir()
+            except FileExistsError:
+                pass
+            except OSError as err:
+                raise ConfigError(f"{_named(self.what, self.path)}: cannot make folder "
+                                  f"{str(f)!r}: {err.strerror or err}") from None
+        return made
+
+    def _reserve(self) -> int:
+        flags = os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC
+        for _ in range(100):
+            try:
+                fd = os.open(self.part, flags, 0o666)   # the umask applies, as for open()
+            except OSError as err:
+                raise ConfigError(f"{_named(self.what, self.path)}: cannot write in folder "
+                                  f"{str(self.path.parent)!r}: {err.strerror or err}") from None
+            st = os.fstat(fd)
+            if not stat.S_ISREG(st.st_mode):
+                os.close(fd)
+                raise ConfigError(f"{_named(self.what, self.path)}: {str(self.part)!r} is not "
+                                  "a regular file; expected nothing or a file there")
+            if not _lock(fd):
+                os.close(fd)
+                raise _busy(self.what, self.path)
+            # The holder before us may have renamed this very file onto `path` and let go:
+            # then the part name is free again, or another's; start over on what it names now.
+            try:
+                now = os.stat(self.part, follow_symlinks=False)
+            except FileNotFoundError:
+                now = None
+            if now is not None and (now.st_ino, now.st_dev) == (st.st_ino, st.st_dev):
+                os.ftruncate(fd, 0)   # a part a killed writer left behind is taken over
+                return fd
+            os.close(fd)
+        raise _busy(self.what, self.path)
+
+    def commit(self, fill: Callable[[IO[bytes]], Any]) -> Path:
+        """Write the file with ``fill(binary_file)``, then put it in place of `path`."""
+        if self._fd is None:
+            raise ConfigError(f"{_named(self.what, self.path)}: already written or discarded")
+        try:
+            with os.fdopen(os.dup(self._fd), "wb") as f:
+                fill(f)
+                f.flush()
+                os.fsync(f.fileno())
+            self._check_target()
+            os.replace(self.part, self.path)
+        except OSError as err:   # a full disk, a folder gone read-only: one line, nothing half
+            self.discard()
+            raise ConfigError(f"{_named(self.what, self.path)}: cannot be written: "
+                              f"{err.strerror or err}") from None
+        except BaseException:
+            self.discard()
+            raise
+        os.close(self._fd)
+        self._fd = None
+        return self.path
+
+    def write(self, data: bytes | str) -> Path:
+        """`commit` of `data` (str as UTF-8)."""
+        raw = data.encode("utf-8") if isinstance(data, str) else data
+        return self.commit(lambda f: f.write(raw))
+
+    def _check_target(self) -> None:
+        try:
+            st = os.lstat(self.path)
+        except FileNotFoundError:
+            return
+        if stat.S_ISLNK(st.st_mode):
+            raise ConfigError(f"{_named(self.what, self.path)}: is a symbolic link; expected a "
+                              "regular file or a new name (a link is never replaced)")
+        if not stat.S_ISREG(st.st_mode):
+            raise ConfigError(f"{_named(self.what, self.path)}: is not a regular file (a "
+                              "folder, FIFO, socket or device); expected a file name")
+
+    def discard(self) -> None:
+        """Give up: remove the part file and any folder made for it. Calling it again, or
+        after `commit`, does nothing."""
+        if self._fd is None:
+            return
+        with contextlib.suppress(OSError):
+            os.unlink(self.part)
+        os.close(self._fd)
+        self._fd = None
+        self._remove_made()
+
+    def _remove_made(self) -> None:
+        for f in self._made:       # innermost first; only if still empty
+            with contextlib.suppress(OSError):
+                f.rmdir()
+        self._made = []
+
+    def __enter__(self) -> OutputFile:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.discard()
+
+
+def write_output(what: str | None, path: str | os.PathLike,
+                 data: bytes | str | Callable[[IO[bytes]], Any]) -> Path:
+    """Reserve and write one output file at once (`OutputFile`): bytes, str (UTF-8) or a
+    function that writes into the binary file it is given."""
+    with OutputFile(what, path) as out:
+        return out.commit(data) if callable(data) else out.write(data)
+
+
+def text_writer(fill: Callable[[IO[str]], Any]) -> Callable[[IO[bytes]], Any]:
+    """`fill(text_file)` (UTF-8, newlines as written) as a `commit` function."""
+    def run(f: IO[bytes]) -> None:
+        text = io.TextIOWrapper(f, encoding="utf-8", newline="")
+        fill(text)
+        text.flush()
+        text.detach()
+    return run
+
+
+@contextlib.contextmanager
+def folder_lock(what: str, folder: str | os.PathLike) -> Iterator[Path]:
+    """Hold an exclusive lock on an output folder while a command writes into it.
+
+    The folder itself is locked (no lock file is left in it). A second campaign, tune or
+    paper run into the same folder is refused with one line instead of interleaving its rows
+    and files with the first's.
+    """
+    p = Path(folder)
+    try:
+        fd = os.open(p, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
+    except OSError as err:
+        raise ConfigError(f"{what} = {str(p)!r}: cannot be opened as a folder: "
+                          f"{err.strerror or err}") from None
+    try:
+        if not _lock(fd):
+            raise ConfigError(f"{what} = {str(p)!r}: another autopilot command is writing into "
+                              "this folder; expected a folder no other command is using")
+        yield p
+    finally:
+        os.close(fd)

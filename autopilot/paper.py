@@ -17,18 +17,20 @@ formatted from the same floats ``autopilot run --json`` prints.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import csv
 import io
 import math
 import multiprocessing
 import os
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from autopilot.outputs import write_output
 
 __all__ = ["Job", "jobs", "fly_job", "build_paper", "add_paper_parser", "CONTROLLERS",
            "SCENARIO_DIR", "TIMING_PREFIX"]
@@ -505,9 +507,8 @@ def _save(fig, path: Path) -> None:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     FigureCanvasAgg(fig)
     fig.tight_layout()
-    tmp = path.with_name("." + path.name + ".tmp")
-    fig.savefig(tmp, format="png", dpi=_DPI, metadata={"Software": None})
-    os.replace(tmp, path)
+    write_output(None, path, lambda f: fig.savefig(f, format="png", dpi=_DPI,
+                                                  metadata={"Software": None}))
 
 
 _STYLE = {"fpid-lqr": ("C0", "-"), "pid-lqr": ("C1", "--"), "fpid": ("C3", "-"), "pid": ("C4", ":"),
@@ -709,21 +710,28 @@ def report_md(runs: Runs, cl: list[Claim], figs: list[tuple[str, str]], versions
 
 
 def _write(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix="." + path.name)
-    umask = os.umask(0)
-    os.umask(umask)
-    os.fchmod(fd, 0o666 & ~umask)        # as open() would make it, not mkstemp's 0600
-    with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
-        f.write(text)
-    os.replace(tmp, path)
+    write_output(None, path, text)   # whole or not at all, one writer at a time
 
 
 def build_paper(out: str | os.PathLike = "runs/paper", *, workers: int | None = None,
                 reduced: bool = False, progress=None) -> dict:
     """Fly section 5 and write DIR; return ``{"out", "runs", "wall_s", "claims"}``."""
-    from autopilot.outputs import check_folder
+    from autopilot.outputs import check_folder, folder_lock
 
     out = check_folder("--out", out)
+    made = not out.exists()
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        with folder_lock("--out", out):   # one paper build at a time in a folder
+            return _build_in(out, workers=workers, reduced=reduced, progress=progress)
+    except BaseException:
+        if made:                          # a build that wrote nothing leaves no folder
+            with contextlib.suppress(OSError):
+                out.rmdir()
+        raise
+
+
+def _build_in(out: Path, *, workers: int | None, reduced: bool, progress) -> dict:
     todo = jobs(reduced)
     workers = workers or os.cpu_count() or 1
     t0 = time.perf_counter()
@@ -737,7 +745,6 @@ def build_paper(out: str | os.PathLike = "runs/paper", *, workers: int | None = 
                 progress(job, res[0])
         versions = vfut.result()
     wall_fly = time.perf_counter() - t0
-    out.mkdir(parents=True, exist_ok=True)
     cl = claims(runs)
     figs = figures(runs, out)
     wall = time.perf_counter() - t0

@@ -20,6 +20,7 @@ from matplotlib.figure import Figure
 from numpy.typing import ArrayLike, NDArray
 
 from autopilot.errors import ConfigError, LogError
+from autopilot.outputs import OutputFile
 
 __all__ = [
     "REQUIRED_FIELDS",
@@ -297,17 +298,16 @@ def compare_figure(
     return fig
 
 
-def _save(fig: Figure, path: str | os.PathLike) -> Path:
-    p = Path(path)
+def _save(fig: Figure, path: str | os.PathLike | OutputFile) -> Path:
+    """The PNG written whole through `OutputFile` (reserved here unless the caller did)."""
+    out = path if isinstance(path, OutputFile) else None
+    p = out.path if out is not None else Path(path)
     if p.suffix.lower() != ".png":
+        if out is not None:
+            out.discard()
         raise ConfigError(f"plot path {str(p)!r} must end in .png")
-    try:
-        p.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise ConfigError(f"plot path {str(p)!r}: cannot make folder {str(p.parent)!r}: "
-                          f"{err.strerror or err}") from None
-    fig.savefig(p, format="png")
-    return p
+    with (out or OutputFile("plot path", p)) as target:
+        return target.commit(lambda f: fig.savefig(f, format="png"))
 
 
 def plot_run(

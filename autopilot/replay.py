@@ -16,6 +16,7 @@ that is 96 frames (0.8 s at 120 Hz); with the estimator's ``/measurement`` (4 do
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -38,7 +39,7 @@ from autopilot.log import EVENTS_TOPIC, METADATA_CRC_KEY
 from autopilot.logread import RunLog, read_run_log
 from autopilot.metrics import (FlightWarning, FlownEnvelope, RunMetrics, format_flight_lines,
                                format_metrics_table)
-from autopilot.outputs import json_text, one_line
+from autopilot.outputs import OutputFile, json_text, one_line, text_writer
 from autopilot.run_metrics import command_limits, frame_envelope, frame_metrics, frame_warnings
 
 __all__ = [
@@ -258,7 +259,7 @@ def csv_names(columns: Sequence[str]) -> dict[str, str]:
     return out
 
 
-def write_csv(path: str | os.PathLike, data: Mapping[str, np.ndarray]) -> Path:
+def write_csv(path: str | os.PathLike | OutputFile, data: Mapping[str, np.ndarray]) -> Path:
     """Write frame columns as CSV, one row a frame, atomically (a temporary file, renamed).
 
     Floats are written with ``repr``, which reads back to the same double; an empty cell
@@ -275,27 +276,23 @@ def write_csv(path: str | os.PathLike, data: Mapping[str, np.ndarray]) -> Path:
     -------
     pathlib.Path
     """
-    p = Path(path)
-    if not p.parent.is_dir():
+    out = path if isinstance(path, OutputFile) else None
+    p = out.path if out is not None else Path(path)
+    if out is None and not p.parent.is_dir():
         raise ConfigError(f"csv path {str(p)!r}: folder {str(p.parent)!r} does not exist")
     if p.is_dir():
+        if out is not None:
+            out.discard()
         raise ConfigError(f"csv path {str(p)!r} is a folder; expected a file name")
     names = csv_names(list(data))
     cols = [np.asarray(a, dtype=float).tolist() for a in data.values()]
-    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
-            f.write(",".join(names[k] for k in data) + "\n")
-            f.writelines(
-                ",".join("" if v != v else repr(v) for v in row) + "\n" for row in zip(*cols)
-            )
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, p)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return p
+
+    def fill(f) -> None:
+        f.write(",".join(names[k] for k in data) + "\n")
+        f.writelines(",".join("" if v != v else repr(v) for v in row) + "\n" for row in zip(*cols))
+
+    with (out or OutputFile("csv path", p)) as target:
+        return target.commit(text_writer(fill))
 
 
 # --------------------------------------------------------------------------- replay
@@ -716,7 +713,7 @@ def _or(value: Any, unknown: str = "?") -> str:
     return unknown if value is None else str(value)
 
 
-def _replay_one(a: argparse.Namespace) -> int:
+def _replay_one(a: argparse.Namespace, plot: OutputFile | None, csv: OutputFile | None) -> int:
     r = replay_log(a.log)
     unmeasured = r.metrics is None and r.frames > 2
     note = r.damage_note() if r.damaged else r.truncation_note() if r.truncated else None
@@ -725,11 +722,11 @@ def _replay_one(a: argparse.Namespace) -> int:
     elif unmeasured:
         _warn(f"run log '{r.log}': its {r.frames} frames cannot be measured (metrics null)")
     title = f"{_or(r.scenario)} ({_or(r.controller)}, {_or(r.aircraft)})"
-    if a.plot:
+    if plot is not None:
         from autopilot.plot import plot_run
-        plot_run(r.data, title=title, path=a.plot)
-    if a.csv:
-        write_csv(a.csv, r.data)
+        plot_run(r.data, title=title, path=plot)
+    if csv is not None:
+        write_csv(csv, r.data)
     if a.json:
         d = r.as_dict()
         d["plot"] = a.plot
@@ -759,7 +756,7 @@ def _labels(runs: Sequence[ReplayResult]) -> list[str]:
     return labels
 
 
-def _replay_compare(a: argparse.Namespace) -> int:
+def _replay_compare(a: argparse.Namespace, plot: OutputFile | None) -> int:
     runs = [replay_log(p) for p in a.compare]
     for r in runs:
         if r.damaged:
@@ -767,10 +764,10 @@ def _replay_compare(a: argparse.Namespace) -> int:
         elif r.truncated:
             _warn(r.truncation_note())
     labels = _labels(runs)
-    if a.plot:
+    if plot is not None:
         from autopilot.plot import plot_compare
-        scen = " / ".join(dict.fromkeys(r.scenario for r in runs))
-        plot_compare([r.data for r in runs], labels=labels, path=a.plot,
+        scen = " / ".join(dict.fromkeys(_or(r.scenario) for r in runs))
+        plot_compare([r.data for r in runs], labels=labels, path=plot,
                      title=f"{scen}: {' vs '.join(labels)}")
     if a.json:
         out = {"labels": labels, "runs": [{"label": lbl, **r.as_dict()} for lbl, r in zip(labels, runs)],
@@ -822,14 +819,16 @@ def _cmd_replay(a: argparse.Namespace) -> int:
             raise ConfigError("replay: give one log, or two after --compare, not both")
         if a.resim or a.csv:
             raise ConfigError("replay --compare: --resim and --csv take one log, not two")
-        return _replay_compare(a)
-    if a.log is None:
+    elif a.log is None:
         raise ConfigError("replay: expected a run log (RUN.mcap) or --compare A.mcap B.mcap")
-    if a.resim:
+    elif a.resim:
         if a.plot or a.csv:
             raise ConfigError("replay --resim: checks the log only; run --plot/--csv without it")
         return _replay_resim(a)
-    return _replay_one(a)
+    with contextlib.ExitStack() as held:   # reserved before the log is read (OutputFile)
+        plot = held.enter_context(OutputFile("--plot", a.plot)) if a.plot else None
+        csv = held.enter_context(OutputFile("--csv", a.csv)) if a.csv else None
+        return _replay_compare(a, plot) if a.compare else _replay_one(a, plot, csv)
 
 
 def add_replay_parser(sub: Any) -> argparse.ArgumentParser:

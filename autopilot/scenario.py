@@ -10,6 +10,7 @@ initial conditions. See scenarios/paper/*.toml.
 from __future__ import annotations
 
 import copy
+import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,6 +21,7 @@ from autopilot.errors import ConfigError
 
 __all__ = ["SHAPINGS", "Scenario", "Reference", "Override", "Disturbance", "load_scenario", "scenario_from_dict",
            "CONTROLLERS", "ESTIMATORS", "apply_overrides", "check_altitude_references",
+           "check_scenario_envelope",
            "check_references_in_envelope", "resolve_gains"]
 
 CONTROLLERS = ("fpid-lqr", "pid-lqr", "fpid", "pid", "jsbsim-ap", "tecs", "cascade-pid")
@@ -359,6 +361,8 @@ def scenario_from_dict(doc: Mapping[str, Any], *, source: str, text: str = "") -
                 for i, o in enumerate(d["override"]))
     dists = tuple(Disturbance(**check_table(source, o, _DISTURBANCE, f"disturbance[{i}]."))
                   for i, o in enumerate(d["disturbance"]))
+    if not sc["name"].strip():
+        raise ConfigError(f"{source}: scenario.name = {sc['name']!r}: expected a non-empty name")
     for i, r in enumerate(refs):
         if r.t_s >= sc["duration_s"]:
             raise ConfigError(f"{source}: reference[{i}].t_s = {r.t_s!r}: expected a time before "
@@ -399,6 +403,34 @@ def scenario_from_dict(doc: Mapping[str, Any], *, source: str, text: str = "") -
         engage=dict(d.get("engage", {})),
         gains=copy.deepcopy(d.get("gains", {})),
     )
+
+
+def check_scenario_envelope(s: Scenario, *, source: str | None = None,
+                            profiles: dict | None = None):
+    """The scenario's aircraft profile, once its trim point and altitude references are known
+    to lie in the declared envelope; every error names the file and the key (``trim.``).
+
+    `profiles` caches the loaded profiles by (aircraft, gains), for a campaign's many runs.
+    """
+    from autopilot.config import is_file
+    from autopilot.plant.trim import check_operating_point
+    from autopilot.profile import load_profile, profile_path
+
+    where = s.source if source is None else source
+    profiles = {} if profiles is None else profiles
+    key = (s.aircraft, json.dumps(s.gains, sort_keys=True, default=str))
+    if key not in profiles:
+        if not is_file(profile_path(s.aircraft)):   # a name or path that is no profile
+            try:
+                load_profile(s.aircraft)
+            except ConfigError as exc:
+                raise ConfigError(f"{where}: scenario.aircraft = {s.aircraft!r}: {exc}") from None
+        profiles[key] = load_profile(s.aircraft, gains=s.gains or None)   # names the profile
+    p = profiles[key]
+    check_operating_point(p, altitude_ft=s.altitude_ft, airspeed_kts=s.airspeed_kts,
+                          gamma_deg=s.gamma_deg, source=where, prefix="trim.")
+    check_altitude_references(s, p, source=where)
+    return p
 
 
 def check_altitude_references(s: Scenario, profile, *, source: str | None = None) -> None:

@@ -53,7 +53,6 @@ import argparse
 import copy
 import json
 import math
-import os
 import signal
 import sys
 import time
@@ -66,6 +65,7 @@ import numpy as np
 from autopilot.campaign import Campaign, CampaignRun, load_campaign, run_id, scenario_toml
 from autopilot.config import fail
 from autopilot.errors import AutopilotError, ConfigError
+from autopilot.outputs import check_folder, folder_lock, write_output
 from autopilot.profile import AircraftProfile, flatten_keys, load_profile
 from autopilot.scenario import CONTROLLERS, apply_overrides, scenario_from_dict
 
@@ -435,83 +435,86 @@ def tune(campaign_path: str | Path, *, controller: str, budget: int = 200, seed:
     out = Path(out).resolve()
     evals_dir = out / f"tune-{controller}-evaluations"
     evals_dir.mkdir(parents=True, exist_ok=True)
-    for old in evals_dir.glob("*.csv"):
-        old.unlink()
-    bar = _progress_class()(spent + 1, len(runs), enabled=progress, stream=progress_stream)
-    interrupted = False
-    before = None
-    hold_before = hold_after = None
-    ev = None
+    # One tune of a controller at a time in a folder: the second would delete and
+    # interleave the first's evaluations and overwrite its overlay mid-write.
+    with folder_lock("--out", evals_dir):
+        for old in evals_dir.glob("*.csv"):
+            old.unlink()
+        bar = _progress_class()(spent + 1, len(runs), enabled=progress, stream=progress_stream)
+        interrupted = False
+        before = None
+        hold_before = hold_after = None
+        ev = None
 
-    def _terminate(signum, frame):
-        raise KeyboardInterrupt
+        def _terminate(signum, frame):
+            raise KeyboardInterrupt
 
-    old_handler = None
-    try:
-        old_handler = signal.signal(signal.SIGTERM, _terminate)
-    except ValueError:      # not the main thread
-        pass
-    try:
-        with open_pool(workers=workers, scheduler=scheduler) as pool:
-            ev = _Evaluator(train=camp, runs=runs, controller=controller, params=params,
-                            pool=pool, folder=evals_dir, bar=bar)
-            bar.update(done=0, failed=0, force=True)
-            # The shipped profile (no overlay), once, for the "before" figure.
-            before = ev.fly([None], label="shipped")[0]
-            bar.shipped = before["cost"]
-            if S < 5:
-                ev.batch(list(init))
-            else:
-                differential_evolution(
-                    lambda x: math.nan, list(zip(lo, hi)), strategy="best1bin", maxiter=gens,
-                    popsize=1, init=init, tol=0.0, atol=0.0, mutation=(0.5, 1.0),
-                    recombination=0.7, rng=rng, polish=False, updating="deferred",
-                    workers=lambda func, xs: ev.batch(list(xs)))
+        old_handler = None
+        try:
+            old_handler = signal.signal(signal.SIGTERM, _terminate)
+        except ValueError:      # not the main thread
+            pass
+        try:
+            with open_pool(workers=workers, scheduler=scheduler) as pool:
+                ev = _Evaluator(train=camp, runs=runs, controller=controller, params=params,
+                                pool=pool, folder=evals_dir, bar=bar)
+                bar.update(done=0, failed=0, force=True)
+                # The shipped profile (no overlay), once, for the "before" figure.
+                before = ev.fly([None], label="shipped")[0]
+                bar.shipped = before["cost"]
+                if S < 5:
+                    ev.batch(list(init))
+                else:
+                    differential_evolution(
+                        lambda x: math.nan, list(zip(lo, hi)), strategy="best1bin", maxiter=gens,
+                        popsize=1, init=init, tol=0.0, atol=0.0, mutation=(0.5, 1.0),
+                        recombination=0.7, rng=rng, polish=False, updating="deferred",
+                        workers=lambda func, xs: ev.batch(list(xs)))
+                bar.close()
+                best = ev.best()
+                if hold_runs is not None and best is not None:
+                    hev = _Evaluator(train=hold, runs=hold_runs, controller=controller,
+                                     params=params, pool=pool, folder=evals_dir,
+                                     bar=_progress_class()(2, len(hold_runs), enabled=False))
+                    hev.batches = ev.batches
+                    hold_before, hold_after = hev.fly([None, ev.overlay(best[0])], label="holdout",
+                                                      metrics=True)
+        except (_Interrupted, KeyboardInterrupt):
+            interrupted = True
+        finally:
+            if old_handler is not None:
+                signal.signal(signal.SIGTERM, old_handler)
             bar.close()
-            best = ev.best()
-            if hold_runs is not None and best is not None:
-                hev = _Evaluator(train=hold, runs=hold_runs, controller=controller,
-                                 params=params, pool=pool, folder=evals_dir,
-                                 bar=_progress_class()(2, len(hold_runs), enabled=False))
-                hev.batches = ev.batches
-                hold_before, hold_after = hev.fly([None, ev.overlay(best[0])], label="holdout",
-                                                  metrics=True)
-    except (_Interrupted, KeyboardInterrupt):
-        interrupted = True
-    finally:
-        if old_handler is not None:
-            signal.signal(signal.SIGTERM, old_handler)
-        bar.close()
-    best = ev.best() if ev is not None else None
-    wall = time.perf_counter() - wall0
-    if best is None:
-        return TuneResult(controller, None, None, None, math.nan, math.nan, {}, 0, interrupted,
-                          wall, {})
-    x_best, c_best = best
-    tuned = {p.key: float(v) for p, v in zip(params, x_best)}
-    report = {
-        "controller": controller, "training_campaign": str(campaign_path),
-        "training_runs": len(runs), "holdout_campaign": str(holdout) if holdout else None,
-        "holdout_runs": len(hold_runs) if hold_runs else 0,
-        "optimiser": {"method": "scipy.optimize.differential_evolution", "strategy": "best1bin",
-                      "population": S, "generations": gens, "seed": seed, "budget": budget,
-                      "evaluations_planned": spent, "evaluations": len(ev.history),
-                      "mutation": [0.5, 1.0], "recombination": 0.7, "updating": "deferred",
-                      "polish": False},
-        "cost_definition": {"h_scale_ft": H_SCALE_FT, "vt_scale_fps": VT_SCALE_FPS,
-                            "effort_weight": EFFORT_WEIGHT, "load_free_g": LOAD_FREE_G,
-                            "load_weight_per_g": LOAD_WEIGHT_PER_G, "fail_cost": FAIL_COST},
-        "before": before, "after": c_best,
-        "parameters": [{"key": p.key, "low": p.low, "high": p.high, "shipped": p.shipped,
-                        "tuned": tuned[p.key]} for p in params],
-        "holdout_before": hold_before, "holdout_after": hold_after,
-        "history": [c["cost"] for _, c in ev.history],
-        "interrupted": interrupted, "wall_time_s": wall, "pool": ev.pool.description,
-    }
-    paths = _write_outputs(out, controller, tuned, report)
-    return TuneResult(controller, paths[0], paths[1], paths[2],
-                      before["cost"] if before else math.nan, c_best["cost"], tuned,
-                      len(ev.history), interrupted, wall, report)
+        best = ev.best() if ev is not None else None
+        wall = time.perf_counter() - wall0
+        if best is None:
+            return TuneResult(controller, None, None, None, math.nan, math.nan, {}, 0, interrupted,
+                              wall, {})
+        x_best, c_best = best
+        tuned = {p.key: float(v) for p, v in zip(params, x_best)}
+        report = {
+            "controller": controller, "training_campaign": str(campaign_path),
+            "training_runs": len(runs), "holdout_campaign": str(holdout) if holdout else None,
+            "holdout_runs": len(hold_runs) if hold_runs else 0,
+            "optimiser": {"method": "scipy.optimize.differential_evolution", "strategy": "best1bin",
+                          "population": S, "generations": gens, "seed": seed, "budget": budget,
+                          "evaluations_planned": spent, "evaluations": len(ev.history),
+                          "mutation": [0.5, 1.0], "recombination": 0.7, "updating": "deferred",
+                          "polish": False},
+            "cost_definition": {"h_scale_ft": H_SCALE_FT, "vt_scale_fps": VT_SCALE_FPS,
+                                "effort_weight": EFFORT_WEIGHT, "load_free_g": LOAD_FREE_G,
+                                "load_weight_per_g": LOAD_WEIGHT_PER_G, "fail_cost": FAIL_COST},
+            "before": before, "after": c_best,
+            "parameters": [{"key": p.key, "low": p.low, "high": p.high, "shipped": p.shipped,
+                            "tuned": tuned[p.key]} for p in params],
+            "holdout_before": hold_before, "holdout_after": hold_after,
+            "history": [c["cost"] for _, c in ev.history],
+            "interrupted": interrupted, "wall_time_s": wall, "pool": ev.pool.description,
+        }
+        paths = _write_outputs(out, controller, tuned, report)
+        return TuneResult(controller, paths[0], paths[1], paths[2],
+                          before["cost"] if before else math.nan, c_best["cost"], tuned,
+                          len(ev.history), interrupted, wall, report)
 
 
 def evaluate(campaign_path: str | Path, *, controller: str,
@@ -536,9 +539,7 @@ def evaluate(campaign_path: str | Path, *, controller: str,
 # ------------------------------------------------------------------------------ outputs
 
 def _replace_file(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".part")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
+    write_output(None, path, text)   # whole or not at all, one writer at a time
 
 
 def _fmt(v: Any) -> str:
@@ -626,9 +627,7 @@ def _convergence_plot(history: Sequence[float], shipped: float, path: Path, *, t
     ax.legend(loc="upper right")
     ax.grid(True, alpha=0.3)
     fig.tight_layout()
-    tmp = path.with_name(path.name + ".part.png")
-    fig.savefig(tmp)
-    os.replace(tmp, path)
+    write_output(None, path, lambda f: fig.savefig(f, format="png"))
 
 
 # ------------------------------------------------------------------------------ command line
@@ -658,20 +657,32 @@ def add_tune_parser(sub) -> argparse.ArgumentParser:
     t.add_argument("--workers", type=_positive_int, help="local worker processes")
     t.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="fly on this Dask scheduler")
     t.add_argument("--out", metavar="DIR", help="output folder (default runs/tune-<campaign stem>)")
-    t.add_argument("--seed", type=int, default=0, help="optimiser seed (default 0)")
+    t.add_argument("--seed", type=_seed, default=0, help="optimiser seed (default 0)")
     t.add_argument("--holdout", metavar="FILE", help="held-out campaign flown before and after")
     t.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     t.set_defaults(func=_cmd_tune)
     return t
 
 
+def _seed(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a seed >= 0")
+    return v
+
+
 def _cmd_tune(a) -> int:
     if a.workers is not None and a.scheduler is not None:
         raise ConfigError("--workers sets the size of the local pool; with --scheduler the "
                           "cluster's workers fly the runs: give one of them")
-    if a.seed < 0:
-        raise ConfigError(f"--seed {a.seed}: expected a seed >= 0")
-    out = Path(a.out) if a.out else Path("runs") / f"tune-{Path(a.campaign).stem}"
+    if a.holdout is not None and not Path(a.holdout).is_file():
+        raise ConfigError(f"--holdout {a.holdout}: no such file")
+    given = a.out is not None   # an empty --out is a mistake, not the default
+    out = check_folder("--out" if given else "--out (default)",
+                       a.out if given else Path("runs") / f"tune-{Path(a.campaign).stem}")
     r = tune(a.campaign, controller=a.controller, budget=a.budget, seed=a.seed, out=out,
              workers=a.workers, scheduler=a.scheduler, holdout=a.holdout, progress=not a.quiet)
     if r.overlay_path is None:

@@ -61,7 +61,7 @@ def test_a_nul_byte_in_a_path_is_one_line(capsys):
 
 
 @pytest.mark.parametrize("args,match", [(["--repeats", "0"], "--repeats: '0': expected at least 1"),
-                                        (["--seconds", "0"], "--seconds: '0': expected at least 0.1")])
+                                        (["--seconds", "0"], "--seconds: '0': expected 0.1 to 3600 simulated")])
 def test_bench_refuses_nothing_to_measure(capsys, args, match):
     with pytest.raises(SystemExit) as e:
         main(["bench", *args])
@@ -88,3 +88,88 @@ def test_lqr_weights_the_riccati_solve_refuses_name_the_profile():
     with pytest.raises(ConfigError, match=r"c172p\.toml: lqr\.q = \[1e\+308, 0\.0, 0\.0, 0\.0\], "
                                           r"lqr\.r = \[.*\]: the LQR cannot be designed"):
         build_autopilot("fpid-lqr", bad, model, dt=1 / 120)
+
+
+# ------------------------------------------------------------------ a new user's wrong inputs
+# Issue 15: every input a user can get wrong, across the commands, is one line naming the
+# file (or flag), the key, the value and what was expected, and exit 2, before anything flies.
+# These are the ones that were a traceback or named no file or key when this was written.
+
+CAMPAIGN = REPO / "scenarios" / "campaigns" / "tune_train.toml"
+
+
+def _variant(tmp_path, old, new, name="x.toml"):
+    text = SCENARIO.read_bytes()
+    assert old.encode() in text, old
+    p = tmp_path / name
+    p.write_bytes(text.replace(old.encode(), new.encode("utf-8", "surrogateescape"), 1))
+    return str(p)
+
+
+WRONG_INPUTS = {
+    "unknown aircraft": (
+        lambda t: ["run", _variant(t, 'aircraft = "c172p"', 'aircraft = "c999"')],
+        r"x\.toml: scenario\.aircraft = 'c999': unknown aircraft 'c999': expected one of "
+        r"c172p, c172x"),
+    "aircraft path that is no file": (
+        lambda t: ["run", _variant(t, 'aircraft = "c172p"', 'aircraft = "nope/p.toml"')],
+        r"x\.toml: scenario\.aircraft = 'nope/p\.toml': nope/p\.toml: no such file"),
+    "trim altitude above the envelope": (
+        lambda t: ["run", _variant(t, "altitude_ft = 5000.0", "altitude_ft = 1e9")],
+        r"x\.toml: trim\.altitude_ft = 1000000000\.0: above the c172p envelope "
+        r"\(altitude_max_ft = 14000\)"),
+    "negative trim airspeed": (
+        lambda t: ["run", _variant(t, "airspeed_kts = 100.0", "airspeed_kts = -10.0")],
+        r"x\.toml: trim\.airspeed_kts = -10\.0: expected a finite airspeed > 0 KCAS"),
+    "empty scenario name": (
+        lambda t: ["run", _variant(t, 'name = "altitude-step"', 'name = "  "')],
+        r"x\.toml: scenario\.name = '  ': expected a non-empty name"),
+    "scenario that is not UTF-8": (
+        lambda t: ["run", _variant(t, "# Paper", "# Pap\udcffer")],
+        r"x\.toml: is not UTF-8 text \(byte 0xff at offset 5\); expected a TOML file"),
+    "empty --plot": (lambda t: ["run", str(SCENARIO), "--plot", ""],
+                     r"--plot = '': expected a file path"),
+    "empty --out": (lambda t: ["run", str(SCENARIO), "--out", ""],
+                    r"--out = '': expected a file path"),
+    "bench --seconds 1e308": (lambda t: ["bench", "--seconds", "1e308"],
+                              r"argument --seconds: '1e308': expected 0\.1 to 3600 simulated"),
+    "negative elevator lag": (lambda t: ["design", "--elevator-lag-rad-s", "-1"],
+                              r"argument --elevator-lag-rad-s: '-1': expected a number > 0"),
+    "tune --seed x": (lambda t: ["tune", str(CAMPAIGN), "--controller", "pid", "--seed", "x"],
+                      r"argument --seed: 'x' is not an integer"),
+    "tune --seed -1": (lambda t: ["tune", str(CAMPAIGN), "--controller", "pid", "--seed", "-1"],
+                       r"argument --seed: '-1': expected a seed >= 0"),
+    "tune --holdout missing": (
+        lambda t: ["tune", str(CAMPAIGN), "--controller", "pid", "--holdout", str(t / "h.toml")],
+        r"--holdout .*h\.toml: no such file"),
+    "tune --out onto a file": (
+        lambda t: ["tune", str(CAMPAIGN), "--controller", "pid", "--out", str(SCENARIO)],
+        r"--out = '.*altitude_step\.toml': is a file, expected a folder"),
+    "tune --out empty": (lambda t: ["tune", str(CAMPAIGN), "--controller", "pid", "--out", ""],
+                         r"--out = '': expected a folder path"),
+    "campaign --out empty": (lambda t: ["campaign", str(CAMPAIGN), "--out", "", "-q"],
+                             r"--out = '': expected a folder path"),
+    "paper --out empty": (lambda t: ["paper", "--out", ""], r"--out = '': expected a folder path"),
+    "replay --csv into a missing folder": (
+        lambda t: ["replay", str(t / "l.mcap"), "--csv", str(t / "no" / "x.csv")],
+        r"--csv = '.*no/x\.csv': folder '.*no' does not exist; expected an existing folder"),
+    "replay --csv empty": (lambda t: ["replay", str(t / "l.mcap"), "--csv", ""],
+                           r"--csv = '': expected a file path"),
+}
+
+
+@pytest.mark.parametrize("case", list(WRONG_INPUTS))
+def test_a_wrong_input_is_one_line_naming_what_and_expected(tmp_path, capsys, case):
+    import re
+
+    make, pattern = WRONG_INPUTS[case]
+    argv = make(tmp_path)
+    try:
+        rc = main(argv)
+    except SystemExit as exc:   # argparse's own errors, through the same one-line parser
+        rc = exc.code
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    (line,) = err.splitlines()
+    assert line.startswith("autopilot: error: ") and re.search(pattern, line), line
+    assert not list(tmp_path.glob("*.mcap")) and not (tmp_path / "runs").exists()

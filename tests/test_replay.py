@@ -266,7 +266,7 @@ def test_usage_errors_exit_2(capsys, flown):
     assert "--resim and --csv take one log" in capsys.readouterr().err
     assert main(["replay", path, "--csv", str(Path(path).parent / "no" / "x.csv")]) == 2
     err = capsys.readouterr().err
-    assert "csv path" in err and "/no' does not exist" in err
+    assert "--csv = " in err and "/no' does not exist; expected an existing folder" in err
 
 
 def test_csv_has_a_row_a_frame_and_every_field(flown, tmp_path):
