@@ -1,11 +1,10 @@
-"""Reading a run log back into arrays, also from a writer that was killed mid-run."""
+"""Reading a run log back into arrays, also from a writer that was killed mid-run or a
+file that was damaged since (the recovery is `autopilot.logscan`)."""
 
 from __future__ import annotations
 
-import io
 import json
 import math
-import struct
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -13,19 +12,7 @@ from types import MappingProxyType
 from typing import Any
 
 import numpy as np
-from mcap.exceptions import EndOfFile, McapError, RecordLengthLimitExceeded
-from mcap.records import (
-    Attachment,
-    Channel,
-    Chunk,
-    Footer,
-    Header,
-    Message,
-    Metadata,
-    Schema,
-    Statistics,
-)
-from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.records import Attachment, Channel, Message, Schema
 from mcap.well_known import MessageEncoding, SchemaEncoding
 
 from autopilot.errors import LogError

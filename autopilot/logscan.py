@@ -54,7 +54,7 @@ from mcap.records import (
 
 from autopilot.log import MAGIC, METADATA_CRC_KEY, METADATA_NAME, metadata_crc32
 
-__all__ = ["Scanned", "scan_log", "FOOTER_BYTES"]
+__all__ = ["Scanned", "Summary", "scan_log", "FOOTER_BYTES"]
 
 FOOTER_BYTES = 1 + 8 + 8 + 8 + 4
 """Opcode, length, summary start, summary offset start, summary CRC."""
