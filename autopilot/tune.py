@@ -54,7 +54,6 @@ import contextlib
 import copy
 import json
 import math
-import os
 import signal
 import sys
 import time
@@ -67,6 +66,7 @@ import numpy as np
 from autopilot.campaign import Campaign, CampaignRun, load_campaign, run_id, scenario_toml
 from autopilot.config import fail
 from autopilot.errors import AutopilotError, ConfigError
+from autopilot.outputs import check_folder, folder_lock, write_output
 from autopilot.profile import AircraftProfile, flatten_keys, load_profile
 from autopilot.scenario import CONTROLLERS, apply_overrides, scenario_from_dict
 
@@ -517,13 +517,10 @@ def _search(state: _Search, plan: _Plan, *, pool, folder: Path, bar, controller:
                                                       label="holdout", metrics=True)
 
 
-def _evaluations_dir(out: Path, controller: str) -> Path:
-    """DIR/tune-<controller>-evaluations, emptied of an earlier tune's batches."""
-    folder = out / f"tune-{controller}-evaluations"
-    folder.mkdir(parents=True, exist_ok=True)
+def _clear_evaluations(folder: Path) -> None:
+    """Empty DIR/tune-<controller>-evaluations of an earlier tune's batches."""
     for old in folder.glob("*.csv"):
         old.unlink()
-    return folder
 
 
 def _report(state: _Search, plan: _Plan, tuned: Mapping[str, float], after: Mapping[str, Any],
@@ -570,32 +567,37 @@ def tune(campaign_path: str | Path, *, controller: str, budget: int = 200, seed:
     rng = np.random.default_rng(np.random.SeedSequence(seed))
     init = _initial_population(plan, rng)
     out = Path(out).resolve()
-    folder = _evaluations_dir(out, controller)
-    bar = _progress_class()(plan.evaluations + 1, len(plan.runs), enabled=progress,
-                            stream=progress_stream)
-    state = _Search()
-    with _sigterm_interrupts():
-        try:
-            with open_pool(workers=workers, scheduler=scheduler) as pool:
-                _search(state, plan, pool=pool, folder=folder, bar=bar, controller=controller,
-                        init=init, rng=rng)
-        except (_Interrupted, KeyboardInterrupt):
-            state.interrupted = True
-        finally:
-            bar.close()
-    best = state.ev.best() if state.ev is not None else None
-    wall = time.perf_counter() - wall0
-    if best is None:
-        return TuneResult(controller, None, None, None, math.nan, math.nan, {}, 0,
-                          state.interrupted, wall, {})
-    x_best, c_best = best
-    tuned = {p.key: float(v) for p, v in zip(plan.params, x_best)}
-    report = _report(state, plan, tuned, c_best, campaign_path=campaign_path, holdout=holdout,
-                     seed=seed, budget=budget, wall_time_s=wall)
-    paths = _write_outputs(out, controller, tuned, report)
-    before = state.before["cost"] if state.before else math.nan
-    return TuneResult(controller, paths[0], paths[1], paths[2], before, c_best["cost"], tuned,
-                      len(state.ev.history), state.interrupted, wall, report)
+    folder = out / f"tune-{controller}-evaluations"
+    folder.mkdir(parents=True, exist_ok=True)
+    # One tune of a controller at a time in a folder: the second would delete and
+    # interleave the first's evaluations and overwrite its overlay mid-write.
+    with folder_lock("--out", folder):
+        _clear_evaluations(folder)
+        bar = _progress_class()(plan.evaluations + 1, len(plan.runs), enabled=progress,
+                                stream=progress_stream)
+        state = _Search()
+        with _sigterm_interrupts():
+            try:
+                with open_pool(workers=workers, scheduler=scheduler) as pool:
+                    _search(state, plan, pool=pool, folder=folder, bar=bar,
+                            controller=controller, init=init, rng=rng)
+            except (_Interrupted, KeyboardInterrupt):
+                state.interrupted = True
+            finally:
+                bar.close()
+        best = state.ev.best() if state.ev is not None else None
+        wall = time.perf_counter() - wall0
+        if best is None:
+            return TuneResult(controller, None, None, None, math.nan, math.nan, {}, 0,
+                              state.interrupted, wall, {})
+        x_best, c_best = best
+        tuned = {p.key: float(v) for p, v in zip(plan.params, x_best)}
+        report = _report(state, plan, tuned, c_best, campaign_path=campaign_path,
+                         holdout=holdout, seed=seed, budget=budget, wall_time_s=wall)
+        paths = _write_outputs(out, controller, tuned, report)
+        before = state.before["cost"] if state.before else math.nan
+        return TuneResult(controller, paths[0], paths[1], paths[2], before, c_best["cost"],
+                          tuned, len(state.ev.history), state.interrupted, wall, report)
 
 
 def evaluate(campaign_path: str | Path, *, controller: str,
@@ -620,9 +622,7 @@ def evaluate(campaign_path: str | Path, *, controller: str,
 # ------------------------------------------------------------------------------ outputs
 
 def _replace_file(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".part")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
+    write_output(None, path, text)   # whole or not at all, one writer at a time
 
 
 def _fmt(v: Any) -> str:
@@ -710,9 +710,7 @@ def _convergence_plot(history: Sequence[float], shipped: float, path: Path, *, t
     ax.legend(loc="upper right")
     ax.grid(True, alpha=0.3)
     fig.tight_layout()
-    tmp = path.with_name(path.name + ".part.png")
-    fig.savefig(tmp)
-    os.replace(tmp, path)
+    write_output(None, path, lambda f: fig.savefig(f, format="png"))
 
 
 # ------------------------------------------------------------------------------ command line
@@ -742,20 +740,32 @@ def add_tune_parser(sub) -> argparse.ArgumentParser:
     t.add_argument("--workers", type=_positive_int, help="local worker processes")
     t.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="fly on this Dask scheduler")
     t.add_argument("--out", metavar="DIR", help="output folder (default runs/tune-<campaign stem>)")
-    t.add_argument("--seed", type=int, default=0, help="optimiser seed (default 0)")
+    t.add_argument("--seed", type=_seed, default=0, help="optimiser seed (default 0)")
     t.add_argument("--holdout", metavar="FILE", help="held-out campaign flown before and after")
     t.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     t.set_defaults(func=_cmd_tune)
     return t
 
 
+def _seed(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a seed >= 0")
+    return v
+
+
 def _cmd_tune(a) -> int:
     if a.workers is not None and a.scheduler is not None:
         raise ConfigError("--workers sets the size of the local pool; with --scheduler the "
                           "cluster's workers fly the runs: give one of them")
-    if a.seed < 0:
-        raise ConfigError(f"--seed {a.seed}: expected a seed >= 0")
-    out = Path(a.out) if a.out else Path("runs") / f"tune-{Path(a.campaign).stem}"
+    if a.holdout is not None and not Path(a.holdout).is_file():
+        raise ConfigError(f"--holdout {a.holdout}: no such file")
+    given = a.out is not None   # an empty --out is a mistake, not the default
+    out = check_folder("--out" if given else "--out (default)",
+                       a.out if given else Path("runs") / f"tune-{Path(a.campaign).stem}")
     r = tune(a.campaign, controller=a.controller, budget=a.budget, seed=a.seed, out=out,
              workers=a.workers, scheduler=a.scheduler, holdout=a.holdout, progress=not a.quiet)
     if r.overlay_path is None:
