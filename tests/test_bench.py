@@ -9,7 +9,8 @@ from tests.conftest import run_cli
 
 @pytest.mark.parametrize("args, message", [
     (("--repeats", "0"), r"argument --repeats: '0': expected at least 1"),
-    (("--seconds", "0"), r"argument --seconds: '0': expected at least 0.1 simulated seconds"),
+    (("--seconds", "0"), r"argument --seconds: '0': expected 0.1 to 3600 simulated seconds"),
+    (("--seconds", "1e308"), r"argument --seconds: '1e308': expected 0.1 to 3600 simulated seconds"),
     (("--seconds", "nan"), r"argument --seconds: 'nan': expected a finite number"),
     (("--repeats", "two"), r"argument --repeats: 'two' is not an integer"),
 ])
