@@ -16,11 +16,9 @@ import numpy as np
 
 from pathlib import Path
 
-from autopilot.campaign_cli import add_campaign_parser
+from autopilot.campaign.spec import load_campaign
 from autopilot.errors import AutopilotError, ConfigError, Terminated, interruption
-from autopilot.outputs import OutputFile, json_text, one_line
-from autopilot.paper import add_paper_parser
-from autopilot.replay import add_replay_parser
+from autopilot.outputs import OutputFile, check_folder, json_text, one_line
 
 __all__ = ["main"]
 
@@ -196,7 +194,7 @@ def _cmd_run(a) -> int:
     out = _check_run_outputs(a, s)
     with contextlib.ExitStack() as held:
         # The plot is reserved before the flight: a second run onto the same --plot is
-        # refused now, not after both have flown (the log has its own lock, autopilot.log).
+        # refused now, not after both have flown (the log has its own lock, autopilot.log.writer).
         plot = held.enter_context(OutputFile("--plot", a.plot)) if a.plot else None
         r = run_scenario(s, controller=a.controller, estimator=a.estimator, log_path=out)
         if plot is not None:
@@ -222,6 +220,173 @@ def _cmd_bench(a) -> int:
     from autopilot.bench import run_bench
 
     return run_bench(seconds=a.seconds, repeats=a.repeats, rss=not a.no_rss)
+
+
+# -- autopilot campaign --------------------------------------------------------------------
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected at least 1 worker")
+    return v
+
+
+def add_campaign_parser(sub) -> argparse.ArgumentParser:
+    """Add `autopilot campaign` to the sub-parsers of the `autopilot` command."""
+    c = sub.add_parser("campaign", help="fly a campaign of sweeps and Monte Carlo draws in parallel",
+                       description="Fly every run of a campaign file on a local pool of worker "
+                                   "processes (default) or a Dask cluster; write DIR/results.csv, "
+                                   "DIR/runs/<id>.mcap and .toml, DIR/summary.json and plots.")
+    c.add_argument("campaign", help="campaign TOML file (see scenarios/campaigns/)")
+    c.add_argument("--workers", type=_positive_int,
+                   help="local worker processes (default: the cores this process may use)")
+    c.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                   help="run on this Dask scheduler's workers instead of a local pool")
+    c.add_argument("--out", metavar="DIR", help="output folder (default runs/<campaign file stem>)")
+    c.add_argument("--resume", action="store_true",
+                   help="finish the campaign in DIR: fly only the runs not yet in results.csv")
+    c.add_argument("--retry-failed", action="store_true",
+                   help="with --resume, fly again the runs recorded as failed")
+    c.add_argument("--no-log", action="store_true", help="no MCAP per run (metrics only)")
+    c.add_argument("--no-cache", action="store_true",
+                   help="recompute every run's trim and linearisation (no DIR/cache; same flights)")
+    c.add_argument("--gains", metavar="FILE",
+                   help="a gains overlay (autopilot tune's tuned-<controller>.toml) every run flies")
+    c.add_argument("--check", action="store_true",
+                   help="validate and expand the campaign, print what would fly, fly nothing")
+    c.add_argument("--json", action="store_true", help="print the summary as JSON instead of a table")
+    c.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    c.set_defaults(func=_cmd_campaign)
+    return c
+
+
+def _cmd_campaign(a) -> int:
+    camp = load_campaign(a.campaign, gains=getattr(a, "gains", None))
+    if a.check:
+        info = {"campaign": camp.name, "source": camp.source, "runs": len(camp.runs),
+                "grid_points": camp.grid_points, "draws": camp.count,
+                "axes": {ax.name: len(ax.values) for ax in camp.axes},
+                "vary": [v.key for v in camp.vary]}
+        if a.json:
+            print(json_text(info))
+        else:
+            axes = " x ".join(f"{ax.name} ({len(ax.values)})" for ax in camp.axes) or "no axes"
+            print(f"{camp.source}: {len(camp.runs)} runs = {camp.grid_points} grid points "
+                  f"[{axes}] x {camp.count} draws"
+                  + (f" [{', '.join(info['vary'])}]" if camp.vary else ""))
+        return 0
+    if a.workers is not None and a.scheduler is not None:
+        raise ConfigError("--workers sets the size of the local pool; with --scheduler the "
+                          "cluster's workers fly the runs: give one of them")
+    if a.retry_failed and not a.resume:
+        raise ConfigError("--retry-failed goes with --resume")
+    from autopilot.campaign.executor import run_campaign    # only when a campaign flies, as before
+    from autopilot.campaign.summary import format_summary
+
+    given = a.out is not None   # an empty --out is a mistake, not the default
+    out = check_folder("--out" if given else "--out (default)",
+                       a.out if given else Path("runs") / Path(a.campaign).stem)
+
+    def _terminate(signum, frame):   # a batch system's SIGTERM stops like Ctrl-C
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGTERM, _terminate)
+    try:
+        report = run_campaign(camp, out=out, workers=a.workers, scheduler=a.scheduler,
+                              resume=a.resume, retry_failed=a.retry_failed, log=not a.no_log,
+                              progress=not a.quiet, cache=not a.no_cache)
+    finally:
+        signal.signal(signal.SIGTERM, old)
+    if report.interrupted:
+        print(f"autopilot: interrupted: {report.done} of {report.total} runs are in "
+              f"{out / 'results.csv'}; finish with: autopilot campaign {a.campaign} --out {out} "
+              f"--resume", file=sys.stderr)
+        return 130
+    if a.json:
+        print(json_text(report.summary))
+    else:
+        print(format_summary(report.summary))
+    return 0
+
+
+def _at_least(what: str):
+    """An argparse type: an integer of at least 1, refused as "expected <what>"."""
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if v < 1:
+            raise argparse.ArgumentTypeError(f"{text!r}: expected {what}")
+        return v
+    return parse
+
+
+def _seed(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a seed >= 0")
+    return v
+
+
+def _lazy(module: str, name: str):
+    """The command `module.name`, imported when it runs (the other commands start without it)."""
+    def run(a) -> int:
+        import importlib
+
+        return getattr(importlib.import_module(module), name)(a)
+    return run
+
+
+def _add_replay_parser(sub) -> argparse.ArgumentParser:
+    p = sub.add_parser("replay", help="metrics, plot and CSV of an MCAP run log; --resim checks it")
+    p.add_argument("log", nargs="?", help="MCAP run log written by `autopilot run`")
+    p.add_argument("--compare", nargs=2, metavar=("A.mcap", "B.mcap"),
+                   help="two run logs side by side (metrics table, overlay plot)")
+    p.add_argument("--plot", help="write a PNG (one run, or the overlay with --compare)")
+    p.add_argument("--csv", help="write the frames as CSV: a row a frame, t_s first")
+    p.add_argument("--resim", action="store_true",
+                   help="fly the logged scenario and seed again; exit 1 at the first difference")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_lazy("autopilot.replay", "cmd_replay"))
+    return p
+
+
+def _add_tune_parser(sub) -> argparse.ArgumentParser:
+    from autopilot.scenario import CONTROLLERS
+
+    t = sub.add_parser("tune", help="tune a controller's gains on a training campaign",
+                       description="Tune the [tune.<controller>] keys of the profile with a "
+                                   "seeded differential evolution over a campaign's runs; write "
+                                   "DIR/tuned-<controller>.toml (a --gains overlay) and "
+                                   "DIR/tune-<controller>.md, .json and -convergence.png.")
+    t.add_argument("campaign", help="training campaign TOML file (its runs are the training set)")
+    t.add_argument("--controller", required=True, choices=CONTROLLERS)
+    t.add_argument("--budget", type=_at_least("a budget of at least 1 evaluation"), default=200,
+                   help="evaluations (default 200)")
+    t.add_argument("--workers", type=_positive_int, help="local worker processes")
+    t.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="fly on this Dask scheduler")
+    t.add_argument("--out", metavar="DIR", help="output folder (default runs/tune-<campaign stem>)")
+    t.add_argument("--seed", type=_seed, default=0, help="optimiser seed (default 0)")
+    t.add_argument("--holdout", metavar="FILE", help="held-out campaign flown before and after")
+    t.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    t.set_defaults(func=_lazy("autopilot.tune", "cmd_tune"))
+    return t
+
+
+def _add_paper_parser(sub) -> argparse.ArgumentParser:
+    p = sub.add_parser("paper", help="fly section 5 of the paper: figures, claims table, report")
+    p.add_argument("--out", default="runs/paper", help="output folder (default runs/paper)")
+    p.add_argument("--workers", type=_at_least("at least 1"), default=None,
+                   help="worker processes (default: the cores)")
+    p.set_defaults(func=_lazy("autopilot.paper", "cmd_paper"))
+    return p
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -265,12 +430,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--json", action="store_true")
     r.set_defaults(func=_cmd_run)
 
-    add_replay_parser(sub)
+    _add_replay_parser(sub)
     add_campaign_parser(sub)
-    from autopilot.tune import add_tune_parser
-
-    add_tune_parser(sub)
-    add_paper_parser(sub)
+    _add_tune_parser(sub)
+    _add_paper_parser(sub)
 
     b = sub.add_parser("bench", help="raw JSBSim stepping against the closed loop, as a ratio")
     b.add_argument("--seconds", type=_bench_seconds, default=30.0, help="simulated seconds per measurement")

@@ -19,7 +19,7 @@ from autopilot.controllers.shaping import Mode, Shaper
 from autopilot.design import LINEARISABLE, design_report
 from autopilot.errors import ConfigError, EstimatorError, interruption
 from autopilot.interfaces import Termination
-from autopilot.log import RunLogWriter
+from autopilot.log.writer import RunLogWriter
 from autopilot.metrics import FlightWarning, FlownEnvelope, RunMetrics
 from autopilot.plant.lateral import LateralModel, linearise_lateral
 from autopilot.plant.linearise import LongitudinalModel, linearise

@@ -81,7 +81,7 @@ def _writable_folder(what: str, path: Path, folder: Path, *, create: bool = True
 
 
 def _not_locked(what: str, p: Path) -> None:
-    """Refuse a run log another run holds (`autopilot.log` locks the file it writes)."""
+    """Refuse a run log another run holds (`autopilot.log.writer` locks the file it writes)."""
     try:
         fd = os.open(p, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC)
     except OSError:

@@ -32,7 +32,7 @@ import numpy as np
 
 from autopilot.outputs import write_output
 
-__all__ = ["Job", "jobs", "fly_job", "build_paper", "add_paper_parser", "CONTROLLERS",
+__all__ = ["Job", "jobs", "fly_job", "build_paper", "cmd_paper", "CONTROLLERS",
            "SCENARIO_DIR", "TIMING_PREFIX"]
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -856,18 +856,7 @@ def _build_in(out: Path, *, workers: int | None, reduced: bool, progress) -> dic
     return {"out": str(out), "runs": len(todo), "wall_s": wall, "claims": cl, "timing": timing}
 
 
-def _workers(text: str) -> int:
-    import argparse
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected at least 1")
-    return v
-
-
-def _cmd_paper(a) -> int:
+def cmd_paper(a) -> int:
     r = build_paper(a.out, workers=a.workers)
     counts: dict[str, int] = {}
     for c in r["claims"]:
@@ -878,8 +867,3 @@ def _cmd_paper(a) -> int:
     return 0
 
 
-def add_paper_parser(sub) -> None:
-    p = sub.add_parser("paper", help="fly section 5 of the paper: figures, claims table, report")
-    p.add_argument("--out", default="runs/paper", help="output folder (default runs/paper)")
-    p.add_argument("--workers", type=_workers, default=None, help="worker processes (default: the cores)")
-    p.set_defaults(func=_cmd_paper)

@@ -7,7 +7,7 @@ through the one `autopilot.run_metrics.command_limits` that the closed loop also
 logged scenario again and compares every message bit for bit.
 
 A log cut short (the writer was killed) is read up to its last complete chunk. The writer
-closes a chunk once it holds `autopilot.log.DEFAULT_CHUNK_SIZE_BYTES` (16 KiB), and a SIGKILL
+closes a chunk once it holds `autopilot.log.writer.DEFAULT_CHUNK_SIZE_BYTES` (16 KiB), and a SIGKILL
 loses at most the chunk in progress: with the 17-double ``/frame`` of `autopilot.loop` alone
 that is 96 frames (0.8 s at 120 Hz); with the estimator's ``/measurement`` (4 doubles) and
 ``/estimate`` (12) as well, 45 frames (0.37 s). A message of n doubles takes 35 + 8 n bytes.
@@ -35,8 +35,8 @@ import numpy as np
 
 from autopilot import __version__
 from autopilot.errors import ConfigError, LogError
-from autopilot.log import EVENTS_TOPIC, METADATA_CRC_KEY
-from autopilot.logread import RunLog, read_run_log
+from autopilot.log.writer import EVENTS_TOPIC, METADATA_CRC_KEY
+from autopilot.log.reader import RunLog, read_run_log
 from autopilot.metrics import (FlightWarning, FlownEnvelope, RunMetrics, format_flight_lines,
                                format_metrics_table)
 from autopilot.outputs import OutputFile, json_text, one_line, text_writer
@@ -58,7 +58,7 @@ __all__ = [
     "replay_log",
     "compare_logs",
     "resimulate",
-    "add_replay_parser",
+    "cmd_replay",
 ]
 
 FRAME_TOPIC = "/frame"
@@ -158,7 +158,7 @@ def _meta(log: RunLog, key: str) -> str:
 def _frame_dt(log: RunLog) -> float:
     text = log.metadata.get("rate_hz") if log.damaged else _meta(log, "rate_hz")
     # The reader's time base: the metadata rate checked against the frames' own log times
-    # (autopilot.logread.time_base); a disagreement is in log.damaged, said by the caller.
+    # (autopilot.log.reader.time_base); a disagreement is in log.damaged, said by the caller.
     rate_hz = log.rate_hz
     if rate_hz is None or not (math.isfinite(rate_hz) and rate_hz > 0):
         if log.damaged and log.frames < 2:
@@ -825,7 +825,7 @@ def _replay_resim(a: argparse.Namespace) -> int:
     return 0 if res.identical else 1
 
 
-def _cmd_replay(a: argparse.Namespace) -> int:
+def cmd_replay(a: argparse.Namespace) -> int:
     from autopilot.outputs import check_outputs
 
     check_outputs({"--plot": a.plot, "--csv": a.csv},
@@ -847,16 +847,3 @@ def _cmd_replay(a: argparse.Namespace) -> int:
         return _replay_compare(a, plot) if a.compare else _replay_one(a, plot, csv)
 
 
-def add_replay_parser(sub: Any) -> argparse.ArgumentParser:
-    """Add ``autopilot replay`` to the CLI's sub-parsers; returns its parser."""
-    p = sub.add_parser("replay", help="metrics, plot and CSV of an MCAP run log; --resim checks it")
-    p.add_argument("log", nargs="?", help="MCAP run log written by `autopilot run`")
-    p.add_argument("--compare", nargs=2, metavar=("A.mcap", "B.mcap"),
-                   help="two run logs side by side (metrics table, overlay plot)")
-    p.add_argument("--plot", help="write a PNG (one run, or the overlay with --compare)")
-    p.add_argument("--csv", help="write the frames as CSV: a row a frame, t_s first")
-    p.add_argument("--resim", action="store_true",
-                   help="fly the logged scenario and seed again; exit 1 at the first difference")
-    p.add_argument("--json", action="store_true")
-    p.set_defaults(func=_cmd_replay)
-    return p

@@ -49,7 +49,6 @@ batch, as the "before" figure. A budget below 5 evaluates the initial population
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import copy
 import json
@@ -63,7 +62,7 @@ from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 
-from autopilot.campaign import Campaign, CampaignRun, load_campaign, run_id, scenario_toml
+from autopilot.campaign.spec import Campaign, CampaignRun, load_campaign, run_id, scenario_toml
 from autopilot.config import fail
 from autopilot.errors import AutopilotError, ConfigError
 from autopilot.outputs import check_folder, folder_lock, write_output
@@ -71,7 +70,7 @@ from autopilot.profile import AircraftProfile, flatten_keys, load_profile
 from autopilot.scenario import CONTROLLERS, apply_overrides, scenario_from_dict
 
 __all__ = ["Parameter", "RunCost", "TuneResult", "run_cost", "campaign_cost", "tune_parameters",
-           "budget_plan", "tune", "evaluate", "nest", "add_tune_parser", "CONTROLLER_TABLES",
+           "budget_plan", "tune", "evaluate", "nest", "cmd_tune", "CONTROLLER_TABLES",
            "H_SCALE_FT", "VT_SCALE_FPS", "EFFORT_WEIGHT", "LOAD_FREE_G", "LOAD_WEIGHT_PER_G",
            "FAIL_COST"]
 
@@ -231,7 +230,7 @@ class _Interrupted(Exception):
 
 
 def _progress_class():
-    from autopilot.campaign_exec import Progress, _hms
+    from autopilot.campaign.executor import Progress, _hms
 
     class TuneProgress(Progress):
         """Progress in evaluations (a run is 1 / runs-per-evaluation of one), best cost."""
@@ -292,7 +291,7 @@ class _Evaluator:
             count: bool = True, metrics: bool = False) -> list[dict[str, Any]]:
         """Mean costs of each overlay (None: the shipped profile) over the training runs;
         with ``metrics``, each also has the median / worst step metrics under "metrics"."""
-        from autopilot.campaign_exec import ResultsFile, fly_runs, results_columns
+        from autopilot.campaign.executor import ResultsFile, fly_runs, results_columns
 
         sets = [self._docs(o) for o in overlays]
         unique: dict[str, CampaignRun] = {}
@@ -311,7 +310,7 @@ class _Evaluator:
             results.close()
         if interrupted:
             raise _Interrupted
-        from autopilot.campaign_exec import read_results
+        from autopilot.campaign.executor import read_results
 
         _, rows = read_results(path)
         costs = [campaign_cost(rows, s) for s in sets]
@@ -560,7 +559,7 @@ def tune(campaign_path: str | Path, *, controller: str, budget: int = 200, seed:
     ConfigError
         Bad budget, campaign, holdout campaign, tune bounds (before anything flies).
     """
-    from autopilot.campaign_exec import open_pool
+    from autopilot.campaign.executor import open_pool
 
     wall0 = time.perf_counter()
     plan = _plan(campaign_path, controller=controller, budget=budget, holdout=holdout)
@@ -605,7 +604,7 @@ def evaluate(campaign_path: str | Path, *, controller: str,
              workers: int | None = None, scheduler: str | None = None) -> list[dict[str, Any]]:
     """The cost (and parts, and step metrics) of each overlay (a table, an overlay file, or
     None for the shipped profile) over a campaign's runs flown by ``controller``."""
-    from autopilot.campaign_exec import open_pool
+    from autopilot.campaign.executor import open_pool
     from autopilot.profile import load_gains
 
     camp = load_campaign(campaign_path)
@@ -715,49 +714,8 @@ def _convergence_plot(history: Sequence[float], shipped: float, path: Path, *, t
 
 # ------------------------------------------------------------------------------ command line
 
-def _budget(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected a budget of at least 1 evaluation")
-    return v
-
-
-def add_tune_parser(sub) -> argparse.ArgumentParser:
-    """Add `autopilot tune` to the sub-parsers of the `autopilot` command."""
-    from autopilot.campaign_cli import _positive_int
-
-    t = sub.add_parser("tune", help="tune a controller's gains on a training campaign",
-                       description="Tune the [tune.<controller>] keys of the profile with a "
-                                   "seeded differential evolution over a campaign's runs; write "
-                                   "DIR/tuned-<controller>.toml (a --gains overlay) and "
-                                   "DIR/tune-<controller>.md, .json and -convergence.png.")
-    t.add_argument("campaign", help="training campaign TOML file (its runs are the training set)")
-    t.add_argument("--controller", required=True, choices=CONTROLLERS)
-    t.add_argument("--budget", type=_budget, default=200, help="evaluations (default 200)")
-    t.add_argument("--workers", type=_positive_int, help="local worker processes")
-    t.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="fly on this Dask scheduler")
-    t.add_argument("--out", metavar="DIR", help="output folder (default runs/tune-<campaign stem>)")
-    t.add_argument("--seed", type=_seed, default=0, help="optimiser seed (default 0)")
-    t.add_argument("--holdout", metavar="FILE", help="held-out campaign flown before and after")
-    t.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
-    t.set_defaults(func=_cmd_tune)
-    return t
-
-
-def _seed(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected a seed >= 0")
-    return v
-
-
-def _cmd_tune(a) -> int:
+def cmd_tune(a) -> int:
+    """`autopilot tune` (its parser is in autopilot.cli)."""
     if a.workers is not None and a.scheduler is not None:
         raise ConfigError("--workers sets the size of the local pool; with --scheduler the "
                           "cluster's workers fly the runs: give one of them")

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from autopilot import loop
-from autopilot.logread import read_run_log
+from autopilot.log.reader import read_run_log
 from autopilot.plant import cache as pc
 from autopilot.plant.cache import CacheWarning, LinearisationCache, cache_key
 from autopilot.profile import load_profile

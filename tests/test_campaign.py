@@ -17,9 +17,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from autopilot.campaign import load_campaign, run_id
-from autopilot.campaign_exec import read_results, results_columns, run_campaign
-from autopilot.campaign_worker import METRIC_COLUMNS, SIGNALS
+from autopilot.campaign.spec import load_campaign, run_id
+from autopilot.campaign.executor import read_results, results_columns, run_campaign
+from autopilot.campaign.worker import METRIC_COLUMNS, SIGNALS
 from autopilot.errors import CampaignError, ConfigError
 from tests.conftest import REPO, run_cli
 

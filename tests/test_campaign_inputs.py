@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from autopilot.campaign_exec import ResultsFile, _probe_scheduler, read_results
+from autopilot.campaign.executor import ResultsFile, _probe_scheduler, read_results
 from autopilot.errors import CampaignError
 
 COLUMNS = ["run_id", "index", "status", "h_ft.iae"]
@@ -57,8 +57,8 @@ def test_a_scheduler_address_that_is_not_dask_is_refused_quickly():
 
 
 def test_resume_on_another_campaigns_folder_is_refused_and_changes_nothing(tmp_path):
-    from autopilot.campaign import load_campaign
-    from autopilot.campaign_exec import _check_identity, run_campaign
+    from autopilot.campaign.spec import load_campaign
+    from autopilot.campaign.executor import _check_identity, run_campaign
     from tests.test_campaign import GRID, _campaign
 
     a = load_campaign(_campaign(tmp_path, GRID))
@@ -83,7 +83,7 @@ def test_resume_on_another_campaigns_folder_is_refused_and_changes_nothing(tmp_p
 def test_monte_carlo_seeds_stay_distinct_past_the_birthday_bound():
     import numpy as np
 
-    from autopilot.campaign import draw_seeds
+    from autopilot.campaign.spec import draw_seeds
 
     first = [int(c.generate_state(1)[0]) & 0x7FFFFFFF for c in np.random.SeedSequence(1).spawn(60_000)]
     assert len(set(first)) < 60_000            # the first words collide here ...

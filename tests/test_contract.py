@@ -42,7 +42,18 @@ def _append(path: Path, text: str) -> None:
 def test_the_import_contract_holds():
     r = _lint(REPO)
     assert r.returncode == 0, r.stdout + r.stderr
-    assert "Contracts: 2 kept, 0 broken." in r.stdout
+    assert "Contracts: 4 kept, 0 broken." in r.stdout
+
+
+def test_the_packages_keep_their_own_layers(tmp_path):
+    """Inside autopilot.log the writer is at the bottom: it must not read logs back."""
+    root = _copy(tmp_path)
+    _append(root / "autopilot" / "log" / "writer.py",
+            "\n\ndef _hidden():\n    from autopilot.log.reader import read_run_log\n    return read_run_log\n")
+    r = _lint(root)
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert "The log package: the reader over the scan over the writer BROKEN" in r.stdout
+    assert "autopilot.log.writer is not allowed to import autopilot.log.reader" in r.stdout
 
 
 def test_a_lower_layer_importing_a_higher_one_breaks_the_layers(tmp_path):

@@ -29,7 +29,7 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 
 from autopilot.cli import main
 from autopilot.errors import AutopilotError, LogError
-from autopilot.logread import read_run_log
+from autopilot.log.reader import read_run_log
 from autopilot.replay import replay_log
 from tests.conftest import REPO, run_cli
 

@@ -24,7 +24,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from autopilot.campaign import load_campaign
+from autopilot.campaign.spec import load_campaign
 from autopilot.errors import AutopilotError
 from autopilot.profile import load_profile
 from autopilot.scenario import load_scenario

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from autopilot.loop import ESTIMATE_FIELDS, MEASUREMENT_FIELDS, run_scenario
-from autopilot.logread import read_run_log
+from autopilot.log.reader import read_run_log
 from autopilot.scenario import load_scenario
 from tests.conftest import REPO
 

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from autopilot.errors import LogError
-from autopilot.log import RunLogWriter
+from autopilot.log.writer import RunLogWriter
 from tests.conftest import REPO
 
 TOPICS = {"/frame": ("a", "b", "c"), "/measurement": ("q", "h"), "/estimate": tuple("uvwxyz")}

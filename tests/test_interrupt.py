@@ -13,7 +13,7 @@ import time
 
 import pytest
 
-from autopilot.logread import read_run_log
+from autopilot.log.reader import read_run_log
 from tests.conftest import REPO, run_cli
 
 SCENARIO = REPO / "scenarios" / "paper" / "altitude_step.toml"

@@ -222,14 +222,14 @@ def test_power_limited_climb_warns_of_a_saturated_throttle(tmp_path):
     assert replayed["warnings"] == ran["warnings"]
     assert replayed["envelope"] == ran["envelope"]
     assert replayed["metrics"]["handling"] == ran["metrics"]["handling"]
-    from autopilot.logread import read_run_log
+    from autopilot.log.reader import read_run_log
 
     events = [e for e in read_run_log(tmp_path / "climb.mcap").events if e.kind == "warning"]
     assert len(events) == len(r.warnings)
 
 
 def test_frame_topic_carries_the_whole_aircraft(tmp_path):
-    from autopilot.logread import read_run_log
+    from autopilot.log.reader import read_run_log
 
     r = run_scenario(load_scenario(PAPER / "altitude_step.toml"), log_path=tmp_path / "a.mcap")
     log = read_run_log(r.log)

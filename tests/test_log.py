@@ -1,4 +1,4 @@
-"""Tests of autopilot.log: the files are valid MCAP by the mcap library's own readers."""
+"""Tests of autopilot.log.writer: the files are valid MCAP by the mcap library's own readers."""
 
 import io
 import json
@@ -13,7 +13,7 @@ from mcap.records import (Attachment, Chunk, Message, MessageIndex, Metadata,
 from mcap.stream_reader import StreamReader, breakup_chunk, get_chunk_data_stream
 
 from autopilot.errors import LogError
-from autopilot.log import (
+from autopilot.log.writer import (
     DEFAULT_CHUNK_SIZE_BYTES,
     EVENTS_TOPIC,
     LOG_FORMAT_VERSION,

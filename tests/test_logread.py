@@ -1,4 +1,4 @@
-"""Tests of autopilot.logread: exact round trips, crashed writers, and bad logs."""
+"""Tests of autopilot.log.reader: exact round trips, crashed writers, and bad logs."""
 
 import io
 import os
@@ -18,8 +18,8 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
 from autopilot.errors import LogError
-from autopilot.log import Compression, RunLogWriter, ros2msg_schema
-from autopilot.logread import parse_ros2msg_fields, read_run_log
+from autopilot.log.writer import Compression, RunLogWriter, ros2msg_schema
+from autopilot.log.reader import parse_ros2msg_fields, read_run_log
 
 TOPICS = {
     "/frame": ("u_fps", "w_fps", "q_rad_s", "theta_rad", "h_ft", "vt_fps", "elevator",
@@ -132,7 +132,7 @@ def complete_chunk_frames(path):
 
 CHILD = r"""
 import sys, time
-from autopilot.log import RunLogWriter, Compression
+from autopilot.log.writer import RunLogWriter, Compression
 topics = {topics!r}
 with RunLogWriter(sys.argv[1], topics=topics, metadata={{"seed": "7"}},
                   attachments={{"trim.json": {{"elevator": -0.05}}}},

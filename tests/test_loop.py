@@ -10,7 +10,7 @@ import pytest
 
 from autopilot.errors import ConfigError
 from autopilot.loop import run_scenario
-from autopilot.logread import read_run_log
+from autopilot.log.reader import read_run_log
 from autopilot.scenario import load_scenario
 from tests.conftest import REPO, run_cli
 

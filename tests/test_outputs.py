@@ -11,7 +11,7 @@ import pytest
 
 from autopilot.cli import main
 from autopilot.errors import ConfigError, LogError
-from autopilot.log import RunLogWriter
+from autopilot.log.writer import RunLogWriter
 from autopilot.outputs import (PART_SUFFIX, OutputFile, check_output, check_outputs, folder_lock,
                                write_output)
 from tests.conftest import REPO, run_cli
@@ -151,7 +151,7 @@ def test_a_log_another_run_is_writing_is_refused(tmp_path, scenario, capsys):
         _one_line(capsys, rc, r"--out = .*busy\.mcap'.*another run is writing it")
         with pytest.raises(ConfigError, match="another run is writing it"):
             check_outputs({"--out": p})
-    from autopilot.logread import read_run_log
+    from autopilot.log.reader import read_run_log
 
     log = read_run_log(p)   # the first run's log is whole: no splice
     assert log.frames == 1 and not log.truncated
@@ -235,7 +235,7 @@ def _long_scenario(tmp_path, seed, duration_s=120.0):
 
 
 def test_two_processes_racing_for_one_out_exactly_one_wins(tmp_path):
-    from autopilot.logread import read_run_log
+    from autopilot.log.reader import read_run_log
 
     out = tmp_path / "same.mcap"
     a = [str(_long_scenario(tmp_path, 1)), "--out", str(out)]
@@ -422,11 +422,11 @@ _WRITES = re.compile(r"\.write_text\(|\.write_bytes\(|savefig\((?!f\b)|open\([^)
                      r"|os\.replace\(|mkstemp\(|os\.open\((?!os\.devnull)")
 _ALLOWED = {
     "autopilot/outputs.py": "the one place output files are written (OutputFile, probes)",
-    "autopilot/log.py": "the run log: streamed in place under its own flock (a killed run "
+    "autopilot/log/writer.py": "the run log: streamed in place under its own flock (a killed run "
                         "leaves a readable log); the bench's temporary files",
-    "autopilot/campaign_exec.py": "results.csv: an append-only journal, under the campaign's "
+    "autopilot/campaign/executor.py": "results.csv: an append-only journal, under the campaign's "
                                   "folder_lock",
-    "autopilot/campaign_worker.py": "a run log's .part renamed once whole (the writer locks it)",
+    "autopilot/campaign/worker.py": "a run log's .part renamed once whole (the writer locks it)",
     "autopilot/plant/cache.py": "the trim cache: private temporary files renamed whole",
 }
 

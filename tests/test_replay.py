@@ -20,8 +20,8 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from autopilot.cli import main
-from autopilot.log import DEFAULT_CHUNK_SIZE_BYTES, RESERVED_METADATA_KEYS, RunLogWriter
-from autopilot.logread import read_run_log
+from autopilot.log.writer import DEFAULT_CHUNK_SIZE_BYTES, RESERVED_METADATA_KEYS, RunLogWriter
+from autopilot.log.reader import read_run_log
 from autopilot.metrics import format_metrics_table
 from autopilot.replay import (
     FRAME_TOPIC,

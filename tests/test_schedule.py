@@ -130,7 +130,7 @@ def test_step_after_a_slow_down_settles_like_the_trimmed_reference(design):
 
 
 def test_schedule_is_logged_and_resimulated(design, tmp_path):
-    from autopilot.logread import read_run_log
+    from autopilot.log.reader import read_run_log
 
     _, _, t0, _, sched = design
     doc = _doc(100.0, schedule="scheduled", slow_down_fps=-10.0, duration_s=8.0, step_t_s=6.0)

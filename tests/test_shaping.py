@@ -126,7 +126,7 @@ def test_paper_scenarios_keep_the_raw_reference():
 
 
 def test_shaped_step_logs_its_modes(tmp_path):
-    from autopilot.logread import read_run_log
+    from autopilot.log.reader import read_run_log
 
     r = run_scenario(scenario_from_dict(_doc(300.0, duration_s=70.0), source="<t>"),
                      log_path=tmp_path / "s.mcap")

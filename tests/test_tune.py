@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from autopilot.campaign import load_campaign
-from autopilot.campaign_exec import read_results
+from autopilot.campaign.spec import load_campaign
+from autopilot.campaign.executor import read_results
 from autopilot.errors import ConfigError
 from autopilot.profile import load_profile
 from autopilot.scenario import load_scenario
@@ -147,7 +147,7 @@ def test_run_with_gains_logs_the_merged_profile_and_resim_reproduces_it(tmp_path
     done = run_cli("run", str(tmp_path / "base.toml"), "--controller", "tecs", "--gains", str(g),
                    "--out", str(log), "--json", cwd=tmp_path)
     assert done.returncode == 0, done.stderr
-    from autopilot.logread import read_run_log
+    from autopilot.log.reader import read_run_log
 
     r = read_run_log(log)
     assert "alt_tc_s = 3.5" in r.attachments["profile.toml"]

@@ -32,8 +32,8 @@ import psutil
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from autopilot.campaign import load_campaign  # noqa: E402
-from autopilot.campaign_exec import read_results, run_campaign  # noqa: E402
+from autopilot.campaign.spec import load_campaign  # noqa: E402
+from autopilot.campaign.executor import read_results, run_campaign  # noqa: E402
 
 CAMPAIGN = """
 [campaign]
@@ -136,7 +136,7 @@ class _RssSampler(threading.Thread):
 
 def _fly_serially(tasks: list) -> float:
     """Fly campaign tasks one after the other in this process, as a worker would, without Dask."""
-    from autopilot.campaign_worker import fly
+    from autopilot.campaign.worker import fly
 
     fly(tasks[0])                          # warm: imports, compiled kernels
     t0 = time.perf_counter()
@@ -154,7 +154,7 @@ def serial_cache(folder: Path, *, runs: int, seconds: float) -> dict:
     JSBSim stepping measured the same way, interleaved."""
     import dataclasses
 
-    from autopilot.campaign_worker import RunTask, fly
+    from autopilot.campaign.worker import RunTask, fly
     from autopilot.plant import cache as pc
 
     camp = load_campaign(_write_campaign(folder, runs=runs, seconds=seconds))
@@ -198,7 +198,7 @@ def machine_ceiling(folder: Path, *, runs: int, seconds: float, repeats: int) ->
     function itself; interleaved, ``repeats`` pairs."""
     import multiprocessing as mp
 
-    from autopilot.campaign_worker import RunTask
+    from autopilot.campaign.worker import RunTask
 
     camp = load_campaign(_write_campaign(folder, runs=runs, seconds=seconds))
     tasks = [RunTask(run_id=r.run_id, scenario_path=str(folder / f"{r.run_id}.toml"),

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import argparse
 
-from autopilot.log import BENCH_TOPICS, DEFAULT_CHUNK_SIZE_BYTES, Compression, measure_frame_cost
+from autopilot.log.writer import BENCH_TOPICS, DEFAULT_CHUNK_SIZE_BYTES, Compression, measure_frame_cost
 
 
 def main() -> None:

@@ -259,7 +259,7 @@ class LinearisationCache:
                           f"memory only", CacheWarning, stacklevel=3)
 
 
-# The process's settings: a campaign worker sets them per task (campaign_worker.fly).
+# The process's settings: a campaign worker sets them per task (autopilot.campaign.worker.fly).
 _caches: dict[str | None, LinearisationCache] = {}
 _state = threading.local()
 

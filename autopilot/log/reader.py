@@ -1,5 +1,5 @@
 """Reading a run log back into arrays, also from a writer that was killed mid-run or a
-file that was damaged since (the recovery is `autopilot.logscan`)."""
+file that was damaged since (the recovery is `autopilot.log.scan`)."""
 
 from __future__ import annotations
 
@@ -16,8 +16,8 @@ from mcap.records import Attachment, Channel, Message, Schema
 from mcap.well_known import MessageEncoding, SchemaEncoding
 
 from autopilot.errors import LogError
-from autopilot.log import EVENTS_TOPIC, LOG_FORMAT_VERSION, MAGIC, METADATA_NAME
-from autopilot.logscan import Scanned, scan_log
+from autopilot.log.writer import EVENTS_TOPIC, LOG_FORMAT_VERSION, MAGIC, METADATA_NAME
+from autopilot.log.scan import Scanned, scan_log
 
 __all__ = ["TopicData", "LogEvent", "RunLog", "read_run_log", "parse_ros2msg_fields", "time_base",
            "frame_clock_ns"]
@@ -83,7 +83,7 @@ class RunLog:
     ----------
     path : Path
     format_version : str
-        Our log layout version (`autopilot.log.LOG_FORMAT_VERSION` of the writer).
+        Our log layout version (`autopilot.log.writer.LOG_FORMAT_VERSION` of the writer).
     library : str
         The MCAP header's library string.
     frame_topic : str
@@ -390,11 +390,11 @@ def _damage_text(problems: list[str]) -> str | None:
 
 
 def read_run_log(path: str | Path, *, required_topics: Iterable[str] = ()) -> RunLog:
-    """Read a run log written by `autopilot.log.RunLogWriter`, whole, cut short or damaged.
+    """Read a run log written by `autopilot.log.writer.RunLogWriter`, whole, cut short or damaged.
 
     A file without its footer (the writer was killed) is read up to its last complete
     chunk and returned with ``truncated=True``; one killed before its first chunk gives
-    ``frames == 0`` with its metadata and attachments. A damaged file (`autopilot.logscan`)
+    ``frames == 0`` with its metadata and attachments. A damaged file (`autopilot.log.scan`)
     gives what can be recovered, with ``damaged`` saying what is wrong: the metadata and the
     attachments, which precede the chunks, and the frames up to the first one lost, also
     none. What is returned is what was written, or ``damaged`` says otherwise.

@@ -436,7 +436,7 @@ class RunLogWriter:
         if not isinstance(compression, Compression):
             raise LogError(
                 f"compression = {compression!r}; expected one of "
-                f"{[c.name for c in Compression]} from autopilot.log.Compression"
+                f"{[c.name for c in Compression]} from autopilot.log.writer.Compression"
             )
         self._compress = _compressor(compression)
         self._compression = compression

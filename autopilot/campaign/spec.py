@@ -494,7 +494,7 @@ def campaign_from_dict(doc: Mapping[str, Any], *, source: str, text: str = "",
 def _summary_options(source: str, sm: Mapping[str, Any], columns_known: set[str]
                      ) -> tuple[tuple[str, ...], tuple[str, ...], str]:
     """``[summary]``'s (by, metrics, map_metric), each checked against the known columns."""
-    from autopilot.campaign_worker import METRIC_COLUMNS
+    from autopilot.campaign.worker import METRIC_COLUMNS
 
     by = tuple(sm.get("by", []))
     for i, k in enumerate(by):

@@ -2,13 +2,13 @@
 
 The run log is read record by record with strict framing: each record must parse into
 exactly the bytes its length gives, a chunk must decompress to its CRC, an attachment must
-match its CRC and the run metadata its ``metadata_crc32`` (`autopilot.log.metadata_crc32`).
+match its CRC and the run metadata its ``metadata_crc32`` (`autopilot.log.writer.metadata_crc32`).
 A record that fails is *damage*: it is skipped, and reading resumes at the next record that
 parses and checks, found by a scan of the bytes after it (MCAP has no sync marker; a chunk or
 attachment found this way is trusted only through its own CRC). A file that ends inside a
 record and has no footer is *truncated*: a killed writer, a full disk, a copy cut short.
 
-What a user opening the file later gets (`autopilot.logread.read_run_log`):
+What a user opening the file later gets (`autopilot.log.reader.read_run_log`):
 
 - the run metadata and the attachments, which the writer puts before the first chunk, also
   when every chunk is lost;
@@ -52,7 +52,7 @@ from mcap.records import (
     SummaryOffset,
 )
 
-from autopilot.log import MAGIC, METADATA_CRC_KEY, METADATA_NAME, metadata_crc32
+from autopilot.log.writer import MAGIC, METADATA_CRC_KEY, METADATA_NAME, metadata_crc32
 
 __all__ = ["Scanned", "Summary", "scan_log", "FOOTER_BYTES"]
 

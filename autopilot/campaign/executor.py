@@ -5,7 +5,7 @@ processes, the remote one the workers of the scheduler given; either way the run
 ``client.get_executor()``, a ``concurrent.futures.Executor``, and the code below knows only
 that. (``ProcessPoolExecutor`` was not used: one dead worker breaks every pending future.)
 
-- A run is submitted with the worker function ``autopilot.campaign_worker.fly``; a bounded
+- A run is submitted with the worker function ``autopilot.campaign.worker.fly``; a bounded
   window of runs is in flight (two per worker thread), so a Ctrl-C has little to cancel and a
   cluster that grows is used as it grows.
 - A run that raises or terminates comes back as a failed row from the worker; an exception
@@ -35,8 +35,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator, Mapping, TextIO
 
-from autopilot.campaign import OUTCOME_COLUMNS, RUN_COLUMNS, Campaign, CampaignRun
-from autopilot.campaign_worker import METRIC_COLUMNS, RunOutcome, RunTask, fly
+from autopilot.campaign.spec import OUTCOME_COLUMNS, RUN_COLUMNS, Campaign, CampaignRun
+from autopilot.campaign.worker import METRIC_COLUMNS, RunOutcome, RunTask, fly
 from autopilot.errors import CampaignError
 from autopilot.interfaces import RunStatus
 from autopilot.outputs import folder_lock, write_output
@@ -223,7 +223,7 @@ def open_pool(*, workers: int | None = None, scheduler: str | None = None) -> It
                                            scheduler_kwargs={"dashboard": False},
                                            silence_logs=logging.CRITICAL,
                                            local_directory=scratch,
-                                           preload=["autopilot.campaign_worker"])
+                                           preload=["autopilot.campaign.worker"])
             except (RuntimeError, OSError, TimeoutError) as exc:
                 cause = exc.__cause__ or exc
                 raise CampaignError(f"cannot start a local pool of {n} worker processes: "
@@ -469,7 +469,7 @@ def _prepare_dir(out: Path) -> Path:
 
 def _remove_orphan_parts(runs: Path) -> None:
     """Delete the .part MCAPs no writer holds: a live writer keeps its file locked
-    (`autopilot.log`), so a run still being written by a worker that outlived the pool is
+    (`autopilot.log.writer`), so a run still being written by a worker that outlived the pool is
     left alone and only what dead workers left behind goes."""
     import fcntl
 
@@ -504,7 +504,7 @@ def _final_rows(campaign: Campaign, out: Path, ids: set[str], *, interrupted: bo
                 ) -> tuple[dict[str, dict[str, str]], int, dict | None]:
     """(the campaign's last row of every run in results.csv, how many are ok, the summary,
     None when interrupted)."""
-    from autopilot.campaign_summary import summarize
+    from autopilot.campaign.summary import summarize
 
     _, rows = read_results(out / RESULTS_FILE)
     final = {row["run_id"]: row for row in rows if row["run_id"] in ids}

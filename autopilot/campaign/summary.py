@@ -22,8 +22,8 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from autopilot.campaign import Campaign
-from autopilot.campaign_worker import METRIC_COLUMNS, SIGNALS
+from autopilot.campaign.spec import Campaign
+from autopilot.campaign.worker import METRIC_COLUMNS, SIGNALS
 from autopilot.interfaces import RunStatus
 from autopilot.outputs import json_text, write_output
 
