@@ -321,7 +321,19 @@ def claims(runs: Runs) -> list[Claim]:
     out: list[Claim] = []
     add = lambda *a: out.append(Claim(*a))   # noqa: E731
 
-    # ---- 5.1
+    _claims_51(runs, add)
+    _claims_52(runs, add)
+    fh, fv, gh, gv = _claims_53(runs, add)
+    _claims_54(runs, add)
+    na, ra, rn = _claims_55(runs, add)
+    _claims_abstract(runs, add, fh, fv, gh, na, ra, rn)
+    order = {"abstract": 0, "5.1": 1, "5.2": 2, "5.3": 3, "5.4": 4, "5.5": 5}
+    out.sort(key=lambda c: (order[c.section], c.id))
+    return out
+
+
+def _claims_51(runs: Runs, add) -> None:
+    """Section 5.1 (Fig. 7-8): the closed-loop steps."""
     a, ac_ = runs.get("airspeed_step")
     a_v0 = float(ac_["vt_fps"][0])
     sa = _step(a, "vt_fps")
@@ -349,7 +361,9 @@ def claims(runs: Runs) -> list[Claim]:
         "read as the altitude loop (Fig. 8 shows altitude); held within 20 ft and stepped with "
         "under 1 ft of error" if ok else "altitude not held within 20 ft or a standing error")
 
-    # ---- 5.2
+
+def _claims_52(runs: Runs, add) -> None:
+    """Section 5.2 (Fig. 9-12): the open-loop tests."""
     th, thc = runs.get("throttle_step_elevator_fixed")
     o = _open_loop(thc, 6.0)
     add("5.2-a", "5.2", "Fig. 9",
@@ -385,7 +399,10 @@ def claims(runs: Runs) -> list[Claim]:
         "holds" if o["dh_end"] > 0 else "does not hold",
         "nose up, the aircraft climbs" if o["dh_end"] > 0 else "the aircraft did not climb")
 
-    # ---- 5.3
+
+def _claims_53(runs: Runs, add) -> Any:
+    """Section 5.3 (Fig. 13-15): the comparison; returns the fpid-lqr and fpid step metrics
+    (altitude, airspeed) the abstract's claims read."""
     def get_c(sc: str, c: str) -> dict:
         return runs.get(sc, c, STOCK[1] if c == STOCK[0] else "c172p")[0]
 
@@ -437,8 +454,11 @@ def claims(runs: Runs) -> list[Claim]:
         f"{_f(fh['overshoot_pct'])} / {_f(gh['overshoot_pct'])} %",
         ("does not hold", "holds partly", "holds")[n_better],
         f"fpid-lqr settles sooner in {n_better} of the 2 steps")
+    return fh, fv, gh, gv
 
-    # ---- 5.4
+
+def _claims_54(runs: Runs, add) -> None:
+    """Section 5.4 (Fig. 16): the disturbances."""
     p, pc = runs.get("pitch_disturbance")
     th0 = pc["theta_rad"][0]
     dth = float(np.max(np.abs(pc["theta_rad"] - th0)) * 180 / math.pi)
@@ -454,7 +474,10 @@ def claims(runs: Runs) -> list[Claim]:
         "the disturbances are rejected and the aircraft comes back to the held altitude"
         if ok else "not recovered")
 
-    # ---- 5.5
+
+def _claims_55(runs: Runs, add) -> Any:
+    """Section 5.5 (Fig. 17-18): the AUKF; returns the AUKF run and the RMS pitch errors with
+    and without it."""
     na, nac = runs.get("noise_aukf", estimator="aukf")
     nn, nnc = runs.get("noise_aukf", estimator="none")
     ea = nac["/estimate/theta_rad"] - nac["theta_rad"]
@@ -488,8 +511,11 @@ def claims(runs: Runs) -> list[Claim]:
         "holds" if ok_a and ok_n and pa < pn else ("holds partly" if ok_a else "does not hold"),
         "read in rad on pitch; both within the paper's bands, the AUKF's the narrower"
         if ok_a and ok_n and pa < pn else "outside the paper's band")
+    return na, ra, rn
 
-    # ---- abstract
+
+def _claims_abstract(runs: Runs, add, fh, fv, gh, na, ra, rn) -> None:
+    """The abstract's claims, from what sections 5.3 and 5.5 measured."""
     all_ok = all(d["terminated"] is None for d, _ in runs.results.values()
                  if d["controller"] == "fpid-lqr")
     rob = [runs.results[j.key][0] for j in (Job("controller_comparison", "fpid-lqr", ac, case=case,
@@ -537,9 +563,6 @@ def claims(runs: Runs) -> list[Claim]:
         verdict if n_end == len(runs.results) else "holds partly",
         "the paper's experiments and the robustness cases of this report" if rob else
         "the paper's experiments only (reduced set)")
-    order = {"abstract": 0, "5.1": 1, "5.2": 2, "5.3": 3, "5.4": 4, "5.5": 5}
-    out.sort(key=lambda c: (order[c.section], c.id))
-    return out
 
 
 # --------------------------------------------------------------------------- tables
@@ -603,17 +626,24 @@ _STYLE = {"fpid-lqr": ("C0", "-"), "pid-lqr": ("C1", "--"), "fpid": ("C3", "-"),
 
 def figures(runs: Runs, out: Path) -> list[tuple[str, str]]:
     """Write every figure; return ``[(file name, caption)]`` in the paper's order."""
-    from autopilot.controllers.fuzzy import FuzzyConfig, config_engine
-    from autopilot.profile import load_profile
-
     made: list[tuple[str, str]] = []
 
     def done(fig, name: str, caption: str) -> None:
         _save(fig, out / name)
         made.append((name, caption))
 
+    _membership_figures(done)
+    _flight_figures(runs, done)
+    _aukf_figures(runs, done)
+    return made
+
+
+def _membership_figures(done) -> None:
+    """Fig. 4-5: the membership functions the c172p flies (its [fuzzy] table, or the default)."""
+    from autopilot.controllers.fuzzy import FuzzyConfig, config_engine
+    from autopilot.profile import load_profile
+
     x = np.linspace(-1.0, 1.0, 801)
-    # The sets the c172p flies: its profile's [fuzzy] table, or the default ones.
     eng = config_engine(load_profile("c172p").fuzzy or FuzzyConfig())
     for num, name, parts, vars_, cap in (
             (4, "fig04_input_membership.png", (eng.partition, eng.de_partition), ("e", "de"),
@@ -631,6 +661,9 @@ def figures(runs: Runs, out: Path) -> list[tuple[str, str]]:
         axes[-1].set_xlabel("normalised value")
         done(fig, name, cap)
 
+
+def _flight_figures(runs: Runs, done) -> None:
+    """Fig. 7-16: the steps, the open-loop tests, the comparison and the disturbances."""
     def single(scn: str, col: str, ylabel: str, name: str, caption: str, ref: str | None = None,
                scale: float = 1.0) -> None:
         _, c = runs.get(scn)
@@ -685,6 +718,9 @@ def figures(runs: Runs, out: Path) -> list[tuple[str, str]]:
            "Fig. 16. Pitch, elevator pulse at 10 s and 5 ft/s gust at 30 s (fpid-lqr)",
            scale=180 / math.pi)
 
+
+def _aukf_figures(runs: Runs, done) -> None:
+    """Fig. 17-18: pitch with the AUKF, and the error with and without it."""
     _, ca = runs.get("noise_aukf", estimator="aukf")
     _, cn = runs.get("noise_aukf", estimator="none")
     deg = 180 / math.pi
@@ -708,7 +744,6 @@ def figures(runs: Runs, out: Path) -> list[tuple[str, str]]:
     ax.grid(alpha=0.3)
     done(fig, "fig18_pitch_error.png",
          "Fig. 18. Pitch error of what the autopilot flies on, with and without the AUKF")
-    return made
 
 
 # --------------------------------------------------------------------------- report

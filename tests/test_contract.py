@@ -145,7 +145,7 @@ def long_functions(root: Path = REPO) -> list[tuple[str, str, int]]:
 # Written in parallel with the length rule and not yet split (issue 13, named in the notes):
 # the list is exact, so a new long function fails the test and so does splitting one of these
 # without taking it off the list.
-NOT_YET_SPLIT = {("autopilot/paper.py", "claims"), ("autopilot/paper.py", "figures")}
+NOT_YET_SPLIT: set = set()
 
 
 def test_no_function_is_longer_than_80_lines_but_the_frame_loop():
