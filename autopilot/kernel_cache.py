@@ -5,6 +5,11 @@ another module would be served the old machine code after that module changed. A
 decorated with `cache_on_sources` is keyed instead on the contents of its own file and of
 every file of the package whose kernels it can reach (its globals, their modules' kernels,
 and so on), so a change anywhere along the chain recompiles it.
+
+So is every cached kernel it reaches that itself reaches another file. A kernel in the
+middle of a chain (``frame_truth`` -> ``frame._control`` -> ``tecs.tecs_step``) is compiled
+from its own cache when the top one recompiles: keyed by numba on frame.py alone, it served
+the machine code of an older tecs.py to a freshly compiled frame.
 """
 
 from __future__ import annotations
@@ -14,7 +19,8 @@ import inspect
 import types
 from pathlib import Path
 
-from numba.core.caching import CompileResultCacheImpl, FunctionCache, InTreeCacheLocator
+from numba.core.caching import (CompileResultCacheImpl, FunctionCache, InTreeCacheLocator,
+                                 NullCache)
 from numba.core.registry import CPUDispatcher
 
 __all__ = ["cache_on_sources", "kernel_sources", "sources_stamp"]
@@ -32,10 +38,10 @@ def _package_file(obj) -> str | None:
         return None
 
 
-def kernel_sources(dispatcher) -> tuple[str, ...]:
-    """The source files of this package that the kernel's machine code can depend on:
-    its own, and those of every kernel and module of the package reachable from it."""
+def _reach(dispatcher) -> tuple[set[str], list]:
+    """(the package's source files, the package's kernels) reachable from the kernel."""
     seen: set[str] = set()
+    kernels = []
     done: set[int] = set()
     todo = [dispatcher]
     while todo:
@@ -48,6 +54,7 @@ def kernel_sources(dispatcher) -> tuple[str, ...]:
             if f is None:
                 continue
             seen.add(f)
+            kernels.append(obj)
             todo.extend(v for v in obj.py_func.__globals__.values()
                         if isinstance(v, (CPUDispatcher, types.ModuleType)))
         elif isinstance(obj, types.ModuleType):
@@ -56,7 +63,13 @@ def kernel_sources(dispatcher) -> tuple[str, ...]:
                 continue
             seen.add(f)
             todo.extend(v for v in vars(obj).values() if isinstance(v, CPUDispatcher))
-    return tuple(sorted(seen))
+    return seen, kernels
+
+
+def kernel_sources(dispatcher) -> tuple[str, ...]:
+    """The source files of this package that the kernel's machine code can depend on:
+    its own, and those of every kernel and module of the package reachable from it."""
+    return tuple(sorted(_reach(dispatcher)[0]))
 
 
 def sources_stamp(files) -> str:
@@ -74,8 +87,19 @@ def cache_on_sources(dispatcher):
     ``NUMBA_DISABLE_JIT=1`` the plain function is returned as it is."""
     if not isinstance(dispatcher, CPUDispatcher):
         return dispatcher
-    sources = kernel_sources(dispatcher)
+    _key_on_sources(dispatcher, kernel_sources(dispatcher))
+    # The cached kernels it reaches that reach another file: compiled from their own cache
+    # when this one recompiles, they must not be keyed on their own file alone.
+    for k in _reach(dispatcher)[1]:
+        if k is dispatcher or isinstance(k._cache, NullCache) or hasattr(k, "kernel_sources"):
+            continue
+        reach = kernel_sources(k)
+        if len(reach) > 1:
+            _key_on_sources(k, reach)
+    return dispatcher
 
+
+def _key_on_sources(dispatcher, sources: tuple[str, ...]) -> None:
     class Locator(InTreeCacheLocator):
         def get_source_stamp(self):
             return sources_stamp(sources)
@@ -90,4 +114,3 @@ def cache_on_sources(dispatcher):
 
     dispatcher._cache = Cache(dispatcher.py_func)
     dispatcher.kernel_sources = sources
-    return dispatcher

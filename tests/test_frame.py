@@ -13,6 +13,7 @@ import pytest
 
 from autopilot.errors import LogError
 from autopilot.log import RunLogWriter
+from autopilot.kernel_cache import kernel_sources
 from tests.conftest import REPO
 
 TOPICS = {"/frame": ("a", "b", "c"), "/measurement": ("q", "h"), "/estimate": tuple("uvwxyz")}
@@ -190,3 +191,60 @@ def test_a_change_to_a_callee_in_another_file_recompiles_the_caller(tmp_path):
     assert run(1.0)[0] == 4.0
     assert run(1.0) == (4.0, "Counter({(float64,): 1})")     # served from the disk cache
     assert run(2.0)[0] == 6.0                                # not the stale 4.0
+
+
+_MIDDLE = """
+from numba import njit
+from autopilot.kernel_cache import cache_on_sources
+import {pkg}.callee as callee
+@njit(cache=True)
+def h(x):
+    return callee.f(x)
+@cache_on_sources
+@njit(cache=True)
+def g(x):
+    return h(x) * 2.0
+print(g(1.0), g.stats.cache_hits, h.stats.cache_hits)
+"""
+
+
+def test_a_change_two_calls_down_recompiles_the_kernel_between(tmp_path):
+    """The frame's shape: frame_truth -> frame._control (same file, numba's own cache keyed on
+    frame.py) -> tecs.tecs_step (another file). The kernel in the middle was served stale
+    machine code after a change to tecs.py (found flying: a reverted tecs change still flew);
+    `cache_on_sources` keys every kernel it reaches that reaches another file."""
+    root = tmp_path / "root" / "autopilot"
+    root.mkdir(parents=True)
+    for name in ("__init__.py", "kernel_cache.py"):
+        (root / name).write_text((REPO / "autopilot" / name).read_text())
+    probe = root / "probe"
+    probe.mkdir()
+    (probe / "__init__.py").write_text("")
+    (probe / "caller.py").write_text(_MIDDLE.format(pkg="autopilot.probe"))
+    env = dict(os.environ, PYTHONPATH=str(tmp_path / "root"))
+    env.pop("NUMBA_DISABLE_JIT", None)
+
+    def run(delta):
+        (probe / "callee.py").write_text(_CALLEE.format(delta=delta))
+        p = subprocess.run([sys.executable, "-c", "import autopilot.probe.caller"], env=env,
+                           cwd=tmp_path, capture_output=True, text=True, timeout=300)
+        assert p.returncode == 0, p.stderr[-2000:]
+        return float(p.stdout.split()[0])
+
+    assert run(1.0) == 4.0
+    assert run(1.0) == 4.0
+    assert run(2.0) == 6.0       # not the stale 4.0 through h's own cache
+    assert run(1.0) == 4.0
+
+
+def test_every_frame_kernel_that_reaches_another_file_is_keyed_on_its_sources():
+    from numba.core.registry import CPUDispatcher
+
+    from autopilot import frame
+
+    own = {frame.__file__}
+    for name, obj in vars(frame).items():
+        if isinstance(obj, CPUDispatcher) and obj.py_func.__module__ == frame.__name__:
+            reach = set(kernel_sources(obj))
+            if reach - own:
+                assert getattr(obj, "kernel_sources", None) == tuple(sorted(reach)), name
