@@ -136,7 +136,7 @@ def _control(st, pa, tab, aux, u, w, q, th, h, vt, hr, hds, vr):
     if kind == 2:
         return fast.throttle_pi_step(st, pa, tab, vt, vr)
     if kind == 3:
-        return tecs_step(st, pa, u, w, q, th, h, vt, hr, vr)
+        return tecs_step(st, pa, u, w, q, th, h, vt, hr, vr, hds)
     return cascade_step(st, pa, u, w, q, th, h, vt, hr, vr, hds)
 
 

@@ -56,7 +56,8 @@ class Autopilot(Protocol):
        ``_st`` and ``ENGAGE_SLOTS``, the indices into ``_st`` of the integrators that set
        each command (at most one a command), with ``ENGAGE_OUTPUTS`` when they do not set
        (elevator, throttle) in that order. Without ``ENGAGE_SLOTS`` the autopilot starts from
-       its initial state.
+       its initial state. ``start_at(vt_fps)``, if present, is called first, at an
+       engagement only: the autopilot starts its demand filters from the engaged flight.
     7. Determinism: the same construction and the same sequence of calls give the same
        commands, bit for bit (``autopilot replay --resim`` relies on it); no randomness, no
        wall clock.

@@ -14,7 +14,7 @@ from autopilot.errors import ConfigError
 from autopilot.loop import run_scenario
 from autopilot.profile import load_profile
 from autopilot.scenario import load_scenario, scenario_from_dict
-from tests.conftest import REPO, run_cli
+from tests.conftest import REPO, run_cli, trimmed_model
 
 DT = 1 / 120
 PROFILE = load_profile("c172p")
@@ -214,27 +214,34 @@ def test_100_ft_step_behind_the_shaping_layer():
     assert run_scenario(raw, log=False).metrics.handling.dnz_max_g > 0.3
 
 
+def _preselect(r, change):
+    """What issue 10 measures of a 1000 ft preselect: (vertical speeds in the steady part,
+    fpm; the capture overshoot, ft; the largest error from 20 s after the capture began, ft;
+    the largest airspeed error, kt)."""
+    d = r.data
+    steady = (d["mode"] == Mode.CLIMB) | (d["mode"] == Mode.DESCENT)
+    steady &= np.isclose(np.abs(d["hdot_ref_fps"]), 500 / 60, rtol=1e-9)
+    vs = np.abs(d["hdot_fps"][steady][15 * 120:]) * 60    # the steady part: 15 s after the entry
+    target = d["h_ref_ft"][-1]
+    sign = math.copysign(1.0, change)
+    k20 = np.flatnonzero(d["mode"] == Mode.CAPTURE)[0] + 20 * 120
+    return (vs, float(np.max(sign * (d["h_ft"] - target))),
+            float(np.max(np.abs(d["h_ft"][k20:] - target))),
+            float(np.max(np.abs(d["vt_fps"] - d["vt_ref_fps"]))) / KT)
+
+
 @pytest.mark.parametrize("controller", ["fpid-lqr", "tecs", "cascade-pid"])
 @pytest.mark.parametrize("change", [1000.0, -1000.0])
 def test_1000_ft_steps_are_flown_as_an_altitude_preselect(controller, change):
     """+/-1000 ft: vertical speed within 10 % of 500 fpm in the steady part, capture overshoot
     at most 20 ft and within 5 ft of the target 20 s after the capture began, airspeed within
-    5 kt, |nz - 1| <= 0.1 g."""
+    5 kt, |nz - 1| <= 0.1 g (measured: 485-521 fpm, at most 6.0 ft, 2.3 ft, 1.5 kt, 0.078 g)."""
     r = _fly(_doc(change, controller=controller, duration_s=200.0))
-    d = r.data
     assert r.terminated is None
-    steady = (d["mode"] == Mode.CLIMB) | (d["mode"] == Mode.DESCENT)
-    steady &= np.isclose(np.abs(d["hdot_ref_fps"]), 500 / 60, rtol=1e-9)
-    vs = np.abs(d["hdot_fps"][steady][15 * 120:]) * 60    # the steady part: 15 s after the entry
+    vs, overshoot_ft, late_ft, dv_kt = _preselect(r, change)
     assert vs.size > 60 * 120 and np.all(np.abs(vs - 500.0) <= 50.0)
-    target = d["h_ref_ft"][-1]
-    sign = math.copysign(1.0, change)
-    assert np.max(sign * (d["h_ft"] - target)) <= 20.0
-    k_cap = np.flatnonzero(d["mode"] == Mode.CAPTURE)[0]
-    k20 = k_cap + 20 * 120
-    assert np.max(np.abs(d["h_ft"][k20:] - target)) <= 5.0
-    assert np.max(np.abs(d["vt_fps"] - d["vt_ref_fps"])) <= 5 * KT
-    assert r.metrics.handling.dnz_max_g <= 0.1 + (0.05 if controller == "tecs" else 0.0)
+    assert overshoot_ft <= 20.0 and late_ft <= 5.0 and dv_kt <= 5.0
+    assert r.metrics.handling.dnz_max_g <= 0.1
 
 
 def test_power_limited_climb_gives_way_in_vertical_speed():
@@ -252,16 +259,16 @@ def test_power_limited_climb_gives_way_in_vertical_speed():
     assert np.degrees(np.max(np.abs(d["phi_rad"]))) < 2.0
 
 
-def test_engagement_in_a_climb_is_bumpless():
-    """Engaged in a steady 500 fpm climb at 110 KCAS and 4,700 ft, designed at 5,000 ft /
-    100 KCAS: the first frame's commands are the engage trim's within 0.01, |nz - 1| <= 0.1 g,
-    5,000 ft captured with at most 30 ft of overshoot, and 100 KCAS reached."""
-    doc = _doc(0.0, duration_s=150.0)
-    doc["reference"] = []
-    doc["engage"] = {"altitude_ft": 4700.0, "airspeed_kts": 110.0, "climb_fpm": 500.0}
-    s = scenario_from_dict(doc, source="<engage>")
+def _engaged(controller="fpid-lqr", *, aircraft="c172p", altitude_ft=4700.0, airspeed_kts=110.0,
+             climb_fpm=500.0, duration_s=150.0):
+    """Fly an engagement in steady flight at [engage], the autopilot designed at 5,000 ft /
+    100 KCAS: (RunResult, design trim, engage trim)."""
     from autopilot import loop
 
+    doc = _doc(0.0, controller=controller, aircraft=aircraft, duration_s=duration_s)
+    doc["reference"] = []
+    doc["engage"] = {"altitude_ft": altitude_ft, "airspeed_kts": airspeed_kts, "climb_fpm": climb_fpm}
+    s = scenario_from_dict(doc, source="<engage>")
     profile, t0, model, lateral, session = loop.prepare(s)
     te = session.engage_trim
     try:
@@ -269,13 +276,58 @@ def test_engagement_in_a_climb_is_bumpless():
                       lateral=lateral)
     finally:
         session.close()
+    assert r.terminated is None
     d = r.data
-    assert te.h_ft == pytest.approx(4700.0) and te.throttle > t0.throttle
+    assert te.h_ft == pytest.approx(altitude_ft) and te.throttle > t0.throttle
+    # The first frame commands what the aircraft is flying with.
     assert abs(d["elevator"][0] - (te.elevator - t0.elevator)) <= 0.01
     assert abs(d["throttle"][0] - te.throttle) <= 0.01
+    return r, t0, te
+
+
+@pytest.mark.parametrize("controller", ["fpid-lqr", "pid-lqr", "pid", "cascade-pid"])
+def test_engagement_in_a_climb_is_bumpless(controller):
+    """Engaged in a steady 500 fpm climb at 110 KCAS and 4,700 ft, designed at 5,000 ft /
+    100 KCAS: the first frame's commands are the engage trim's within 0.01, |nz - 1| <= 0.1 g,
+    5,000 ft captured with at most 30 ft of overshoot, and 100 KCAS reached (measured: 0.086,
+    0.083, 0.081, 0.059 g; at most 5.8 ft)."""
+    r, _, _ = _engaged(controller)
+    d = r.data
     assert r.metrics.handling.dnz_max_g <= 0.1
     assert np.max(d["h_ft"] - 5000.0) <= 30.0 and abs(d["h_ft"][-1] - 5000.0) < 2.0
     assert abs(d["vc_kts"][-1] - 100.0) < 1.0
+
+
+def test_tecs_engages_without_a_bump():
+    """tecs engaged away from its design trim: its first frame commands the engage trim
+    (the pitch demand starts at its integrator's, not at the pitch attitude), and the height
+    reference starts with the lag it has behind a climbing reference, so an engaged climb at
+    the design speed stays within 0.1 g (measured 0.047 g; 0.119 g before, when the height
+    demand cut its climb rate to 130 fpm to build that lag and the first elevator was 0.035
+    off the engage trim's). The goal's engagement, which also slows from 110 to 100 KCAS,
+    does not meet 0.1 g: measured 0.118 g (0.139 g before); the slow-down alone, engaged
+    level at 5,000 ft, pulls 0.102 g, and flown from a trim at 110 KCAS without any
+    engagement 0.093 g: tecs's speed change, not its engagement (README, issue 10)."""
+    from autopilot.controllers import tecs
+    from autopilot.controllers.engage import engage
+
+    r, _, _ = _engaged("tecs", airspeed_kts=100.0)
+    d = r.data
+    assert r.metrics.handling.dnz_max_g <= 0.1
+    assert np.max(d["h_ft"] - 5000.0) <= 30.0 and abs(d["h_ft"][-1] - 5000.0) < 2.0
+    full, t0, te = _engaged("tecs")
+    assert abs(full.data["vc_kts"][-1] - 100.0) < 1.0
+    assert 0.1 < full.metrics.handling.dnz_max_g <= 0.12
+    # The engage step lands on the engage trim's commands (before, the pitch demand's rate
+    # limit left it 0.035 of elevator short of the 110 KCAS trim's).
+    _, model = trimmed_model("c172p", 5000.0, 100.0)
+    ap = tecs.TECS(PROFILE, model, dt=DT)
+    ap.start_at(te.vt_fps)
+    hdot = te.u_fps * math.sin(te.theta_rad) - te.w_fps * math.cos(te.theta_rad)
+    x = (te.u_fps, te.w_fps, 0.0, te.theta_rad, te.h_ft, te.vt_fps, te.h_ft, te.vt_fps, hdot)
+    assert engage(ap, x, te.elevator - t0.elevator, te.throttle) < 1e-9
+    el, thr = ap.step(*x)[:2]
+    assert abs(el - (te.elevator - t0.elevator)) < 1e-9 and abs(thr - te.throttle) < 1e-9
 
 
 def test_an_engage_point_that_does_not_trim_is_one_line(tmp_path):

@@ -41,6 +41,23 @@ One frame:
    hence the signs. The pitch integrator's freeze on a saturated elevator (4.) is this
    loop's anti-windup.
 
+**Bumpless engagement** (issue 10; `TECS.start_at`, then `autopilot.controllers.engage`
+sets the pitch and throttle integrators by Newton on the first frame). PX4 and AP_TECS start
+the pitch demand at the pitch attitude, because their attitude loops carry the trim
+elevator in an integrator of their own; this attitude loop is proportional about the design
+trim's elevator, so that start commanded the design trim's elevator whatever the aircraft was
+flying with, and the pitch demand's rate limit kept the engage step from moving the first
+frame's elevator at all (measured at 4,700 ft / 110 KCAS / 500 fpm on the c172p: 0.035 of
+elevator off the engage trim, the pitch integrator left at 0, 1 deg of pitch demand to slew).
+Engaged, the first frame's pitch demand is the unconstrained one, so the pitch integrator
+alone sets the first elevator and the demand starts where it stays. The height reference
+starts at the aircraft with its climb rate; behind a reference that climbs at hdot_ref its
+steady state lags by 2 hdot_ref / omega (33 ft at 500 fpm), and starting without that lag it
+built it by cutting its climb-rate demand to about a quarter (500 to 130 fpm in 3 s: the
+aircraft levelled off, 0.12 g). Engaged, its input leads by that lag, washed out with the
+height loop's time constant alt_tc_s, so the lag builds over it instead. A fresh start has
+no lead and is bit for bit as before.
+
 Vdot: the interface gives no accelerometer, so Vdot is the rate state of a second-order
 filter on the true airspeed alone (AP_TECS's speed complementary filter with the
 along-track acceleration input removed: poles at spd_omega_rad_s, damping 1/sqrt(2)), a
@@ -74,8 +91,12 @@ N_PARAMS = 32
 
 # State slots.
 (INIT, VT_F, VDOT, STE_F, H_DEM, HDOT_DEM, VT_DEM, THR_I, PITCH_I, PITCH_DEM, PITCH_UNC,
- THR_CMD, THR_SAT, EL_SAT, UNDERSPEED, US_TIME, CLIMB_SCALE, SINK_SCALE) = range(18)
-N_STATE = 18
+ THR_CMD, THR_SAT, EL_SAT, UNDERSPEED, US_TIME, CLIMB_SCALE, SINK_SCALE, LEAD_W) = range(19)
+N_STATE = 19
+#: st[INIT] before the first frame of a bumpless engagement (`TECS.start_at`); 0.0 is a fresh
+#: start, 1.0 running. LEAD_W: the weight of the engaged height reference's lead, 1 at
+#: engagement, washed out at alt_gain (0 on a fresh start).
+ENGAGING = 2.0
 
 
 @njit(cache=True)
@@ -122,7 +143,7 @@ def _underspeed(st, pa, vt, h, tas_min, dt):
 
 
 @njit(cache=True)
-def _height_demand(st, pa, h_ref, dt):
+def _height_demand(st, pa, h_ref, hdot_ref, dt):
     """The height reference's rate this frame (step 1); st[H_DEM] moved on by it."""
     a = pa[REF_ALPHA]
     climb_sat = st[PITCH_UNC] > pa[PITCH_MAX] or st[THR_SAT] > 0.0
@@ -137,7 +158,10 @@ def _height_demand(st, pa, h_ref, dt):
     climb_lim = pa[CLIMB_MAX] * st[CLIMB_SCALE]
     sink_lim = pa[SINK_MAX] * st[SINK_SCALE]
     wn = pa[REF_WN]
-    acc = wn * wn * (h_ref - st[H_DEM]) - 2.0 * wn * st[HDOT_DEM]
+    # Engaged: lead by the ramp lag of this filter (2 hdot_ref / wn), washed out (docstring).
+    lead = 2.0 * hdot_ref / wn * st[LEAD_W]
+    st[LEAD_W] *= 1.0 - dt * pa[ALT_GAIN]
+    acc = wn * wn * (h_ref + lead - st[H_DEM]) - 2.0 * wn * st[HDOT_DEM]
     acc = _clip(acc, -pa[VERT_ACC], pa[VERT_ACC])
     hd_dem = _clip(st[HDOT_DEM] + acc * dt, -sink_lim, climb_lim)
     st[HDOT_DEM] = hd_dem
@@ -181,7 +205,7 @@ def _throttle(st, pa, ste_sp_raw, ste, us, ste_min, ste_max, dt):
 
 
 @njit(cache=True)
-def _pitch_and_elevator(st, pa, theta, q, spe_sp, ske_sp, spe, ske, v, us, dt):
+def _pitch_and_elevator(st, pa, theta, q, spe_sp, ske_sp, spe, ske, v, us, dt, engaging):
     """The pitch demand from the energy balance rate (step 4) and its elevator (step 5)."""
     k = 2.0 if us != 0.0 else pa[SPD_WEIGHT]
     w_v = k if k < 1.0 else 1.0
@@ -198,7 +222,7 @@ def _pitch_and_elevator(st, pa, theta, q, spe_sp, ske_sp, spe, ske, v, us, dt):
     unc = pa[THETA0] + (seb_err * pa[PITCH_DAMP] + pa[SEB_FF] * seb_sp) / v + st[PITCH_I]
     st[PITCH_UNC] = unc
     step = dt * pa[VERT_ACC] / v
-    prev = st[PITCH_DEM]
+    prev = unc if engaging else st[PITCH_DEM]
     pd = _clip(unc, prev - step, prev + step)
     pd = _clip(pd, pa[PITCH_MIN], pa[PITCH_MAX])
     st[PITCH_DEM] = pd
@@ -217,20 +241,22 @@ def _pitch_and_elevator(st, pa, theta, q, spe_sp, ske_sp, spe, ske, v, us, dt):
 
 
 @njit(cache=True)
-def tecs_step(st, pa, u, w, q, theta, h, vt, h_ref, vt_ref):
+def tecs_step(st, pa, u, w, q, theta, h, vt, h_ref, vt_ref, hdot_ref):
     """One frame of the TECS law: returns (elevator, throttle, 6 gains).
 
     st : (N_STATE,) float64, updated in place; pa : (N_PARAMS,) float64.
     A non-finite input gives NaN commands and leaves the state as it was.
     """
     g6 = (pa[ALT_GAIN], pa[PITCH_KI], pa[PITCH_DAMP], pa[TAS_GAIN], pa[THR_KI], pa[THR_DAMP])
-    s = u + w + q + theta + h + vt + h_ref + vt_ref
+    s = u + w + q + theta + h + vt + h_ref + vt_ref + hdot_ref
     if s - s != 0.0:
         return (np.nan, np.nan, g6[0], g6[1], g6[2], g6[3], g6[4], g6[5])
     dt = pa[DT]
     hdot = u * math.sin(theta) - w * math.cos(theta)
-    if st[INIT] == 0.0:
+    engaging = st[INIT] == ENGAGING
+    if st[INIT] != 1.0:
         _init_state(st, pa, theta, h, vt, hdot)
+        st[LEAD_W] = 1.0 if engaging else 0.0
 
     # Airspeed and its rate: second-order filter on vt (no accelerometer in the interface).
     om = pa[SPD_OMEGA]
@@ -260,7 +286,7 @@ def tecs_step(st, pa, u, w, q, theta, h, vt, h_ref, vt_ref):
 
     # Height reference: second order, rate and acceleration limited; the climb (sink) limit
     # winds down while the aircraft cannot follow (AP_TECS's climb and sink scalers).
-    hd_dem = _height_demand(st, pa, h_ref, dt)
+    hd_dem = _height_demand(st, pa, h_ref, hdot_ref, dt)
 
     # Rate set points (PX4): height and speed errors through their time constants.
     hdot_sp = _clip((st[H_DEM] - h) * pa[ALT_GAIN] + pa[ALT_FF] * hd_dem, -pa[SINK_MAX], pa[CLIMB_MAX])
@@ -274,7 +300,7 @@ def tecs_step(st, pa, u, w, q, theta, h, vt, h_ref, vt_ref):
     # Throttle: STE rate.
     thr = _throttle(st, pa, spe_sp + ske_sp, spe + ske, us, ste_min, ste_max, dt)
     # Pitch: SEB rate, with speed weighting (2 in underspeed).
-    el = _pitch_and_elevator(st, pa, theta, q, spe_sp, ske_sp, spe, ske, v, us, dt)
+    el = _pitch_and_elevator(st, pa, theta, q, spe_sp, ske_sp, spe, ske, v, us, dt, engaging)
     return (el, thr, g6[0], g6[1], g6[2], g6[3], g6[4], g6[5])
 
 
@@ -333,15 +359,21 @@ class TECS:
         self._pa = pa
         self._st = np.zeros(N_STATE)
 
+    def start_at(self, vt_fps: float) -> None:
+        """Engage in the flight the aircraft is in (the module docstring's bumpless
+        engagement): the first frame's pitch demand is the unconstrained one and the height
+        reference leads by its steady lag. The speed demand is not filtered: nothing of it
+        to start (``vt_fps`` is the interface's)."""
+        self._st[INIT] = ENGAGING
+
     @property
     def underspeed(self) -> bool:
         return bool(self._st[UNDERSPEED])
 
     def step(self, u, w, q, theta, h, vt, h_ref, vt_ref, hdot_ref=0.0):
-        # hdot_ref is not used: TECS forms its own height-rate demand from the height demand
-        # (its second-order demand filter), as ArduPilot and PX4 do; a shaped reference is
-        # smooth enough for it to follow.
-        return tecs_step(self._st, self._pa, u, w, q, theta, h, vt, h_ref, vt_ref)
+        # TECS forms its own height-rate demand from the height demand (its second-order
+        # demand filter), as ArduPilot and PX4 do; hdot_ref only sizes the engaged lead.
+        return tecs_step(self._st, self._pa, u, w, q, theta, h, vt, h_ref, vt_ref, hdot_ref)
 
     def step_reference(self, u, w, q, theta, h, vt, h_ref, vt_ref, hdot_ref=0.0):
-        return tecs_step.py_func(self._st, self._pa, u, w, q, theta, h, vt, h_ref, vt_ref)
+        return tecs_step.py_func(self._st, self._pa, u, w, q, theta, h, vt, h_ref, vt_ref, hdot_ref)
