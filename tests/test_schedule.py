@@ -31,13 +31,27 @@ def _doc(kcas: float, *, schedule: str, slow_down_fps: float | None = None,
 
 
 @pytest.fixture(scope="module")
-def design():
-    """The 5000 ft / 100 KCAS design: its scenario, profile, model, and the c172p's schedule."""
+def disk(tmp_path_factory):
+    """The disk cache folder the module's schedule was built into (a miss: built, stored)."""
+    return tmp_path_factory.mktemp("cache")
+
+
+@pytest.fixture(scope="module")
+def design(disk):
+    """The 5000 ft / 100 KCAS design: its scenario, profile, model, and the c172p's schedule,
+    built afresh into the `disk` folder (nothing in memory or on disk before)."""
+    from autopilot.controllers import schedule
+    from autopilot.plant.cache import settings
+
     s = scenario_from_dict(_doc(100.0, schedule="scheduled"), source="<t>")
     profile, t0, model, _, session = prepare(s)
     session.close()
-    sched = build_schedule(profile, rate_hz=s.rate_hz, mass=s.mass,
-                           configure=lambda probe: _configure(probe, s))
+    schedule._schedules.clear()
+    before = dict(schedule.cache_stats)
+    with settings(folder=disk):
+        sched = build_schedule(profile, rate_hz=s.rate_hz, mass=s.mass,
+                               configure=lambda probe: _configure(probe, s))
+    assert schedule.cache_stats["misses"] == before["misses"] + 1
     return s, profile, t0, model, sched
 
 
@@ -143,3 +157,111 @@ def test_schedule_is_logged_and_resimulated(design, tmp_path):
     p = run_cli("replay", str(r.log), "--resim")
     assert p.returncode == 0, p.stdout + p.stderr
     assert p.stdout.startswith("identical: 960 frames of /frame")
+
+
+# -- the schedule's disk cache ------------------------------------------------------------------
+
+_SECOND_PROCESS = """
+import hashlib, sys, time
+from autopilot.controllers import schedule
+from autopilot.loop import _configure
+from autopilot.plant.cache import settings
+from autopilot.profile import load_profile
+from autopilot.scenario import scenario_from_dict
+s = scenario_from_dict({"scenario": {"name": "x", "duration_s": 1.0, "seed": 1,
+                                     "schedule": "scheduled"},
+                        "trim": {"altitude_ft": 5000.0, "airspeed_kts": 100.0}}, source="<x>")
+profile = load_profile("c172p")
+t = time.perf_counter()
+with settings(folder=sys.argv[1]):
+    sc = schedule.build_schedule(profile, rate_hz=s.rate_hz, mass=s.mass,
+                                 configure=lambda probe: _configure(probe, s))
+dt = time.perf_counter() - t
+print(hashlib.sha256(sc.table.tobytes()).hexdigest(), hashlib.sha256(sc.trimmed.tobytes()).hexdigest(),
+      schedule.cache_stats["disk_hits"], schedule.cache_stats["misses"], f"{dt:.4f}")
+"""
+
+
+def test_a_second_process_reads_the_schedule_from_disk_bit_for_bit(design, disk):
+    """Issue 10: the grid cost about 14 s on its first use in every process. Built once into
+    a folder (the fixture: a miss), a second process reads it (measured: 5 ms) and gets the
+    same bits."""
+    import hashlib
+    import subprocess
+    import sys
+
+    from tests.conftest import REPO
+
+    _, _, _, _, sched = design
+    files = list((disk / "schedules").glob("*.npz"))
+    assert len(files) == 1 and not list((disk / "schedules").glob(".*"))   # no temporary left
+    p = subprocess.run([sys.executable, "-c", _SECOND_PROCESS, str(disk)], cwd=REPO,
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    table_sha, trimmed_sha, disk_hits, misses, seconds = p.stdout.split()
+    assert (int(disk_hits), int(misses)) == (1, 0)
+    assert table_sha == hashlib.sha256(sched.table.tobytes()).hexdigest()
+    assert trimmed_sha == hashlib.sha256(sched.trimmed.tobytes()).hexdigest()
+    print(f"second process: the schedule read in {float(seconds) * 1e3:.1f} ms")
+
+
+def test_schedule_keys_move_with_everything_the_schedule_depends_on(design, disk):
+    """A changed input is a different key, and its file is not there: a miss."""
+    import dataclasses
+
+    from autopilot.controllers import schedule
+    from autopilot.profile import load_profile
+
+    s, profile, _, _, _ = design
+
+    def key(p=profile, **kw):
+        return schedule.schedule_key(p, rate_hz=kw.pop("rate_hz", s.rate_hz),
+                                     mass=kw.pop("mass", s.mass), **kw)
+
+    k = key()
+    assert k == key() and schedule._path(disk, k).exists()
+    others = {
+        "profile text": key(dataclasses.replace(profile, text=profile.text + "\n# x\n")),
+        "lqr weights": key(load_profile("c172p", gains={"lqr": {"r": [2.0, 2.0]}})),
+        "envelope": key(load_profile("c172p", gains={"envelope": {"h_min_agl_ft": 450.0}})),
+        "rate": key(rate_hz=100.0),
+        "mass": key(mass={"pointmass_lbs": 181.0}),
+        "cg": key(mass={"pointmass_lbs": 180.0, "pointmass_x_in": 2.0}),
+        "jsbsim version": key(jsbsim_version="9.9.9"),
+        "harness and design sources": key(harness="another"),
+        "aircraft": key(load_profile("c172x")),
+    }
+    assert k not in others.values() and len(set(others.values())) == len(others)
+    for name, other in others.items():
+        assert not schedule._path(disk, other).exists(), name
+    # A tune's candidates differ in controller gains only, which no node reads: one schedule.
+    tuned = load_profile("c172p", gains={"fpid_lqr": {"altitude": {"kp": 0.003}}})
+    assert key(tuned) == key(load_profile("c172p", gains={"fpid_lqr": {"altitude": {"kp": 0.001}}}))
+
+
+@pytest.mark.parametrize("damage", ["garbage", "empty", "wrong shape", "other grid"])
+def test_an_unreadable_schedule_file_is_ignored_with_a_warning(design, disk, tmp_path, damage):
+    from autopilot.controllers import schedule
+    from autopilot.plant.cache import CacheWarning
+
+    s, profile, _, _, sched = design
+    good = schedule._path(disk, schedule.schedule_key(profile, rate_hz=s.rate_hz, mass=s.mass))
+    path = tmp_path / "schedules" / good.name
+    path.parent.mkdir()
+    if damage == "garbage":
+        path.write_bytes(b"not a schedule" * 10)
+    elif damage == "empty":
+        path.write_bytes(b"")
+    else:
+        with np.load(good) as z:
+            d = dict(z)
+        if damage == "wrong shape":
+            d["table"] = d["table"][:-1]
+        else:
+            d["kcas"] = d["kcas"] + 1.0
+        with open(path, "wb") as f:
+            np.savez(f, **d)
+    with pytest.warns(CacheWarning, match=r"ignoring unreadable .*\.npz .*rebuilding"):
+        assert schedule._read(path) is None
+    hit = schedule._read(good)
+    assert hit.table.tobytes() == sched.table.tobytes() and not hit.table.flags.writeable

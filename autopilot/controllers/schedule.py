@@ -13,19 +13,36 @@ The grid: KCAS 70 to 120 every 10, altitude 1000 to 11000 ft every 2000 (`KCAS_G
 `ALTITUDE_GRID_FT`), only nodes inside the profile's declared envelope
 (`profile.airspeed_by_altitude`). A node outside it, or one JSBSim does not trim, takes the
 values of the nearest valid node of its altitude row (the edge holds, as it does outside the
-grid). Every node's model comes from `autopilot.plant.cache.linearised`, so a second run in
-the process, and a campaign with its disk cache, hit the cache; the built schedule itself is
-kept per process, keyed by the profile text, the rate and the mass.
+grid). Every node's model comes from `autopilot.plant.cache.linearised`.
+
+The built schedule is cached like a linearisation (issue 10: its 34 trims and linearisations
+took about 14 s on the first use in every process), in memory and on disk, keyed by the
+SHA-256 of everything it depends on (`schedule_key`): what the plant and the design read of
+the profile (`autopilot.plant.cache`'s profile identity: its text, or an overlay's document
+without the controller-gain tables), JSBSim's version, the harness's version and the source
+of the plant modules, of this module and of the design (autopilots.py, lqr.py), the versions
+of numpy, scipy and python-control (the Riccati solve), the rate, the mass and the grid. The
+folder is the campaign's (``DIR/cache/schedules/``, the thread's `settings`) or else the
+user's (`default_cache_dir`: ``$AUTOPILOT_CACHE_DIR``, else ``$XDG_CACHE_HOME/autopilot``,
+else ``~/.cache/autopilot``), so a second process or a campaign worker reads the file (a few
+ms) instead of building. A hit is the built table bit for bit (float64 in NumPy's format); a
+file that cannot be read is ignored with a `CacheWarning` and rewritten; writes are atomic.
+``--no-cache`` (the settings' ``enabled=False``) builds and stores nothing.
 
 The per-frame update is one small compiled kernel, `fast.schedule_step`.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
+import os
+import tempfile
 import threading
+import warnings
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Callable, Mapping
 
 import numpy as np
@@ -33,7 +50,8 @@ import numpy as np
 from autopilot.errors import ConfigError, TrimError
 
 __all__ = ["KCAS_GRID", "ALTITUDE_GRID_FT", "GainSchedule", "build_schedule", "SCHEDULABLE",
-           "check_schedulable", "attach_schedule"]
+           "check_schedulable", "attach_schedule", "schedule_key", "default_cache_dir",
+           "SCHEDULE_FORMAT", "cache_stats"]
 
 KCAS_GRID = (70.0, 80.0, 90.0, 100.0, 110.0, 120.0)
 ALTITUDE_GRID_FT = (1000.0, 3000.0, 5000.0, 7000.0, 9000.0, 11000.0)
@@ -77,6 +95,132 @@ class GainSchedule:
 
 _schedules: dict[str, GainSchedule] = {}
 _lock = threading.Lock()
+#: What `build_schedule` found, this process: memory hits, disk hits, builds.
+cache_stats = {"hits": 0, "disk_hits": 0, "misses": 0}
+#: Bumped when the file layout changes; part of the key.
+SCHEDULE_FORMAT = 1
+_DESIGN_SOURCES = ("schedule.py", "autopilots.py", "lqr.py")
+_SUBFOLDER = "schedules"
+
+
+def default_cache_dir() -> Path:
+    """The user's cache folder for schedules built outside a campaign."""
+    env = os.environ.get("AUTOPILOT_CACHE_DIR")
+    if env:
+        return Path(env)
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    return (Path(xdg) if xdg else Path.home() / ".cache") / "autopilot"
+
+
+def _design_digest() -> str:
+    """The harness and plant digest of the linearisation cache, with the design's sources and
+    the versions of the libraries of the Riccati solve."""
+    import control
+    import scipy
+
+    from autopilot.plant import cache
+
+    h = hashlib.sha256(cache._harness_digest().encode())
+    here = Path(__file__).resolve().parent
+    for name in _DESIGN_SOURCES:
+        h.update(name.encode() + b"\0")
+        h.update((here / name).read_bytes())
+    for lib in (np, scipy, control):
+        h.update(f"{lib.__name__} {lib.__version__}".encode())
+    return h.hexdigest()
+
+
+_DESIGN: str | None = None
+
+
+def schedule_key(profile, *, rate_hz: float, mass: Mapping[str, float] | None,
+                 jsbsim_version: str | None = None, harness: str | None = None) -> str:
+    """SHA-256 (hex) of everything the profile's gain schedule depends on (module docstring).
+
+    ``jsbsim_version`` and ``harness`` default to the running ones (parameters so that tests
+    can show the key moves with them).
+    """
+    import jsbsim
+
+    from autopilot.controllers import fast
+    from autopilot.plant.cache import _profile_identity
+
+    global _DESIGN
+    if harness is None:
+        if _DESIGN is None:
+            _DESIGN = _design_digest()
+        harness = _DESIGN
+    doc = {"format": SCHEDULE_FORMAT, "kind": "gain schedule", **_profile_identity(profile),
+           "model": profile.model,
+           "jsbsim": jsbsim.__version__ if jsbsim_version is None else jsbsim_version,
+           "harness": harness, "rate_hz": float(rate_hz).hex(),
+           "mass": {k: float(v).hex() for k, v in sorted((mass or {}).items())},
+           "kcas": [float(v).hex() for v in KCAS_GRID],
+           "altitude_ft": [float(v).hex() for v in ALTITUDE_GRID_FT], "columns": fast.SCHED_COLS}
+    return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
+
+
+def _path(folder: str | os.PathLike, key: str) -> Path:
+    return Path(folder) / _SUBFOLDER / f"{key}.npz"
+
+
+def _read(path: Path) -> GainSchedule | None:
+    """The schedule in ``path``; None (and a CacheWarning if it exists) when unreadable."""
+    from autopilot.controllers import fast
+    from autopilot.plant.cache import CacheWarning
+
+    if not path.exists():
+        return None
+    nh, nv = len(ALTITUDE_GRID_FT), len(KCAS_GRID)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if int(z["format"][0]) != SCHEDULE_FORMAT:
+                raise ValueError(f"format {int(z['format'][0])}, expected {SCHEDULE_FORMAT}")
+            table, trimmed = z["table"], z["trimmed"]
+            kcas, alt = z["kcas"], z["altitude_ft"]
+        if table.dtype != np.float64 or table.shape != (nh * nv, fast.SCHED_COLS):
+            raise ValueError(f"table: expected float64 {(nh * nv, fast.SCHED_COLS)} but found "
+                             f"{table.dtype} {table.shape}")
+        if trimmed.dtype != np.bool_ or trimmed.shape != (nh, nv):
+            raise ValueError(f"trimmed: expected bool {(nh, nv)} but found {trimmed.dtype} {trimmed.shape}")
+        if tuple(kcas.tolist()) != KCAS_GRID or tuple(alt.tolist()) != ALTITUDE_GRID_FT:
+            raise ValueError("the grid's axes are not this module's")
+        if not np.all(np.isfinite(table)):
+            raise ValueError("table: not finite")
+    except Exception as exc:   # noqa: BLE001 - any unreadable file is rebuilt, never fatal
+        warnings.warn(f"gain schedule cache: ignoring unreadable {path} "
+                      f"({type(exc).__name__}: {exc}); rebuilding", CacheWarning, stacklevel=3)
+        return None
+    return _frozen(table, trimmed)
+
+
+def _write(path: Path, sched: GainSchedule) -> None:
+    from autopilot.plant.cache import CacheWarning
+
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem[:16]}-", suffix=".npz")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                np.savez(f, format=np.array([SCHEDULE_FORMAT]), table=sched.table,
+                         trimmed=sched.trimmed, kcas=np.array(sched.kcas),
+                         altitude_ft=np.array(sched.altitude_ft))
+            os.replace(tmp, path)
+        except BaseException:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+            raise
+    except OSError as exc:
+        warnings.warn(f"gain schedule cache: cannot write {path} ({exc}); keeping it in memory "
+                      f"only", CacheWarning, stacklevel=3)
+
+
+def _frozen(table: np.ndarray, trimmed: np.ndarray) -> GainSchedule:
+    table = np.ascontiguousarray(table, dtype=np.float64)
+    table.setflags(write=False)
+    trimmed = np.array(trimmed, dtype=bool)
+    trimmed.setflags(write=False)
+    return GainSchedule(kcas=KCAS_GRID, altitude_ft=ALTITUDE_GRID_FT, table=table, trimmed=trimmed)
 
 
 def _node(profile, t, model) -> np.ndarray:
@@ -90,28 +234,46 @@ def _node(profile, t, model) -> np.ndarray:
 
 def build_schedule(profile, *, rate_hz: float, mass: Mapping[str, float] | None,
                    configure: Callable[[Any], Any]) -> GainSchedule:
-    """The profile's gain schedule, built once per (profile, rate, mass) in the process.
+    """The profile's gain schedule: from memory, from the disk cache, or built (module doc).
 
-    ``configure`` is applied to every fresh session before its trim, as to the flown one.
-    Each node's models come through `linearised` under this thread's cache settings (a
-    campaign's disk cache); with the cache off (``--no-cache``) the grid is rebuilt too.
+    ``configure`` is applied to every fresh session before its trim, as to the flown one:
+    it must be the scenario's ``[mass]`` as given to ``mass``, which keys the cache. Each
+    node's models come through `linearised` under this thread's cache settings (a
+    campaign's disk cache); with the cache off (``--no-cache``) the grid is rebuilt and
+    neither read nor stored.
     """
+    from autopilot.plant.cache import current_settings
+
+    use_cache, folder = current_settings()
+    if not use_cache:
+        return _build(profile, rate_hz=rate_hz, mass=mass, configure=configure)
+    key = schedule_key(profile, rate_hz=rate_hz, mass=mass)
+    with _lock:
+        hit = _schedules.get(key)
+        if hit is not None:
+            cache_stats["hits"] += 1
+            return hit
+    path = _path(folder if folder is not None else default_cache_dir(), key)
+    sched = _read(path)
+    if sched is not None:
+        cache_stats["disk_hits"] += 1
+    else:
+        cache_stats["misses"] += 1
+        sched = _build(profile, rate_hz=rate_hz, mass=mass, configure=configure)
+        _write(path, sched)
+    with _lock:
+        _schedules[key] = sched
+    return sched
+
+
+def _build(profile, *, rate_hz: float, mass: Mapping[str, float] | None,
+           configure: Callable[[Any], Any]) -> GainSchedule:
+    """Trim, linearise and design every node of the grid."""
     from autopilot.controllers import fast
     from autopilot.plant.cache import linearised
     from autopilot.plant.session import JSBSimSession
     from autopilot.plant.trim import trim
 
-    key = hashlib.sha256(json.dumps(
-        {"profile": profile.text, "rate_hz": float(rate_hz).hex(),
-         "mass": {k: float(v).hex() for k, v in sorted((mass or {}).items())}},
-        sort_keys=True).encode()).hexdigest()
-    from autopilot.plant.cache import current_settings
-
-    use_cache = current_settings()[0]   # a campaign's --no-cache recomputes the grid too
-    with _lock:
-        hit = _schedules.get(key) if use_cache else None
-    if hit is not None:
-        return hit
     nh, nv = len(ALTITUDE_GRID_FT), len(KCAS_GRID)
     rows = np.full((nh, nv, fast.SCHED_COLS), np.nan)
     ok = np.zeros((nh, nv), dtype=bool)
@@ -147,15 +309,7 @@ def build_schedule(profile, *, rate_hz: float, mass: Mapping[str, float] | None,
     for i in range(nh):   # a row without a trimmed node: the nearest row's (the axes stay uniform)
         if not full[i]:
             rows[i] = rows[filled[np.argmin(np.abs(filled - i))]]
-    table = np.ascontiguousarray(rows.reshape(-1, fast.SCHED_COLS))
-    table.setflags(write=False)
-    trimmed = ok.copy()
-    trimmed.setflags(write=False)
-    sched = GainSchedule(kcas=KCAS_GRID, altitude_ft=ALTITUDE_GRID_FT, table=table, trimmed=trimmed)
-    if use_cache:
-        with _lock:
-            _schedules[key] = sched
-    return sched
+    return _frozen(rows.reshape(-1, fast.SCHED_COLS), ok)
 
 
 def attach_schedule(ap, s, profile, *, configure: Callable[[Any], Any], vc_kts: float,
