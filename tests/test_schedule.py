@@ -265,3 +265,43 @@ def test_an_unreadable_schedule_file_is_ignored_with_a_warning(design, disk, tmp
         assert schedule._read(path) is None
     hit = schedule._read(good)
     assert hit.table.tobytes() == sched.table.tobytes() and not hit.table.flags.writeable
+
+
+def test_c172x_step_after_a_slow_down_cannot_be_timed_in_the_2_percent_band():
+    """The scheduled-gains goal on the c172x (issue 10: "the same goals, except where its
+    elevator hysteresis makes one unreachable"). Its hysteresis limit cycle (+/-2.3 to 3.8 ft
+    round the target) outlasts the 2 ft band of the +100 ft step: the reference trimmed at 80
+    KCAS and the scheduled run never settle, so the goal's comparison cannot be made. In a
+    5 % band (5 ft) it can: reference 11.3 s, scheduled 14.1 s (+25 %, the goal is 15 %),
+    fixed 15.4 s; the limit cycle is most of that band, so these times measure its phase as
+    much as the gains."""
+    from autopilot.metrics import step_metrics
+
+    def doc(kcas, **kw):
+        d = _doc(kcas, **kw)
+        d["scenario"]["aircraft"] = "c172x"
+        return d
+
+    s = scenario_from_dict(doc(100.0, schedule="fixed"), source="<t>")
+    _, t0, _, _, session = prepare(s)
+    session.close()
+    slow = (80.0 - 100.0) * t0.vt_fps / t0.airspeed_kts
+    runs = {name: run_scenario(scenario_from_dict(d, source=f"<{name}>"), log=False)
+            for name, d in (("reference", doc(80.0, schedule="fixed")),
+                            ("scheduled", doc(100.0, schedule="scheduled", slow_down_fps=slow)),
+                            ("fixed", doc(100.0, schedule="fixed", slow_down_fps=slow)))}
+    t5 = {}
+    for name, r in runs.items():
+        assert r.terminated is None, name
+        d = r.data
+        assert abs(d["vc_kts"][int(119.0 / DT)] - 80.0) < 0.5, name
+        late = np.abs(d["h_ft"] - d["h_ref_ft"])[d["t_s"] >= 160.0]
+        assert 2.0 < late.max() <= 4.0, name
+        k = d["t_s"] >= 120.0
+        t5[name] = step_metrics(d["t_s"][k], d["h_ft"][k], t_step_s=120.0,
+                                y_target=d["h_ref_ft"][-1], settling_band=0.05).settling_time_s
+    for name in ("reference", "scheduled"):
+        assert math.isnan(_step_at_120(runs[name]).settling_time_s), name
+    assert 1.15 < t5["scheduled"] / t5["reference"] <= 1.4
+    assert t5["fixed"] > t5["reference"]
+    assert not np.array_equal(runs["scheduled"].data["elevator"], runs["fixed"].data["elevator"])

@@ -339,3 +339,103 @@ def test_an_engage_point_that_does_not_trim_is_one_line(tmp_path):
     assert p.returncode == 2, p.stderr
     assert len(p.stderr.strip().splitlines()) == 1
     assert "engage.altitude_ft = 4700.0" in p.stderr and "power" in p.stderr
+
+
+# -- the c172x: the same goals (issue 10), where its elevator hysteresis lets them be met -------
+#
+# The c172x's elevator actuator has 0.05 rad of hysteresis (play): an integrator that must find
+# the trim elevator through it keeps crossing it, and every controller here settles into a
+# limit cycle round its target, +/-2.2 to 3.2 ft and 70 to 180 fpm of vertical speed (periods
+# 5-15 s). The goals inside that amplitude (2 % settling of a 100 ft step, a 2 ft band; the
+# climb's vertical speed within 50 fpm) are not reached by any controller: the tests measure
+# the limit cycle and pin the figures the README states. They are unreachable with these laws,
+# not proven unreachable for every law (a backlash inverse, not built, might shrink the cycle).
+# The goals outside it are asserted, and where one controller misses a reachable goal (fpid-lqr's
+# load factor) the test pins its figure beside the controllers that meet it.
+
+LIMIT_CYCLE_FT = (2.0, 3.5)       # README: +/-2.2-3.2 ft about the target, every controller
+
+
+@pytest.mark.parametrize("controller", ["fpid-lqr", "tecs", "cascade-pid"])
+def test_c172x_100_ft_step(controller):
+    """+100 ft on the c172x, 5000 ft / 100 KCAS (measured, fpid-lqr / tecs / cascade-pid):
+    overshoot 3.0 / 2.1 / 3.2 %, elevator rate 0.15 / 0.17 / 0.14 /s, throttle rate at most
+    0.05 /s, |nz - 1| 0.151 / 0.086 / 0.071 g (fpid-lqr misses 0.1 g); settling (2 %) never
+    within 20 s: from 40 s the altitude keeps leaving the 2 ft band, by 2.9 / 2.2 / 3.2 ft."""
+    r = _fly(_doc(100.0, controller=controller, aircraft="c172x", duration_s=120.0))
+    m, h = r.metrics.signals["h_ft"], r.metrics.handling
+    assert r.terminated is None
+    assert m.overshoot_pct <= 5.0
+    assert h.elevator_rate_max_per_s <= 0.5 + 1e-9 and h.throttle_rate_max_per_s <= 1.0
+    if controller == "fpid-lqr":
+        assert 0.1 < h.dnz_max_g <= 0.16
+    else:
+        assert h.dnz_max_g <= 0.1
+    d = r.data
+    late = np.abs(d["h_ft"] - d["h_ref_ft"])[d["t_s"] >= 40.0]
+    assert LIMIT_CYCLE_FT[0] < late.max() <= LIMIT_CYCLE_FT[1]
+    assert not m.settling_time_s <= 20.0          # NaN (never) or late
+
+
+@pytest.mark.parametrize("controller", ["fpid-lqr", "tecs", "cascade-pid"])
+@pytest.mark.parametrize("change", [1000.0, -1000.0])
+def test_c172x_1000_ft_steps(controller, change):
+    """+/-1000 ft on the c172x (measured, fpid-lqr / tecs / cascade-pid): capture overshoot
+    at most 3.4 / 2.1 / 4.0 ft, within 3.2 / 4.0 / 3.2 ft of the target 20 s after the
+    capture began, airspeed within 0.5 / 0.5 / 2.1 kt, |nz - 1| 0.142 / 0.094 / 0.080 g
+    (fpid-lqr misses 0.1 g). The steady climb averages 499-501 fpm, but the limit cycle
+    swings it over 320-679 / 361-638 / 430-577 fpm: never within 10 % of 500 throughout."""
+    r = _fly(_doc(change, controller=controller, aircraft="c172x", duration_s=200.0))
+    assert r.terminated is None
+    vs, overshoot_ft, late_ft, dv_kt = _preselect(r, change)
+    assert overshoot_ft <= 20.0 and late_ft <= 5.0 and dv_kt <= 5.0
+    if controller == "fpid-lqr":
+        assert 0.1 < r.metrics.handling.dnz_max_g <= 0.15
+    else:
+        assert r.metrics.handling.dnz_max_g <= 0.1
+    assert vs.size > 60 * 120 and abs(vs.mean() - 500.0) <= 5.0
+    assert 50.0 < np.max(np.abs(vs - 500.0)) <= 200.0
+
+
+def test_c172x_power_limited_climb_gives_way_in_vertical_speed():
+    """+2000 ft at 1000 fpm from 12,000 ft / 85 KCAS on the c172x (it leans itself): the
+    vertical speed gives way (SPEED mode, a power warning), the airspeed stays above the floor
+    (measured at least 80.4 KCAS), nothing terminates, and the target is held within the
+    limit cycle at 600 s (within 5 ft from 282 s)."""
+    doc = _doc(2000.0, aircraft="c172x", altitude_ft=12000.0, airspeed_kts=85.0,
+               duration_s=600.0, vs_fpm=1000.0)
+    r = _fly(doc)
+    d = r.data
+    assert r.terminated is None
+    assert d["vc_kts"].min() >= load_profile("c172x").shaping.vc_min_kts
+    assert np.any(d["mode"] == Mode.SPEED)
+    assert any(w.kind == "power" for w in r.warnings)
+    assert abs(d["h_ft"][-1] - d["h_ref_ft"][-1]) <= LIMIT_CYCLE_FT[1]
+    assert np.degrees(np.max(np.abs(d["phi_rad"]))) < 2.0
+
+
+def test_c172x_cannot_fly_the_goals_engage_point():
+    """The goal's engagement (a steady 500 fpm climb at 110 KCAS and 4,700 ft) is beyond the
+    c172x's power (197 hp at full throttle; its fastest 500 fpm climb there is 100 KCAS, and
+    at 110 KCAS it climbs 300 fpm but not 400): a physical limit, not the hysteresis."""
+    with pytest.raises(ConfigError, match=r"engage\.altitude_ft = 4700\.0.*power: full throttle"):
+        _engaged(aircraft="c172x")
+
+
+@pytest.mark.parametrize("controller", ["fpid-lqr", "tecs", "cascade-pid"])
+def test_c172x_engagement_in_its_fastest_climb(controller):
+    """Engaged on the c172x in a steady 300 fpm climb at 110 KCAS and 4,700 ft, designed at
+    5,000 ft / 100 KCAS (measured, fpid-lqr / tecs / cascade-pid): first frame within 0.002 of
+    the engage trim's commands, 5,000 ft captured with 2.6 / 2.1 / 3.1 ft of overshoot, 100
+    KCAS reached; |nz - 1| 0.187 / 0.142 / 0.063 g. fpid-lqr and tecs miss 0.1 g in the
+    slow-down to 100 KCAS (the same slow-down flown from a c172x trim at 110 KCAS, no
+    engagement: fpid-lqr 0.127 g)."""
+    r, _, _ = _engaged(controller, aircraft="c172x", climb_fpm=300.0)
+    d = r.data
+    assert np.max(d["h_ft"] - 5000.0) <= 30.0
+    assert abs(d["h_ft"][-1] - 5000.0) <= LIMIT_CYCLE_FT[1]
+    assert abs(d["vc_kts"][-1] - 100.0) < 1.0
+    bound = {"fpid-lqr": 0.2, "tecs": 0.15, "cascade-pid": 0.1}[controller]
+    assert r.metrics.handling.dnz_max_g <= bound
+    if controller != "cascade-pid":
+        assert r.metrics.handling.dnz_max_g > 0.1
