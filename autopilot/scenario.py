@@ -53,11 +53,13 @@ _DISTURBANCE = Table({
     "duration_s": Field(float, positive=True),
     "amplitude": Field(float, doc="elevator_pulse: normalised command; vertical_gust: ft/s, positive down"),
 })
+#: The largest sensor noise or bias: its variance (the filter's R) must stay a finite float.
+SENSOR_MAX = 1e100
 _SENSOR = Table({
-    "q_rad_s": Field(float, required=False, default=0.0, lo=0.0),
-    "theta_rad": Field(float, required=False, default=0.0, lo=0.0),
-    "vt_fps": Field(float, required=False, default=0.0, lo=0.0),
-    "h_ft": Field(float, required=False, default=0.0, lo=0.0),
+    "q_rad_s": Field(float, required=False, default=0.0, lo=0.0, hi=SENSOR_MAX),
+    "theta_rad": Field(float, required=False, default=0.0, lo=0.0, hi=SENSOR_MAX),
+    "vt_fps": Field(float, required=False, default=0.0, lo=0.0, hi=SENSOR_MAX),
+    "h_ft": Field(float, required=False, default=0.0, lo=0.0, hi=SENSOR_MAX),
 }, required=False)
 #: The filter's defaults (ukf and aukf), one place: README "The estimator" documents them.
 #: Process noise Q per frame on [u w q theta h], in (ft/s)^2, (ft/s)^2, (rad/s)^2, rad^2, ft^2:

@@ -173,3 +173,20 @@ def test_a_wrong_input_is_one_line_naming_what_and_expected(tmp_path, capsys, ca
     (line,) = err.splitlines()
     assert line.startswith("autopilot: error: ") and re.search(pattern, line), line
     assert not list(tmp_path.glob("*.mcap")) and not (tmp_path / "runs").exists()
+
+
+@pytest.mark.parametrize("channel", ["q_rad_s", "theta_rad", "vt_fps", "h_ft"])
+def test_sensor_noise_whose_variance_overflows_is_one_line(tmp_path, capsys, channel):
+    """A noise of 1e300 with an estimator: its variance (the filter's R) is not a float."""
+    import re
+
+    text = (REPO / "scenarios" / "paper" / "noise_aukf.toml").read_text()
+    text = re.sub(rf"(?m)^{channel} = .*$", f"{channel} = 1e300", text, count=1)
+    p = tmp_path / "n.toml"
+    p.write_text(text)
+    rc = main(["run", str(p), "--out", str(tmp_path / "n.mcap")])
+    (line,) = capsys.readouterr().err.splitlines()
+    assert rc == 2
+    assert re.search(rf"n\.toml: sensors\.noise_std\.{channel} = 1e\+300: expected a number "
+                     r"<= 1e\+100", line), line
+    assert not (tmp_path / "n.mcap").exists()
