@@ -428,6 +428,8 @@ _ALLOWED = {
                                   "folder_lock",
     "autopilot/campaign/worker.py": "a run log's .part renamed once whole (the writer locks it)",
     "autopilot/plant/cache.py": "the trim cache: private temporary files renamed whole",
+    "autopilot/controllers/schedule.py": "the gain schedule cache: a private temporary file "
+                                         "renamed whole, as the trim cache",
 }
 
 
