@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import enum
+import functools
 import errno
 import fcntl
 import json
@@ -180,7 +181,10 @@ def ros2msg_schema(fields: Sequence[str]) -> str:
     return "".join(f"float64 {f}\n" for f in fields)
 
 
+@functools.lru_cache(maxsize=None)
 def _dist_version(name: str) -> str:
+    """An installed distribution's version (once a process: importlib.metadata reads the
+    installed files, 0.5 ms a call)."""
     try:
         return _dist.version(name)
     except _dist.PackageNotFoundError:
