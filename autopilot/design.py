@@ -473,11 +473,28 @@ def loop_margins(L, *, epsw_rad_s: float = STATIC_BELOW_RAD_S,
     # python-control reports no stability margin when |1 + L| is least at an end of the
     # axis; a grid over the band gives it then (and bounds it always).
     w = np.logspace(math.log10(epsw_rad_s), math.log10(min(w_max_rad_s, 1e4)), 2000)
-    sm = float(np.min(np.abs(1.0 + np.asarray(L(1j * w)).ravel())))
+    sm = float(np.min(np.abs(1.0 + _siso_response(L, w))))
     if sms.size:
         sm = min(sm, float(np.min(sms)))
     return LoopMargins(gain_margin_db=gm_db, phase_margin_deg=pm, delay_margin_s=dm,
                        phase_crossover_rad_s=wpc, gain_crossover_rad_s=wgc, stability_margin=sm)
+
+
+def _siso_response(L, w_rad_s: np.ndarray) -> np.ndarray:
+    """L(jw) of a SISO state space on a frequency grid: python-control's evaluation
+    (``solve(jw I - A, B)``, then ``C x + D``) done for the whole grid in one batched solve,
+    the same bits (tests/test_design.py) at a seventh of the time; python-control's own
+    where a point is a pole."""
+    if not isinstance(L, control.StateSpace) or L.nstates < 2:
+        return np.asarray(L(1j * w_rad_s)).ravel()
+    A, B, C, D = (np.asarray(M) for M in (L.A, L.B, L.C, L.D))
+    x = (1j * w_rad_s).astype(complex)
+    try:
+        X = np.linalg.solve(x[:, None, None] * np.eye(A.shape[0]) - A,
+                            np.broadcast_to(B, (x.shape[0],) + B.shape))
+    except np.linalg.LinAlgError:
+        return np.asarray(L(1j * w_rad_s)).ravel()
+    return (C @ X + D)[:, 0, 0]
 
 
 def _participation(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

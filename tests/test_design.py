@@ -422,3 +422,23 @@ def test_stability_margin_is_the_least_distance_from_minus_one():
     for L in (2 / (s + 1) ** 3, 1 / s):
         ref = np.min(np.abs(1 + L(1j * w)))
         np.testing.assert_allclose(loop_margins(L).stability_margin, ref, rtol=1e-3)
+
+
+def test_the_batched_frequency_response_is_python_controls_bit_for_bit(c172p_model):
+    """design._siso_response is python-control's StateSpace evaluation, one batched solve."""
+    import math
+
+    import numpy as np
+
+    from autopilot import design
+    from autopilot.controllers.autopilots import build_autopilot
+    from autopilot.profile import load_profile
+
+    t, model = c172p_model
+    profile = load_profile("c172p")
+    w = np.logspace(math.log10(design.STATIC_BELOW_RAD_S), 4, 2000)
+    for c in ("fpid-lqr", "fpid"):
+        law = design.linear_law(build_autopilot(c, profile, model, dt=1 / 120))
+        for act in design.ACTUATORS:
+            L = design.broken_loop(model, law, act)
+            assert np.array_equal(design._siso_response(L, w), np.asarray(L(1j * w)).ravel())
