@@ -266,3 +266,37 @@ def test_a_tune_on_a_dask_cluster_gives_the_local_pools_overlay(tmp_path):
                  workers=2, progress=False)
     assert (tmp_path / "dask" / "tuned-cascade-pid.toml").read_text() == local.overlay_path.read_text()
     assert math.isfinite(local.cost_after)
+
+
+def test_the_readme_tuned_table_is_read_back_from_a_tunes_outputs(tmp_path):
+    # tools/tune_table.py (the README's shipped-and-tuned table) finds the shipped and the tuned
+    # runs of both campaigns among the tune's results rows, and prints the report's costs.
+    path = _campaign(tmp_path, controller="pid")
+    a = tune(path, controller="pid", budget=5, seed=1, out=tmp_path / "t", workers=2,
+             holdout=path, progress=False)
+    done = subprocess.run([sys.executable, str(REPO / "tools" / "tune_table.py"),
+                           str(tmp_path / "t"), "--json", str(tmp_path / "s.json")],
+                          capture_output=True, text=True, cwd=tmp_path, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert f"| pid | 5 | {a.cost_before:.4f} -> {a.cost_after:.4f} |" in done.stdout
+    s = json.loads((tmp_path / "s.json").read_text())[0]
+    assert s["controller"] == "pid"
+    assert all(s[c][w]["runs"] == 2 for c in ("train", "hold") for w in ("shipped", "tuned"))
+
+
+@pytest.mark.parametrize("path", sorted((REPO / "scenarios" / "tuned").glob("tuned-*.toml")),
+                         ids=lambda p: p.stem)
+def test_the_committed_tuned_overlays_load_on_both_c172s_and_hold_only_tuned_keys(path):
+    # The README's shipped-and-tuned table names these overlays (scenarios/tuned/).
+    import tomllib
+
+    from autopilot.profile import flatten_keys
+
+    controller = path.stem.removeprefix("tuned-")
+    keys = set(flatten_keys(tomllib.loads(path.read_text())))
+    for aircraft in ("c172p", "c172x"):
+        prof = load_profile(aircraft, gains=path)
+        assert keys == set(prof.tune[controller])
+        have = flatten_keys(prof.doc)
+        lo_hi = prof.tune[controller]
+        assert all(lo_hi[k][0] <= have[k] <= lo_hi[k][1] for k in keys)
