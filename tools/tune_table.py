@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from autopilot.campaign import load_campaign, run_id
+from autopilot.campaign.spec import load_campaign, run_id
 from autopilot.tune import _training_runs, nest
 
 
