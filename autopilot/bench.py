@@ -21,9 +21,17 @@ __all__ = ["run_bench", "raw_steps_per_s", "trim_linearise_s", "closed_loop_step
            "prepare_s", "fixed_cost_s", "flight_peak_rss_mb", "RSS_FLIGHT_S"]
 
 
+def design_point(aircraft: str = "c172p") -> tuple[float, float]:
+    """The operating point every figure here is measured at: the profile's [design_point]
+    (altitude ft, KCAS)."""
+    p = load_profile(aircraft)
+    return p.design_altitude_ft, p.design_airspeed_kts
+
+
 def raw_steps_per_s(seconds: float, *, aircraft: str = "c172p") -> float:
+    h, v = design_point(aircraft)
     with JSBSimSession(load_profile(aircraft)) as s:
-        trim(s, altitude_ft=5000.0, airspeed_kts=100.0)
+        trim(s, altitude_ft=h, airspeed_kts=v)
         run = s.fdm.run
         n = int(seconds * s.rate_hz)
         t0 = time.perf_counter()
@@ -33,9 +41,10 @@ def raw_steps_per_s(seconds: float, *, aircraft: str = "c172p") -> float:
 
 
 def trim_linearise_s(*, aircraft: str = "c172p") -> float:
+    h, v = design_point(aircraft)
     t0 = time.perf_counter()
     with JSBSimSession(load_profile(aircraft)) as s:
-        t = trim(s, altitude_ft=5000.0, airspeed_kts=100.0)
+        t = trim(s, altitude_ft=h, airspeed_kts=v)
         linearise(s, t)
     return time.perf_counter() - t0
 
@@ -54,7 +63,7 @@ def closed_loop_steps_per_s(seconds: float, *, controller: str = "fpid-lqr", est
 
     doc = {"scenario": {"name": "bench", "controller": controller, "estimator": estimator,
                         "duration_s": seconds, "seed": 1},
-           "trim": {"altitude_ft": 5000.0, "airspeed_kts": 100.0},
+           "trim": dict(zip(("altitude_ft", "airspeed_kts"), design_point())),
            "reference": [{"signal": "h_ft", "kind": "step", "t_s": 1.0, "change": 100.0}]}
     if estimator != "none":
         doc.update(_paper_noise())
@@ -143,7 +152,7 @@ def _bench_scenario(seconds: float, *, controller: str = "fpid-lqr", estimator: 
 
     doc = {"scenario": {"name": "bench", "controller": controller, "estimator": estimator,
                         "duration_s": seconds, "seed": 1},
-           "trim": {"altitude_ft": 5000.0, "airspeed_kts": 100.0},
+           "trim": dict(zip(("altitude_ft", "airspeed_kts"), design_point())),
            "reference": [{"signal": "h_ft", "kind": "step", "t_s": min(1.0, seconds / 2),
                           "change": 100.0}]}
     if estimator != "none":
@@ -242,7 +251,8 @@ def run_bench(*, seconds: float = 30.0, repeats: int = 3, rss: bool = True) -> i
 
     with tempfile.TemporaryDirectory() as d:
         fixed = fixed_cost_s(repeats, folder=Path(d) / "cache")
-    print(f"run fixed cost (loop.prepare: session, trim, both linearisations), c172p 5000 ft 100 KCAS, "
+    h, v = design_point()
+    print(f"run fixed cost (loop.prepare: session, trim, both linearisations), c172p {h:g} ft {v:g} KCAS, "
           f"best of {repeats}:")
     for label, (w, c) in fixed.items():
         print(f"  {label:10s} {w * 1e3:7.1f} ms wall, {c * 1e3:7.1f} ms CPU")
@@ -307,10 +317,10 @@ def aukf_frame_us() -> float:
     from autopilot.scenario import scenario_from_dict
 
     doc = {"scenario": {"name": "bench", "estimator": "aukf", "duration_s": 1.0},
-           "trim": {"altitude_ft": 5000.0, "airspeed_kts": 100.0}, **_paper_noise()}
+           "trim": dict(zip(("altitude_ft", "airspeed_kts"), design_point())), **_paper_noise()}
     s = scenario_from_dict(doc, source="<bench>")
     with JSBSimSession(load_profile("c172p")) as sess:
-        t = trim(sess, altitude_ft=5000.0, airspeed_kts=100.0)
+        t = trim(sess, altitude_ft=design_point()[0], airspeed_kts=design_point()[1])
         model = linearise(sess, t)
     _, est = build_estimation(s, model, 1 / 120)
     return benchmark_frame_us(est)
