@@ -61,6 +61,9 @@ _SENSOR = Table({
     "vt_fps": Field(float, required=False, default=0.0, lo=0.0, hi=SENSOR_MAX),
     "h_ft": Field(float, required=False, default=0.0, lo=0.0, hi=SENSOR_MAX),
 }, required=False)
+#: A sensor's constant bias, either sign, as large as a noise may be.
+_BIAS = Table({c: Field(float, required=False, default=0.0, lo=-SENSOR_MAX, hi=SENSOR_MAX)
+               for c in ("q_rad_s", "theta_rad", "vt_fps", "h_ft")}, required=False)
 #: The filter's defaults (ukf and aukf), one place: README "The estimator" documents them.
 #: Process noise Q per frame on [u w q theta h], in (ft/s)^2, (ft/s)^2, (rad/s)^2, rad^2, ft^2:
 #: about the model error of the linearisation at the frame rate (sigmas 0.05 ft/s, 0.05 ft/s,
@@ -127,7 +130,7 @@ _SCHEMA = Table({
     "disturbance": Field(list, required=False, default=[], item=dict),
     "sensors": Table({
         "noise_std": _SENSOR,
-        "bias": _SENSOR,
+        "bias": _BIAS,
         "noise_scale_after_s": Field(float, required=False, default=math.inf, lo=0.0,
                                      doc="from this time the noise is scaled by noise_scale"),
         "noise_scale": Field(float, required=False, default=1.0, lo=0.0),

@@ -190,3 +190,20 @@ def test_sensor_noise_whose_variance_overflows_is_one_line(tmp_path, capsys, cha
     assert re.search(rf"n\.toml: sensors\.noise_std\.{channel} = 1e\+300: expected a number "
                      r"<= 1e\+100", line), line
     assert not (tmp_path / "n.mcap").exists()
+
+
+def test_a_negative_sensor_bias_flies_and_a_huge_one_is_one_line(tmp_path, capsys):
+    """A bias has either sign (a baro reading 5 ft low); past 1e100 it is refused."""
+    import re
+
+    text = (REPO / "scenarios" / "paper" / "noise_aukf.toml").read_text()
+    text += "\n[sensors.bias]\nh_ft = -5.0\n"
+    p = tmp_path / "b.toml"
+    p.write_text(text.replace("duration_s = 60.0", "duration_s = 6.0", 1))
+    assert main(["run", str(p), "--out", str(tmp_path / "b.mcap")]) == 0
+    capsys.readouterr()
+    p.write_text(text.replace("h_ft = -5.0", "h_ft = -1e300"))
+    assert main(["run", str(p), "--out", str(tmp_path / "c.mcap")]) == 2
+    (line,) = capsys.readouterr().err.splitlines()
+    assert re.search(r"b\.toml: sensors\.bias\.h_ft = -1e\+300: expected a number >= -1e\+100",
+                     line), line
