@@ -12,13 +12,28 @@ import math
 import time
 from pathlib import Path
 
+import copy
+import struct
+import tempfile
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from types import MappingProxyType
+
+import numpy as np
+
+from mcap.well_known import MessageEncoding, SchemaEncoding
+
+from autopilot.log.writer import (_CDR_LE, DEFAULT_CHUNK_SIZE_BYTES, Compression, RunLogWriter,
+                                  _check_topics, ros2msg_schema, schema_name)
 from autopilot.plant.linearise import linearise
 from autopilot.plant.session import JSBSimSession
 from autopilot.plant.trim import trim
 from autopilot.profile import load_profile
 
 __all__ = ["run_bench", "raw_steps_per_s", "trim_linearise_s", "closed_loop_steps_per_s",
-           "prepare_s", "fixed_cost_s", "flight_peak_rss_mb", "RSS_FLIGHT_S"]
+           "prepare_s", "fixed_cost_s", "flight_peak_rss_mb", "RSS_FLIGHT_S", "design_point",
+           "frame_profile_us", "BENCH_TOPICS", "LogCost", "measure_frame_cost",
+           "benchmark_frame_us"]
 
 
 def design_point(aircraft: str = "c172p") -> tuple[float, float]:
@@ -311,8 +326,6 @@ def run_bench(*, seconds: float = 30.0, repeats: int = 3, rss: bool = True) -> i
 
 def aukf_frame_us() -> float:
     """Microseconds of one AUKF frame on the c172p design-point model."""
-
-    from autopilot.estimation.ukf import benchmark_frame_us
     from autopilot.loop import build_estimation
     from autopilot.scenario import scenario_from_dict
 
@@ -324,3 +337,203 @@ def aukf_frame_us() -> float:
         model = linearise(sess, t)
     _, est = build_estimation(s, model, 1 / 120)
     return benchmark_frame_us(est)
+
+
+# -- the measurement helpers of the log writer and the filters (tools/bench_log.py,
+# tools/bench_estimation.py, tests/test_log.py, tests/test_ukf.py) ---------------------------
+
+BENCH_TOPICS: Mapping[str, tuple[str, ...]] = MappingProxyType(
+    {
+        "/frame": (
+            "u_fps", "w_fps", "q_rad_s", "theta_rad", "h_ft", "vt_fps", "alpha_rad",
+            "gamma_rad", "elevator", "throttle", "elevator_cmd", "throttle_cmd",
+            "h_ref_ft", "vt_ref_fps", "h_err_ft", "vt_err_fps", "h_err_rate_fps",
+            "vt_err_rate_fps2", "alt_kp", "alt_ki", "alt_kd", "spd_kp", "spd_ki",
+            "spd_kd", "saturated",
+        ),
+        "/measurement": ("u_fps", "w_fps", "q_rad_s", "theta_rad", "h_ft", "vt_fps"),
+        "/estimate": (
+            "u_fps", "w_fps", "q_rad_s", "theta_rad", "h_ft",
+            "p_u", "p_w", "p_q", "p_theta", "p_h",
+            "adaptive_factor", "nu_u", "nu_w", "nu_q", "nu_theta", "nu_h",
+        ),
+    }
+)
+"""A representative field set (25 + 6 + 16 doubles) for measuring the per-frame cost."""
+
+
+@dataclass(frozen=True)
+class LogCost:
+    """Measured per-frame cost of logging one frame (one message on every topic)."""
+
+    us_per_frame: float
+    """This writer: write() on every topic, chunk closes and finish, per frame.
+
+    The minimum over the repeats, net of the benchmark loop's own iteration.
+    """
+    mcap_writer_us_per_frame: float
+    """The same messages through `mcap.writer.Writer.add_message`, CDR packed by struct."""
+    bytes_per_frame: float
+    """File size over frames (compressed)."""
+    frames_per_chunk: float
+    """Frames in one chunk: what a SIGKILL can lose at most."""
+    frames: int
+    compression: Compression
+    chunk_size_bytes: int
+
+
+def _bench_frames(checked: list[tuple[str, tuple[str, ...]]], frames: int, seed: int
+                  ) -> tuple[list[int], list[tuple[tuple[float, ...], ...]]]:
+    """(log times in ns at 120 Hz, each frame's row of every topic): smooth signals plus
+    noise from ``numpy.random.default_rng(seed)``."""
+    rng = np.random.default_rng(seed)
+    t_s = np.arange(frames) / 120.0
+    t_ns = [int(k * 1_000_000_000 // 120) for k in range(frames)]
+    columns = []
+    for _, fields in checked:
+        n = len(fields)
+        phase = rng.uniform(0, 2 * np.pi, n)
+        scale = rng.uniform(0.1, 1000.0, n)
+        signal = scale * np.sin(0.05 * t_s[:, None] * (1 + np.arange(n)) + phase)
+        noisy = signal + rng.normal(0.0, 1e-3, signal.shape)
+        columns.append([tuple(row) for row in noisy.tolist()])
+    return t_ns, [tuple(col[k] for col in columns) for k in range(frames)]
+
+
+def _mcap_writer_us(path: Path, checked: list[tuple[str, tuple[str, ...]]], t_ns: list[int],
+                    per_frame: list, *, compression: Compression, chunk_size_bytes: int) -> float:
+    """Microseconds a frame of the mcap library's writer doing `measure_frame_cost`'s work."""
+    from mcap.writer import CompressionType, Writer
+
+    kind = {Compression.NONE: CompressionType.NONE, Compression.LZ4: CompressionType.LZ4,
+            Compression.ZSTD: CompressionType.ZSTD}[compression]
+    with open(path, "wb") as stream:
+        writer = Writer(stream, chunk_size=chunk_size_bytes, compression=kind)
+        writer.start()
+        encoders = []
+        for topic, fields in checked:
+            sid = writer.register_schema(schema_name(topic), SchemaEncoding.ROS2,
+                                         ros2msg_schema(fields).encode())
+            cid = writer.register_channel(topic, MessageEncoding.CDR, sid)
+            encoders.append((cid, struct.Struct(f"<4s{len(fields)}d").pack))
+        begin = time.perf_counter_ns()
+        for t, rows in zip(t_ns, per_frame):
+            for (cid, pack), row in zip(encoders, rows):
+                writer.add_message(cid, t, pack(_CDR_LE, *row), t)
+        writer.finish()
+        return (time.perf_counter_ns() - begin) / 1e3 / len(t_ns)
+
+
+def measure_frame_cost(
+    *,
+    topics: Mapping[str, Sequence[str]] = BENCH_TOPICS,
+    frames: int = 6000,
+    repeats: int = 5,
+    compression: Compression = Compression.NONE,
+    chunk_size_bytes: int = DEFAULT_CHUNK_SIZE_BYTES,
+    compare_mcap_writer: bool = True,
+    seed: int = 0,
+) -> LogCost:
+    """Time the logging of `frames` frames of `topics` at 120 Hz into a temporary file.
+
+    Values are smooth signals plus noise from ``numpy.random.default_rng(seed)``, so the
+    compression ratio is near that of a real run. Each figure is the minimum over
+    `repeats` runs (the machine is shared; the minimum is the least disturbed).
+
+    Returns
+    -------
+    LogCost
+        Microseconds per frame for this writer and, when `compare_mcap_writer`, for the
+        mcap library's writer doing the same work.
+    """
+    checked = _check_topics(topics)
+    t_ns, per_frame = _bench_frames(checked, frames, seed)
+    ids = list(range(1, len(checked) + 1))
+
+    def run_loop() -> float:
+        # The benchmark's own iteration, without any call: subtracted from both figures.
+        begin = time.perf_counter_ns()
+        for t, rows in zip(t_ns, per_frame):
+            for cid, row in zip(ids, rows):
+                pass
+        return (time.perf_counter_ns() - begin) / 1e3 / frames
+
+    def run_ours(path: Path) -> float:
+        with RunLogWriter(path, topics=topics, compression=compression,
+                          chunk_size_bytes=chunk_size_bytes) as log:
+            write = log.write
+            begin = time.perf_counter_ns()
+            for t, rows in zip(t_ns, per_frame):
+                for cid, row in zip(ids, rows):
+                    write(cid, t, row)
+            log.finish()
+            return (time.perf_counter_ns() - begin) / 1e3 / frames
+
+    with tempfile.TemporaryDirectory(prefix="autopilot-bench-log-") as folder:
+        ours_path = Path(folder) / "ours.mcap"
+        loop = min(run_loop() for _ in range(repeats))
+        ours = min(run_ours(ours_path) for _ in range(repeats)) - loop
+        size = ours_path.stat().st_size
+        from mcap.reader import make_reader
+
+        with open(ours_path, "rb") as stream:
+            summary = make_reader(stream).get_summary()
+        chunks = summary.statistics.chunk_count if summary and summary.statistics else 0
+        theirs = (
+            min(_mcap_writer_us(Path(folder) / "mcap.mcap", checked, t_ns, per_frame,
+                                compression=compression, chunk_size_bytes=chunk_size_bytes)
+                for _ in range(repeats)) - loop
+            if compare_mcap_writer
+            else float("nan")
+        )
+    return LogCost(
+        us_per_frame=ours,
+        mcap_writer_us_per_frame=theirs,
+        bytes_per_frame=size / frames,
+        frames_per_chunk=frames / chunks if chunks else float("nan"),
+        frames=frames,
+        compression=compression,
+        chunk_size_bytes=chunk_size_bytes,
+    )
+
+
+def benchmark_frame_us(estimator, *, frames: int = 2000,
+                       repeats: int = 5, seed: int = 0) -> float:
+    """Microseconds of one ``step`` (predict + update [+ adaptation]) of a copy of a filter.
+
+    The copy is fed the trim measurement plus small seeded noise at the trim input, so the
+    estimator passed in is left untouched. Returns the minimum over ``repeats`` of the mean
+    cost per frame, the figure least disturbed by other processes.
+
+    Parameters
+    ----------
+    estimator : UnscentedKalmanFilter
+        A configured filter (its subclass AdaptiveUnscentedKalmanFilter included).
+    frames : int
+        Frames per repeat.
+    repeats : int
+        Number of timed repeats.
+    seed : int
+        Seed of the measurement noise.
+
+    Returns
+    -------
+    float
+        Microseconds per frame.
+    """
+    f = copy.deepcopy(estimator)
+    rng = np.random.default_rng(seed)
+    from autopilot.estimation.sensors import ideal_measurement
+
+    z0 = ideal_measurement(f.x_trim, f.channels)
+    scale = np.sqrt(np.diag(f.R))
+    zs = z0 + 0.1 * scale * rng.standard_normal((frames, z0.shape[0]))
+    u = f.u_trim.copy()
+    f.step(zs[0], u)  # compile or load the kernel outside the timing
+    best = math.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for k in range(frames):
+            f.step(zs[k], u)
+        best = min(best, (time.perf_counter() - t0) / frames)
+    return best * 1e6

@@ -12,6 +12,7 @@ from mcap.records import (Attachment, Chunk, Message, MessageIndex, Metadata,
                           SummaryOffset)
 from mcap.stream_reader import StreamReader, breakup_chunk, get_chunk_data_stream
 
+from autopilot.bench import measure_frame_cost
 from autopilot.errors import LogError
 from autopilot.log.writer import (
     DEFAULT_CHUNK_SIZE_BYTES,
@@ -20,7 +21,6 @@ from autopilot.log.writer import (
     METADATA_NAME,
     Compression,
     RunLogWriter,
-    measure_frame_cost,
     ros2msg_schema,
     schema_name,
 )

@@ -423,7 +423,8 @@ _WRITES = re.compile(r"\.write_text\(|\.write_bytes\(|savefig\((?!f\b)|open\([^)
 _ALLOWED = {
     "autopilot/outputs.py": "the one place output files are written (OutputFile, probes)",
     "autopilot/log/writer.py": "the run log: streamed in place under its own flock (a killed run "
-                        "leaves a readable log); the bench's temporary files",
+                               "leaves a readable log)",
+    "autopilot/bench.py": "the log benchmark's temporary files (mcap's own writer, compared)",
     "autopilot/campaign/executor.py": "results.csv: an append-only journal, under the campaign's "
                                   "folder_lock",
     "autopilot/campaign/worker.py": "a run log's .part renamed once whole (the writer locks it)",

@@ -12,6 +12,7 @@ from filterpy.kalman import UnscentedKalmanFilter as FilterpyUKF
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from autopilot.bench import benchmark_frame_us
 from autopilot.errors import EstimatorError
 from autopilot.estimation.sensors import (
     SensorModel,
@@ -20,7 +21,6 @@ from autopilot.estimation.sensors import (
 )
 from autopilot.estimation.ukf import (
     UnscentedKalmanFilter,
-    benchmark_frame_us,
     discretise_zoh,
     sigma_deviations,
     sigma_lambda,

@@ -92,7 +92,8 @@ def main() -> None:
     t0 = time.perf_counter()
     from autopilot.estimation.aukf import AdaptiveUnscentedKalmanFilter
     from autopilot.estimation.sensors import SensorModel
-    from autopilot.estimation.ukf import UnscentedKalmanFilter, benchmark_frame_us
+    from autopilot.bench import benchmark_frame_us
+    from autopilot.estimation.ukf import UnscentedKalmanFilter
     import_s = time.perf_counter() - t0
 
     F, G, x_trim, u_trim = light_aircraft()

@@ -7,7 +7,8 @@ from __future__ import annotations
 
 import argparse
 
-from autopilot.log.writer import BENCH_TOPICS, DEFAULT_CHUNK_SIZE_BYTES, Compression, measure_frame_cost
+from autopilot.bench import BENCH_TOPICS, measure_frame_cost
+from autopilot.log.writer import DEFAULT_CHUNK_SIZE_BYTES, Compression
 
 
 def main() -> None:

@@ -44,7 +44,6 @@ from __future__ import annotations
 
 import copy
 import math
-import time
 from collections.abc import Sequence
 
 import numpy as np
@@ -71,7 +70,7 @@ __all__ = [
     "discretise_zoh",
     "UnscentedKalmanFilter",
     "Status",
-    "benchmark_frame_us",
+    
 ]
 
 ALPHA_RANGE: tuple[float, float] = (1e-4, 1.0)
@@ -611,43 +610,3 @@ class UnscentedKalmanFilter:
             k=self.frame + 1, channels=self.channels,
             z=None if z is None else np.asarray(z).tolist(),
             u=None if u is None else np.asarray(u).tolist()))
-
-
-def benchmark_frame_us(estimator: UnscentedKalmanFilter, *, frames: int = 2000,
-                       repeats: int = 5, seed: int = 0) -> float:
-    """Microseconds of one ``step`` (predict + update [+ adaptation]) of a copy of a filter.
-
-    The copy is fed the trim measurement plus small seeded noise at the trim input, so the
-    estimator passed in is left untouched. Returns the minimum over ``repeats`` of the mean
-    cost per frame, the figure least disturbed by other processes.
-
-    Parameters
-    ----------
-    estimator : UnscentedKalmanFilter
-        A configured filter (its subclass AdaptiveUnscentedKalmanFilter included).
-    frames : int
-        Frames per repeat.
-    repeats : int
-        Number of timed repeats.
-    seed : int
-        Seed of the measurement noise.
-
-    Returns
-    -------
-    float
-        Microseconds per frame.
-    """
-    f = copy.deepcopy(estimator)
-    rng = np.random.default_rng(seed)
-    z0 = ideal_measurement(f.x_trim, f.channels)
-    scale = np.sqrt(np.diag(f.R))
-    zs = z0 + 0.1 * scale * rng.standard_normal((frames, z0.shape[0]))
-    u = f.u_trim.copy()
-    f.step(zs[0], u)  # compile or load the kernel outside the timing
-    best = math.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        for k in range(frames):
-            f.step(zs[k], u)
-        best = min(best, (time.perf_counter() - t0) / frames)
-    return best * 1e6
