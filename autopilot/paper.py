@@ -113,6 +113,20 @@ KD_CASES = (
 )
 
 
+#: The fuzzy tuning's worth across the envelope: fpid-lqr against pid-lqr (the same structure
+#: with Table 3's surface off) on the paper's two steps at the points of paper_comparison.toml,
+#: each designed at the point it flies.
+ENVELOPE_POINTS = tuple((h, v) for h in (2000.0, 5000.0, 8000.0) for v in (75.0, 90.0, 105.0))
+ENVELOPE_CONTROLLERS = ("fpid-lqr", "pid-lqr")
+
+
+def _envelope_jobs() -> list[Job]:
+    return [Job(sc, c, case=f"{h:g} ft / {v:g} KCAS",
+                extra=(("trim.altitude_ft", h), ("trim.airspeed_kts", v)))
+            for h, v in ENVELOPE_POINTS for sc in ("altitude_step", "airspeed_step")
+            for c in ENVELOPE_CONTROLLERS]
+
+
 def jobs(reduced: bool = False) -> list[Job]:
     """Every flight of section 5 in a fixed order (``reduced``: the determinism test's few)."""
     out = [Job("airspeed_step", "fpid-lqr"), Job("altitude_step", "fpid-lqr"),
@@ -134,6 +148,7 @@ def jobs(reduced: bool = False) -> list[Job]:
                 out.append(Job("controller_comparison", c, ac, case=case, extra=extra))
         for sc, case, extra in KD_CASES:
             out.append(Job(sc, "fpid-lqr", case=case, extra=extra))
+        out += _envelope_jobs()
     return out
 
 
@@ -194,6 +209,45 @@ def kd_rows(runs: Runs) -> list[list[str]]:
                      _f(m["rise_time_s"]), _f(m["settling_time_s"]), _f(m["overshoot_pct"]),
                      _f(m["steady_state_error"], 2), *_flight(d)])
     return rows
+
+
+def envelope_rows(runs: Runs) -> tuple[list[list[str]], str]:
+    """fpid-lqr against pid-lqr at every ENVELOPE_POINTS point, and a sentence of the totals."""
+    rows = []
+    diffs = {"h_ft": [], "vt_fps": []}
+    for h, v in ENVELOPE_POINTS:
+        for sc, sig in (("altitude_step", "h_ft"), ("airspeed_step", "vt_fps")):
+            got = {}
+            for c in ENVELOPE_CONTROLLERS:
+                job = Job(sc, c, case=f"{h:g} ft / {v:g} KCAS",
+                          extra=(("trim.altitude_ft", h), ("trim.airspeed_kts", v)))
+                if job.key in runs.results:
+                    got[c] = runs.results[job.key][0]
+            if len(got) < 2:
+                continue
+            a, b = (got[c]["metrics"][sig] for c in ENVELOPE_CONTROLLERS)
+            ta, tb = _num(a["settling_time_s"]), _num(b["settling_time_s"])
+            if math.isfinite(ta) and math.isfinite(tb):
+                diffs[sig].append(ta - tb)
+            worst = max(got.values(), key=lambda d: (d["metrics"].get("handling") or {})
+                        .get("dnz_max_g") or 0.0)
+            rows.append([f"{h:g} ft / {v:g} KCAS", sc, _f(a["settling_time_s"]),
+                         _f(b["settling_time_s"]), _f(a["overshoot_pct"]), _f(b["overshoot_pct"]),
+                         *_flight(worst)])
+    parts = []
+    for sig, name in (("h_ft", "+100 ft"), ("vt_fps", "+15 ft/s")):
+        d = np.array(diffs[sig])
+        if d.size:
+            parts.append(f"{name}: fpid-lqr settles sooner at {int(np.sum(d < 0))} of {d.size} "
+                         f"points and later at {int(np.sum(d > 0))}; its settling minus "
+                         f"pid-lqr's is {float(np.mean(d)):+.2f} s on average, "
+                         f"{float(np.min(d)):+.2f} to {float(np.max(d)):+.2f} s")
+    return rows, "; ".join(parts) + "." if parts else ""
+
+
+_ENVELOPE_HEAD = ["point", "scenario", "settling fpid-lqr [s]", "settling pid-lqr [s]",
+                  "overshoot fpid-lqr [%]", "overshoot pid-lqr [%]",
+                  *(f"{h} (the worse)" for h in _FLIGHT_HEAD)]
 
 
 _KD_HEAD = ["scenario", "fpid-lqr", "kd flown", "rise [s]", "settling 2 % [s]", "overshoot [%]",
@@ -837,6 +891,13 @@ def report_md(runs: Runs, cl: list[Claim], figs: list[tuple[str, str]], versions
                   "column schedules it; the derivative on the measurement: the climb rate for "
                   "altitude, the filtered speed-error rate for airspeed):", "",
                   _md_table(_KD_HEAD, kd), "", _kd_text(runs)]
+    env, env_text = envelope_rows(runs)
+    if env:
+        lines += ["", "## The fuzzy tuning across the envelope", "",
+                  "fpid-lqr against pid-lqr (the same structure, Table 3's surface off: gains K0) "
+                  "on the paper's +100 ft and +15 ft/s steps at the nine points of "
+                  "paper_comparison.toml, each autopilot designed at the point it flies. "
+                  + env_text, "", _md_table(_ENVELOPE_HEAD, env)]
     lines += [
               "", "## Figures", ""]
     for name, cap in figs:
