@@ -52,14 +52,22 @@ def _positive_float(text: str) -> float:
     return v
 
 
-def _at_least_one(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected at least 1")
-    return v
+def _at_least(lo: int, what: str):
+    """An argparse type: an integer of at least ``lo``, refused as "expected <what>"."""
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if v < lo:
+            raise argparse.ArgumentTypeError(f"{text!r}: expected {what}")
+        return v
+    return parse
+
+
+_at_least_one = _at_least(1, "at least 1")
+_positive_int = _at_least(1, "at least 1 worker")
+_seed = _at_least(0, "a seed >= 0")
 
 
 def _cmd_trim(a) -> int:
@@ -224,16 +232,6 @@ def _cmd_bench(a) -> int:
 
 # -- autopilot campaign --------------------------------------------------------------------
 
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected at least 1 worker")
-    return v
-
-
 def add_campaign_parser(sub) -> argparse.ArgumentParser:
     """Add `autopilot campaign` to the sub-parsers of the `autopilot` command."""
     c = sub.add_parser("campaign", help="fly a campaign of sweeps and Monte Carlo draws in parallel",
@@ -312,29 +310,6 @@ def _cmd_campaign(a) -> int:
     return 0
 
 
-def _at_least(what: str):
-    """An argparse type: an integer of at least 1, refused as "expected <what>"."""
-    def parse(text: str) -> int:
-        try:
-            v = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-        if v < 1:
-            raise argparse.ArgumentTypeError(f"{text!r}: expected {what}")
-        return v
-    return parse
-
-
-def _seed(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected a seed >= 0")
-    return v
-
-
 def _lazy(module: str, name: str):
     """The command `module.name`, imported when it runs (the other commands start without it)."""
     def run(a) -> int:
@@ -368,7 +343,7 @@ def _add_tune_parser(sub) -> argparse.ArgumentParser:
                                    "DIR/tune-<controller>.md, .json and -convergence.png.")
     t.add_argument("campaign", help="training campaign TOML file (its runs are the training set)")
     t.add_argument("--controller", required=True, choices=CONTROLLERS)
-    t.add_argument("--budget", type=_at_least("a budget of at least 1 evaluation"), default=200,
+    t.add_argument("--budget", type=_at_least(1, "a budget of at least 1 evaluation"), default=200,
                    help="evaluations (default 200)")
     t.add_argument("--workers", type=_positive_int, help="local worker processes")
     t.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="fly on this Dask scheduler")
@@ -383,7 +358,7 @@ def _add_tune_parser(sub) -> argparse.ArgumentParser:
 def _add_paper_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("paper", help="fly section 5 of the paper: figures, claims table, report")
     p.add_argument("--out", default="runs/paper", help="output folder (default runs/paper)")
-    p.add_argument("--workers", type=_at_least("at least 1"), default=None,
+    p.add_argument("--workers", type=_at_least(1, "at least 1"), default=None,
                    help="worker processes (default: the cores)")
     p.set_defaults(func=_lazy("autopilot.paper", "cmd_paper"))
     return p

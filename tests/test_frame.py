@@ -164,11 +164,11 @@ print(g(1.0), g.stats.cache_hits)
 """
 
 
-def test_a_change_to_a_callee_in_another_file_recompiles_the_caller(tmp_path):
-    """numba alone keys a cached kernel on its own file; `cache_on_sources` on every file of
-    the package it reaches. The package here is a copy named like ours, so the walk sees it."""
-    # kernel_sources follows modules of the package autopilot.kernel_cache belongs to: make
-    # the probe a subpackage of it through a path entry of its own.
+def _probe(tmp_path, caller: str):
+    """A probe package `autopilot.probe` (kernel_sources follows the modules of the package
+    autopilot.kernel_cache belongs to: a copy of it under a path entry of its own) whose
+    caller module is ``caller``; returns run(delta) -> (g(1.0), the rest of what it printed),
+    with callee.f(x) = x + delta written first, each run in a fresh process."""
     root = tmp_path / "root" / "autopilot"
     root.mkdir(parents=True)
     for name in ("__init__.py", "kernel_cache.py"):
@@ -176,7 +176,7 @@ def test_a_change_to_a_callee_in_another_file_recompiles_the_caller(tmp_path):
     probe = root / "probe"
     probe.mkdir()
     (probe / "__init__.py").write_text("")
-    (probe / "caller.py").write_text(_CALLER.format(pkg="autopilot.probe"))
+    (probe / "caller.py").write_text(caller.format(pkg="autopilot.probe"))
     env = dict(os.environ, PYTHONPATH=str(tmp_path / "root"))
     env.pop("NUMBA_DISABLE_JIT", None)
 
@@ -187,6 +187,13 @@ def test_a_change_to_a_callee_in_another_file_recompiles_the_caller(tmp_path):
         assert p.returncode == 0, p.stderr[-2000:]
         value, hits = p.stdout.split(None, 1)
         return float(value), hits.strip()
+    return run
+
+
+def test_a_change_to_a_callee_in_another_file_recompiles_the_caller(tmp_path):
+    """numba alone keys a cached kernel on its own file; `cache_on_sources` on every file of
+    the package it reaches. The package here is a copy named like ours, so the walk sees it."""
+    run = _probe(tmp_path, _CALLER)
 
     assert run(1.0)[0] == 4.0
     assert run(1.0) == (4.0, "Counter({(float64,): 1})")     # served from the disk cache
@@ -213,23 +220,10 @@ def test_a_change_two_calls_down_recompiles_the_kernel_between(tmp_path):
     frame.py) -> tecs.tecs_step (another file). The kernel in the middle was served stale
     machine code after a change to tecs.py (found flying: a reverted tecs change still flew);
     `cache_on_sources` keys every kernel it reaches that reaches another file."""
-    root = tmp_path / "root" / "autopilot"
-    root.mkdir(parents=True)
-    for name in ("__init__.py", "kernel_cache.py"):
-        (root / name).write_text((REPO / "autopilot" / name).read_text())
-    probe = root / "probe"
-    probe.mkdir()
-    (probe / "__init__.py").write_text("")
-    (probe / "caller.py").write_text(_MIDDLE.format(pkg="autopilot.probe"))
-    env = dict(os.environ, PYTHONPATH=str(tmp_path / "root"))
-    env.pop("NUMBA_DISABLE_JIT", None)
+    probe = _probe(tmp_path, _MIDDLE)
 
     def run(delta):
-        (probe / "callee.py").write_text(_CALLEE.format(delta=delta))
-        p = subprocess.run([sys.executable, "-c", "import autopilot.probe.caller"], env=env,
-                           cwd=tmp_path, capture_output=True, text=True, timeout=300)
-        assert p.returncode == 0, p.stderr[-2000:]
-        return float(p.stdout.split()[0])
+        return probe(delta)[0]
 
     assert run(1.0) == 4.0
     assert run(1.0) == 4.0
