@@ -428,9 +428,8 @@ _ALLOWED = {
     "autopilot/campaign/executor.py": "results.csv: an append-only journal, under the campaign's "
                                   "folder_lock",
     "autopilot/campaign/worker.py": "a run log's .part renamed once whole (the writer locks it)",
-    "autopilot/plant/cache.py": "the trim cache: private temporary files renamed whole",
-    "autopilot/controllers/schedule.py": "the gain schedule cache: a private temporary file "
-                                         "renamed whole, as the trim cache",
+    "autopilot/plant/cache.py": "the trim and gain schedule caches: private temporary files "
+                                "renamed whole (write_npz)",
 }
 
 

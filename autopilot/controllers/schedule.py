@@ -34,11 +34,9 @@ The per-frame update is one small compiled kernel, `fast.schedule_step`.
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import os
-import tempfile
 import threading
 import warnings
 from dataclasses import dataclass
@@ -195,24 +193,11 @@ def _read(path: Path) -> GainSchedule | None:
 
 
 def _write(path: Path, sched: GainSchedule) -> None:
-    from autopilot.plant.cache import CacheWarning
+    from autopilot.plant.cache import write_npz
 
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem[:16]}-", suffix=".npz")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez(f, format=np.array([SCHEDULE_FORMAT]), table=sched.table,
-                         trimmed=sched.trimmed, kcas=np.array(sched.kcas),
-                         altitude_ft=np.array(sched.altitude_ft))
-            os.replace(tmp, path)
-        except BaseException:
-            with contextlib.suppress(OSError):
-                os.unlink(tmp)
-            raise
-    except OSError as exc:
-        warnings.warn(f"gain schedule cache: cannot write {path} ({exc}); keeping it in memory "
-                      f"only", CacheWarning, stacklevel=3)
+    write_npz(path, {"format": np.array([SCHEDULE_FORMAT]), "table": sched.table,
+                     "trimmed": sched.trimmed, "kcas": np.array(sched.kcas),
+                     "altitude_ft": np.array(sched.altitude_ft)}, what="gain schedule cache")
 
 
 def _frozen(table: np.ndarray, trimmed: np.ndarray) -> GainSchedule:

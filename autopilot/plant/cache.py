@@ -241,22 +241,28 @@ class LinearisationCache:
 
     def _write(self, key: str, lin: Linearisation) -> None:
         path = self.path(key)
-        if path is None:
-            return
+        if path is not None:
+            write_npz(path, _pack(lin), what="linearisation cache")
+
+
+def write_npz(path: Path, arrays: Mapping[str, np.ndarray], *, what: str) -> None:
+    """Store a cache entry whole or not at all: a private temporary file in the same folder,
+    renamed over ``path``; a folder that cannot be written warns (CacheWarning) and the
+    entry stays in memory only."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem[:16]}-", suffix=".npz")
         try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{key[:16]}-", suffix=".npz")
-            try:
-                with os.fdopen(fd, "wb") as f:
-                    np.savez(f, **_pack(lin))
-                os.replace(tmp, path)
-            except BaseException:
-                with contextlib.suppress(OSError):
-                    os.unlink(tmp)
-                raise
-        except OSError as exc:
-            warnings.warn(f"linearisation cache: cannot write {path} ({exc}); keeping it in "
-                          f"memory only", CacheWarning, stacklevel=3)
+            with os.fdopen(fd, "wb") as f:
+                np.savez(f, **arrays)
+            os.replace(tmp, path)
+        except BaseException:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+            raise
+    except OSError as exc:
+        warnings.warn(f"{what}: cannot write {path} ({exc}); keeping it in memory only",
+                      CacheWarning, stacklevel=4)
 
 
 # The process's settings: a campaign worker sets them per task (autopilot.campaign.worker.fly).
