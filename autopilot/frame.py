@@ -72,7 +72,8 @@ LAT_P = 24
 LAT_S = LAT_P + lateral.P_SLOTS
 SH_P = LAT_S + lateral.S_SLOTS
 SH_S = SH_P + shaping.P_SLOTS
-AUX_SLOTS = SH_S + shaping.S_SLOTS
+TRUTH = SH_S + shaping.S_SLOTS          # the sensed frame's true [u w q theta h], scratch
+AUX_SLOTS = TRUTH + 5
 
 # Columns of the per-frame schedule ``sched`` (n, 6): the scenario's targets, the selected
 # vertical speed, and the held elevator, held throttle offset (NaN: not held) and pulse.
@@ -118,7 +119,7 @@ def _references(st, pa, aux, stab, sched, k, vc, h):
     hr = sched[k, S_H_REF]
     vr = sched[k, S_V_REF]
     if aux[HAS_SHAPER] != 0.0:
-        hr, hds, vr, mode = shaping.shape_step(aux[SH_S:AUX_SLOTS], aux[SH_P:SH_S], hr,
+        hr, hds, vr, mode = shaping.shape_step(aux[SH_S:TRUTH], aux[SH_P:SH_S], hr,
                                                sched[k, S_VS], vr, vc, h)
         aux[HDS] = hds
         aux[MODE] = mode
@@ -148,7 +149,7 @@ def _actuate(aux, sched, cols, k, out, hr, hds, vr, u, w, q, th, h, vt, al, v, p
     el = out[0]
     thr = out[1]
     if aux[HAS_SHAPER] != 0.0:
-        el, thr = shaping.limit_step(aux[SH_S:AUX_SLOTS], aux[SH_P:SH_S], el, thr)
+        el, thr = shaping.limit_step(aux[SH_S:TRUTH], aux[SH_P:SH_S], el, thr)
     if aux[HAS_EL_HOLD] != 0.0:
         held = sched[k, S_EL_HOLD]
         if held == held:
@@ -247,7 +248,7 @@ def frame_sensed(st, pa, tab, aux, stab, sched, cols, k, u, w, q, th, h, vt, al,
     z = mcols[k]
     for i in range(z.shape[0]):
         z[i] = noise[k, i]
-    truth = np.empty(5)
+    truth = aux[TRUTH:AUX_SLOTS]   # no allocation a frame
     truth[0] = u
     truth[1] = w
     truth[2] = q
@@ -260,9 +261,7 @@ def frame_sensed(st, pa, tab, aux, stab, sched, cols, k, u, w, q, th, h, vt, al,
         out = _control(st, pa, tab, aux, zvt * aux[COS_A], zvt * aux[SIN_A], z[0], z[1], z[3],
                        zvt, hr, hds, vr)
     else:
-        ua = np.empty(2)
-        ua[0] = aux[U_EL]
-        ua[1] = aux[U_THR]
+        ua = aux[U_EL:U_THR + 1]      # the input applied since the last frame, a view
         if estimator == 1:
             status = kernels.ukf_frame(z, ua, x, x_new, est_state, est_model, est_ints)
         else:
@@ -309,8 +308,6 @@ class FramePlan:
 
     def __init__(self, s, profile, t0, start, dt: float, n: int, *, ap, hold, shaper, vs_sel,
                  h_ref, v_ref, sched, el_hold, thr_hold, el_pulse) -> None:
-        import math as _m
-
         self.n = n
         # At least 2 rows: a (1, k) array would be typed C-contiguous, another compilation.
         self.cols = np.empty((max(n, 2), len(COLUMNS)), order="F")
@@ -322,14 +319,14 @@ class FramePlan:
         sc[:, S_THR_HOLD] = thr_hold if thr_hold is not None else np.nan
         sc[:, S_PULSE] = el_pulse if el_pulse is not None else 0.0
         aux = np.zeros(AUX_SLOTS)
-        aux[ALPHA_MAX] = _m.radians(profile.alpha_max_deg)
+        aux[ALPHA_MAX] = math.radians(profile.alpha_max_deg)
         aux[VT_MAX] = profile.vt_max_fps
         aux[H_MIN] = profile.h_min_agl_ft
-        aux[PHI_MAX] = _m.radians(profile.bank_max_deg)
+        aux[PHI_MAX] = math.radians(profile.bank_max_deg)
         aux[NZ_LO], aux[NZ_HI] = profile.nz_limits_g
         aux[THR0] = t0.throttle
         aux[AIL0], aux[RUD0] = t0.aileron, t0.rudder   # the logged aileron and rudder are about these
-        aux[COS_A], aux[SIN_A] = _m.cos(t0.alpha_rad), _m.sin(t0.alpha_rad)
+        aux[COS_A], aux[SIN_A] = math.cos(t0.alpha_rad), math.sin(t0.alpha_rad)
         aux[KIND] = KINDS[ap.name]
         aux[HAS_SCHED] = float(sched is not None)
         aux[HAS_SHAPER] = float(shaper is not None)
@@ -346,8 +343,8 @@ class FramePlan:
             hold.params, hold.state = aux[LAT_P:LAT_S], aux[LAT_S:SH_P]
         if shaper is not None:
             aux[SH_P:SH_S] = shaper.params
-            aux[SH_S:AUX_SLOTS] = shaper.state
-            shaper.params, shaper.state = aux[SH_P:SH_S], aux[SH_S:AUX_SLOTS]
+            aux[SH_S:TRUTH] = shaper.state
+            shaper.params, shaper.state = aux[SH_P:SH_S], aux[SH_S:TRUTH]
         self.aux = aux
         tab = getattr(ap, "_tab", None)
         stab = ap._sched_table if sched is not None else NO_TABLE

@@ -716,6 +716,12 @@ def _membership_figures(done) -> None:
         done(fig, name, cap)
 
 
+def _axes_in_time(ax, ylabel: str) -> None:
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+
+
 def _flight_figures(runs: Runs, done) -> None:
     """Fig. 7-16: the steps, the open-loop tests, the comparison and the disturbances."""
     def single(scn: str, col: str, ylabel: str, name: str, caption: str, ref: str | None = None,
@@ -726,9 +732,7 @@ def _flight_figures(runs: Runs, done) -> None:
         if ref:
             ax.plot(c["t_s"], c[ref], "k--", lw=0.8, label="reference")
             ax.legend(fontsize=8)
-        ax.set_xlabel("time [s]")
-        ax.set_ylabel(ylabel)
-        ax.grid(alpha=0.3)
+        _axes_in_time(ax, ylabel)
         done(fig, name, caption)
 
     single("airspeed_step", "vt_fps", "airspeed [ft/s]", "fig07_airspeed_step.png",
@@ -757,9 +761,7 @@ def _flight_figures(runs: Runs, done) -> None:
             ax.plot(c["t_s"], c[col], color=color, ls=ls, lw=1.1, label=f"{ctl} ({ac})")
         ax.plot(c["t_s"], c[ref], "k--", lw=0.7, label="reference")
         ax.legend(fontsize=7, ncol=2)
-        ax.set_xlabel("time [s]")
-        ax.set_ylabel(ylabel)
-        ax.grid(alpha=0.3)
+        _axes_in_time(ax, ylabel)
         done(fig, name, caption)
 
     overlay("controller_comparison", "vt_fps", "airspeed [ft/s]", "fig13_comparison_airspeed.png",
