@@ -181,9 +181,9 @@ def _cmd_design(a) -> int:
 
 def _check_run_outputs(a, s) -> str:
     """The log path, with it and --plot checked before the flight (never onto an input)."""
-    from autopilot.loop import default_log_path
     from autopilot.outputs import check_outputs
     from autopilot.profile import load_profile
+    from autopilot.scenario import default_log_path
 
     out = a.out if a.out is not None else str(default_log_path(s, a.controller or s.controller))
     what = "--out" if a.out is not None else "--out (default)"
@@ -193,13 +193,16 @@ def _check_run_outputs(a, s) -> str:
 
 
 def _cmd_run(a) -> int:
-    from autopilot.loop import run_scenario
-    from autopilot.metrics import format_flight_lines, format_metrics_table
     from autopilot.scenario import check_scenario_envelope, load_scenario
 
     s = load_scenario(a.scenario, gains=a.gains)
     check_scenario_envelope(s)      # the aircraft and trim point, named by file and key
     out = _check_run_outputs(a, s)
+    # The flight's libraries (numba, JSBSim, python-control: about 1 s to import) only now,
+    # once the inputs are known good: a wrong input is answered before any of them loads.
+    from autopilot.loop import run_scenario
+    from autopilot.metrics import format_flight_lines, format_metrics_table
+
     with contextlib.ExitStack() as held:
         # The plot is reserved before the flight: a second run onto the same --plot is
         # refused now, not after both have flown (the log has its own lock, autopilot.log.writer).

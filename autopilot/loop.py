@@ -27,7 +27,7 @@ from autopilot.plant.session import JSBSimSession
 from autopilot.plant.trim import TrimPoint, set_state, trim
 from autopilot.profile import AircraftProfile, load_profile
 from autopilot.run_metrics import command_limits, frame_envelope, frame_metrics, frame_warnings
-from autopilot.scenario import Scenario, check_references_in_envelope
+from autopilot.scenario import Scenario, check_references_in_envelope, default_log_path
 from autopilot.plant import properties as jp
 
 __all__ = ["RunResult", "run_scenario", "FRAME_FIELDS", "FRAME_TOPIC", "reference_schedule",
@@ -312,11 +312,6 @@ def _engage_trim(session: JSBSimSession, s: Scenario, profile: AircraftProfile,
     fdm[profile.pitch_trim_cmd] = t0.elevator
     fdm[profile.elevator_cmd] = te.elevator - t0.elevator
     return te
-
-
-def default_log_path(s: Scenario, controller: str) -> Path:
-    stem = Path(s.source).stem if s.source else s.name
-    return Path("runs") / f"{stem}-{controller}-seed{s.seed}.mcap"
 
 
 def run_scenario(s: Scenario, *, controller: str | None = None, estimator: str | None = None,

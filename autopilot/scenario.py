@@ -507,3 +507,9 @@ def check_references_in_envelope(s: Scenario, profile, trim) -> None:
                 raise ConfigError(f"{s.source}: reference[{i}].change = {r.change!r}: the airspeed "
                                   f"reference {vt:.1f} ft/s TAS leaves the {profile.name} envelope "
                                   f"({vt_lo:.0f} to {vt_hi:.0f} ft/s TAS at {s.altitude_ft:g} ft)")
+
+
+def default_log_path(s: Scenario, controller: str) -> Path:
+    """Where `autopilot run` logs when no --out is given: runs/STEM-CONTROLLER-seedN.mcap."""
+    stem = Path(s.source).stem if s.source else s.name
+    return Path("runs") / f"{stem}-{controller}-seed{s.seed}.mcap"

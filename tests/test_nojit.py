@@ -7,7 +7,6 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-import time
 
 from tests.conftest import REPO
 
@@ -20,14 +19,12 @@ QUICK = ("not beats and not consistent and not filterpy and not stays and not st
 
 def test_law_tests_pass_with_the_jit_disabled():
     env = dict(os.environ, NUMBA_DISABLE_JIT="1", PYTHONPATH=str(REPO))
-    t0 = time.monotonic()
     p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
-                        "-x", *LAW_TESTS, "-k", QUICK], cwd=REPO, env=env,
+                        "-n", "0", "-x", *LAW_TESTS, "-k", QUICK], cwd=REPO, env=env,
                        capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-2000:]
     summary = p.stdout.strip().splitlines()[-1]
     assert " passed" in summary and "failed" not in summary, summary
     assert int(summary.split(" passed")[0].split()[-1]) >= 100, summary
-    # Measured 35 s wall (10 s CPU) on the shared 2-core machine; the budget is 60 s, plus
-    # slack for a loaded machine.
-    assert time.monotonic() - t0 < 90.0, summary
+    # No wall-clock budget: the suite's speed is watched by its own run time, and a timed
+    # assertion fails on a loaded machine (timeout=300 above is the guard against a hang).
