@@ -133,8 +133,9 @@ def _cmd_design(a) -> int:
     from autopilot.profile import load_profile
 
     check_linearisable(a.controller)
-    if a.gains is not None and not Path(a.gains).is_file():
-        raise ConfigError(f"--gains {a.gains}: no such file")
+    if a.gains is not None:
+        from autopilot.config import check_input_file
+        check_input_file("--gains", a.gains)
     profile = load_profile(a.aircraft, gains=a.gains)
     altitude_ft = profile.design_altitude_ft if a.altitude_ft is None else a.altitude_ft
     airspeed_kts = profile.design_airspeed_kts if a.airspeed_kts is None else a.airspeed_kts
@@ -197,6 +198,10 @@ def _cmd_run(a) -> int:
 
     s = load_scenario(a.scenario, gains=a.gains)
     check_scenario_envelope(s)      # the aircraft and trim point, named by file and key
+    if s.gains:
+        from autopilot.profile import check_gains_reach, load_profile
+        check_gains_reach(load_profile(s.aircraft), s.gains, a.controller or s.controller,
+                          source=f"--gains {a.gains}" if a.gains else f"{a.scenario}: [gains]")
     out = _check_run_outputs(a, s)
     # The flight's libraries (numba, JSBSim, python-control: about 1 s to import) only now,
     # once the inputs are known good: a wrong input is answered before any of them loads.
@@ -437,6 +442,38 @@ def _closed(fd: int) -> bool:
     return False
 
 
+class _Stdout:
+    """sys.stdout, whose write failures (a full disk, /dev/full, EIO) are one line and exit 2.
+
+    A reader that left (EPIPE) stays a BrokenPipeError: that is not an error of the user's."""
+
+    def __init__(self, raw):
+        self._raw = raw
+
+    def _failed(self, exc: OSError) -> ConfigError:
+        return ConfigError(f"stdout: {exc.strerror or exc}; expected somewhere the results can be "
+                           f"written (files written so far are kept)")
+
+    def write(self, text: str) -> int:
+        try:
+            return self._raw.write(text)
+        except BrokenPipeError:
+            raise
+        except OSError as exc:
+            raise self._failed(exc) from None
+
+    def flush(self) -> None:
+        try:
+            self._raw.flush()
+        except BrokenPipeError:
+            raise
+        except OSError as exc:
+            raise self._failed(exc) from None
+
+    def __getattr__(self, name: str):
+        return getattr(self._raw, name)
+
+
 def main(argv: list[str] | None = None) -> int:
     out_closed, err_closed = _closed(1), _closed(2)
     if out_closed or err_closed:
@@ -452,8 +489,11 @@ def main(argv: list[str] | None = None) -> int:
     old = None
     if threading.current_thread() is threading.main_thread():
         old = signal.signal(signal.SIGTERM, _raise_terminated)
+    raw_stdout, sys.stdout = sys.stdout, _Stdout(sys.stdout)
     try:
-        return args.func(args)
+        rc = args.func(args)
+        sys.stdout.flush()      # a stdout that cannot take the results fails here, not at exit
+        return rc
     except AutopilotError as exc:
         print(f"autopilot: error: {one_line(str(exc))}", file=sys.stderr)
         return 2
@@ -466,5 +506,6 @@ def main(argv: list[str] | None = None) -> int:
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
     finally:
+        sys.stdout = raw_stdout
         if old is not None:   # main() called in-process (tests) leaves the handler it found
             signal.signal(signal.SIGTERM, old)

@@ -76,6 +76,16 @@ def _depth(value: Any, level: int = 0) -> int:
     return level
 
 
+def check_input_file(flag: str, path: str | Path) -> Path:
+    """``path`` as given for ``flag`` (e.g. --gains), refused in one line unless it is a file."""
+    p = Path(path)
+    if p.is_dir():
+        raise ConfigError(f"{flag} {path}: is a folder; expected a TOML file")
+    if not p.is_file():
+        raise ConfigError(f"{flag} {path}: no such file")
+    return p
+
+
 def load_toml(path: str | Path) -> tuple[dict[str, Any], str]:
     """Read a TOML file; return (document, text). Errors name the file and the TOML problem."""
     p = Path(path)

@@ -472,6 +472,34 @@ def apply_gains(doc: Mapping[str, Any], gains: Mapping[str, Any], *, source: str
     return out
 
 
+def check_gains_reach(profile: "AircraftProfile", gains: Mapping[str, Any], controller: str, *,
+                      source: str) -> None:
+    """Refuse a gains overlay none of whose keys the flown ``controller`` reads.
+
+    A table belongs to the controllers whose ``[tune.<controller>]`` box moves a key of it
+    (``fpid_lqr`` to fpid-lqr and pid-lqr, ``tecs`` to tecs, ...); tables no box names
+    (limits, shaping, [lqr]) reach every controller. tuned-fpid-lqr.toml flown with
+    --controller tecs would otherwise fly tecs's shipped gains and look tuned. An overlay
+    that also holds the flown controller's gains (several tunes merged) is flown as it is.
+    """
+    keys = list(flatten_keys(gains))
+    if not keys:
+        return
+    owners: dict[str, set[str]] = {}
+    for ctrl, box in profile.tune.items():
+        for key in box:
+            owners.setdefault(key.split(".", 1)[0], set()).add(ctrl)
+    for key in keys:
+        table = key.split(".", 1)[0]
+        if table not in owners or controller in owners[table]:
+            return
+    table = keys[0].split(".", 1)[0]
+    raise ConfigError(f"{source}: {keys[0]} = {flatten_keys(gains)[keys[0]]!r}: the overlay sets "
+                      f"gains of {', '.join(sorted(owners[table]))} only, not of {controller}, "
+                      f"which would fly its shipped gains; expected an overlay for {controller} "
+                      f"(tuned-{controller}.toml) or --controller {min(owners[table])}")
+
+
 def load_profile(name_or_path: str | Path, *, gains: str | Path | Mapping[str, Any] | None = None,
                  fuzzy_rules_text: str | None = None) -> AircraftProfile:
     """Load and validate an aircraft profile; ConfigError names the file and the key.

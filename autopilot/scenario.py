@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
-from autopilot.config import Field, Table, check_table, load_toml
+from autopilot.config import Field, Table, check_input_file, check_table, load_toml
 from autopilot.errors import ConfigError
 
 __all__ = ["SHAPINGS", "Scenario", "Reference", "Override", "Disturbance", "load_scenario", "scenario_from_dict",
@@ -346,9 +346,7 @@ def resolve_gains(doc: Mapping[str, Any], *, root: str | Path, source: str,
             raise ConfigError(f"{source}: scenario.gains = {named!r}: expected a gains overlay "
                               f"file ({gpath} does not exist)")
     else:
-        gpath = Path(gains)
-        if not gpath.is_file():
-            raise ConfigError(f"--gains {gains}: no such file")
+        gpath = check_input_file("--gains", gains)
     overlay = load_gains(gpath)
     aircraft = sc.get("aircraft", "c172p") if isinstance(sc, dict) else "c172p"
     if isinstance(aircraft, str):

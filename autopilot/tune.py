@@ -63,7 +63,7 @@ from typing import Any, Callable, Iterator, Mapping, Sequence
 import numpy as np
 
 from autopilot.campaign.spec import Campaign, CampaignRun, load_campaign, run_id, scenario_toml
-from autopilot.config import fail
+from autopilot.config import check_input_file, fail
 from autopilot.errors import AutopilotError, ConfigError
 from autopilot.outputs import check_folder, folder_lock, write_output
 from autopilot.profile import AircraftProfile, flatten_keys, load_profile
@@ -719,8 +719,8 @@ def cmd_tune(a) -> int:
     if a.workers is not None and a.scheduler is not None:
         raise ConfigError("--workers sets the size of the local pool; with --scheduler the "
                           "cluster's workers fly the runs: give one of them")
-    if a.holdout is not None and not Path(a.holdout).is_file():
-        raise ConfigError(f"--holdout {a.holdout}: no such file")
+    if a.holdout is not None:
+        check_input_file("--holdout", a.holdout)
     given = a.out is not None   # an empty --out is a mistake, not the default
     out = check_folder("--out" if given else "--out (default)",
                        a.out if given else Path("runs") / f"tune-{Path(a.campaign).stem}")

@@ -79,6 +79,27 @@ def test_a_closed_stdout_is_one_line():
     assert line.startswith("autopilot: error: stdout is closed")
 
 
+@pytest.mark.parametrize("args", [("trim",), ("trim", "--json"), ("run", "LOG"),
+                                  ("replay", "LOG")])
+def test_a_stdout_that_cannot_be_written_is_one_line_and_keeps_the_log(tmp_path, args):
+    """stdout onto a full disk (/dev/full gives ENOSPC on every write): one line, exit 2, and
+    a run's log is still there, whole."""
+    log = tmp_path / "a.mcap"
+    if "replay" in args:
+        assert run_cli("run", str(SCENARIO), "--out", str(log)).returncode == 0
+    argv = [str(SCENARIO) if a == "LOG" and args[0] == "run" else str(log) if a == "LOG" else a
+            for a in args] + (["--out", str(log), "--json"] if args[0] == "run" else [])
+    with open("/dev/full", "w") as full:
+        p = subprocess.run([sys.executable, "-m", "autopilot", *argv], stdout=full,
+                           stderr=subprocess.PIPE, text=True, timeout=120, cwd=tmp_path)
+    assert p.returncode == 2, p.stderr
+    (line,) = p.stderr.splitlines()
+    assert line.startswith("autopilot: error: stdout: No space left on device"), line
+    if args[0] in ("run", "replay"):
+        again = run_cli("replay", str(log), "--json")
+        assert again.returncode == 0 and json.loads(again.stdout)["frames"] > 0, again.stderr
+
+
 def test_lqr_weights_the_riccati_solve_refuses_name_the_profile():
     from autopilot.controllers.autopilots import build_autopilot
     from autopilot.profile import load_profile
@@ -207,3 +228,27 @@ def test_a_negative_sensor_bias_flies_and_a_huge_one_is_one_line(tmp_path, capsy
     (line,) = capsys.readouterr().err.splitlines()
     assert re.search(r"b\.toml: sensors\.bias\.h_ft = -1e\+300: expected a number >= -1e\+100",
                      line), line
+
+
+def test_a_gains_overlay_the_flown_controller_does_not_read_is_refused(tmp_path):
+    """tuned-fpid-lqr.toml flown with --controller tecs would fly tecs's shipped gains and look
+    tuned: refused in one line before anything flies. pid-lqr reads fpid-lqr's tables (its K0),
+    and an overlay with the flown controller's gains among others is flown."""
+    tuned = REPO / "scenarios" / "tuned"
+    log = tmp_path / "a.mcap"
+    p = run_cli("run", str(SCENARIO), "--controller", "tecs", "--gains",
+                str(tuned / "tuned-fpid-lqr.toml"), "--out", str(log))
+    assert p.returncode == 2
+    (line,) = p.stderr.splitlines()
+    assert ("tuned-fpid-lqr.toml: fpid_lqr.altitude.kp = " in line and "sets gains of fpid-lqr, "
+            "pid-lqr only, not of tecs" in line), line
+    assert not log.exists()
+    from autopilot.profile import check_gains_reach, load_gains, load_profile
+
+    profile = load_profile("c172p")
+    fl, te = load_gains(tuned / "tuned-fpid-lqr.toml"), load_gains(tuned / "tuned-tecs.toml")
+    check_gains_reach(profile, fl, "pid-lqr", source="x")
+    check_gains_reach(profile, {**fl, **te}, "tecs", source="x")
+    check_gains_reach(profile, {"shaping": {"vs_default_fpm": 400.0}}, "tecs", source="x")
+    with pytest.raises(ConfigError, match=r"x: tecs\.alt_tc_s = .*not of cascade-pid"):
+        check_gains_reach(profile, te, "cascade-pid", source="x")

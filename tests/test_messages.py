@@ -53,11 +53,31 @@ def test_a_trim_below_the_ground_contact_floor_is_refused(alt, tmp_path):
     ({"elevator_cmd": "fcs"}, r"commands\.elevator = 'fcs': is a folder of the property tree"),
     ({"elevator_cmd": "velocities/u-fps"}, r"commands\.elevator = 'velocities/u-fps': is read-only"),
     ({"elevator_cmd": "fcs/elevator-pos-norm"}, r"is not a flight-control command input"),
+    # Two controls on one property: the later write would overwrite the other every frame.
+    ({"aileron_cmd": "fcs/throttle-cmd-norm"},
+     r"commands\.aileron = 'fcs/throttle-cmd-norm': is also commands\.throttle"),
+    ({"pitch_trim_cmd": "fcs/elevator-cmd-norm"}, r"commands\.pitch_trim = .*is also commands\.elevator"),
+    # Names JSBSim's property manager raises on rather than answers (a stray space, //).
+    ({"elevator_cmd": "fcs/elevator-cmd-norm "}, r"'fcs/elevator-cmd-norm ' is not a property name"),
+    ({"rudder_cmd": "fcs//rudder-cmd-norm"}, r"'fcs//rudder-cmd-norm' is not a property name"),
 ])
 def test_command_properties_that_go_nowhere_are_refused(kw, match):
     bad = dataclasses.replace(load_profile("c172p"), **kw)
     with pytest.raises(ConfigError, match=r"c172p\.toml: .*" + match):
         JSBSimSession(bad)
+
+
+def test_a_mixture_command_on_another_control_is_refused_and_index_0_is_the_property():
+    profile = load_profile("c172p")
+    bad = dataclasses.replace(profile, mixture=dataclasses.replace(
+        profile.mixture, command="fcs/throttle-cmd-norm"))
+    with pytest.raises(ConfigError, match=r"mixture\.command = 'fcs/throttle-cmd-norm': is also "
+                                          r"commands\.throttle"):
+        JSBSimSession(bad)
+    # fcs/elevator-cmd-norm[0] is fcs/elevator-cmd-norm: accepted, and the same node.
+    with JSBSimSession(dataclasses.replace(profile, elevator_cmd="fcs/elevator-cmd-norm[0]")) as s:
+        s.node("fcs/elevator-cmd-norm[0]").set_double_value(0.25)
+        assert s.fdm["fcs/elevator-cmd-norm"] == 0.25
 
 
 def test_jsbsim_ap_is_accepted_for_the_c172x_given_by_path(tmp_path, monkeypatch):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 import shutil
 import tempfile
 import threading
@@ -14,6 +15,10 @@ from typing import Iterable, Iterator
 import jsbsim
 
 from autopilot.errors import ConfigError
+
+#: What JSBSim's property manager takes as a node path: segments of letters, digits and
+#: ._- (each with an optional [index]) between slashes.
+_PROPERTY_NAME = re.compile(r"/?[A-Za-z0-9._-]+(\[[0-9]+\])?(/[A-Za-z0-9._-]+(\[[0-9]+\])?)*")
 from autopilot.profile import AircraftProfile
 from autopilot.plant import properties as jp
 
@@ -157,6 +162,13 @@ class JSBSimSession:
                              "commands.rudder": profile.rudder_cmd},
                             source=str(profile.path))
         if profile.mixture is not None:
+            named = {profile.elevator_cmd: "commands.elevator", profile.throttle_cmd:
+                     "commands.throttle", profile.pitch_trim_cmd: "commands.pitch_trim",
+                     profile.aileron_cmd: "commands.aileron", profile.rudder_cmd: "commands.rudder"}
+            if profile.mixture.command in named:
+                raise ConfigError(f"{profile.path}: mixture.command = {profile.mixture.command!r}: "
+                                  f"is also {named[profile.mixture.command]}; expected a property "
+                                  "of its own for each command")
             # That the model leaves the command alone (an input, not an FCS output) is
             # checked where it is written, in trim().
             self.check_properties([profile.mixture.command], source=f"{profile.path}: mixture.command")
@@ -172,14 +184,21 @@ class JSBSimSession:
         step before the trim would move the actuators' lag and hysteresis states, and the
         run would no longer be the same bit for bit.
         """
+        seen: dict[str, str] = {}
         for key, name in commands.items():
             where = f"{source}: {key} = {name!r}"
+            if name in seen:
+                # Two controls on one property: one of them would be overwritten every frame.
+                raise ConfigError(f"{where}: is also {seen[name]}; expected a property of its "
+                                  "own for each command")
+            seen[name] = key
             if not name or name.endswith("/") or name.startswith("/"):
                 raise ConfigError(f"{where}: expected a JSBSim property such as "
                                   "'fcs/elevator-cmd-norm'")
             self.check_properties([name], source=where)
-            lines = self.fdm.query_property_catalog(name).splitlines()
-            entry = next((ln for ln in lines if ln.rsplit(" (", 1)[0] == name), None)
+            listed = name.replace("[0]", "")     # the catalog names index 0 without it
+            lines = self.fdm.query_property_catalog(listed).splitlines()
+            entry = next((ln for ln in lines if ln.rsplit(" (", 1)[0] == listed), None)
             if entry is None:
                 raise ConfigError(f"{where}: is a folder of the property tree, not a property; "
                                   "expected a command such as 'fcs/elevator-cmd-norm'")
@@ -187,7 +206,7 @@ class JSBSimSession:
                 raise ConfigError(f"{where}: is read-only in JSBSim model {self.profile.model!r} "
                                   "(a state or an output, writes to it are ignored); expected a "
                                   "command input such as 'fcs/elevator-cmd-norm'")
-            if not (name.startswith("fcs/") and name.endswith("-cmd-norm")):
+            if not (listed.startswith("fcs/") and listed.endswith("-cmd-norm")):
                 raise ConfigError(f"{where}: is not a flight-control command input; expected a "
                                   "property named fcs/...-cmd-norm, such as 'fcs/throttle-cmd-norm'")
 
@@ -198,6 +217,11 @@ class JSBSimSession:
         """
         pm = self.fdm.get_property_manager()
         for name in names:
+            if not _PROPERTY_NAME.fullmatch(name):
+                # JSBSim raises a RuntimeError for these rather than answering.
+                raise ConfigError(f"{source}: {name!r} is not a property name; expected "
+                                  "letters, digits and ._- between slashes, such as "
+                                  "'fcs/elevator-cmd-norm'")
             if not pm.hasNode(name):
                 raise ConfigError(f"{source}: property {name!r} does not exist in JSBSim model "
                                   f"{self.profile.model!r}")
