@@ -10,14 +10,13 @@ import math
 import os
 import signal
 import sys
-import threading
 
 import numpy as np
 
 from pathlib import Path
 
 from autopilot.campaign.spec import load_campaign
-from autopilot.errors import AutopilotError, ConfigError, Terminated, interruption
+from autopilot.errors import AutopilotError, ConfigError, interruption, signals_interrupt
 from autopilot.outputs import OutputFile, check_folder, json_text, one_line
 
 __all__ = ["main"]
@@ -296,16 +295,9 @@ def _cmd_campaign(a) -> int:
     out = check_folder("--out" if given else "--out (default)",
                        a.out if given else Path("runs") / Path(a.campaign).stem)
 
-    def _terminate(signum, frame):   # a batch system's SIGTERM stops like Ctrl-C
-        raise KeyboardInterrupt
-
-    old = signal.signal(signal.SIGTERM, _terminate)
-    try:
-        report = run_campaign(camp, out=out, workers=a.workers, scheduler=a.scheduler,
-                              resume=a.resume, retry_failed=a.retry_failed, log=not a.no_log,
-                              progress=not a.quiet, cache=not a.no_cache)
-    finally:
-        signal.signal(signal.SIGTERM, old)
+    report = run_campaign(camp, out=out, workers=a.workers, scheduler=a.scheduler,
+                          resume=a.resume, retry_failed=a.retry_failed, log=not a.no_log,
+                          progress=not a.quiet, cache=not a.no_cache)
     if report.interrupted:
         print(f"autopilot: interrupted: {report.done} of {report.total} runs are in "
               f"{out / 'results.csv'}; finish with: autopilot campaign {a.campaign} --out {out} "
@@ -428,12 +420,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _raise_terminated(signum, frame) -> None:
-    # A SIGTERM (batch system, `kill`) unwinds like a Ctrl-C: the run logs how it ended,
-    # the writer finishes the log and the temporary JSBSim folders are removed.
-    raise Terminated
-
-
 def _closed(fd: int) -> bool:
     try:
         os.fstat(fd)
@@ -486,10 +472,9 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.ERROR + 10,
                         format="%(name)s: %(message)s", stream=sys.stderr)
-    old = None
-    if threading.current_thread() is threading.main_thread():
-        old = signal.signal(signal.SIGTERM, _raise_terminated)
     raw_stdout, sys.stdout = sys.stdout, _Stdout(sys.stdout)
+    stops = signals_interrupt()     # SIGTERM and SIGHUP unwind like a Ctrl-C: the run logs
+    stops.__enter__()               # how it ended and its temporary JSBSim folder goes
     try:
         rc = args.func(args)
         sys.stdout.flush()      # a stdout that cannot take the results fails here, not at exit
@@ -507,5 +492,4 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     finally:
         sys.stdout = raw_stdout
-        if old is not None:   # main() called in-process (tests) leaves the handler it found
-            signal.signal(signal.SIGTERM, old)
+        stops.__exit__(None, None, None)   # main() called in-process leaves the handlers it found

@@ -49,22 +49,20 @@ batch, as the "before" figure. A budget below 5 evaluates the initial population
 
 from __future__ import annotations
 
-import contextlib
 import copy
 import json
 import math
-import signal
 import sys
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Callable, Iterator, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
 from autopilot.campaign.spec import Campaign, CampaignRun, load_campaign, run_id, scenario_toml
 from autopilot.config import check_input_file, fail
-from autopilot.errors import AutopilotError, ConfigError
+from autopilot.errors import AutopilotError, ConfigError, signals_interrupt
 from autopilot.outputs import check_folder, folder_lock, write_output
 from autopilot.profile import AircraftProfile, flatten_keys, load_profile
 from autopilot.scenario import CONTROLLERS, apply_overrides, scenario_from_dict
@@ -466,24 +464,6 @@ def _optimise(ev: "_Evaluator", plan: _Plan, init: np.ndarray, rng: np.random.Ge
         workers=lambda func, xs: ev.batch(list(xs)))
 
 
-@contextlib.contextmanager
-def _sigterm_interrupts() -> Iterator[None]:
-    """SIGTERM stops a tune as Ctrl-C does (the best point so far is kept)."""
-    def _terminate(signum, frame):
-        raise KeyboardInterrupt
-
-    old = None
-    try:
-        old = signal.signal(signal.SIGTERM, _terminate)
-    except ValueError:      # not the main thread
-        pass
-    try:
-        yield
-    finally:
-        if old is not None:
-            signal.signal(signal.SIGTERM, old)
-
-
 @dataclass
 class _Search:
     """What a tune has reached, kept as it goes so that an interruption keeps it."""
@@ -575,7 +555,7 @@ def tune(campaign_path: str | Path, *, controller: str, budget: int = 200, seed:
         bar = _progress_class()(plan.evaluations + 1, len(plan.runs), enabled=progress,
                                 stream=progress_stream)
         state = _Search()
-        with _sigterm_interrupts():
+        with signals_interrupt():     # SIGTERM and SIGHUP stop a tune as Ctrl-C does
             try:
                 with open_pool(workers=workers, scheduler=scheduler) as pool:
                     _search(state, plan, pool=pool, folder=folder, bar=bar,

@@ -1,4 +1,4 @@
-"""Runs stopped by a signal (issue 15, A): a Ctrl-C or a SIGTERM mid-flight leaves a complete
+"""Runs stopped by a signal (issue 15, A): a Ctrl-C, SIGTERM or SIGHUP mid-flight leaves a complete
 log that says how the run ended, no temporary JSBSim folder, and a `--resim` that compares
 up to the interruption. Real processes, real signals."""
 
@@ -45,7 +45,9 @@ def _fly_and_signal(tmp_path, sig):
     return proc.returncode, stdout, stderr, out, tmp
 
 
-@pytest.mark.parametrize("sig,name", [(signal.SIGINT, "SIGINT"), (signal.SIGTERM, "SIGTERM")])
+# SIGHUP: the terminal or the ssh session the run was started from closed.
+@pytest.mark.parametrize("sig,name", [(signal.SIGINT, "SIGINT"), (signal.SIGTERM, "SIGTERM"),
+                                      (signal.SIGHUP, "SIGHUP")])
 def test_a_signalled_run_logs_how_it_ended(tmp_path, sig, name):
     rc, stdout, stderr, out, tmp = _fly_and_signal(tmp_path, sig)
     assert rc == 128 + sig, stderr

@@ -39,7 +39,7 @@ from mcap.records import (
 from mcap.well_known import MessageEncoding, SchemaEncoding
 
 from autopilot import __version__
-from autopilot.errors import LogError
+from autopilot.errors import STOP_SIGNALS, LogError
 
 __all__ = [
     "LOG_FORMAT_VERSION",
@@ -343,7 +343,7 @@ def _frame_layout(checked: list[tuple[str, tuple[str, ...]]], ids: Mapping[str, 
     return lengths, dtype, tuple(layout)
 
 
-_HELD = {signal.SIGINT, signal.SIGTERM}   # the signals a chunk or the footer is written through
+_HELD = {signal.SIGINT, *STOP_SIGNALS}   # the signals a chunk or the footer is written through
 
 
 class RunLogWriter:
