@@ -343,8 +343,9 @@ def resolve_gains(doc: Mapping[str, Any], *, root: str | Path, source: str,
             raise ConfigError(f"{source}: scenario.gains = {named!r}: expected a string (a path)")
         gpath = Path(named) if Path(named).is_absolute() else Path(root) / named
         if not gpath.is_file():
+            why = "is not a file" if gpath.exists() else "does not exist"
             raise ConfigError(f"{source}: scenario.gains = {named!r}: expected a gains overlay "
-                              f"file ({gpath} does not exist)")
+                              f"file ({gpath} {why})")
     else:
         gpath = check_input_file("--gains", gains)
     overlay = load_gains(gpath)

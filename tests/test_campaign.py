@@ -351,6 +351,14 @@ HEAD = '[campaign]\nname = "bad"\nbase = "base.toml"\n'
      r"c\.toml: axis\[0\]: scenario\.aircraft = 'c152': unknown aircraft 'c152'"),
     (HEAD + '[[axis]]\nname = "seed"\nkey = "trim.altitude_ft"\nvalues = [3000.0]\nlabels = ["low"]\n',
      r"c\.toml: axis\[0\]\.name = 'seed': expected a column name without dots that is not one of"),
+    # Two values under one label would be one group of the summary.
+    (HEAD + '[[axis]]\nname = "alt"\nkey = "trim.altitude_ft"\nvalues = [3000.0, 4000.0]\n'
+     'labels = ["low", "low"]\n',
+     r"c\.toml: axis\[0\]\.labels\[1\] = 'low': expected a label of its own for each value"),
+    (HEAD + '[[axis]]\nname = "alt"\nkey = "trim.altitude_ft"\nvalues = [3000.0]\nlabels = [""]\n',
+     r"c\.toml: axis\[0\]\.labels\[0\] = '': expected a label of its own for each value"),
+    ('[campaign]\nname = "bad"\nbase = "/dev/null"\n',
+     r"c\.toml: campaign\.base = '/dev/null': expected a scenario file \(/dev/null is not a file\)"),
     (HEAD + '[monte_carlo]\ncount = 0\n', r"c\.toml: monte_carlo\.count = 0: expected a number >= 1"),
     (HEAD + '[monte_carlo]\ncount = 2\n[[monte_carlo.vary]]\nkey = "mass.pointmass_lbs"\nnormal = [0.0, 0.0]\n',
      r"monte_carlo\.vary\[0\]\.normal = \[0\.0, 0\.0\]: expected \[mean, standard deviation > 0\]"),

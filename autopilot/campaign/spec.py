@@ -357,6 +357,12 @@ def _axes(source: str, entries: list) -> tuple[Axis, ...]:
             if len(labels) != len(points):
                 raise fail(source, f"axis[{i}].labels", list(labels),
                            f"{len(points)} labels, one per value")
+            for j, label in enumerate(labels):
+                # A label is a group of the summary: two values under one label would be
+                # summarised as one.
+                if not label.strip() or label in labels[:j]:
+                    raise fail(source, f"axis[{i}].labels[{j}]", label,
+                               "a label of its own for each value (not empty, not repeated)")
         name = a.get("name", keys[0] if len(keys) == 1 else "+".join(keys))
         if labels is not None and (name in RUN_COLUMNS or name in OUTCOME_COLUMNS or "." in name):
             raise fail(source, f"axis[{i}].name", name, "a column name without dots that is not "
@@ -449,7 +455,8 @@ def campaign_from_dict(doc: Mapping[str, Any], *, source: str, text: str = "",
     c = d["campaign"]
     base_path = Path(root) / c["base"]
     if not is_file(base_path):
-        raise fail(source, "campaign.base", c["base"], f"a scenario file ({base_path} does not exist)")
+        why = "is not a file" if base_path.exists() else "does not exist"
+        raise fail(source, "campaign.base", c["base"], f"a scenario file ({base_path} {why})")
     base_scenario = load_scenario(base_path)
     base = copy.deepcopy(base_scenario.doc)
     profiles: dict = {}
