@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from autopilot.errors import ConfigError
+from autopilot.files import NotARegularFile, read_file
 
 __all__ = ["Field", "Table", "load_toml", "check_table", "fail", "scenario_toml", "is_file"]
 
@@ -82,7 +83,9 @@ def check_input_file(flag: str, path: str | Path) -> Path:
     if p.is_dir():
         raise ConfigError(f"{flag} {path}: is a folder; expected a TOML file")
     if not p.is_file():
-        raise ConfigError(f"{flag} {path}: no such file")
+        raise ConfigError(f"{flag} {path}: " + ("is not a regular file (a FIFO, socket or device); "
+                                                "expected a TOML file" if p.exists()
+                                                else "no such file"))
     return p
 
 
@@ -92,11 +95,13 @@ def load_toml(path: str | Path) -> tuple[dict[str, Any], str]:
     if "\x00" in str(p):
         raise ConfigError(f"{str(p)!r}: a path cannot hold a NUL byte")
     try:
-        text = p.read_text(encoding="utf-8")
+        text = read_file(p).decode("utf-8")
     except FileNotFoundError:
         raise ConfigError(f"{p}: no such file") from None
     except IsADirectoryError:
         raise ConfigError(f"{p}: is a directory, expected a TOML file") from None
+    except NotARegularFile as exc:
+        raise ConfigError(f"{p}: {exc.strerror}; expected a TOML file") from None
     except UnicodeDecodeError as exc:
         raise ConfigError(f"{p}: is not UTF-8 text (byte 0x{exc.object[exc.start]:02x} at offset "
                           f"{exc.start}); expected a TOML file") from None

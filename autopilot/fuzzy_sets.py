@@ -17,6 +17,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from autopilot.errors import ConfigError
+from autopilot.files import read_file
 
 __all__ = ["LABELS", "GAINS", "Partition", "DEFAULT_PARTITION", "RuleTable", "parse_rule_table",
            "load_rule_table", "DEFAULT_GRID_POINTS", "partition_from_corners", "FuzzyConfig"]
@@ -309,7 +310,7 @@ def load_rule_table(path: str | Path | None = None, **labels: tuple[str, ...]) -
                                 **labels)
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        text = read_file(path).decode("utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{path}: cannot read the rule table ({exc})") from None
     return parse_rule_table(text, source=str(path), **labels)

@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING, Any, Mapping
 
 from autopilot.config import scenario_toml, Field, Table, check_table, is_file, load_toml
 from autopilot.errors import ConfigError
+from autopilot.files import read_file
 
 if TYPE_CHECKING:
     from autopilot.fuzzy_sets import FuzzyConfig
@@ -330,7 +331,7 @@ def _fuzzy_config(path: Path, source: str, f: dict[str, Any],
                     raise ConfigError(f"expected a rules file laid out like Table 3 ({rp} "
                                       "does not exist or is not a file)")
                 try:
-                    rules_text = rp.read_text(encoding="utf-8")
+                    rules_text = read_file(rp).decode("utf-8")
                 except (OSError, UnicodeDecodeError) as exc:
                     raise ConfigError(f"expected a readable rules file ({exc})") from None
             rules = parse_rule_table(rules_text, source=str(rp), **labels)

@@ -252,3 +252,26 @@ def test_a_gains_overlay_the_flown_controller_does_not_read_is_refused(tmp_path)
     check_gains_reach(profile, {"shaping": {"vs_default_fpm": 400.0}}, "tecs", source="x")
     with pytest.raises(ConfigError, match=r"x: tecs\.alt_tc_s = .*not of cascade-pid"):
         check_gains_reach(profile, te, "cascade-pid", source="x")
+
+
+@pytest.mark.parametrize("args", [
+    ("run", "FIFO"), ("run", "/dev/zero"), ("replay", "FIFO"), ("replay", "/dev/zero"),
+    ("replay", "--compare", "FIFO", "SCENARIO"), ("campaign", "FIFO"), ("tune", "FIFO", "--controller", "pid"),
+    ("run", "SCENARIO", "--gains", "FIFO"), ("design", "--gains", "/dev/zero"),
+    ("run", "AIRCRAFT_FIFO"), ("trim", "--aircraft", "FIFO"),
+])
+def test_an_input_that_is_not_a_regular_file_is_one_line_and_never_waits(tmp_path, args):
+    """A FIFO (no writer: opening it would wait forever) or /dev/zero (reading it never ends)
+    given where a file is expected: one line, exit 2, at once."""
+    import os
+
+    fifo = tmp_path / "in.toml"
+    os.mkfifo(fifo)
+    aircraft = tmp_path / "aircraft.toml"
+    aircraft.write_text(SCENARIO.read_text().replace('aircraft = "c172p"', f'aircraft = "{fifo}"'))
+    names = {"FIFO": str(fifo), "SCENARIO": str(SCENARIO), "AIRCRAFT_FIFO": str(aircraft)}
+    p = run_cli(*[names.get(a, a) for a in args], cwd=tmp_path, timeout=30)
+    assert p.returncode == 2, p.stderr
+    (line,) = p.stderr.splitlines()
+    assert ("is a FIFO, not a regular file" in line or "is a device, not a regular file" in line
+            or "is not a regular file (a FIFO, socket or device)" in line), line

@@ -419,7 +419,7 @@ def test_a_reservation_for_nothing_leaves_no_folder(tmp_path):
 # The writers of the command line: every call that writes a file, by module. A new writer
 # must go through autopilot.outputs (or be added here with its reason).
 _WRITES = re.compile(r"\.write_text\(|\.write_bytes\(|savefig\((?!f\b)|open\([^)]*[\"'][wax]b?\+?[\"']"
-                     r"|os\.replace\(|mkstemp\(|os\.open\((?!os\.devnull)")
+                     r"|os\.replace\(|mkstemp\(|os\.open\((?!os\.devnull)(?![^\n]*O_RDONLY)")
 _ALLOWED = {
     "autopilot/outputs.py": "the one place output files are written (OutputFile, probes)",
     "autopilot/log/writer.py": "the run log: streamed in place under its own flock (a killed run "

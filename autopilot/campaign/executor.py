@@ -38,6 +38,7 @@ from typing import Any, Iterator, Mapping, TextIO
 from autopilot.campaign.spec import OUTCOME_COLUMNS, RUN_COLUMNS, Campaign, CampaignRun
 from autopilot.campaign.worker import METRIC_COLUMNS, RunOutcome, RunTask, fly
 from autopilot.errors import CampaignError
+from autopilot.files import read_file
 from autopilot.interfaces import RunStatus
 from autopilot.outputs import folder_lock, write_output
 
@@ -275,9 +276,15 @@ def _cell(v: Any) -> str:
 def read_results(path: str | Path) -> tuple[list[str], list[dict[str, str]]]:
     """(header, rows) of a results.csv; a last line cut short by a crash is left out."""
     p = Path(path)
-    if not p.exists() or p.stat().st_size == 0:
+    if not p.exists():
         return [], []
-    data = p.read_bytes()
+    try:
+        data = read_file(p)
+    except OSError as exc:   # a FIFO or device in the folder: never waited on, never appended to
+        raise CampaignError(f"{p}: {exc.strerror}; expected the campaign's results file, or no "
+                            "file: move it away, or choose another --out") from None
+    if not data:
+        return [], []
     if not data.endswith(b"\n"):
         data = data[: data.rfind(b"\n") + 1]
     try:

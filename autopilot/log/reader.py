@@ -16,6 +16,7 @@ from mcap.records import Attachment, Channel, Message, Schema
 from mcap.well_known import MessageEncoding, SchemaEncoding
 
 from autopilot.errors import LogError
+from autopilot.files import NotARegularFile, read_file
 from autopilot.log.writer import EVENTS_TOPIC, LOG_FORMAT_VERSION, MAGIC, METADATA_NAME
 from autopilot.log.scan import Scanned, scan_log
 
@@ -256,11 +257,13 @@ def _read_blob(path: Path) -> bytes:
     if "\x00" in str(path):
         raise LogError(f"run log {str(path)!r}: a path cannot hold a NUL byte")
     try:
-        blob = path.read_bytes()
+        blob = read_file(path)
     except FileNotFoundError:
         raise LogError(f"run log '{path}' does not exist") from None
     except IsADirectoryError:
         raise LogError(f"run log '{path}' is a directory, not a file") from None
+    except NotARegularFile as exc:
+        raise LogError(f"run log '{path}' {exc.strerror}; expected an MCAP file") from None
     except OSError as err:
         raise LogError(f"cannot read run log '{path}': {err.strerror}") from None
     if not blob:
