@@ -15,7 +15,11 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from autopilot.errors import ConfigError
-from autopilot.files import NotARegularFile, read_file
+from autopilot.files import FileTooLarge, NotARegularFile, read_file
+
+#: The largest TOML document read (scenarios, profiles, campaigns and overlays are a few KB):
+#: a file of gigabytes named by mistake is refused before it is read, not parsed for minutes.
+TOML_MAX_BYTES = 16 * 1024 * 1024
 
 __all__ = ["Field", "Table", "load_toml", "check_table", "fail", "scenario_toml", "is_file"]
 
@@ -95,12 +99,12 @@ def load_toml(path: str | Path) -> tuple[dict[str, Any], str]:
     if "\x00" in str(p):
         raise ConfigError(f"{str(p)!r}: a path cannot hold a NUL byte")
     try:
-        text = read_file(p).decode("utf-8")
+        text = read_file(p, max_bytes=TOML_MAX_BYTES).decode("utf-8")
     except FileNotFoundError:
         raise ConfigError(f"{p}: no such file") from None
     except IsADirectoryError:
         raise ConfigError(f"{p}: is a directory, expected a TOML file") from None
-    except NotARegularFile as exc:
+    except (NotARegularFile, FileTooLarge) as exc:
         raise ConfigError(f"{p}: {exc.strerror}; expected a TOML file") from None
     except UnicodeDecodeError as exc:
         raise ConfigError(f"{p}: is not UTF-8 text (byte 0x{exc.object[exc.start]:02x} at offset "

@@ -13,7 +13,7 @@ import os
 import stat
 from pathlib import Path
 
-__all__ = ["NotARegularFile", "read_file"]
+__all__ = ["FileTooLarge", "NotARegularFile", "read_file"]
 
 
 class NotARegularFile(OSError):
@@ -22,6 +22,14 @@ class NotARegularFile(OSError):
     def __init__(self, path: str | Path, kind: str) -> None:
         super().__init__(errno.EINVAL, f"is a {kind}, not a regular file", str(path))
         self.kind = kind
+
+
+class FileTooLarge(OSError):
+    """The file is larger than what its reader takes (a TOML document of gigabytes)."""
+
+    def __init__(self, path: str | Path, size: int, limit: int) -> None:
+        super().__init__(errno.EFBIG, f"is {size:,} bytes (over {limit:,})",
+                         str(path))
 
 
 def _kind(mode: int) -> str:
@@ -34,11 +42,12 @@ def _kind(mode: int) -> str:
     return "special file"
 
 
-def read_file(path: str | Path) -> bytes:
+def read_file(path: str | Path, *, max_bytes: int | None = None) -> bytes:
     """The bytes of the regular file ``path``.
 
-    Raises FileNotFoundError, IsADirectoryError, NotARegularFile (a FIFO, socket or device)
-    or another OSError; a FIFO is opened without waiting for a writer.
+    Raises FileNotFoundError, IsADirectoryError, NotARegularFile (a FIFO, socket or device),
+    FileTooLarge (over ``max_bytes``) or another OSError; a FIFO is opened without waiting
+    for a writer.
     """
     fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
     try:
@@ -47,6 +56,9 @@ def read_file(path: str | Path) -> bytes:
             raise IsADirectoryError(errno.EISDIR, os.strerror(errno.EISDIR), str(path))
         if not stat.S_ISREG(mode):
             raise NotARegularFile(path, _kind(mode))
+        size = os.fstat(fd).st_size
+        if max_bytes is not None and size > max_bytes:
+            raise FileTooLarge(path, size, max_bytes)
         os.set_blocking(fd, True)
         with os.fdopen(fd, "rb") as f:
             fd = -1

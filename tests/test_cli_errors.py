@@ -275,3 +275,13 @@ def test_an_input_that_is_not_a_regular_file_is_one_line_and_never_waits(tmp_pat
     (line,) = p.stderr.splitlines()
     assert ("is a FIFO, not a regular file" in line or "is a device, not a regular file" in line
             or "is not a regular file (a FIFO, socket or device)" in line), line
+
+
+def test_a_toml_input_of_gigabytes_is_refused_before_it_is_read(tmp_path):
+    big = tmp_path / "big.toml"
+    with open(big, "wb") as f:
+        f.truncate(20 * 1024 * 1024)      # sparse: 20 MB that cost no disk
+    p = run_cli("run", str(big), timeout=30)
+    assert p.returncode == 2
+    (line,) = p.stderr.splitlines()
+    assert "big.toml: is 20,971,520 bytes (over 16,777,216); expected a TOML file" in line, line
