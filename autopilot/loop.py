@@ -427,6 +427,16 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None) 
         kernel = frame.frame_sensed
         extra = plan.sensed(sensors, est)
     lat = hold is not None
+    if s.initial:
+        # A perturbation that puts the aircraft outside the envelope would end the run at
+        # frame 0, with a log of nothing: refused here, before the log is opened.
+        code = frame._envelope(aux, g_u(), g_w(), g_q(), g_th(), g_h(), g_vt(), g_al(), g_agl(),
+                               g_phi(), g_nz())
+        if code:
+            given = ", ".join(f"{k} = {v!r}" for k, v in s.initial.items() if v) or "(none)"
+            raise ConfigError(f"{s.source}: initial: {given}: the aircraft would start outside "
+                              f"the {profile.name} envelope ({_TERMINATION[code].value}); "
+                              "expected a perturbation it can fly from")
 
     writer = None
     path = None

@@ -48,6 +48,28 @@ def test_a_trim_below_the_ground_contact_floor_is_refused(alt, tmp_path):
         run_scenario(load_scenario(p), log=False)
 
 
+@pytest.mark.parametrize("initial,match", [
+    ("du_fps = 1e6", r"initial: du_fps = 1000000\.0: the aircraft would start outside the c172p "
+                     r"envelope \(overspeed\)"),
+    ("du_fps = -1000.0", r"initial: du_fps = -1000\.0: .*envelope \(stall\)"),
+    ("dq_rad_s = 100.0", r"initial: dq_rad_s = 100\.0: .*envelope \(load limit\)"),
+])
+def test_an_initial_perturbation_outside_the_envelope_is_refused_before_the_log(tmp_path, initial,
+                                                                               match):
+    """It would end the run at frame 0 with a log of nothing: refused, and no log written."""
+    from autopilot.loop import run_scenario
+
+    p = tmp_path / "kick.toml"
+    p.write_text(SCENARIO.read_text() + f"\n[initial]\n{initial}\n")
+    log = tmp_path / "kick.mcap"
+    with pytest.raises(ConfigError, match=r"kick\.toml: " + match):
+        run_scenario(load_scenario(p), log_path=log)
+    assert not log.exists()
+    p.write_text(SCENARIO.read_text() + "\n[initial]\ndu_fps = 10.0\n")   # a kick it flies from
+    r = run_scenario(load_scenario(p), log=False)
+    assert r.terminated is None and r.frames == 7200
+
+
 @pytest.mark.parametrize("kw,match", [
     ({"throttle_cmd": ""}, r"commands\.throttle = '': expected a JSBSim property"),
     ({"elevator_cmd": "fcs"}, r"commands\.elevator = 'fcs': is a folder of the property tree"),
