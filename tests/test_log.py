@@ -2,6 +2,7 @@
 
 import io
 import json
+import re
 import struct
 import zlib
 
@@ -378,3 +379,34 @@ def test_measure_frame_cost_reports_a_valid_log(tmp_path):
                               compression=Compression.NONE)
     assert np.isnan(cost.mcap_writer_us_per_frame)
     assert cost.bytes_per_frame > 47 * 8
+
+
+@pytest.mark.parametrize("scenario", ["altitude_step.toml", "noise_aukf.toml"])
+def test_a_disk_that_refuses_a_write_is_one_line_and_keeps_the_chunks_before_it(tmp_path, scenario):
+    """Issue 15's full disk: a write the OS refuses (here RLIMIT_FSIZE's EFBIG, as ENOSPC would,
+    without needing a small file system) ends the run in one line and exit 2, not a chained
+    traceback, and the log keeps every chunk before the refused one."""
+    import resource
+    import signal as _signal
+    import subprocess
+    import sys
+
+    from autopilot.log.reader import read_run_log
+    from tests.conftest import REPO
+
+    def limit():   # in the child: files stop at 1 MB, and the signal that would kill it is off
+        resource.setrlimit(resource.RLIMIT_FSIZE, (1_000_000, 1_000_000))
+        _signal.signal(_signal.SIGXFSZ, _signal.SIG_IGN)
+
+    out = tmp_path / "full.mcap"
+    p = subprocess.run([sys.executable, "-m", "autopilot", "run",
+                        str(REPO / "scenarios" / "paper" / scenario), "--out", str(out)],
+                       capture_output=True, text=True, timeout=300, cwd=tmp_path, preexec_fn=limit)
+    assert p.returncode == 2, p.stderr
+    (line,) = p.stderr.splitlines()
+    assert line.startswith(f"autopilot: error: run log '{out}': cannot be written (File too large)")
+    chunks, frames = (int(v) for v in re.search(r"the (\d+) chunks before it \((\d+) frames\)",
+                                                 line).groups())
+    log = read_run_log(out)
+    assert log.truncated and log.frames == frames > 0 and chunks > 0
+    assert out.stat().st_size <= 1_000_000

@@ -453,6 +453,8 @@ class RunLogWriter:
         self._finished = False
 
         self._file = _open_exclusive(self._path)
+        self._failed = False      # a write failed (a full disk): nothing more is written
+        self._frames_on_disk = 0  # the frames of the chunks flushed so far
         try:
             self._write_start(checked, run_metadata, blobs)
         except BaseException:
@@ -645,6 +647,10 @@ class RunLogWriter:
         # the first one is finishing: the signals wait until the footer is on disk.
         old = signal.pthread_sigmask(signal.SIG_BLOCK, _HELD)
         try:
+            if self._failed:
+                # The disk refused a write: the chunks before it are the log (replay recovers
+                # them, marked truncated); writing more would only fail again.
+                return
             if self._buf:
                 self._close_chunk()
             # A data-section CRC would cost a second pass over every chunk (~8 us each);
@@ -654,8 +660,13 @@ class RunLogWriter:
         finally:
             self._finished = True
             self._pack = {}
-            self._file.close()
-            signal.pthread_sigmask(signal.SIG_SETMASK, old)
+            try:
+                self._file.close()    # closes the file and its lock even when its flush fails
+            except OSError as exc:
+                if not self._failed:
+                    raise self._write_failed(exc) from None
+            finally:
+                signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
     def __enter__(self) -> RunLogWriter:
         return self
@@ -666,8 +677,19 @@ class RunLogWriter:
     # -- internals --------------------------------------------------------------------
 
     def _emit(self, data: bytes | bytearray) -> None:
-        self._file.write(data)
+        try:
+            self._file.write(data)
+        except OSError as exc:
+            raise self._write_failed(exc) from None
         self._pos += len(data)
+
+    def _write_failed(self, exc: OSError) -> LogError:
+        """A write the OS refused (a full disk, a quota, EIO): the writer stops writing, and
+        the error says what the file still holds."""
+        self._failed = True
+        return LogError(f"run log '{self._path}': cannot be written ({exc.strerror or exc}); "
+                        f"the {len(self._chunk_indexes)} chunks before it ({self._frames_on_disk} "
+                        "frames) are kept: autopilot replay recovers them, marked truncated")
 
     def _write_start(
         self,
@@ -797,7 +819,11 @@ class RunLogWriter:
             self._counts[cid] += n // 2
             index.clear()
         self._emit(b"".join(pieces))
-        self._file.flush()
+        try:
+            self._file.flush()
+        except OSError as exc:
+            raise self._write_failed(exc) from None
+        self._frames_on_disk = self._frame
         records.clear()
         if not self._chunk_indexes:
             self._start_ns = start
