@@ -145,7 +145,7 @@ def _cmd_design(a) -> int:
         dt = s.dt_s
     r = design_report(profile, m, a.controller, dt=dt, elevator_lag_rad_s=a.elevator_lag_rad_s)
     if a.json:
-        print(json.dumps(r.as_dict(), allow_nan=False))
+        print(json_text(r.as_dict()))
         return 0
     law = r.law
     lag = ("" if r.elevator_lag_rad_s is None

@@ -20,6 +20,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import fcntl
+import fnmatch
 import io
 import json
 import math
@@ -448,3 +449,56 @@ def folder_lock(what: str, folder: str | os.PathLike) -> Iterator[Path]:
         yield p
     finally:
         os.close(fd)
+
+
+#: The hidden file in an output folder that lists, as glob patterns, the files autopilot's
+#: folder commands (campaign, tune, paper) write there.
+LEDGER_NAME = ".autopilot-outputs"
+
+
+def claim_outputs(what: str, folder: str | os.PathLike, patterns: Iterable[str], *,
+                  owned: bool = False) -> None:
+    """Before a folder command writes anything: refuse a file it would replace that autopilot
+    did not write there, then record its patterns in the folder's ledger.
+
+    ``patterns`` are the names (globs such as ``fig*.png``) the command writes in
+    ``folder``. A file matching one is the command's to replace only if the ledger lists a
+    pattern it matches (a previous autopilot command wrote it), or ``owned`` (a campaign
+    folder with its campaign.id, from before the ledger). `autopilot paper --out docs`
+    would otherwise replace the user's own docs/REPORT.md.
+    """
+    p = Path(folder)
+    ledger = p / LEDGER_NAME
+    patterns = list(patterns)
+    if not owned:
+        listed = _ledger_lines(what, p, ledger.read_bytes() if ledger.is_file() else b"")
+        for pattern in patterns:
+            for o in sorted(p.glob(pattern)):
+                if not any(fnmatch.fnmatchcase(o.name, mine) for mine in listed):
+                    raise ConfigError(
+                        f"{what} = {str(p)!r}: holds {o.name}, which no autopilot command wrote "
+                        "there and this one would replace; expected a new or empty folder, or "
+                        f"one autopilot wrote (move {o.name} away, or choose another --out)")
+    try:
+        # Two tunes of different controllers share a DIR: the ledger is extended under its
+        # own lock, waited for (held for one read and one write).
+        fd = os.open(ledger, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC | os.O_NOFOLLOW, 0o644)
+    except OSError as exc:
+        raise ConfigError(f"{what} = {str(p)!r}: {LEDGER_NAME} cannot be opened "
+                          f"({exc.strerror or exc}); choose another --out") from None
+    with os.fdopen(fd, "r+b") as f:
+        fcntl.flock(f.fileno(), fcntl.LOCK_EX)
+        listed = _ledger_lines(what, p, f.read())
+        new = [pt for pt in patterns if pt not in listed]
+        if new:
+            f.write("".join(f"{ln}\n" for ln in new).encode("utf-8"))
+            f.flush()
+            os.fsync(f.fileno())
+
+
+def _ledger_lines(what: str, folder: Path, data: bytes) -> list[str]:
+    try:
+        return [ln for ln in data.decode("utf-8").splitlines() if ln]
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{what} = {str(folder)!r}: {LEDGER_NAME} is damaged ({exc}); move "
+                          "it away, or choose another --out") from None

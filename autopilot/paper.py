@@ -911,16 +911,21 @@ def _write(path: Path, text: str) -> None:
     write_output(None, path, text)   # whole or not at all, one writer at a time
 
 
+#: What `autopilot paper` writes in its DIR (autopilot.outputs.claim_outputs).
+PAPER_OUTPUTS = ("REPORT.md", "claims.csv", "fig*.png")
+
+
 def build_paper(out: str | os.PathLike = "runs/paper", *, workers: int | None = None,
                 reduced: bool = False, progress=None) -> dict:
     """Fly section 5 and write DIR; return ``{"out", "runs", "wall_s", "claims"}``."""
-    from autopilot.outputs import check_folder, folder_lock
+    from autopilot.outputs import check_folder, claim_outputs, folder_lock
 
     out = check_folder("--out", out)
     made = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
     try:
         with folder_lock("--out", out):   # one paper build at a time in a folder
+            claim_outputs("--out", out, PAPER_OUTPUTS)   # never a file of the user's
             return _build_in(out, workers=workers, reduced=reduced, progress=progress)
     except BaseException:
         if made:                          # a build that wrote nothing leaves no folder

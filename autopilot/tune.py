@@ -63,7 +63,7 @@ import numpy as np
 from autopilot.campaign.spec import Campaign, CampaignRun, load_campaign, run_id, scenario_toml
 from autopilot.config import check_input_file, fail
 from autopilot.errors import AutopilotError, ConfigError, signals_interrupt
-from autopilot.outputs import check_folder, folder_lock, write_output
+from autopilot.outputs import check_folder, claim_outputs, folder_lock, json_text, write_output
 from autopilot.profile import AircraftProfile, flatten_keys, load_profile
 from autopilot.scenario import CONTROLLERS, apply_overrides, scenario_from_dict
 
@@ -551,6 +551,8 @@ def tune(campaign_path: str | Path, *, controller: str, budget: int = 200, seed:
     # One tune of a controller at a time in a folder: the second would delete and
     # interleave the first's evaluations and overwrite its overlay mid-write.
     with folder_lock("--out", folder):
+        claim_outputs("--out", out, (f"tuned-{controller}.toml", f"tune-{controller}.json",
+                                     f"tune-{controller}.md", f"tune-{controller}-convergence.png"))
         _clear_evaluations(folder)
         bar = _progress_class()(plan.evaluations + 1, len(plan.runs), enabled=progress,
                                 stream=progress_stream)
@@ -630,7 +632,7 @@ def _write_outputs(out: Path, controller: str, tuned: Mapping[str, float],
     _convergence_plot(report["history"], before, png, title=f"{controller}: best cost against evaluation")
     report = {**report, "overlay": str(overlay), "convergence_plot": str(png)}
     js = out / f"tune-{controller}.json"
-    _replace_file(js, json.dumps(report, indent=1, allow_nan=True) + "\n")
+    _replace_file(js, json_text(report, indent=1) + "\n")   # non-finite values as null
 
     lines = [f"# autopilot tune: {controller}", "",
              f"Training campaign `{report['training_campaign']}` ({report['training_runs']} runs); "

@@ -3,6 +3,7 @@ FIFO, a device or nowhere; one line and exit 2; a log another run is writing is 
 
 from __future__ import annotations
 
+import fnmatch
 import os
 import re
 import shutil
@@ -443,3 +444,49 @@ def test_every_file_the_command_line_writes_goes_through_outputs():
     stray = {f: lines for f, lines in found.items() if f not in _ALLOWED}
     assert not stray, stray
     assert set(found) == set(_ALLOWED)   # and each allowed module still writes something
+
+
+# ------------------------------------------------------------ folder outputs: never a user's file
+def test_a_folder_command_never_replaces_a_file_it_did_not_write(tmp_path):
+    """`autopilot paper --out docs` would replace the user's docs/REPORT.md, and a campaign
+    into a folder of notes its summary.json: refused before anything is written (no ledger,
+    no campaign.id left), one line naming the file. Files an autopilot command wrote there
+    (listed in DIR/.autopilot-outputs) are replaced as before."""
+    from autopilot.outputs import LEDGER_NAME, claim_outputs
+
+    docs = tmp_path / "docs"
+    docs.mkdir()
+    (docs / "REPORT.md").write_text("my notes\n")
+    p = run_cli("paper", "--out", str(docs))
+    assert p.returncode == 2
+    (line,) = p.stderr.splitlines()
+    assert "holds REPORT.md, which no autopilot command wrote there" in line, line
+    assert sorted(f.name for f in docs.iterdir()) == ["REPORT.md"]
+    assert (docs / "REPORT.md").read_text() == "my notes\n"
+
+    camp = tmp_path / "camp"
+    camp.mkdir()
+    (camp / "summary.json").write_text('{"mine": 1}\n')
+    src = REPO / "scenarios" / "campaigns" / "tune_holdout.toml"
+    p = run_cli("campaign", str(src), "--out", str(camp), "-q")
+    assert p.returncode == 2 and "holds summary.json, which no autopilot" in p.stderr, p.stderr
+    assert sorted(f.name for f in camp.iterdir()) == ["summary.json"]
+
+    # The ledger: a pattern recorded once is the command's to replace next time.
+    own = tmp_path / "own"
+    own.mkdir()
+    claim_outputs("--out", own, ("REPORT.md", "fig*.png"))
+    (own / "REPORT.md").write_text("a report\n")
+    (own / "fig01.png").write_bytes(b"png")
+    claim_outputs("--out", own, ("REPORT.md", "fig*.png"))         # its own files: accepted
+    assert (own / LEDGER_NAME).read_text() == "REPORT.md\nfig*.png\n"
+    (own / "tuned-pid.toml").write_text("[pid]\n")
+    with pytest.raises(ConfigError, match=r"holds tuned-pid\.toml, which no autopilot command"):
+        claim_outputs("--out", own, ("tuned-pid.toml",))
+    # The shipped report and overlays carry their ledgers: they are regenerated in place.
+    for folder, names in (("scenarios/paper/report", ("REPORT.md", "claims.csv", "fig*.png")),
+                          ("scenarios/tuned", ("tuned-tecs.toml",))):
+        listed = (REPO / folder / LEDGER_NAME).read_text().splitlines()
+        for name in names:
+            for f in (REPO / folder).glob(name):
+                assert any(fnmatch.fnmatchcase(f.name, pt) for pt in listed), f

@@ -40,7 +40,7 @@ from autopilot.campaign.worker import METRIC_COLUMNS, RunOutcome, RunTask, fly
 from autopilot.errors import CampaignError
 from autopilot.files import read_file
 from autopilot.interfaces import RunStatus
-from autopilot.outputs import folder_lock, write_output
+from autopilot.outputs import claim_outputs, folder_lock, write_output
 
 __all__ = ["CampaignReport", "Pool", "open_pool", "ResultsFile", "Progress", "run_campaign",
            "results_columns", "read_results", "RESULTS_FILE", "fly_runs"]
@@ -431,8 +431,15 @@ def _write_if_changed(path: Path, text: str) -> None:
 IDENTITY_FILE = "campaign.id"
 
 
+#: What a campaign replaces at the top of its DIR (autopilot.outputs.claim_outputs). Not
+#: campaign.id and results.csv, which are never replaced (the identity is checked, the
+#: results appended to after their header is); runs/ and cache/ hold files named by hash.
+CAMPAIGN_OUTPUTS = ("campaign.toml", "summary.json", "map_*.png", "box_*.png")
+
+
 def _check_identity(out: Path, campaign: Campaign) -> None:
-    """Refuse a folder that holds another campaign; mark a new one with this campaign's identity.
+    """Refuse a folder that holds another campaign, or a file of the user's the campaign
+    would replace (`claim_outputs`); mark a new one with this campaign's identity.
 
     DIR/campaign.id holds `Campaign.identity`, the name and the source of the campaign that
     made the folder. A folder from before campaign.id existed is judged by its campaign.toml.
@@ -451,15 +458,18 @@ def _check_identity(out: Path, campaign: Campaign) -> None:
             other = f"{theirs[1]!r} ({theirs[2].strip()})" if len(theirs) == 3 else "another one"
             raise CampaignError(f"--out {out}: holds campaign {other}, not {campaign.name!r} "
                                 f"({campaign.source}): its runs differ; choose another --out")
+        claim_outputs("--out", out, CAMPAIGN_OUTPUTS, owned=True)   # its own, ledger or not
         return
     old = out / "campaign.toml"
     if old.exists() and (out / RESULTS_FILE).exists() and \
             old.read_text(encoding="utf-8", errors="replace") != campaign.text:
         raise CampaignError(f"--out {out}: holds the results of another campaign file "
                             f"(its campaign.toml differs from {campaign.source}); choose another --out")
-    if out.is_dir() or not out.exists():
-        out.mkdir(parents=True, exist_ok=True)
-        _write_if_changed(ident, mine)
+    out.mkdir(parents=True, exist_ok=True)
+    # A folder from before campaign.id is this campaign's if its campaign.toml is this text.
+    legacy = old.is_file() and old.read_bytes() == campaign.text.encode()
+    claim_outputs("--out", out, CAMPAIGN_OUTPUTS, owned=legacy)
+    _write_if_changed(ident, mine)
 
 
 def _prepare_dir(out: Path) -> Path:
