@@ -182,13 +182,12 @@ def _cmd_design(a) -> int:
 def _check_run_outputs(a, s) -> str:
     """The log path, with it and --plot checked before the flight (never onto an input)."""
     from autopilot.outputs import check_outputs
-    from autopilot.profile import load_profile
-    from autopilot.scenario import default_log_path
+    from autopilot.scenario import default_log_path, input_files
 
     out = a.out if a.out is not None else str(default_log_path(s, a.controller or s.controller))
     what = "--out" if a.out is not None else "--out (default)"
-    check_outputs({what: out, "--plot": a.plot},
-                  inputs=[a.scenario, load_profile(s.aircraft).path])
+    # Never onto what the run reads: the scenario, its gains overlay, profile or rules file.
+    check_outputs({what: out, "--plot": a.plot}, inputs=input_files(a.scenario, gains=a.gains))
     return out
 
 

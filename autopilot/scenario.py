@@ -363,6 +363,26 @@ def resolve_gains(doc: Mapping[str, Any], *, root: str | Path, source: str,
     return out
 
 
+def input_files(path: str | Path, *, gains: str | Path | None = None) -> list[Path]:
+    """Every file a valid scenario at ``path`` reads: itself, its gains overlay (``gains``,
+    else ``scenario.gains``), its aircraft profile and the profile's fuzzy rules file. An
+    output must be none of them (`autopilot.outputs.check_outputs`)."""
+    from autopilot.profile import load_profile
+
+    doc, _ = load_toml(path)
+    sc = doc.get("scenario", {})
+    files = [Path(path)]
+    named = sc.get("gains") if gains is None else gains
+    if isinstance(named, str):
+        g = Path(named)
+        files.append(g if gains is not None or g.is_absolute() else Path(path).parent / g)
+    profile = load_profile(sc.get("aircraft", "c172p"))
+    files.append(Path(profile.path))
+    if profile.fuzzy is not None and profile.fuzzy.rules_path:
+        files.append(Path(profile.fuzzy.rules_path))
+    return files
+
+
 def load_scenario(path: str | Path, *, gains: str | Path | None = None) -> Scenario:
     """Read and validate a scenario file; ConfigError names the file, the key and the value.
 

@@ -44,6 +44,31 @@ def test_run_out_onto_its_own_scenario_is_refused(scenario, capsys):
     assert scenario.read_bytes() == before
 
 
+def test_run_out_onto_what_the_run_reads_is_refused(scenario, tmp_path, capsys):
+    """Not only the scenario: its gains overlay (--gains or scenario.gains), its profile and
+    the profile's fuzzy rules file are inputs too."""
+    gains = tmp_path / "g.toml"
+    shutil.copy(REPO / "scenarios" / "tuned" / "tuned-fpid-lqr.toml", gains)
+    before = gains.read_bytes()
+    rc = main(["run", str(scenario), "--gains", str(gains), "--out", str(gains)])
+    _one_line(capsys, rc, r"--out = .*g\.toml'.*is the input .*never overwritten")
+    named = tmp_path / "named.toml"
+    named.write_text(scenario.read_text().replace("seed = 1", 'seed = 1\ngains = "g.toml"'))
+    rc = main(["run", str(named), "--out", str(gains)])
+    _one_line(capsys, rc, r"--out = .*g\.toml'.*is the input")
+    assert gains.read_bytes() == before
+    rules = tmp_path / "rules.txt"
+    shutil.copy(REPO / "autopilot" / "data" / "table3.txt", rules)
+    prof = tmp_path / "p.toml"
+    prof.write_text((REPO / "aircraft" / "c172p.toml").read_text() + '\n[fuzzy]\nrules = "rules.txt"\n')
+    flown = tmp_path / "f.toml"
+    flown.write_text(scenario.read_text().replace('aircraft = "c172p"', f'aircraft = "{prof}"'))
+    rules_before = rules.read_bytes()
+    rc = main(["run", str(flown), "--out", str(rules)])
+    _one_line(capsys, rc, r"--out = .*rules\.txt'.*is the input")
+    assert rules.read_bytes() == rules_before
+
+
 def test_run_out_and_plot_on_one_file_is_refused(scenario, tmp_path, capsys):
     x = tmp_path / "x.png"
     rc = main(["run", str(scenario), "--out", str(x), "--plot", str(x)])
