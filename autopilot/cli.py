@@ -287,8 +287,11 @@ def _cmd_campaign(a) -> int:
                           "cluster's workers fly the runs: give one of them")
     if a.retry_failed and not a.resume:
         raise ConfigError("--retry-failed goes with --resume")
-    from autopilot.campaign.executor import run_campaign    # only when a campaign flies, as before
+    from autopilot.campaign.executor import probe_scheduler, run_campaign   # only when one flies
     from autopilot.campaign.summary import format_summary
+
+    if a.scheduler is not None:
+        probe_scheduler(a.scheduler)    # before DIR is made: an unreachable cluster leaves nothing
 
     given = a.out is not None   # an empty --out is a mistake, not the default
     out = check_folder("--out" if given else "--out (default)",

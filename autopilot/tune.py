@@ -701,6 +701,9 @@ def cmd_tune(a) -> int:
     if a.workers is not None and a.scheduler is not None:
         raise ConfigError("--workers sets the size of the local pool; with --scheduler the "
                           "cluster's workers fly the runs: give one of them")
+    if a.scheduler is not None:
+        from autopilot.campaign.executor import probe_scheduler
+        probe_scheduler(a.scheduler)    # before DIR is made: an unreachable cluster leaves nothing
     if a.holdout is not None:
         check_input_file("--holdout", a.holdout)
     given = a.out is not None   # an empty --out is a mistake, not the default

@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from autopilot.campaign.executor import ResultsFile, _probe_scheduler, read_results
+from autopilot.campaign.executor import ResultsFile, probe_scheduler, read_results
 from autopilot.errors import CampaignError
 
 COLUMNS = ["run_id", "index", "status", "h_ft.iae"]
@@ -48,12 +48,29 @@ def test_a_scheduler_address_that_is_not_dask_is_refused_quickly():
     try:
         t0 = time.monotonic()
         with pytest.raises(CampaignError, match=r"sent no Dask handshake within 1 s"):
-            _probe_scheduler(f"tcp://127.0.0.1:{server.server_address[1]}", timeout_s=1.0)
+            probe_scheduler(f"tcp://127.0.0.1:{server.server_address[1]}", timeout_s=1.0)
         assert time.monotonic() - t0 < 5
     finally:
         server.shutdown()
     with pytest.raises(CampaignError, match=r"expected tcp://HOST:PORT"):
-        _probe_scheduler("tcp://nohost")
+        probe_scheduler("tcp://nohost")
+    for other in ("tls://127.0.0.1:8786", "inproc://x", "ucx://127.0.0.1:1"):
+        with pytest.raises(CampaignError, match=r"expected tcp://HOST:PORT \(a plain-TCP"):
+            probe_scheduler(other)
+
+
+@pytest.mark.parametrize("command", [("campaign",), ("tune", "--controller", "pid")])
+def test_a_scheduler_that_cannot_be_reached_leaves_no_folder(tmp_path, command):
+    """Probed before DIR is made: nothing to --resume, nothing left behind."""
+    from tests.conftest import REPO, run_cli
+
+    out = tmp_path / "out"
+    p = run_cli(command[0], str(REPO / "scenarios" / "campaigns" / "tune_holdout.toml"),
+                *command[1:], "--out", str(out), "--scheduler", "tcp://127.0.0.1:1", timeout=60)
+    assert p.returncode == 2
+    (line,) = p.stderr.splitlines()
+    assert "cannot reach the Dask scheduler at 'tcp://127.0.0.1:1'" in line, line
+    assert not out.exists()
 
 
 def test_resume_on_another_campaigns_folder_is_refused_and_changes_nothing(tmp_path):

@@ -43,7 +43,7 @@ from autopilot.interfaces import RunStatus
 from autopilot.outputs import claim_outputs, folder_lock, write_output
 
 __all__ = ["CampaignReport", "Pool", "open_pool", "ResultsFile", "Progress", "run_campaign",
-           "results_columns", "read_results", "RESULTS_FILE", "fly_runs"]
+           "results_columns", "read_results", "RESULTS_FILE", "fly_runs", "probe_scheduler"]
 
 RESULTS_FILE = "results.csv"
 _NO_WORKERS_S = 120.0       # a cluster without any worker for this long stops the campaign
@@ -158,7 +158,7 @@ def _quiet_distributed() -> Iterator[None]:
 _PROBE_S = 10.0
 
 
-def _probe_scheduler(address: str, timeout_s: float = _PROBE_S) -> None:
+def probe_scheduler(address: str, timeout_s: float = _PROBE_S) -> None:
     """Refuse, within `timeout_s`, an address that listens but is not a Dask scheduler.
 
     A Dask server writes its handshake as soon as a connection is accepted; an HTTP server,
@@ -171,7 +171,10 @@ def _probe_scheduler(address: str, timeout_s: float = _PROBE_S) -> None:
     text = address if "://" in address else f"tcp://{address}"
     parts = urlsplit(text)
     if parts.scheme != "tcp":
-        return
+        # tls:// needs certificates the command line has no flags for; inproc:// and the
+        # others are not a scheduler another process can reach.
+        raise CampaignError(f"--scheduler = {address!r}: expected tcp://HOST:PORT (a plain-TCP "
+                            "`dask scheduler`; other Dask protocols are not supported)")
     try:
         host, port = parts.hostname, parts.port
     except ValueError:
@@ -234,7 +237,7 @@ def open_pool(*, workers: int | None = None, scheduler: str | None = None) -> It
             stack.callback(client.close)
             desc = f"local pool of {n} worker process{'es' if n > 1 else ''}"
         else:
-            _probe_scheduler(scheduler)
+            probe_scheduler(scheduler)
             try:
                 client = Client(scheduler, timeout="10s")
             except (OSError, TimeoutError, ValueError) as exc:
