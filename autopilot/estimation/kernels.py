@@ -28,6 +28,7 @@ from enum import IntEnum
 
 import numpy as np
 from numba import njit
+from numpy.lib.stride_tricks import as_strided
 
 from autopilot.kernel_reference import reference_of
 
@@ -342,22 +343,34 @@ def update_core(x_pred, P_pred, z, R, r_scale, codes, Wm, Wc, c2,
 
 
 @njit(cache=True)
+def _matrix(flat, o, rows, cols):
+    """flat[o:o + rows * cols] as a (rows, cols) matrix stored row by row: a view.
+
+    Not ``reshape``: numba's goes through a C helper, about 50 ns a call, and an AUKF frame
+    cuts a dozen matrices out of its buffers; this view costs next to nothing."""
+    if o < 0 or rows < 0 or cols < 0 or o + rows * cols > flat.shape[0]:
+        raise ValueError("_matrix: the view runs past the end of its buffer")
+    a = flat[o:]
+    return as_strided(a, shape=(rows, cols), strides=(cols * a.itemsize, a.itemsize))
+
+
+@njit(cache=True)
 def model_views(model, ints):
     """Views of the packed constant buffer: Ad, Bd, x_trim, u_trim, Q, R, Wm, Wc, c2."""
     n, p, m = ints[0], ints[1], ints[2]
     N = 2 * n + 1
     o = 0
-    Ad = model[o:o + n * n].reshape((n, n))
+    Ad = _matrix(model, o, n, n)
     o += n * n
-    Bd = model[o:o + n * p].reshape((n, p))
+    Bd = _matrix(model, o, n, p)
     o += n * p
     x_trim = model[o:o + n]
     o += n
     u_trim = model[o:o + p]
     o += p
-    Q = model[o:o + n * n].reshape((n, n))
+    Q = _matrix(model, o, n, n)
     o += n * n
-    R = model[o:o + m * m].reshape((m, m))
+    R = _matrix(model, o, m, m)
     o += m * m
     Wm = model[o:o + N]
     o += N
@@ -372,11 +385,11 @@ def state_views(state, ints):
     """Views of the packed per-frame buffer: P, K, S, innovation, z_pred."""
     n, m = ints[0], ints[2]
     o = 0
-    P = state[o:o + n * n].reshape((n, n))
+    P = _matrix(state, o, n, n)
     o += n * n
-    K = state[o:o + n * m].reshape((n, m))
+    K = _matrix(state, o, n, m)
     o += n * m
-    S = state[o:o + m * m].reshape((m, m))
+    S = _matrix(state, o, m, m)
     o += m * m
     v = state[o:o + m]
     o += m
@@ -431,13 +444,13 @@ def fuzzy_views(fuzzy, ring):
     a, b = ring[0], ring[1]
     o = 4
     params = fuzzy[0:o]
-    mf_mu = fuzzy[o:o + 4 * a].reshape((a, 4))
+    mf_mu = _matrix(fuzzy, o, a, 4)
     o += 4 * a
-    mf_xi = fuzzy[o:o + 4 * b].reshape((b, 4))
+    mf_xi = _matrix(fuzzy, o, b, 4)
     o += 4 * b
-    rules_r = fuzzy[o:o + a * b].reshape((a, b))
+    rules_r = _matrix(fuzzy, o, a, b)
     o += a * b
-    rules_f = fuzzy[o:o + a * b].reshape((a, b))
+    rules_f = _matrix(fuzzy, o, a, b)
     return params, mf_mu, mf_xi, rules_r, rules_f
 
 
@@ -445,7 +458,7 @@ def fuzzy_views(fuzzy, ring):
 def memory_views(memory, ring, m):
     """Views of the packed adaptation memory: [s, phi, mu, xi] and the (N, m) window."""
     N = ring[2]
-    return memory[0:4], memory[4:4 + N * m].reshape((N, m))
+    return memory[0:4], _matrix(memory, 4, N, m)
 
 
 @njit(cache=True)
