@@ -73,7 +73,9 @@ LAT_S = LAT_P + lateral.P_SLOTS
 SH_P = LAT_S + lateral.S_SLOTS
 SH_S = SH_P + shaping.P_SLOTS
 TRUTH = SH_S + shaping.S_SLOTS          # the sensed frame's true [u w q theta h], scratch
-AUX_SLOTS = TRUTH + 5
+X_EST = TRUTH + 5                       # the filter's estimate x (`FramePlan.sensed` binds it)
+X_NEW = X_EST + 5                       # and the frame's new one, scratch
+AUX_SLOTS = X_NEW + 5
 
 # Columns of the per-frame schedule ``sched`` (n, 6): the scenario's targets, the selected
 # vertical speed, and the held elevator, held throttle offset (NaN: not held) and pulse.
@@ -231,15 +233,16 @@ def frame_truth(st, pa, tab, aux, stab, sched, cols, k, u, w, q, th, h, vt, al, 
 @cache_on_sources
 @njit(cache=True)
 def frame_sensed(st, pa, tab, aux, stab, sched, cols, k, u, w, q, th, h, vt, al, agl, v, p,
-                 r, phi, psi, beta, nz, hdot, vc, noise, codes, mcols, ecols, x, x_new,
-                 est_state, est_model, est_ints, est_fuzzy, est_memory, est_ring, estimator):
+                 r, phi, psi, beta, nz, hdot, vc, noise, codes, mcols, ecols, est_state,
+                 est_model, est_ints, estimator):
     """One frame through the sensors (and the estimator): as `frame_truth`, plus
 
     noise: (n, m) the run's noise and bias (`SensorModel.noise_rows`), codes its channels;
-    mcols (n, m) and ecols (n, 12): the measurement and estimate rows; x, x_new, est_*: the
-    filter's buffers (`autopilot.estimation.ukf`); estimator 0 none (the controller flies
-    the raw measurements), 1 the UKF, 2 the AUKF. A failing filter returns Code.ESTIMATOR
-    and its status as the elevator; the measurement row k is then already written.
+    mcols (n, m) and ecols (n, 12): the measurement and estimate rows; est_*: the filter's
+    three buffers (`autopilot.estimation.kernels`; its estimate x is aux's X_EST slots);
+    estimator 0 none (the controller flies the raw measurements), 1 the UKF, 2 the AUKF. A
+    failing filter returns Code.ESTIMATOR and its status as the elevator; the measurement
+    row k is then already written.
     """
     code = _envelope(aux, u, w, q, th, h, vt, al, agl, phi, nz)
     if code != 0:
@@ -262,11 +265,12 @@ def frame_sensed(st, pa, tab, aux, stab, sched, cols, k, u, w, q, th, h, vt, al,
                        zvt, hr, hds, vr)
     else:
         ua = aux[U_EL:U_THR + 1]      # the input applied since the last frame, a view
+        x = aux[X_EST:X_NEW]
+        x_new = aux[X_NEW:AUX_SLOTS]
         if estimator == 1:
             status = kernels.ukf_frame(z, ua, x, x_new, est_state, est_model, est_ints)
         else:
-            status = kernels.aukf_frame(z, ua, x, x_new, est_state, est_model, est_ints,
-                                        est_fuzzy, est_memory, est_ring)
+            status = kernels.aukf_frame(z, ua, x, x_new, est_state, est_model, est_ints)
         if status != 0:
             return 8, float(status), 0.0, 0.0, 0.0
         for i in range(x.shape[0]):
@@ -279,8 +283,9 @@ def frame_sensed(st, pa, tab, aux, stab, sched, cols, k, u, w, q, th, h, vt, al,
             e[i] = x[i]
         e[5] = vth
         if estimator == 2:
-            e[6] = est_memory[0]
-            e[7] = est_memory[1]
+            adapt, _ = kernels.memory_views(est_state, est_ints)
+            e[6] = adapt[0]
+            e[7] = adapt[1]
         else:
             e[6] = 1.0
             e[7] = 1.0
@@ -363,14 +368,14 @@ class FramePlan:
         ints = np.zeros(1, dtype=np.int64)
         if est is None:
             return (noise, sensors._codes, self.mcols, np.empty((2, 12), order="F"), floats,
-                    floats, floats, floats, ints, floats, floats, ints, 0)
+                    floats, ints, 0)
         self.ecols = np.empty((max(n, 2), 12), order="F")
-        x = np.array(est._x, dtype=np.float64)
+        x = self.aux[X_EST:X_NEW]
+        x[:] = est._x
         est._x = x                           # the kernel updates the estimate in place
         adaptive = getattr(est, "adaptive", False)
-        fuzzy = (est._fuzzy, est._memory, est._ring) if adaptive else (floats, floats, ints)
-        return (noise, sensors._codes, self.mcols, self.ecols, x, np.empty_like(x), est._state,
-                est._model, est._ints, *fuzzy, 2 if adaptive else 1)
+        return (noise, sensors._codes, self.mcols, self.ecols, est._state, est._model,
+                est._ints, 2 if adaptive else 1)
 
     def rows(self, a: int, b: int) -> list[np.ndarray]:
         """Frames a .. b - 1 of every logged topic (frame, measurement, estimate)."""

@@ -233,8 +233,9 @@ class AdaptiveUnscentedKalmanFilter(UnscentedKalmanFilter):
         The last innovation v_k = z_k - zhat_k.
     """
 
-    _VIEWS = UnscentedKalmanFilter._VIEWS + ("_params", "_mf_mu", "_mf_xi", "_rules_r",
-                                             "_rules_f", "_window")
+    _VIEWS = UnscentedKalmanFilter._VIEWS + ("_ring", "_fuzzy", "_memory", "_params",
+                                             "_mf_mu", "_mf_xi", "_rules_r", "_rules_f",
+                                             "_window")
 
     def __init__(self, F, G, *, dt_s: float, x_trim, u_trim, P0, Q, R, x0=None,
                  alpha: float = 1.0, beta: float = 2.0, kappa: float = 0.0,
@@ -246,26 +247,35 @@ class AdaptiveUnscentedKalmanFilter(UnscentedKalmanFilter):
                                  f"{type(adaptation).__name__}")
         self.adaptation = adaptation
         self.adaptive = bool(adaptive)
-        a = adaptation
-        n_mu, n_xi = len(MU_SETS), len(XI_SETS)
-        # Packed like the UKF's buffers: the kernel takes few arguments.
-        self._ring = np.array([n_mu, n_xi, a.window_frames, 0, 0], dtype=np.int64)
-        self._fuzzy = np.concatenate([
-            [math.nan, a.r_scale_min, a.r_scale_max, a.fading_max],   # eta set below
-            np.ravel(MU_SETS), np.ravel(XI_SETS), np.ravel(RULES_R), np.ravel(RULES_FADING),
-        ]).astype(np.float64)
-        self._memory = np.zeros(4 + a.window_frames * len(tuple(channels)))
-        self._memory[:4] = [1.0, 1.0, 0.0, 1.0]   # s, phi, mu, xi
+        self._window_floats = adaptation.window_frames * len(tuple(channels))
         super().__init__(F, G, dt_s=dt_s, x_trim=x_trim, u_trim=u_trim, P0=P0, Q=Q, R=R,
                          x0=x0, alpha=alpha, beta=beta, kappa=kappa, channels=channels,
                          compiled=compiled)
-        self._params[0] = a.rate_per_s * self.dt_s   # eta: the log-rate per frame
+        self._params[0] = adaptation.rate_per_s * self.dt_s   # eta: the log-rate per frame
+
+    def _buffer_tails(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The adaptation's parts of the UKF's buffers (layout: autopilot.estimation.kernels):
+        the ring, the fuzzy system and the memory, so that one frame takes the UKF's
+        arguments."""
+        a = self.adaptation
+        ring = np.array([len(MU_SETS), len(XI_SETS), a.window_frames, 0, 0], dtype=np.int64)
+        fuzzy = np.concatenate([
+            [math.nan, a.r_scale_min, a.r_scale_max, a.fading_max],   # eta set after init
+            np.ravel(MU_SETS), np.ravel(XI_SETS), np.ravel(RULES_R), np.ravel(RULES_FADING),
+        ]).astype(np.float64)
+        memory = np.zeros(4 + self._window_floats)
+        memory[:4] = [1.0, 1.0, 0.0, 1.0]   # s, phi, mu, xi
+        return ring, fuzzy, memory
 
     def _bind_views(self) -> None:
         super()._bind_views()
+        n, p, m = self._n, self._p, self._m
+        self._ring = kernels.ring_view(self._ints)
+        self._fuzzy = self._model[kernels.model_size(n, p, m):]
+        self._memory = self._state[kernels.state_size(n, m):]
         (self._params, self._mf_mu, self._mf_xi, self._rules_r,
-         self._rules_f) = kernels.fuzzy_views(self._fuzzy, self._ring)
-        self._window = kernels.memory_views(self._memory, self._ring, self._m)[1]
+         self._rules_f) = kernels.fuzzy_views(self._model, self._ints)
+        self._window = kernels.memory_views(self._state, self._ints)[1]
 
     @property
     def adaptive_factor(self) -> float:
@@ -304,5 +314,4 @@ class AdaptiveUnscentedKalmanFilter(UnscentedKalmanFilter):
         if not self.adaptive:
             return super()._frame(z, u, x_new)
         frame = kernels.aukf_frame if self.compiled else kernels.reference(kernels.aukf_frame)
-        return frame(z, u, self._x, x_new, self._state, self._model, self._ints,
-                     self._fuzzy, self._memory, self._ring)
+        return frame(z, u, self._x, x_new, self._state, self._model, self._ints)

@@ -10,15 +10,18 @@ Every compiled function that calls another is in this module: numba's disk cache
 kernel on its own file only, so a chain split over modules could run a stale callee (numba
 issue #1833). Kept together, the cache is always right and needs no workaround.
 
-Buffers (built by ukf.py and aukf.py; views cut by `model_views`, `state_views`,
-`fuzzy_views`, `memory_views`):
+Three buffers a filter, whichever the filter (built by ukf.py and aukf.py; views cut by
+`model_views`, `state_views`, `fuzzy_views`, `memory_views`, `ring_view`). The AUKF's are
+the UKF's with its adaptation's parts after them, so both frames take the same arguments
+(a numba call costs about 120 ns an array argument):
 
-- ``model``: Ad, Bd, x_trim, u_trim, Q, R, Wm, Wc, c2 = n + lambda;
-- ``state``: P, K, S, innovation, z_pred;
-- ``ints``: n, p, m, then the m channel codes;
-- ``fuzzy``: eta, r_scale_min, r_scale_max, fading_max, the mu and xi sets, the two rule tables;
-- ``memory``: s, phi, mu, xi, then the whitened-innovation window;
-- ``ring``: sets of mu, sets of xi, window length, frames in the window, head.
+- ``model`` (constant): Ad, Bd, x_trim, u_trim, Q, R, Wm, Wc, c2 = n + lambda (`model_size`
+  floats); the AUKF's fuzzy part: eta, r_scale_min, r_scale_max, fading_max, the mu and xi
+  sets, the two rule tables;
+- ``state``: P, K, S, innovation, z_pred (`state_size` floats); the AUKF's memory: s, phi,
+  mu, xi, then the whitened-innovation window;
+- ``ints``: n, p, m, then the m channel codes; the AUKF's ring: sets of mu, sets of xi,
+  window length, frames in the window, head.
 """
 
 from __future__ import annotations
@@ -355,6 +358,18 @@ def _matrix(flat, o, rows, cols):
 
 
 @njit(cache=True)
+def model_size(n, p, m):
+    """Floats of the UKF's part of ``model``."""
+    return n * n + n * p + n + p + n * n + m * m + 2 * (2 * n + 1) + 1
+
+
+@njit(cache=True)
+def state_size(n, m):
+    """Floats of the UKF's part of ``state``."""
+    return n * n + n * m + m * m + 2 * m
+
+
+@njit(cache=True)
 def model_views(model, ints):
     """Views of the packed constant buffer: Ad, Bd, x_trim, u_trim, Q, R, Wm, Wc, c2."""
     n, p, m = ints[0], ints[1], ints[2]
@@ -401,7 +416,7 @@ def state_views(state, ints):
 def ukf_frame(z, u, x, x_new, state, model, ints):
     """One frame: predict with u, update with z; P is overwritten only on success.
 
-    The arguments are packed buffers because a numba call costs about 80 ns per argument.
+    The arguments are packed buffers because a numba call costs about 120 ns an array.
     """
     Ad, Bd, x_trim, u_trim, Q, R, Wm, Wc, c2 = model_views(model, ints)
     P, K, S, v, z_pred = state_views(state, ints)
@@ -415,7 +430,7 @@ def ukf_frame(z, u, x, x_new, state, model, ints):
         return status
     P_new = np.empty((n, n))
     Ls = np.empty((m, m))
-    status = update_core(x_pred, P_pred, z, R, 1.0, ints[3:], Wm, Wc, c2[0],
+    status = update_core(x_pred, P_pred, z, R, 1.0, ints[3:3 + m], Wm, Wc, c2[0],
                           x_new, P_new, K, S, v, z_pred, Ls)
     if status != OK:
         return status
@@ -439,9 +454,20 @@ def trapezoid(x, a, b, c, d):
 
 
 @njit(cache=True)
-def fuzzy_views(fuzzy, ring):
-    """Views of the packed fuzzy buffer: params, mu sets, xi sets, the two rule tables."""
+def ring_view(ints):
+    """The AUKF's ring, after the UKF's part of ``ints``: sets of mu, sets of xi, window
+    length, frames in the window, head."""
+    o = 3 + ints[2]
+    return ints[o:o + 5]
+
+
+@njit(cache=True)
+def fuzzy_views(model, ints):
+    """Views of the AUKF's fuzzy part of ``model``: params, mu sets, xi sets, the two rule
+    tables."""
+    ring = ring_view(ints)
     a, b = ring[0], ring[1]
+    fuzzy = model[model_size(ints[0], ints[1], ints[2]):]
     o = 4
     params = fuzzy[0:o]
     mf_mu = _matrix(fuzzy, o, a, 4)
@@ -455,9 +481,12 @@ def fuzzy_views(fuzzy, ring):
 
 
 @njit(cache=True)
-def memory_views(memory, ring, m):
-    """Views of the packed adaptation memory: [s, phi, mu, xi] and the (N, m) window."""
-    N = ring[2]
+def memory_views(state, ints):
+    """Views of the AUKF's memory, after the UKF's part of ``state``: [s, phi, mu, xi] and
+    the (N, m) window."""
+    m = ints[2]
+    N = ring_view(ints)[2]
+    memory = state[state_size(ints[0], m):]
     return memory[0:4], _matrix(memory, 4, N, m)
 
 
@@ -527,15 +556,15 @@ def adapt_core(v, Ls, window, ring, adapt, params, mf_mu, mf_xi, rules_r, rules_
 
 
 @njit(cache=True)
-def aukf_frame(z, u, x, x_new, state, model, ints, fuzzy, memory, ring
-                ):
+def aukf_frame(z, u, x, x_new, state, model, ints):
     """One AUKF frame: faded predict, R-scaled update, then the Table 2 adaptation."""
     Ad, Bd, x_trim, u_trim, Q, R, Wm, Wc, c2 = model_views(model, ints)
     P, K, S, v, z_pred = state_views(state, ints)
-    params, mf_mu, mf_xi, rules_r, rules_f = fuzzy_views(fuzzy, ring)
+    params, mf_mu, mf_xi, rules_r, rules_f = fuzzy_views(model, ints)
+    ring = ring_view(ints)
     n = x.shape[0]
     m = z.shape[0]
-    adapt, window = memory_views(memory, ring, m)
+    adapt, window = memory_views(state, ints)
     x_pred = np.empty(n)
     P_pred = np.empty((n, n))
     status = predict_core(x, P, u, Ad, Bd, x_trim, u_trim, Q, Wm, Wc, c2[0], adapt[1],
@@ -544,7 +573,7 @@ def aukf_frame(z, u, x, x_new, state, model, ints, fuzzy, memory, ring
         return status
     P_new = np.empty((n, n))
     Ls = np.empty((m, m))
-    status = update_core(x_pred, P_pred, z, R, adapt[0], ints[3:], Wm, Wc, c2[0],
+    status = update_core(x_pred, P_pred, z, R, adapt[0], ints[3:3 + m], Wm, Wc, c2[0],
                           x_new, P_new, K, S, v, z_pred, Ls)
     if status != OK:
         return status

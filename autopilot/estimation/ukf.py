@@ -296,18 +296,6 @@ def _as_spd(name: str, value, n: int) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------------------
-# The buffers of the compiled frame (the kernels are autopilot.estimation.kernels)
-# --------------------------------------------------------------------------------------
-
-def _model_size(n: int, p: int, m: int) -> int:
-    return n * n + n * p + n + p + n * n + m * m + 2 * (2 * n + 1) + 1
-
-
-def _state_size(n: int, m: int) -> int:
-    return n * n + n * m + m * m + 2 * m
-
-
-# --------------------------------------------------------------------------------------
 # The filter
 # --------------------------------------------------------------------------------------
 
@@ -399,16 +387,23 @@ class UnscentedKalmanFilter:
         self.compiled = bool(compiled)
         self.frame = 0
         self._n, self._m, self._p = n, m, p
-        # Everything the kernel reads lives in three buffers; the attributes are views.
-        self._ints = np.concatenate([[n, p, m], codes]).astype(np.int64)
-        self._model = np.zeros(_model_size(n, p, m))
-        self._state = np.zeros(_state_size(n, m))
+        # Everything the kernel reads lives in three buffers (their layout:
+        # autopilot.estimation.kernels), each with a subclass's part after the UKF's; the
+        # attributes are views.
+        ints_tail, model_tail, state_tail = self._buffer_tails()
+        self._ints = np.concatenate([[n, p, m], codes, ints_tail]).astype(np.int64)
+        self._model = np.concatenate([np.zeros(kernels.model_size(n, p, m)), model_tail])
+        self._state = np.concatenate([np.zeros(kernels.state_size(n, m)), state_tail])
         self._bind_views()
         self.Ad[:], self.Bd[:], self.x_trim[:], self.u_trim[:] = Ad, Bd, x_trim, u_trim
         self._Q[:], self._R[:], self.Wm[:], self.Wc[:] = Q, R, Wm, Wc
         self._c2[0] = n + self.lambda_
         self._P[:] = P0
         self._x = x
+
+    def _buffer_tails(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """A subclass's parts of the ints, model and state buffers (the UKF has none)."""
+        return np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros(0)
 
     def _bind_views(self) -> None:
         (self.Ad, self.Bd, self.x_trim, self.u_trim, self._Q, self._R, self.Wm, self.Wc,
@@ -429,7 +424,7 @@ class UnscentedKalmanFilter:
 
     @property
     def codes(self) -> np.ndarray:
-        return self._ints[3:]
+        return self._ints[3:3 + self._m]
 
     @property
     def x(self) -> np.ndarray:
