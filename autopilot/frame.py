@@ -78,7 +78,9 @@ X_NEW = X_EST + 5                       # and the frame's new one, scratch
 AUX_SLOTS = X_NEW + 5
 
 # Columns of the per-frame schedule ``sched`` (n, 6): the scenario's targets, the selected
-# vertical speed, and the held elevator, held throttle offset (NaN: not held) and pulse.
+# vertical speed, and the held elevator, held throttle offset (NaN: not held) and pulse. A
+# column is read only when the run has it (HAS_SHAPER, HAS_EL_HOLD, ...); one it has not is
+# left as np.zeros made it, pages never touched, which cost no memory (`FramePlan`).
 (S_H_REF, S_V_REF, S_VS, S_EL_HOLD, S_THR_HOLD, S_PULSE) = range(6)
 SCHEDULE = 6
 
@@ -316,13 +318,14 @@ class FramePlan:
         self.n = n
         # At least 2 rows: a (1, k) array would be typed C-contiguous, another compilation.
         self.cols = np.empty((max(n, 2), len(COLUMNS)), order="F")
-        sc = np.empty((n, SCHEDULE))
-        sc[:, S_H_REF] = h_ref
-        sc[:, S_V_REF] = v_ref
-        sc[:, S_VS] = vs_sel if vs_sel is not None else 0.0
-        sc[:, S_EL_HOLD] = el_hold if el_hold is not None else np.nan
-        sc[:, S_THR_HOLD] = thr_hold if thr_hold is not None else np.nan
-        sc[:, S_PULSE] = el_pulse if el_pulse is not None else 0.0
+        # Column by column (Fortran order, at least 2 rows like cols), and only the columns
+        # this run reads: those of what it does not have stay untouched zero pages (a
+        # 30-minute flight: 7 MB less).
+        sc = np.zeros((max(n, 2), SCHEDULE), order="F")
+        for col, values in ((S_H_REF, h_ref), (S_V_REF, v_ref), (S_VS, vs_sel),
+                            (S_EL_HOLD, el_hold), (S_THR_HOLD, thr_hold), (S_PULSE, el_pulse)):
+            if values is not None:
+                sc[:n, col] = values
         aux = np.zeros(AUX_SLOTS)
         aux[ALPHA_MAX] = math.radians(profile.alpha_max_deg)
         aux[VT_MAX] = profile.vt_max_fps

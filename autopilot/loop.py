@@ -406,6 +406,7 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None) 
                            el_hold=_input_schedule(s, "elevator", n, dt),
                            thr_hold=_input_schedule(s, "throttle", n, dt),
                            el_pulse=_disturbance_schedule(s, "elevator_pulse", n, dt))
+    del h_ref, v_ref     # copied into the plan's schedule; 16 bytes a frame less at the peak
     base_wind = s.atmosphere.get("wind_down_fps", 0.0)
     if base_wind:
         fdm[jp.ATMOSPHERE_WIND_DOWN_FPS] = base_wind
