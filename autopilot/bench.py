@@ -113,8 +113,7 @@ def frame_profile_us(frames: int = 20000, repeats: int = 5) -> dict[str, float]:
         plan = frame.FramePlan(s, profile, t0, t0, session.dt_s, frames, ap=ap, hold=None,
                                shaper=None, vs_sel=None, h_ref=h_ref, v_ref=v_ref, sched=None,
                                el_hold=None, thr_hold=None, el_pulse=None)
-        st, pa, tab, aux, stab, sc = plan.args
-        cols = plan.cols
+        st, pa, tab, aux, stab, table = plan.args
         x = [f() for f in gets]
         kern = frame.frame_truth
         run = session.fdm.run
@@ -126,7 +125,7 @@ def frame_profile_us(frames: int = 20000, repeats: int = 5) -> dict[str, float]:
 
         def call():
             for k in range(frames):
-                kern(st, pa, tab, aux, stab, sc, cols, k, *x)
+                kern(st, pa, tab, aux, stab, table, k, *x)
 
         def writes():
             v = x[0] * 0.0

@@ -77,19 +77,23 @@ X_EST = TRUTH + 5                       # the filter's estimate x (`FramePlan.se
 X_NEW = X_EST + 5                       # and the frame's new one, scratch
 AUX_SLOTS = X_NEW + 5
 
-# Columns of the per-frame schedule ``sched`` (n, 6): the scenario's targets, the selected
-# vertical speed, and the held elevator, held throttle offset (NaN: not held) and pulse. A
-# column is read only when the run has it (HAS_SHAPER, HAS_EL_HOLD, ...); one it has not is
-# left as np.zeros made it, pages never touched, which cost no memory (`FramePlan`).
-(S_H_REF, S_V_REF, S_VS, S_EL_HOLD, S_THR_HOLD, S_PULSE) = range(6)
-SCHEDULE = 6
-
 #: The columns of a frame row: FRAME_FIELDS of autopilot.loop, in order (checked there).
 COLUMNS = ("u_fps", "w_fps", "q_rad_s", "theta_rad", "h_ft", "vt_fps", "alpha_rad", "elevator",
            "throttle", "h_ref_ft", "vt_ref_fps", "alt_kp", "alt_ki", "alt_kd", "spd_kp",
            "spd_ki", "spd_kd", "phi_rad", "psi_rad", "beta_rad", "p_rad_s", "r_rad_s", "nz_g",
            "hdot_fps", "aileron", "rudder", "phi_ref_rad", "vc_kts", "h_shaped_ft",
            "hdot_ref_fps", "vt_shaped_fps", "mode")
+
+# The run's table ``cols`` (n, ...) holds every per-frame column, one argument of the frame
+# (a numba call costs about 120 ns an array): the frame row (`COLUMNS`), then the schedule,
+# then with sensors the noise (m columns), the measurement (m) and the estimate (12).
+# The schedule: the scenario's targets, the selected vertical speed, and the held elevator,
+# held throttle offset (NaN: not held) and pulse. A schedule column is read only when the
+# run has it (HAS_SHAPER, HAS_EL_HOLD, ...); one it has not is left as np.zeros made it,
+# pages never touched, which cost no memory (`FramePlan`).
+(S_H_REF, S_V_REF, S_VS, S_EL_HOLD, S_THR_HOLD, S_PULSE) = range(len(COLUMNS), len(COLUMNS) + 6)
+SCHEDULE = 6
+SENSED = len(COLUMNS) + SCHEDULE        # the first sensed column (the noise of channel 0)
 
 #: The table argument of a frame without a gain schedule (never read).
 NO_TABLE = np.zeros((1, fast.SCHED_COLS))
@@ -115,16 +119,16 @@ def _envelope(aux, u, w, q, th, h, vt, al, agl, phi, nz):
 
 
 @njit(cache=True)
-def _references(st, pa, aux, stab, sched, k, vc, h):
+def _references(st, pa, aux, stab, cols, k, vc, h):
     """The gain schedule at this flight condition, and the references the controller flies:
     (h, hdot, vt) shaped, or the scenario's targets."""
     if aux[HAS_SCHED] != 0.0:
         fast.schedule_step(pa, stab, vc, h)
-    hr = sched[k, S_H_REF]
-    vr = sched[k, S_V_REF]
+    hr = cols[k, S_H_REF]
+    vr = cols[k, S_V_REF]
     if aux[HAS_SHAPER] != 0.0:
         hr, hds, vr, mode = shaping.shape_step(aux[SH_S:TRUTH], aux[SH_P:SH_S], hr,
-                                               sched[k, S_VS], vr, vc, h)
+                                               cols[k, S_VS], vr, vc, h)
         aux[HDS] = hds
         aux[MODE] = mode
     return hr, aux[HDS], vr
@@ -146,8 +150,8 @@ def _control(st, pa, tab, aux, u, w, q, th, h, vt, hr, hds, vr):
 
 
 @njit(cache=True)
-def _actuate(aux, sched, cols, k, out, hr, hds, vr, u, w, q, th, h, vt, al, v, p, r, phi,
-             psi, beta, nz, hdot, vc):
+def _actuate(aux, cols, k, out, hr, hds, vr, u, w, q, th, h, vt, al, v, p, r, phi, psi,
+             beta, nz, hdot, vc):
     """The command limits, holds and pulse, the lateral hold, the non-finite-command check
     and the frame's row: returns (code, elevator, throttle, aileron, rudder)."""
     el = out[0]
@@ -155,16 +159,16 @@ def _actuate(aux, sched, cols, k, out, hr, hds, vr, u, w, q, th, h, vt, al, v, p
     if aux[HAS_SHAPER] != 0.0:
         el, thr = shaping.limit_step(aux[SH_S:TRUTH], aux[SH_P:SH_S], el, thr)
     if aux[HAS_EL_HOLD] != 0.0:
-        held = sched[k, S_EL_HOLD]
+        held = cols[k, S_EL_HOLD]
         if held == held:
             el = held
     if aux[HAS_THR_HOLD] != 0.0:
-        held = sched[k, S_THR_HOLD]
+        held = cols[k, S_THR_HOLD]
         if held == held:
             thr = aux[THR0] + held
     pulse = 0.0
     if aux[HAS_PULSE] != 0.0:
-        pulse = sched[k, S_PULSE]
+        pulse = cols[k, S_PULSE]
         el += pulse
     if aux[HAS_LAT] != 0.0:
         # The harness's lateral hold flies on the true lateral state (the estimator is
@@ -191,8 +195,8 @@ def _actuate(aux, sched, cols, k, out, hr, hds, vr, u, w, q, th, h, vt, al, v, p
     row[6] = al
     row[7] = el
     row[8] = thr
-    row[9] = sched[k, S_H_REF]
-    row[10] = sched[k, S_V_REF]
+    row[9] = row[S_H_REF]
+    row[10] = row[S_V_REF]
     for i in range(6):
         row[11 + i] = out[2 + i]
     row[17] = phi
@@ -215,44 +219,45 @@ def _actuate(aux, sched, cols, k, out, hr, hds, vr, u, w, q, th, h, vt, al, v, p
 
 @cache_on_sources
 @njit(cache=True)
-def frame_truth(st, pa, tab, aux, stab, sched, cols, k, u, w, q, th, h, vt, al, agl, v, p, r,
-                phi, psi, beta, nz, hdot, vc):
+def frame_truth(st, pa, tab, aux, stab, cols, k, u, w, q, th, h, vt, al, agl, v, p, r, phi,
+                psi, beta, nz, hdot, vc):
     """One frame on the true state: returns (code, elevator, throttle, aileron, rudder).
 
     st, pa, tab: the controller's state, parameters and fuzzy table; aux: this module's
-    layout; stab: the gain schedule's table (`NO_TABLE` without one); sched: (n, SCHEDULE);
-    cols: (n, len(COLUMNS)), row k written unless the code is not OK; then JSBSim's values.
+    layout; stab: the gain schedule's table (`NO_TABLE` without one); cols: the run's table
+    (`FramePlan.table`: the frame rows, row k written unless the code is not OK, then the
+    schedule); then JSBSim's values.
     """
     code = _envelope(aux, u, w, q, th, h, vt, al, agl, phi, nz)
     if code != 0:
         return code, 0.0, 0.0, 0.0, 0.0
-    hr, hds, vr = _references(st, pa, aux, stab, sched, k, vc, h)
+    hr, hds, vr = _references(st, pa, aux, stab, cols, k, vc, h)
     out = _control(st, pa, tab, aux, u, w, q, th, h, vt, hr, hds, vr)
-    return _actuate(aux, sched, cols, k, out, hr, hds, vr, u, w, q, th, h, vt, al, v, p, r,
-                    phi, psi, beta, nz, hdot, vc)
+    return _actuate(aux, cols, k, out, hr, hds, vr, u, w, q, th, h, vt, al, v, p, r, phi, psi,
+                    beta, nz, hdot, vc)
 
 
 @cache_on_sources
 @njit(cache=True)
-def frame_sensed(st, pa, tab, aux, stab, sched, cols, k, u, w, q, th, h, vt, al, agl, v, p,
-                 r, phi, psi, beta, nz, hdot, vc, noise, codes, mcols, ecols, est_state,
-                 est_model, est_ints, estimator):
+def frame_sensed(st, pa, tab, aux, stab, cols, k, u, w, q, th, h, vt, al, agl, v, p, r, phi,
+                 psi, beta, nz, hdot, vc, codes, est_state, est_model, est_ints, estimator):
     """One frame through the sensors (and the estimator): as `frame_truth`, plus
 
-    noise: (n, m) the run's noise and bias (`SensorModel.noise_rows`), codes its channels;
-    mcols (n, m) and ecols (n, 12): the measurement and estimate rows; est_*: the filter's
-    three buffers (`autopilot.estimation.kernels`; its estimate x is aux's X_EST slots);
-    estimator 0 none (the controller flies the raw measurements), 1 the UKF, 2 the AUKF. A
-    failing filter returns Code.ESTIMATOR and its status as the elevator; the measurement
-    row k is then already written.
+    codes: the sensors' m channels, whose noise and bias (`SensorModel.noise_rows`),
+    measurement and estimate rows are the table's columns after the schedule; est_*: the
+    filter's three buffers (`autopilot.estimation.kernels`; its estimate x is aux's X_EST
+    slots); estimator 0 none (the controller flies the raw measurements), 1 the UKF, 2 the
+    AUKF. A failing filter returns Code.ESTIMATOR and its status as the elevator; the
+    measurement of frame k is then already written.
     """
     code = _envelope(aux, u, w, q, th, h, vt, al, agl, phi, nz)
     if code != 0:
         return code, 0.0, 0.0, 0.0, 0.0
-    hr, hds, vr = _references(st, pa, aux, stab, sched, k, vc, h)
-    z = mcols[k]
-    for i in range(z.shape[0]):
-        z[i] = noise[k, i]
+    hr, hds, vr = _references(st, pa, aux, stab, cols, k, vc, h)
+    m = codes.shape[0]
+    z = cols[k, SENSED + m:SENSED + 2 * m]
+    for i in range(m):
+        z[i] = cols[k, SENSED + i]
     truth = aux[TRUTH:AUX_SLOTS]   # no allocation a frame
     truth[0] = u
     truth[1] = w
@@ -280,7 +285,7 @@ def frame_sensed(st, pa, tab, aux, stab, sched, cols, k, u, w, q, th, h, vt, al,
         vth = math.hypot(x[0], x[1])
         out = _control(st, pa, tab, aux, x[0], x[1], x[2], x[3], x[4], vth, hr, hds, vr)
         _, _, _, v_inn, _ = kernels.state_views(est_state, est_ints)
-        e = ecols[k]
+        e = cols[k, SENSED + 2 * m:SENSED + 2 * m + 12]
         for i in range(5):
             e[i] = x[i]
         e[5] = vth
@@ -293,8 +298,8 @@ def frame_sensed(st, pa, tab, aux, stab, sched, cols, k, u, w, q, th, h, vt, al,
             e[7] = 1.0
         for i in range(4):
             e[8 + i] = v_inn[i]
-    return _actuate(aux, sched, cols, k, out, hr, hds, vr, u, w, q, th, h, vt, al, v, p, r,
-                    phi, psi, beta, nz, hdot, vc)
+    return _actuate(aux, cols, k, out, hr, hds, vr, u, w, q, th, h, vt, al, v, p, r, phi, psi,
+                    beta, nz, hdot, vc)
 
 
 # -- the Python side: a run's arrays, laid out for the kernels ---------------------------------
@@ -308,24 +313,38 @@ KINDS = {"fpid-lqr": Kind.DUAL, "pid-lqr": Kind.DUAL, "fpid": Kind.DIRECT, "pid"
 class FramePlan:
     """One run's preallocated arrays for `frame_truth` / `frame_sensed`.
 
-    ``cols`` is (n, len(COLUMNS)) in column order (Fortran), so a field of the flown frames
-    is a contiguous view; the lateral hold's and the shaper's arrays become views of
-    ``aux``, so those objects read the run's state.
+    ``table`` holds the run's per-frame columns (the layout above `SCHEDULE`) in column
+    order (Fortran), so a field of the flown frames is a contiguous view: ``cols`` (the
+    frame rows), ``mcols`` and ``ecols`` (the measurement and estimate rows, with sensors
+    and an estimator) are views of it. The lateral hold's and the shaper's arrays become
+    views of ``aux``, so those objects read the run's state.
     """
 
     def __init__(self, s, profile, t0, start, dt: float, n: int, *, ap, hold, shaper, vs_sel,
-                 h_ref, v_ref, sched, el_hold, thr_hold, el_pulse) -> None:
+                 h_ref, v_ref, sched, el_hold, thr_hold, el_pulse, sensors=None,
+                 est=None) -> None:
         self.n = n
+        m = 0 if sensors is None else len(sensors._codes)
+        width = SENSED + (0 if sensors is None else 2 * m)
+        width += 0 if est is None else len(ESTIMATE_COLUMNS)
         # At least 2 rows: a (1, k) array would be typed C-contiguous, another compilation.
-        self.cols = np.empty((max(n, 2), len(COLUMNS)), order="F")
-        # Column by column (Fortran order, at least 2 rows like cols), and only the columns
-        # this run reads: those of what it does not have stay untouched zero pages (a
-        # 30-minute flight: 7 MB less).
-        sc = np.zeros((max(n, 2), SCHEDULE), order="F")
+        # Column by column, and only the schedule columns this run reads: those of what it
+        # does not have stay untouched zero pages (a 30-minute flight: 7 MB less).
+        table = np.zeros((max(n, 2), width), order="F")
         for col, values in ((S_H_REF, h_ref), (S_V_REF, v_ref), (S_VS, vs_sel),
                             (S_EL_HOLD, el_hold), (S_THR_HOLD, thr_hold), (S_PULSE, el_pulse)):
             if values is not None:
-                sc[:n, col] = values
+                table[:n, col] = values
+        self.table = table
+        self.cols = table[:, :len(COLUMNS)]
+        self.mcols = None
+        self.ecols = None
+        self._sensors, self._est = sensors, est
+        if sensors is not None:
+            table[:n, SENSED:SENSED + m] = sensors.noise_rows(n)
+            self.mcols = table[:, SENSED + m:SENSED + 2 * m]
+        if est is not None:
+            self.ecols = table[:, SENSED + 2 * m:]
         aux = np.zeros(AUX_SLOTS)
         aux[ALPHA_MAX] = math.radians(profile.alpha_max_deg)
         aux[VT_MAX] = profile.vt_max_fps
@@ -356,29 +375,21 @@ class FramePlan:
         self.aux = aux
         tab = getattr(ap, "_tab", None)
         stab = ap._sched_table if sched is not None else NO_TABLE
-        self.args = (ap._st, ap._pa, fast.NO_SURFACE if tab is None else tab, aux, stab, sc)
-        self.mcols = None
-        self.ecols = None
+        self.args = (ap._st, ap._pa, fast.NO_SURFACE if tab is None else tab, aux, stab, table)
 
-    def sensed(self, sensors, est) -> tuple:
-        """The trailing arguments of `frame_sensed` for these sensors and estimator."""
-        n = self.n
-        noise = sensors.noise_rows(n)
-        self.mcols = np.empty((max(n, 2), noise.shape[1]), order="F")
-        # Stand-ins of the filter's buffers where there is none: writable, of the real ones'
-        # types, so the three estimator cases are one compiled signature.
-        floats = np.zeros(1)
-        ints = np.zeros(1, dtype=np.int64)
+    def sensed(self) -> tuple:
+        """The trailing arguments of `frame_sensed` for the plan's sensors and estimator."""
+        est = self._est
         if est is None:
-            return (noise, sensors._codes, self.mcols, np.empty((2, 12), order="F"), floats,
-                    floats, ints, 0)
-        self.ecols = np.empty((max(n, 2), 12), order="F")
+            # Stand-ins of the filter's buffers: writable, of the real ones' types, so the
+            # three estimator cases are one compiled signature.
+            floats = np.zeros(1)
+            return self._sensors._codes, floats, floats, np.zeros(1, dtype=np.int64), 0
         x = self.aux[X_EST:X_NEW]
         x[:] = est._x
         est._x = x                           # the kernel updates the estimate in place
         adaptive = getattr(est, "adaptive", False)
-        return (noise, sensors._codes, self.mcols, self.ecols, est._state, est._model,
-                est._ints, 2 if adaptive else 1)
+        return self._sensors._codes, est._state, est._model, est._ints, 2 if adaptive else 1
 
     def rows(self, a: int, b: int) -> list[np.ndarray]:
         """Frames a .. b - 1 of every logged topic (frame, measurement, estimate)."""

@@ -405,7 +405,8 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None) 
                            v_ref=v_ref, sched=sched,
                            el_hold=_input_schedule(s, "elevator", n, dt),
                            thr_hold=_input_schedule(s, "throttle", n, dt),
-                           el_pulse=_disturbance_schedule(s, "elevator_pulse", n, dt))
+                           el_pulse=_disturbance_schedule(s, "elevator_pulse", n, dt),
+                           sensors=sensors, est=est)
     del h_ref, v_ref     # copied into the plan's schedule; 16 bytes a frame less at the peak
     base_wind = s.atmosphere.get("wind_down_fps", 0.0)
     if base_wind:
@@ -425,13 +426,13 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None) 
     run = fdm.run
     t_ns = np.rint(np.arange(n) * 1e9 / s.rate_hz).astype(np.int64)   # as round(k * 1e9 / rate)
     cols = plan.cols
-    st, pa, tab, aux, stab, sched_cols = plan.args
+    st, pa, tab, aux, stab, table = plan.args
     if sensors is None:
         kernel = frame.frame_truth
         extra = ()
     else:
         kernel = frame.frame_sensed
-        extra = plan.sensed(sensors, est)
+        extra = plan.sensed()
     lat = hold is not None
 
     writer = None
@@ -455,7 +456,7 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None) 
     try:
         for k in range(n):
             code, el, thr, ail, rud = kernel(
-                st, pa, tab, aux, stab, sched_cols, cols, k, g_u(), g_w(), g_q(), g_th(), g_h(),
+                st, pa, tab, aux, stab, table, k, g_u(), g_w(), g_q(), g_th(), g_h(),
                 g_vt(), g_al(), g_agl(), g_v(), g_p(), g_r(), g_phi(), g_psi(), g_beta(), g_nz(),
                 g_hdot(), g_vc(), *extra)
             if code:
