@@ -387,7 +387,8 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None) 
         vs_sel = vs_schedule(s, profile, n, dt)
         shaper = Shaper(profile, dt=dt, h_ft=fdm[jp.POSITION_H_SL_FT],
                         hdot_fps=fdm[jp.VELOCITIES_H_DOT_FPS], vt_fps=fdm[jp.VELOCITIES_VT_FPS],
-                        elevator=el0, throttle=start.throttle)
+                        elevator=el0, throttle=start.throttle, pitch_trim=t0.elevator,
+                        backlash=not isinstance(ap, JSBSimAltitudeHold))
     engage_miss = None
     if te is not None:
         # Bumpless: the integrators take the values that make the first frame command what

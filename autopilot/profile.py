@@ -96,6 +96,15 @@ _SCHEMA = Table({
         "aileron_max": Field(float, required=False, default=1.0, lo=0.0, hi=1.0),
         "rudder_min": Field(float, required=False, default=-1.0, lo=-1.0, hi=0.0),
         "rudder_max": Field(float, required=False, default=1.0, lo=0.0, hi=1.0),
+        # The elevator actuator as JSBSim models it, for the shaping layer's backlash compensation.
+        "elevator_hysteresis_rad": Field(float, required=False, default=0.0, lo=0.0, hi=0.5,
+                                         doc="the elevator's play (JSBSim actuator "
+                                             "hysteresis_width), rad; 0: none"),
+        "elevator_lag_per_s": Field(float, required=False, default=0.0, lo=0.0, hi=1e4,
+                                    doc="the elevator actuator's first-order lag, 1/s; 0: none"),
+        "elevator_surface_rad": Field(list, item=float, length=2, required=False,
+                                      doc="the surface angle at command -1 and +1 (rad, "
+                                          "zero-centred); needed with a hysteresis"),
     }),
     "design_point": Table({
         "altitude_ft": Field(float, lo=0.0), "airspeed_kts": Field(float, positive=True),
@@ -155,6 +164,10 @@ _SCHEMA = Table({
                              doc="power-limited: the shaped altitude waits this far ahead"),
         "capture_tau_s": Field(float, required=False, default=3.0, positive=True, hi=60.0,
                                doc="the capture's final exponential approach, time constant"),
+        "backlash_compensation": Field(float, required=False, default=0.8, lo=0.0, hi=1.0,
+                                       doc="the part of the elevator's declared play "
+                                           "(commands.elevator_hysteresis_rad) the layer "
+                                           "crosses at the slew limit; 0: none"),
     }, required=False),
     "fpid_lqr": Table({"altitude": _GAINS, "airspeed": _GAINS}),
     "fpid": Table({"altitude": _GAINS, "airspeed": _GAINS}),
@@ -220,6 +233,7 @@ class ShapingLimits:
     protection_band_kts: float = 5.0
     lead_max_ft: float = 100.0
     capture_tau_s: float = 3.0
+    backlash_compensation: float = 0.8
 
 
 @dataclass(frozen=True)
@@ -390,6 +404,11 @@ class AircraftProfile:
     bank_max_deg: float = 45.0
     nz_limits_g: tuple[float, float] = (-1.52, 3.8)
     saturation_warn_s: float = 3.0
+    # The elevator actuator (commands.elevator_*): play (rad), lag (1/s), surface map (rad at
+    # command -1 and +1, None when the profile declares no play).
+    elevator_hysteresis_rad: float = 0.0
+    elevator_lag_per_s: float = 0.0
+    elevator_surface_rad: tuple[float, float] | None = None
     lateral: LateralGains = LateralGains((0.04, 25.0, 100.0, 400.0), (25.0, 25.0), 1.0, 0.02, 20.0)
     shaping: ShapingLimits = ShapingLimits()
     # The baselines' parameter tables by name ("tecs", "cascade_pid"), as validated numbers.
@@ -518,13 +537,7 @@ def load_profile(name_or_path: str | Path, *, gains: str | Path | Mapping[str, A
                           f"{e['nz_max_g']!r}: expected load limits that bracket 1 g "
                           f"(nz_min_g < 1 < nz_max_g)")
     la = d.get("lateral") or check_table(str(path), {}, _SCHEMA.fields["lateral"], "lateral.")
-    sh = d.get("shaping") or check_table(str(path), {}, _SCHEMA.fields["shaping"], "shaping.")
-    if sh["vs_default_fpm"] > min(sh["climb_max_fpm"], sh["sink_max_fpm"]):
-        raise ConfigError(f"{path}: shaping.vs_default_fpm = {sh['vs_default_fpm']!r}: expected at "
-                          f"most shaping.climb_max_fpm and shaping.sink_max_fpm")
-    if sh["vc_min_kts"] >= sh["vc_max_kts"]:
-        raise ConfigError(f"{path}: shaping.vc_min_kts = {sh['vc_min_kts']!r} must be below "
-                          f"shaping.vc_max_kts = {sh['vc_max_kts']!r}")
+    sh = _shaping(path, d)
     loops: dict[str, dict[str, LoopGains]] = {}
     for ctrl in ("fpid_lqr", "fpid", "jsbsim_ap"):
         if ctrl not in d:
@@ -553,6 +566,9 @@ def load_profile(name_or_path: str | Path, *, gains: str | Path | Mapping[str, A
         rudder_limits=(c["rudder_min"], c["rudder_max"]),
         bank_max_deg=e["bank_max_deg"], nz_limits_g=(e["nz_min_g"], e["nz_max_g"]),
         saturation_warn_s=e["saturation_warn_s"],
+        elevator_hysteresis_rad=c["elevator_hysteresis_rad"],
+        elevator_lag_per_s=c["elevator_lag_per_s"],
+        elevator_surface_rad=_elevator_surface(path_for_errors, c),
         lateral=LateralGains(q=tuple(la["q"]), r=tuple(la["r"]), heading_kp=la["heading_kp"],
                              heading_ki=la["heading_ki"],
                              bank_demand_max_deg=la["bank_demand_max_deg"]),
@@ -565,6 +581,33 @@ def load_profile(name_or_path: str | Path, *, gains: str | Path | Mapping[str, A
         doc=d, gains=overlay,
         fuzzy=_fuzzy_config(path, path_for_errors, d["fuzzy"], fuzzy_rules_text) if "fuzzy" in d else None,
     )
+
+
+def _shaping(path: Path, d: Mapping[str, Any]) -> dict[str, Any]:
+    """[shaping] with its defaults, checked across keys."""
+    sh = d.get("shaping") or check_table(str(path), {}, _SCHEMA.fields["shaping"], "shaping.")
+    if sh["vs_default_fpm"] > min(sh["climb_max_fpm"], sh["sink_max_fpm"]):
+        raise ConfigError(f"{path}: shaping.vs_default_fpm = {sh['vs_default_fpm']!r}: expected at "
+                          f"most shaping.climb_max_fpm and shaping.sink_max_fpm")
+    if sh["vc_min_kts"] >= sh["vc_max_kts"]:
+        raise ConfigError(f"{path}: shaping.vc_min_kts = {sh['vc_min_kts']!r} must be below "
+                          f"shaping.vc_max_kts = {sh['vc_max_kts']!r}")
+    return sh
+
+
+def _elevator_surface(source: str, c: Mapping[str, Any]) -> tuple[float, float] | None:
+    """[commands] elevator_surface_rad, checked: needed beside a hysteresis, -1 maps below zero
+    and +1 above."""
+    surf = c.get("elevator_surface_rad")
+    if c["elevator_hysteresis_rad"] > 0.0 and surf is None:
+        raise ConfigError(f"{source}: commands.elevator_hysteresis_rad = "
+                          f"{c['elevator_hysteresis_rad']!r}: expected "
+                          f"commands.elevator_surface_rad beside it (the surface angle at "
+                          f"command -1 and +1, rad)")
+    if surf is not None and not surf[0] < 0.0 < surf[1]:
+        raise ConfigError(f"{source}: commands.elevator_surface_rad = {surf!r}: expected "
+                          f"[at command -1 (< 0), at command +1 (> 0)]")
+    return tuple(surf) if surf is not None else None
 
 
 def profile_as_dict(p: AircraftProfile) -> dict[str, Any]:

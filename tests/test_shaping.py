@@ -4,6 +4,7 @@ rate limits, kernel against its Python source, then real JSBSim flights against 
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -92,19 +93,97 @@ def test_command_rate_limits():
     assert math.isnan(sh.limit(math.nan, 0.5)[0])
 
 
+@pytest.mark.parametrize("dv", [17.0, -17.0, 40.0, 0.4])
+def test_airspeed_demand_is_acceleration_and_jerk_limited(dv):
+    """The airspeed demand moves at most at airspeed_accel_max_fps2, its acceleration at most
+    at the jerk CAPTURE_FRACTION x nz_increment_max_g x g^2 / V (V the faster of the demand and
+    its target), and it lands on the target (passing it by under 1e-5 ft/s, the last braking
+    step's remainder); a demand already on its target stays there (no jerk to spend)."""
+    g = PROFILE.shaping
+    sh = _shaper(vt=180.0)
+    v = [180.0]
+    for _ in range(int(60.0 / DT)):
+        v.append(sh.shape(5000.0, 500 / 60, 180.0 + dv, 100.0, 5000.0)[2])
+    v = np.array(v)
+    acc = np.diff(v) / DT
+    jerk = CAPTURE_FRACTION * g.nz_increment_max_g * G_FPS2 ** 2 / np.maximum(v[1:-1], 180.0 + dv)
+    assert np.all(np.abs(acc) <= g.airspeed_accel_max_fps2 + 1e-9)
+    assert np.all(np.abs(np.diff(acc)) <= jerk * DT + 1e-9)
+    # past the target by at most the remainder of the discrete braking's last step
+    assert np.all(math.copysign(1.0, dv) * (v - 180.0 - dv) <= 1e-5)
+    assert v[-1] == 180.0 + dv and acc[-1] == 0.0
+    if abs(dv) >= 40.0:
+        assert np.max(np.abs(acc)) == pytest.approx(g.airspeed_accel_max_fps2)
+    held = _shaper(vt=180.0)
+    assert all(held.shape(5000.0, 500 / 60, 180.0, 100.0, 5000.0)[2] == 180.0 for _ in range(100))
+
+
+PROFILE_X = load_profile("c172x")
+
+
+def _shaper_x(trim=0.2):
+    return Shaper(PROFILE_X, dt=DT, h_ft=5000.0, hdot_fps=0.0, vt_fps=180.0, elevator=0.0,
+                  throttle=0.7, pitch_trim=trim)
+
+
+def test_backlash_compensation_sends_the_servo_past_the_surface_it_wants():
+    """c172x (0.05 rad of play): the servo is sent backlash_compensation x half the play past
+    the surface the controller wants, on the side the surface moves to, and crosses the play
+    at the slew limit on a reversal, the surface staying put meanwhile; the c172p (no play),
+    and an elevator the layer does not drive (backlash=False), get the command as it is."""
+    half = 0.5 * PROFILE_X.elevator_hysteresis_rad
+    lead = PROFILE_X.shaping.backlash_compensation * half
+    k_up = PROFILE_X.elevator_surface_rad[1]             # rad per unit, trailing edge down
+    step = PROFILE_X.shaping.elevator_rate_max_per_s * DT
+    sh = _shaper_x()
+    cmd = np.r_[np.linspace(0.0, 0.05, 241), np.linspace(0.05, -0.05, 481)]   # 0.025 /s
+    sent, surface = np.array([(sh.limit(c, 0.7)[0], sh.surface_rad) for c in cmd]).T
+    want = (cmd + 0.2) * k_up
+    servo = (sent + 0.2) * k_up
+    assert np.all(np.abs(np.diff(sent)) <= step + 1e-12)
+    rising = np.arange(60, 241)                  # the servo caught up (12 frames at the slew)
+    np.testing.assert_allclose(servo[rising] - want[rising], lead, atol=1e-12)
+    # the surface follows the want, half the play less the lead behind it (and the lag)
+    np.testing.assert_allclose(want[rising] - surface[rising], half - lead, atol=2e-4)
+    # reversed: once the want is below the surface (the rest of the play, uncompensated),
+    # the servo crosses 2 x lead at the slew limit, the surface not moving meanwhile
+    k0 = 241 + int(np.flatnonzero(want[241:] < surface[240:-1])[0])
+    np.testing.assert_allclose(servo[241:k0] - want[241:k0], lead, atol=1e-12)
+    crossing = np.arange(k0, k0 + int(2 * lead / (step * k_up)))
+    np.testing.assert_allclose(np.diff(sent[k0 - 1:crossing[-1] + 1]), -step, rtol=1e-9)
+    assert np.all(surface[crossing] == surface[k0 - 1])
+    assert 0.3 < (k0 - 241) * DT < 0.7                  # (half - lead) at 0.025 /s of command
+    falling = np.arange(crossing[-1] + 3, cmd.size)
+    np.testing.assert_allclose(servo[falling] - want[falling], -lead, atol=1e-12)
+    # then the law's own command crosses the rest (2 x (half - lead), 1 s at this rate), and
+    # the surface follows it from above as it followed it from below
+    following = np.arange(crossing[-1] + 150, cmd.size)
+    np.testing.assert_allclose(surface[following] - want[following], half - lead, atol=2e-4)
+    for plain in (_shaper(), Shaper(PROFILE_X, dt=DT, h_ft=5000.0, hdot_fps=0.0, vt_fps=180.0,
+                                    elevator=0.0, throttle=0.7, pitch_trim=0.2, backlash=False)):
+        out = np.array([plain.limit(c, 0.7)[0] for c in cmd])
+        np.testing.assert_array_equal(out[1:], cmd[1:])      # within the slew limit
+        assert math.isnan(plain.surface_rad)
+
+
 def test_kernels_equal_their_python_source_bit_for_bit():
     rng = np.random.default_rng(11)
-    a, b = _shaper(), _shaper()
+    for a, b in ((_shaper(), _shaper()), (_shaper_x(), _shaper_x())):
+        _same_kernels(rng, a, b)
+
+
+def _same_kernels(rng, a, b):
     for k in range(20000):
         target = 5000.0 + 500.0 * math.floor(k / 3000) * (-1) ** (k // 6000)
         vc = 60.0 + 70.0 * rng.random()
         h = 5000.0 + 300.0 * rng.standard_normal()
         if k % 4000 == 0:
             a.state[5] = b.state[5] = PROFILE.throttle_limits[k // 4000 % 2]
-        got = shape_step(a.state, a.params, target, 8.0, 170.0 + k % 50, vc, h)
-        ref = shape_step.py_func(b.state, b.params, target, 8.0, 170.0 + k % 50, vc, h)
+        speed = 170.0 + 10.0 * (k // 1500 % 3)
+        got = shape_step(a.state, a.params, target, 8.0, speed, vc, h)
+        ref = shape_step.py_func(b.state, b.params, target, 8.0, speed, vc, h)
         assert got == ref, k
-        el, thr = rng.normal(0, 0.3), rng.random()
+        el, thr = rng.normal(0, 0.3) if k % 2 else 0.1 * math.sin(k / 300), rng.random()
         assert limit_step(a.state, a.params, el, thr) == limit_step.py_func(b.state, b.params, el, thr)
     assert np.array_equal(a.state, b.state)
 
@@ -182,6 +261,36 @@ def test_bad_shaping_limits_are_one_line(tmp_path, table, message):
         load_profile(prof)
 
 
+ACTUATOR_BAD = [
+    ("elevator_hysteresis_rad = 0.05\n", r"commands\.elevator_hysteresis_rad = 0\.05: expected "
+                                         r"commands\.elevator_surface_rad beside it"),
+    ("elevator_hysteresis_rad = -0.01\n", r"commands\.elevator_hysteresis_rad = -0\.01"),
+    ("elevator_hysteresis_rad = 0.05\nelevator_surface_rad = [0.4, 0.4]\n",
+     r"commands\.elevator_surface_rad = \[0\.4, 0\.4\]: expected \[at command -1 \(< 0\)"),
+    ("elevator_lag_per_s = -60.0\n", r"commands\.elevator_lag_per_s = -60\.0"),
+]
+
+
+@pytest.mark.parametrize("keys,message", ACTUATOR_BAD)
+def test_bad_elevator_actuator_is_one_line(tmp_path, keys, message):
+    text = (REPO / "aircraft" / "c172p.toml").read_text()
+    at = text.index("elevator_min")
+    prof = tmp_path / "c172p-bad.toml"
+    prof.write_text(text[:at] + keys + text[at:])
+    with pytest.raises(ConfigError, match=message) as e:
+        load_profile(prof)
+    assert len(str(e.value).splitlines()) == 1 and str(prof) in str(e.value)
+
+
+@pytest.mark.parametrize("value", ["-0.1", "1.5"])
+def test_bad_backlash_compensation_is_one_line(tmp_path, value):
+    text = (REPO / "aircraft" / "c172x.toml").read_text()
+    prof = tmp_path / "c172x-bad.toml"
+    prof.write_text(text.replace("backlash_compensation = 0.8", f"backlash_compensation = {value}"))
+    with pytest.raises(ConfigError, match=rf"shaping\.backlash_compensation = {re.escape(value)}"):
+        load_profile(prof)
+
+
 def test_unknown_shaping_is_one_line(tmp_path):
     f = tmp_path / "bad.toml"
     f.write_text("[scenario]\nname = 'x'\nduration_s = 20.0\nshaping = 'smooth'\n[trim]\n"
@@ -230,13 +339,16 @@ def _preselect(r, change):
             float(np.max(np.abs(d["vt_fps"] - d["vt_ref_fps"]))) / KT)
 
 
+@pytest.mark.parametrize("aircraft", ["c172p", "c172x"])
 @pytest.mark.parametrize("controller", ["fpid-lqr", "tecs", "cascade-pid"])
 @pytest.mark.parametrize("change", [1000.0, -1000.0])
-def test_1000_ft_steps_are_flown_as_an_altitude_preselect(controller, change):
+def test_1000_ft_steps_are_flown_as_an_altitude_preselect(aircraft, controller, change):
     """+/-1000 ft: vertical speed within 10 % of 500 fpm in the steady part, capture overshoot
     at most 20 ft and within 5 ft of the target 20 s after the capture began, airspeed within
-    5 kt, |nz - 1| <= 0.1 g (measured: 485-521 fpm, at most 6.0 ft, 2.3 ft, 1.5 kt, 0.078 g)."""
-    r = _fly(_doc(change, controller=controller, duration_s=200.0))
+    5 kt, |nz - 1| <= 0.1 g. Measured (fpid-lqr, tecs, cascade-pid): c172p 485-521 fpm, at most
+    6.0 ft, 2.3 ft, 1.5 kt, 0.078 g; c172x 464-536 fpm, at most 5.3 ft, 1.9 ft, 1.8 kt, 0.090 g
+    (before the layer crossed its elevator's play: 320-679 fpm, and fpid-lqr 0.142 g)."""
+    r = _fly(_doc(change, controller=controller, aircraft=aircraft, duration_s=200.0))
     assert r.terminated is None
     vs, overshoot_ft, late_ft, dv_kt = _preselect(r, change)
     assert vs.size > 60 * 120 and np.all(np.abs(vs - 500.0) <= 50.0)
@@ -285,12 +397,14 @@ def _engaged(controller="fpid-lqr", *, aircraft="c172p", altitude_ft=4700.0, air
     return r, t0, te
 
 
-@pytest.mark.parametrize("controller", ["fpid-lqr", "pid-lqr", "pid", "cascade-pid"])
+@pytest.mark.parametrize("controller", ["fpid-lqr", "pid-lqr", "pid", "cascade-pid", "tecs"])
 def test_engagement_in_a_climb_is_bumpless(controller):
     """Engaged in a steady 500 fpm climb at 110 KCAS and 4,700 ft, designed at 5,000 ft /
     100 KCAS: the first frame's commands are the engage trim's within 0.01, |nz - 1| <= 0.1 g,
-    5,000 ft captured with at most 30 ft of overshoot, and 100 KCAS reached (measured: 0.086,
-    0.083, 0.081, 0.059 g; at most 5.8 ft)."""
+    5,000 ft captured with at most 30 ft of overshoot, and 100 KCAS reached (measured: 0.072,
+    0.072, 0.081, 0.059, 0.048 g; at most 5.9 ft). tecs pulled 0.118 g while the airspeed
+    demand started and stopped its 110 -> 100 KCAS slow-down at once (no jerk limit): an
+    impulse of pitch to a controller that slows down on pitch (README, issue 10)."""
     r, _, _ = _engaged(controller)
     d = r.data
     assert r.metrics.handling.dnz_max_g <= 0.1
@@ -302,12 +416,10 @@ def test_tecs_engages_without_a_bump():
     """tecs engaged away from its design trim: its first frame commands the engage trim
     (the pitch demand starts at its integrator's, not at the pitch attitude), and the height
     reference starts with the lag it has behind a climbing reference, so an engaged climb at
-    the design speed stays within 0.1 g (measured 0.047 g; 0.119 g before, when the height
+    the design speed stays within 0.1 g (measured 0.046 g; 0.119 g before, when the height
     demand cut its climb rate to 130 fpm to build that lag and the first elevator was 0.035
-    off the engage trim's). The goal's engagement, which also slows from 110 to 100 KCAS,
-    does not meet 0.1 g: measured 0.118 g (0.139 g before); the slow-down alone, engaged
-    level at 5,000 ft, pulls 0.102 g, and flown from a trim at 110 KCAS without any
-    engagement 0.093 g: tecs's speed change, not its engagement (README, issue 10)."""
+    off the engage trim's). The goal's engagement, which also slows from 110 to 100 KCAS, is
+    test_engagement_in_a_climb_is_bumpless."""
     from autopilot.controllers import tecs
     from autopilot.controllers.engage import engage
 
@@ -315,11 +427,9 @@ def test_tecs_engages_without_a_bump():
     d = r.data
     assert r.metrics.handling.dnz_max_g <= 0.1
     assert np.max(d["h_ft"] - 5000.0) <= 30.0 and abs(d["h_ft"][-1] - 5000.0) < 2.0
-    full, t0, te = _engaged("tecs")
-    assert abs(full.data["vc_kts"][-1] - 100.0) < 1.0
-    assert 0.1 < full.metrics.handling.dnz_max_g <= 0.12
     # The engage step lands on the engage trim's commands (before, the pitch demand's rate
     # limit left it 0.035 of elevator short of the 110 KCAS trim's).
+    _, t0, te = _engaged("tecs", duration_s=1.0)        # the goal's engage trim, 110 KCAS
     _, model = trimmed_model("c172p", 5000.0, 100.0)
     ap = tecs.TECS(PROFILE, model, dt=DT)
     ap.start_at(te.vt_fps)
@@ -341,76 +451,106 @@ def test_an_engage_point_that_does_not_trim_is_one_line(tmp_path):
     assert "engage.altitude_ft = 4700.0" in p.stderr and "power" in p.stderr
 
 
-# -- the c172x: the same goals (issue 10), where its elevator hysteresis lets them be met -------
+# -- the c172x: the same goals (issue 10), with its elevator's play crossed by the layer ----------
 #
-# The c172x's elevator actuator has 0.05 rad of hysteresis (play): an integrator that must find
-# the trim elevator through it keeps crossing it, and every controller here settles into a
-# limit cycle round its target, +/-2.2 to 3.2 ft and 70 to 180 fpm of vertical speed (periods
-# 5-15 s). The goals inside that amplitude (2 % settling of a 100 ft step, a 2 ft band; the
-# climb's vertical speed within 50 fpm) are not reached by any controller: the tests measure
-# the limit cycle and pin the figures the README states. They are unreachable with these laws,
-# not proven unreachable for every law (a backlash inverse, not built, might shrink the cycle).
-# The goals outside it are asserted, and where one controller misses a reachable goal (fpid-lqr's
-# load factor) the test pins its figure beside the controllers that meet it.
-
-LIMIT_CYCLE_FT = (2.0, 3.5)       # README: +/-2.2-3.2 ft about the target, every controller
+# The c172x's elevator actuator has 0.05 rad of hysteresis (play). Left to the control laws,
+# the surface stays put while their command creeps across it (2.5 s at a capture): fpid-lqr
+# and pid-lqr pulled 0.15 g, and every controller settled into a limit cycle of +/-2.2-3.2 ft
+# and 320-679 fpm, outside the 2 % band and the 10 % vertical-speed band. The layer now crosses
+# 0.8 of the play at the slew limit (shaping.backlash_compensation); the rest keeps the stiffest
+# pitch loops from hunting across it. Every goal is asserted as on the c172p.
 
 
 @pytest.mark.parametrize("controller", ["fpid-lqr", "tecs", "cascade-pid"])
 def test_c172x_100_ft_step(controller):
     """+100 ft on the c172x, 5000 ft / 100 KCAS (measured, fpid-lqr / tecs / cascade-pid):
-    overshoot 3.0 / 2.1 / 3.2 %, elevator rate 0.15 / 0.17 / 0.14 /s, throttle rate at most
-    0.05 /s, |nz - 1| 0.151 / 0.086 / 0.071 g (fpid-lqr misses 0.1 g); settling (2 %) never
-    within 20 s: from 40 s the altitude keeps leaving the 2 ft band, by 2.9 / 2.2 / 3.2 ft."""
+    overshoot 0.6 / 0.2 / 4.6 %, |nz - 1| 0.086 / 0.049 / 0.068 g, elevator rate at the 0.5 /s
+    slew limit (the servo crossing the play), throttle at most 0.04 /s; from 40 s within 0.61 /
+    0.23 / 0.70 ft of the target, inside the 2 % band (2 ft) that the play's limit cycle kept
+    them out of. fpid-lqr settles (2 %) in 15.1 s; tecs and cascade-pid in 23.9 and 27.5 s,
+    past the 20 s goal as on the c172p (26.0, 28.3 s): their laws, not the play."""
     r = _fly(_doc(100.0, controller=controller, aircraft="c172x", duration_s=120.0))
     m, h = r.metrics.signals["h_ft"], r.metrics.handling
     assert r.terminated is None
     assert m.overshoot_pct <= 5.0
+    assert h.dnz_max_g <= 0.1
     assert h.elevator_rate_max_per_s <= 0.5 + 1e-9 and h.throttle_rate_max_per_s <= 1.0
-    if controller == "fpid-lqr":
-        assert 0.1 < h.dnz_max_g <= 0.16
-    else:
-        assert h.dnz_max_g <= 0.1
     d = r.data
-    late = np.abs(d["h_ft"] - d["h_ref_ft"])[d["t_s"] >= 40.0]
-    assert LIMIT_CYCLE_FT[0] < late.max() <= LIMIT_CYCLE_FT[1]
-    assert not m.settling_time_s <= 20.0          # NaN (never) or late
-
-
-@pytest.mark.parametrize("controller", ["fpid-lqr", "tecs", "cascade-pid"])
-@pytest.mark.parametrize("change", [1000.0, -1000.0])
-def test_c172x_1000_ft_steps(controller, change):
-    """+/-1000 ft on the c172x (measured, fpid-lqr / tecs / cascade-pid): capture overshoot
-    at most 3.4 / 2.1 / 4.0 ft, within 3.2 / 4.0 / 3.2 ft of the target 20 s after the
-    capture began, airspeed within 0.5 / 0.5 / 2.1 kt, |nz - 1| 0.142 / 0.094 / 0.080 g
-    (fpid-lqr misses 0.1 g). The steady climb averages 499-501 fpm, but the limit cycle
-    swings it over 320-679 / 361-638 / 430-577 fpm: never within 10 % of 500 throughout."""
-    r = _fly(_doc(change, controller=controller, aircraft="c172x", duration_s=200.0))
-    assert r.terminated is None
-    vs, overshoot_ft, late_ft, dv_kt = _preselect(r, change)
-    assert overshoot_ft <= 20.0 and late_ft <= 5.0 and dv_kt <= 5.0
+    assert np.abs(d["h_ft"] - d["h_ref_ft"])[d["t_s"] >= 40.0].max() <= 0.02 * 100.0
     if controller == "fpid-lqr":
-        assert 0.1 < r.metrics.handling.dnz_max_g <= 0.15
+        assert m.settling_time_s <= 20.0
     else:
-        assert r.metrics.handling.dnz_max_g <= 0.1
-    assert vs.size > 60 * 120 and abs(vs.mean() - 500.0) <= 5.0
-    assert 50.0 < np.max(np.abs(vs - 500.0)) <= 200.0
+        assert math.isfinite(m.settling_time_s)
+
+
+def _servo_activity_per_s(r, last_s=40.0):
+    """The mean |elevator command rate| over the run's last seconds, per s."""
+    d = r.data
+    tail = d["t_s"] >= d["t_s"][-1] - last_s
+    return float(np.mean(np.abs(np.diff(d["elevator"][tail])))) / DT
+
+
+@pytest.mark.parametrize("compensation,controller", [(0.0, "fpid-lqr"), (1.0, "cascade-pid")])
+def test_c172x_backlash_compensation_is_the_fix_and_has_a_ceiling(compensation, controller):
+    """The same +100 ft on the c172x with the play left to the control law (0.0: measured
+    0.151 g and a +/-2.9 ft limit cycle for fpid-lqr, the figures before the layer crossed it)
+    and with all of it crossed at the slew limit (1.0: every reversal is 0.25 s of servo travel
+    without surface motion, and cascade-pid's pitch loop hunts across the play at about 1.5 Hz,
+    the servo at the slew limit, 0.61 g). The shipped 0.8 does neither (test_c172x_100_ft_step)."""
+    doc = _doc(100.0, controller=controller, aircraft="c172x", duration_s=120.0)
+    doc["gains"] = {"shaping": {"backlash_compensation": compensation}}
+    r = _fly(doc)
+    d = r.data
+    late = np.abs(d["h_ft"] - d["h_ref_ft"])[d["t_s"] >= 40.0].max()
+    assert r.metrics.handling.dnz_max_g > 0.1
+    if compensation == 0.0:
+        assert late > 0.02 * 100.0 and _servo_activity_per_s(r) < 0.1
+    else:
+        assert _servo_activity_per_s(r) > 0.8 * PROFILE_X.shaping.elevator_rate_max_per_s
+
+
+def test_c172x_layer_follows_the_elevator_as_jsbsim_moves_it(monkeypatch):
+    """The surface the layer follows from the commands it sends (the profile's declared
+    actuator: surface map, lag, play) is JSBSim's fcs/elevator-pos-rad less its 0.002 rad bias,
+    at the end of a +100 ft flight in which the servo reversed dozens of times (measured 33)."""
+    from autopilot import loop
+
+    shapers = []
+
+    class Recorded(Shaper):
+        def __init__(self, *a, **k):
+            super().__init__(*a, **k)
+            shapers.append(self)
+
+    monkeypatch.setattr(loop, "Shaper", Recorded)
+    s = scenario_from_dict(_doc(100.0, aircraft="c172x", duration_s=120.0), source="<x>")
+    profile, t0, model, lateral, session = loop.prepare(s)
+    try:
+        r = loop._fly(s, profile, t0, model, session, log_path=None, log=False, wall0=0.0,
+                      lateral=lateral)
+        pos = session.fdm["fcs/elevator-pos-rad"]
+    finally:
+        session.close()
+    moves = np.diff(r.data["elevator"])
+    moves = moves[moves != 0.0]
+    assert r.terminated is None and np.count_nonzero(np.diff(np.sign(moves))) > 20
+    assert abs(shapers[-1].surface_rad + 0.002 - pos) < 1e-12
 
 
 def test_c172x_power_limited_climb_gives_way_in_vertical_speed():
     """+2000 ft at 1000 fpm from 12,000 ft / 85 KCAS on the c172x (it leans itself): the
     vertical speed gives way (SPEED mode, a power warning), the airspeed stays above the floor
-    (measured at least 80.4 KCAS), nothing terminates, and the target is held within the
-    limit cycle at 600 s (within 5 ft from 282 s)."""
+    (measured at least 81.0 KCAS), nothing terminates, and the target is reached inside 600 s
+    (within 5 ft from 283 s)."""
     doc = _doc(2000.0, aircraft="c172x", altitude_ft=12000.0, airspeed_kts=85.0,
                duration_s=600.0, vs_fpm=1000.0)
     r = _fly(doc)
     d = r.data
     assert r.terminated is None
-    assert d["vc_kts"].min() >= load_profile("c172x").shaping.vc_min_kts
+    assert d["vc_kts"].min() >= PROFILE_X.shaping.vc_min_kts
     assert np.any(d["mode"] == Mode.SPEED)
     assert any(w.kind == "power" for w in r.warnings)
-    assert abs(d["h_ft"][-1] - d["h_ref_ft"][-1]) <= LIMIT_CYCLE_FT[1]
+    assert abs(d["h_ft"][-1] - d["h_ref_ft"][-1]) < 1.0
     assert np.degrees(np.max(np.abs(d["phi_rad"]))) < 2.0
 
 
@@ -422,20 +562,16 @@ def test_c172x_cannot_fly_the_goals_engage_point():
         _engaged(aircraft="c172x")
 
 
-@pytest.mark.parametrize("controller", ["fpid-lqr", "tecs", "cascade-pid"])
+@pytest.mark.parametrize("controller", ["fpid-lqr", "pid-lqr", "tecs", "cascade-pid"])
 def test_c172x_engagement_in_its_fastest_climb(controller):
     """Engaged on the c172x in a steady 300 fpm climb at 110 KCAS and 4,700 ft, designed at
-    5,000 ft / 100 KCAS (measured, fpid-lqr / tecs / cascade-pid): first frame within 0.002 of
-    the engage trim's commands, 5,000 ft captured with 2.6 / 2.1 / 3.1 ft of overshoot, 100
-    KCAS reached; |nz - 1| 0.187 / 0.142 / 0.063 g. fpid-lqr and tecs miss 0.1 g in the
-    slow-down to 100 KCAS (the same slow-down flown from a c172x trim at 110 KCAS, no
-    engagement: fpid-lqr 0.127 g)."""
+    5,000 ft / 100 KCAS (measured, fpid-lqr / pid-lqr / tecs / cascade-pid): first frame
+    within 0.0042 of the engage trim's elevator (one slew step of the servo into the play: the
+    surface has not moved) and 0.0004 of its throttle, 5,000 ft captured with at most 4.9 ft
+    of overshoot, 100 KCAS reached; |nz - 1| 0.096 / 0.097 / 0.044 / 0.063 g (0.187 / 0.142 g
+    for fpid-lqr and tecs before: the slow-down's unlimited jerk and the play)."""
     r, _, _ = _engaged(controller, aircraft="c172x", climb_fpm=300.0)
     d = r.data
-    assert np.max(d["h_ft"] - 5000.0) <= 30.0
-    assert abs(d["h_ft"][-1] - 5000.0) <= LIMIT_CYCLE_FT[1]
+    assert np.max(d["h_ft"] - 5000.0) <= 30.0 and abs(d["h_ft"][-1] - 5000.0) < 2.0
     assert abs(d["vc_kts"][-1] - 100.0) < 1.0
-    bound = {"fpid-lqr": 0.2, "tecs": 0.15, "cascade-pid": 0.1}[controller]
-    assert r.metrics.handling.dnz_max_g <= bound
-    if controller != "cascade-pid":
-        assert r.metrics.handling.dnz_max_g > 0.1
+    assert r.metrics.handling.dnz_max_g <= 0.1

@@ -18,7 +18,16 @@ comparison stays fair:
               braking rate solves |e| = v^2/2a + v dt/2. a = CAPTURE_FRACTION x nz_increment_max_g x g: the reference's own
               vertical acceleration leaves headroom below the normal-acceleration limit for
               the controller's tracking transient.
-    speed     the airspeed demand moves toward its target at airspeed_accel_max_fps2.
+    speed     the airspeed demand moves toward its target at most at airspeed_accel_max_fps2,
+              and its acceleration changes at most at the jerk j = CAPTURE_FRACTION x
+              nz_increment_max_g x g^2 / V, V the faster of the demand and its target (the
+              same time-optimal profile one derivative up, with the same discrete braking).
+              A change da of the demanded along-track acceleration is flown, by a controller
+              that trades speed on pitch, as a change da / g of flight path; at j that is a
+              flight-path rate j / g, a normal-acceleration increment V j / g^2 of at most
+              CAPTURE_FRACTION x nz_increment_max_g, the altitude reference's share. A demand
+              that starts or stops accelerating at once asks for an impulse of pitch instead
+              (PX4's TECS reference models are jerk-limited for the same reason).
     protection with the throttle at its upper limit in a climb, the vertical-speed limit
               shrinks linearly to zero as the calibrated airspeed falls through the band
               [vc_min, vc_min + band] (speed priority, as TECS's underspeed protection), or as
@@ -26,6 +35,21 @@ comparison stays fair:
               (the power cannot give the selected climb: the reference waits, rather than
               leave the controller an ever-growing error); the same at idle in a descent
               against vc_max. The climb then proceeds at whatever rate the power gives.
+    backlash  an elevator with play (the profile's commands.elevator_hysteresis_rad: the
+              c172x's 0.05 rad, 0.11-0.12 of command) has most of it crossed by the layer, not
+              by the control law: the controller's command is taken as the surface it wants
+              (what a linkage without play would give), and when that is above (below) where
+              the surface is, the servo is sent past it by backlash_compensation x half the
+              play, so that it crosses that part of the play at the slew limit. Without it the
+              surface stays put while the law's own command creeps across the play (2.5 s at
+              a capture, measured on fpid-lqr on the c172x), the aircraft pitching meanwhile.
+              The layer follows the actuator the profile declares (the surface map
+              elevator_surface_rad, the first-order lag elevator_lag_per_s, then the play:
+              JSBSim's actuator, to the bit) from the commands it sends, so it knows where the
+              surface is. Crossing all of the play (1.0) makes every reversal 0.25 s of servo
+              travel without surface motion, and the pitch loops hunt across the play at about
+              1.5 Hz (cascade-pid and tecs the worst, at 0.3-0.6 g); the part left to the law
+              (1 - compensation) is the dead band that keeps them still (README, issue 10).
     commands  the elevator and throttle commands of the controller are rate limited
               (elevator_rate_max_per_s, throttle_rate_max_per_s) before they reach JSBSim.
 
@@ -49,8 +73,9 @@ from numba import njit
 __all__ = ["Mode", "Shaper", "shape_step", "limit_step", "CAPTURE_FRACTION", "G_FPS2", "HOLD_FT"]
 
 G_FPS2 = 32.174
-#: The shaped reference's vertical acceleration as a fraction of the profile's
-#: normal-acceleration increment limit: the rest is the tracking transient's headroom.
+#: The shaped reference's vertical acceleration, and the load factor the airspeed demand's
+#: jerk stands for, as a fraction of the profile's normal-acceleration increment limit: the
+#: rest is the tracking transient's headroom.
 CAPTURE_FRACTION = 0.7
 #: Within this distance (ft) of its target, at a rate below one frame's acceleration, the
 #: shaped altitude is put on the target and the mode is HOLD.
@@ -68,13 +93,22 @@ class Mode(enum.IntEnum):
     SPEED = 5       # climbing or descending with the vertical speed held back to protect airspeed
 
 
-# Parameter slots.
+# Parameter slots. V_JERK: the airspeed demand's jerk times V (ft^2/s^4). BL_*: the backlash
+# compensation (BL_HALF = 0: none): half the play (rad), the part of it the servo is sent
+# beyond the wanted surface (rad), the pitch trim the elevator command is about, the surface
+# map's rad per unit command below and above zero, the lag's two coefficients (BL_CA = 0: no
+# lag).
 (ACCEL, CLIMB_MAX, SINK_MAX, V_STEP, DT, VC_MIN, VC_MAX, BAND, THR_MIN, THR_MAX,
- EL_STEP, THR_STEP, LEAD, TAU) = range(14)
-P_SLOTS = 14
-# State slots.
-(H_S, HD_S, V_S, MODE, EL_PREV, THR_PREV, PROTECT) = range(7)
-S_SLOTS = 7
+ EL_STEP, THR_STEP, LEAD, TAU, V_JERK, BL_HALF, BL_LEAD, BL_TRIM, BL_KDN, BL_KUP, BL_CA,
+ BL_CB) = range(22)
+P_SLOTS = 22
+# State slots. VD_S: the airspeed demand's rate (ft/s^2). BL_IN, BL_LAG, BL_Y: the declared
+# actuator's last input, lag output and surface (the play's output, before JSBSim's bias), rad.
+(H_S, HD_S, V_S, MODE, EL_PREV, THR_PREV, PROTECT, VD_S, BL_IN, BL_LAG, BL_Y) = range(11)
+S_SLOTS = 11
+#: Within this many ft/s of its target, at a rate below one frame's jerk, the airspeed demand
+#: is put on the target.
+HOLD_FPS = 1e-3
 
 _MODE_HOLD = 1.0
 _MODE_CLIMB = 2.0
@@ -154,26 +188,95 @@ def shape_step(st, pa, h_target, vs_fps, vt_target, vc_kts, h_ft):
     st[H_S] = h
     st[HD_S] = hd
     st[MODE] = mode
-    v = st[V_S]
-    step = pa[V_STEP]
-    if vt_target > v + step:
-        v += step
-    elif vt_target < v - step:
-        v -= step
-    else:
-        v = vt_target
+    v, vd = _speed(pa, vt_target, st[V_S], st[VD_S], dt)
     st[V_S] = v
+    st[VD_S] = vd
     return h, hd, v, mode
 
 
 @njit(cache=True)
+def _speed(pa, target, v, vd, dt):
+    """The airspeed demand one frame on: (v, its rate), with |rate| <= the acceleration limit
+    and the rate moving at most the jerk per s (the module docstring's speed profile)."""
+    # At the faster of the demand and its target: a jerk that does not fall while the demand
+    # speeds up, so the braking it plans for is there at the end (and the load factor it
+    # stands for, V j / g^2, is at most its share).
+    j = pa[V_JERK] / max(v, target, 1.0)
+    dj = j * dt
+    e = target - v
+    if abs(e) <= HOLD_FPS and abs(vd) <= dj:
+        return target, 0.0
+    half = 0.5 * j * dt
+    brake = math.sqrt(half * half + 2.0 * j * abs(e)) - half
+    want = min(pa[V_STEP] / dt, brake)
+    if e < 0.0:
+        want = -want
+    if want > vd + dj:
+        vd += dj
+    elif want < vd - dj:
+        vd -= dj
+    else:
+        vd = want
+    return v + vd * dt, vd
+
+
+@njit(cache=True)
+def _surface(pa, cmd):
+    """The surface angle (rad, before the play) of an elevator command about the trim."""
+    x = min(max(cmd + pa[BL_TRIM], -1.0), 1.0)      # JSBSim's pitch-trim-sum clip
+    return x * (pa[BL_KUP] if x >= 0.0 else pa[BL_KDN])
+
+
+@njit(cache=True)
+def _command(pa, rad):
+    """The elevator command about the trim that the surface map takes to ``rad``."""
+    return rad / (pa[BL_KUP] if rad >= 0.0 else pa[BL_KDN]) - pa[BL_TRIM]
+
+
+@njit(cache=True)
+def _backlash(st, pa, el):
+    """The servo command for the controller's ``el`` (the surface it wants): past that surface
+    by BL_LEAD on the side the surface has to move to, where it was if it is there."""
+    want = _surface(pa, el)
+    if want > st[BL_Y]:
+        return _command(pa, want + pa[BL_LEAD])
+    if want < st[BL_Y]:
+        return _command(pa, want - pa[BL_LEAD])
+    return st[EL_PREV]
+
+
+@njit(cache=True)
+def _follow_actuator(st, pa, el):
+    """The declared actuator driven by the command sent: its lag (Tustin, as JSBSim's), then
+    the play (the output moves only once the input is half the play beyond it)."""
+    x = _surface(pa, el)
+    lagged = x
+    if pa[BL_CA] != 0.0:
+        lagged = pa[BL_CA] * (x + st[BL_IN]) + pa[BL_CB] * st[BL_LAG]
+    st[BL_IN] = x
+    st[BL_LAG] = lagged
+    y = st[BL_Y]
+    if lagged > y:
+        y = max(y, lagged - pa[BL_HALF])
+    elif lagged < y:
+        y = min(y, lagged + pa[BL_HALF])
+    st[BL_Y] = y
+
+
+@njit(cache=True)
 def limit_step(st, pa, el, thr):
-    """Rate limit the controller's commands: returns (el, thr); a NaN passes through."""
+    """The controller's commands as sent: the elevator through the backlash compensation (a
+    profile that declares play), then both rate limited. Returns (el, thr); a NaN passes
+    through."""
     if el == el:
+        if pa[BL_HALF] > 0.0:
+            el = _backlash(st, pa, el)
         lo = st[EL_PREV] - pa[EL_STEP]
         hi = st[EL_PREV] + pa[EL_STEP]
         el = min(max(el, lo), hi)
         st[EL_PREV] = el
+        if pa[BL_HALF] > 0.0:
+            _follow_actuator(st, pa, el)
     if thr == thr:
         lo = st[THR_PREV] - pa[THR_STEP]
         hi = st[THR_PREV] + pa[THR_STEP]
@@ -196,10 +299,17 @@ class Shaper:
         jumps (bumpless).
     elevator, throttle : float
         The commands at engagement (elevator about the pitch trim).
+    pitch_trim : float
+        The pitch trim the elevator command is about (the design trim's): the backlash
+        compensation maps the sum onto the surface.
+    backlash : bool
+        False: no backlash compensation whatever the profile declares (an elevator the
+        harness does not command: jsbsim-ap's stock hold writes its own).
     """
 
     def __init__(self, profile, *, dt: float, h_ft: float, hdot_fps: float, vt_fps: float,
-                 elevator: float, throttle: float) -> None:
+                 elevator: float, throttle: float, pitch_trim: float = 0.0,
+                 backlash: bool = True) -> None:
         g = profile.shaping
         pa = np.zeros(P_SLOTS)
         pa[ACCEL] = CAPTURE_FRACTION * g.nz_increment_max_g * G_FPS2
@@ -215,6 +325,19 @@ class Shaper:
         pa[THR_STEP] = g.throttle_rate_max_per_s * dt
         pa[LEAD] = g.lead_max_ft / 2.0
         pa[TAU] = g.capture_tau_s
+        pa[V_JERK] = CAPTURE_FRACTION * g.nz_increment_max_g * G_FPS2 * G_FPS2
+        play = profile.elevator_hysteresis_rad if backlash else 0.0
+        if play > 0.0 and g.backlash_compensation > 0.0:
+            down, up = profile.elevator_surface_rad
+            pa[BL_HALF] = 0.5 * play
+            pa[BL_LEAD] = g.backlash_compensation * 0.5 * play
+            pa[BL_TRIM] = pitch_trim
+            pa[BL_KDN] = -down
+            pa[BL_KUP] = up
+            lag = profile.elevator_lag_per_s
+            if lag > 0.0:
+                pa[BL_CA] = dt * lag / (2.0 + dt * lag)
+                pa[BL_CB] = (2.0 - dt * lag) / (2.0 + dt * lag)
         st = np.zeros(S_SLOTS)
         st[H_S] = h_ft
         st[HD_S] = hdot_fps
@@ -222,8 +345,17 @@ class Shaper:
         st[MODE] = _MODE_HOLD
         st[EL_PREV] = elevator
         st[THR_PREV] = throttle
+        if pa[BL_HALF] > 0.0:
+            # JSBSim's trim leaves the actuator at rest on its input: the surface mid-play.
+            st[BL_IN] = st[BL_LAG] = st[BL_Y] = _surface(pa, elevator)
         self.params = pa
         self.state = st
+
+    @property
+    def surface_rad(self) -> float:
+        """The elevator surface (rad, before JSBSim's bias) as the layer follows it; NaN
+        without a backlash compensation."""
+        return float(self.state[BL_Y]) if self.params[BL_HALF] > 0.0 else math.nan
 
     @property
     def protecting(self) -> bool:
