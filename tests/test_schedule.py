@@ -305,3 +305,34 @@ def test_c172x_step_after_a_slow_down_cannot_be_timed_in_the_2_percent_band():
     assert 1.15 < t5["scheduled"] / t5["reference"] <= 1.4
     assert t5["fixed"] > t5["reference"]
     assert not np.array_equal(runs["scheduled"].data["elevator"], runs["fixed"].data["elevator"])
+
+
+def test_c172x_step_after_a_slow_down_with_the_shaping_layer_settles_like_the_reference():
+    """The same goal on the c172x behind the command-shaping layer, which crosses the
+    elevator's play (backlash compensation): the limit cycle is gone, the 2 % band can be
+    timed, and the scheduled run settles within 15 % of the reference trimmed at 80 KCAS.
+    Measured: reference 18.05 s, scheduled 19.11 s (+5.9 %), fixed 17.32 s; |nz - 1| at most
+    0.096 g."""
+    def doc(kcas, **kw):
+        d = _doc(kcas, **kw)
+        d["scenario"].update(aircraft="c172x", shaping="autopilot")
+        return d
+
+    s = scenario_from_dict(doc(100.0, schedule="fixed"), source="<t>")
+    _, t0, _, _, session = prepare(s)
+    session.close()
+    slow = (80.0 - 100.0) * t0.vt_fps / t0.airspeed_kts
+    runs = {name: run_scenario(scenario_from_dict(d, source=f"<{name}>"), log=False)
+            for name, d in (("reference", doc(80.0, schedule="fixed")),
+                            ("scheduled", doc(100.0, schedule="scheduled", slow_down_fps=slow)),
+                            ("fixed", doc(100.0, schedule="fixed", slow_down_fps=slow)))}
+    ts = {}
+    for name, r in runs.items():
+        d = r.data
+        assert r.terminated is None, name
+        assert abs(d["vc_kts"][int(119.0 / DT)] - 80.0) < 0.5, name
+        assert np.abs(d["nz_g"] - 1.0).max() <= 0.1, name
+        ts[name] = _step_at_120(r).settling_time_s
+        assert math.isfinite(ts[name]), name
+    assert 0.85 * ts["reference"] <= ts["scheduled"] <= 1.15 * ts["reference"]
+    assert not np.array_equal(runs["scheduled"].data["elevator"], runs["fixed"].data["elevator"])
