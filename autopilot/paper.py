@@ -918,7 +918,7 @@ PAPER_OUTPUTS = ("REPORT.md", "claims.csv", "fig*.png")
 def build_paper(out: str | os.PathLike = "runs/paper", *, workers: int | None = None,
                 reduced: bool = False, progress=None) -> dict:
     """Fly section 5 and write DIR; return ``{"out", "runs", "wall_s", "claims"}``."""
-    from autopilot.outputs import check_folder, claim_outputs, folder_lock
+    from autopilot.outputs import LEDGER_NAME, check_folder, claim_outputs, folder_lock
 
     out = check_folder("--out", out)
     made = not out.exists()
@@ -930,6 +930,8 @@ def build_paper(out: str | os.PathLike = "runs/paper", *, workers: int | None = 
     except BaseException:
         if made:                          # a build that wrote nothing leaves no folder
             with contextlib.suppress(OSError):
+                if [f.name for f in out.iterdir()] == [LEDGER_NAME]:
+                    (out / LEDGER_NAME).unlink()
                 out.rmdir()
         raise
 
