@@ -267,6 +267,24 @@ def test_an_unreadable_schedule_file_is_ignored_with_a_warning(design, disk, tmp
     assert hit.table.tobytes() == sched.table.tobytes() and not hit.table.flags.writeable
 
 
+def _c172x_slow_down_runs(*, shaping: str) -> dict:
+    """The scheduled-gains comparison on the c172x: the reference trimmed at 80 KCAS, and the
+    step after a slow-down from 100 KCAS with scheduled and with fixed gains."""
+    def doc(kcas, **kw):
+        d = _doc(kcas, **kw)
+        d["scenario"].update(aircraft="c172x", shaping=shaping)
+        return d
+
+    s = scenario_from_dict(doc(100.0, schedule="fixed"), source="<t>")
+    _, t0, _, _, session = prepare(s)
+    session.close()
+    slow = (80.0 - 100.0) * t0.vt_fps / t0.airspeed_kts
+    return {name: run_scenario(scenario_from_dict(d, source=f"<{name}>"), log=False)
+            for name, d in (("reference", doc(80.0, schedule="fixed")),
+                            ("scheduled", doc(100.0, schedule="scheduled", slow_down_fps=slow)),
+                            ("fixed", doc(100.0, schedule="fixed", slow_down_fps=slow)))}
+
+
 def test_c172x_step_after_a_slow_down_cannot_be_timed_in_the_2_percent_band():
     """The scheduled-gains goal on the c172x (issue 10: "the same goals, except where its
     elevator hysteresis makes one unreachable"). Its hysteresis limit cycle (+/-2.3 to 3.8 ft
@@ -277,19 +295,7 @@ def test_c172x_step_after_a_slow_down_cannot_be_timed_in_the_2_percent_band():
     much as the gains."""
     from autopilot.metrics import step_metrics
 
-    def doc(kcas, **kw):
-        d = _doc(kcas, **kw)
-        d["scenario"]["aircraft"] = "c172x"
-        return d
-
-    s = scenario_from_dict(doc(100.0, schedule="fixed"), source="<t>")
-    _, t0, _, _, session = prepare(s)
-    session.close()
-    slow = (80.0 - 100.0) * t0.vt_fps / t0.airspeed_kts
-    runs = {name: run_scenario(scenario_from_dict(d, source=f"<{name}>"), log=False)
-            for name, d in (("reference", doc(80.0, schedule="fixed")),
-                            ("scheduled", doc(100.0, schedule="scheduled", slow_down_fps=slow)),
-                            ("fixed", doc(100.0, schedule="fixed", slow_down_fps=slow)))}
+    runs = _c172x_slow_down_runs(shaping="none")
     t5 = {}
     for name, r in runs.items():
         assert r.terminated is None, name
@@ -313,19 +319,7 @@ def test_c172x_step_after_a_slow_down_with_the_shaping_layer_settles_like_the_re
     timed, and the scheduled run settles within 15 % of the reference trimmed at 80 KCAS.
     Measured: reference 18.05 s, scheduled 19.11 s (+5.9 %), fixed 17.32 s; |nz - 1| at most
     0.096 g."""
-    def doc(kcas, **kw):
-        d = _doc(kcas, **kw)
-        d["scenario"].update(aircraft="c172x", shaping="autopilot")
-        return d
-
-    s = scenario_from_dict(doc(100.0, schedule="fixed"), source="<t>")
-    _, t0, _, _, session = prepare(s)
-    session.close()
-    slow = (80.0 - 100.0) * t0.vt_fps / t0.airspeed_kts
-    runs = {name: run_scenario(scenario_from_dict(d, source=f"<{name}>"), log=False)
-            for name, d in (("reference", doc(80.0, schedule="fixed")),
-                            ("scheduled", doc(100.0, schedule="scheduled", slow_down_fps=slow)),
-                            ("fixed", doc(100.0, schedule="fixed", slow_down_fps=slow)))}
+    runs = _c172x_slow_down_runs(shaping="autopilot")
     ts = {}
     for name, r in runs.items():
         d = r.data

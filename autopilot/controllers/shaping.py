@@ -160,14 +160,8 @@ def shape_step(st, pa, h_target, vs_fps, vt_target, vc_kts, h_ft):
         want = -min(down, brake, land)
     else:
         want = 0.0
-    hd = st[HD_S]
     dv = a * dt
-    if want > hd + dv:
-        hd += dv
-    elif want < hd - dv:
-        hd -= dv
-    else:
-        hd = want
+    hd = _toward(st[HD_S], want, dv)
     h = st[H_S] + hd * dt
     if abs(h_target - h) <= HOLD_FT and abs(hd) <= dv:
         # On the target: hold it (the last HOLD_FT of the exponential approach is a step of
@@ -195,6 +189,16 @@ def shape_step(st, pa, h_target, vs_fps, vt_target, vc_kts, h_ft):
 
 
 @njit(cache=True)
+def _toward(x, target, step):
+    """``x`` moved toward ``target`` by at most ``step`` (the rate limit of both profiles)."""
+    if target > x + step:
+        return x + step
+    if target < x - step:
+        return x - step
+    return target
+
+
+@njit(cache=True)
 def _speed(pa, target, v, vd, dt):
     """The airspeed demand one frame on: (v, its rate), with |rate| <= the acceleration limit
     and the rate moving at most the jerk per s (the module docstring's speed profile)."""
@@ -211,12 +215,7 @@ def _speed(pa, target, v, vd, dt):
     want = min(pa[V_STEP] / dt, brake)
     if e < 0.0:
         want = -want
-    if want > vd + dj:
-        vd += dj
-    elif want < vd - dj:
-        vd -= dj
-    else:
-        vd = want
+    vd = _toward(vd, want, dj)
     return v + vd * dt, vd
 
 
