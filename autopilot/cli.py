@@ -475,11 +475,12 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO if args.verbose else logging.ERROR + 10,
                         format="%(name)s: %(message)s", stream=sys.stderr)
     raw_stdout, sys.stdout = sys.stdout, _Stdout(sys.stdout)
-    stops = signals_interrupt()     # SIGTERM and SIGHUP unwind like a Ctrl-C: the run logs
-    stops.__enter__()               # how it ended and its temporary JSBSim folder goes
     try:
-        rc = args.func(args)
-        sys.stdout.flush()      # a stdout that cannot take the results fails here, not at exit
+        # SIGTERM and SIGHUP unwind like a Ctrl-C: the run logs how it ended and its
+        # temporary JSBSim folder goes (main() called in-process gets its handlers back).
+        with signals_interrupt():
+            rc = args.func(args)
+            sys.stdout.flush()  # a stdout that cannot take the results fails here, not at exit
         return rc
     except AutopilotError as exc:
         print(f"autopilot: error: {one_line(str(exc))}", file=sys.stderr)
@@ -494,4 +495,3 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     finally:
         sys.stdout = raw_stdout
-        stops.__exit__(None, None, None)   # main() called in-process leaves the handlers it found

@@ -155,16 +155,14 @@ class JSBSimSession:
         if seed is not None:
             fdm[jp.SIMULATION_RANDOMSEED] = int(seed) & 0x7FFFFFFF
         self.fdm = fdm
-        self.check_commands({"commands.elevator": profile.elevator_cmd,
-                             "commands.throttle": profile.throttle_cmd,
-                             "commands.pitch_trim": profile.pitch_trim_cmd,
-                             "commands.aileron": profile.aileron_cmd,
-                             "commands.rudder": profile.rudder_cmd},
-                            source=str(profile.path))
+        commands = {"commands.elevator": profile.elevator_cmd,
+                    "commands.throttle": profile.throttle_cmd,
+                    "commands.pitch_trim": profile.pitch_trim_cmd,
+                    "commands.aileron": profile.aileron_cmd,
+                    "commands.rudder": profile.rudder_cmd}
+        self.check_commands(commands, source=str(profile.path))
         if profile.mixture is not None:
-            named = {profile.elevator_cmd: "commands.elevator", profile.throttle_cmd:
-                     "commands.throttle", profile.pitch_trim_cmd: "commands.pitch_trim",
-                     profile.aileron_cmd: "commands.aileron", profile.rudder_cmd: "commands.rudder"}
+            named = {name: key for key, name in commands.items()}
             if profile.mixture.command in named:
                 raise ConfigError(f"{profile.path}: mixture.command = {profile.mixture.command!r}: "
                                   f"is also {named[profile.mixture.command]}; expected a property "
