@@ -49,7 +49,8 @@ comparison stays fair:
               surface is. Crossing all of the play (1.0) makes every reversal 0.25 s of servo
               travel without surface motion, and the pitch loops hunt across the play at about
               1.5 Hz (cascade-pid and tecs the worst, at 0.3-0.6 g); the part left to the law
-              (1 - compensation) is the dead band that keeps them still (README, issue 10).
+              (1 - compensation) is the dead band that keeps them off the slew limit (in a
+              steady hold the servo still crosses the play a few times a minute; README).
     commands  the elevator and throttle commands of the controller are rate limited
               (elevator_rate_max_per_s, throttle_rate_max_per_s) before they reach JSBSim.
 
