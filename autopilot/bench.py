@@ -20,11 +20,15 @@ from dataclasses import dataclass
 from types import MappingProxyType
 
 import numpy as np
+from numba import njit
 
 from mcap.well_known import MessageEncoding, SchemaEncoding
 
 from autopilot.log.writer import (_CDR_LE, DEFAULT_CHUNK_SIZE_BYTES, Compression, RunLogWriter,
                                   _check_topics, ros2msg_schema, schema_name)
+from autopilot import frame
+from autopilot.kernel_cache import cache_on_sources
+from autopilot.plant import native
 from autopilot.plant.linearise import linearise
 from autopilot.plant.session import JSBSimSession
 from autopilot.plant.trim import trim
@@ -95,19 +99,24 @@ def closed_loop_steps_per_s(seconds: float, *, controller: str = "fpid-lqr", est
     return r.frames / (r.frame_loop_s if frames_only else elapsed)
 
 
-def frame_profile_us(frames: int = 20000, repeats: int = 5) -> dict[str, float]:
+def frame_profile_us(frames: int = 20000, repeats: int = 5) -> dict[str, dict[str, float]]:
     """Where a frame's microseconds go (fpid-lqr on the true state, a trimmed c172p): each part
-    of the loop timed alone, best of ``repeats`` means over ``frames`` calls."""
-    from autopilot import frame, loop
+    of the loop timed alone, best of ``repeats`` means over ``frames`` calls, both ways the
+    loop can call JSBSim: ``"compiled"`` (`autopilot.frame.fly_truth`: JSBSim's C++ entry
+    points from numba, what a run flies where `autopilot.plant.native.bind` finds them) and
+    ``"python"`` (JSBSim's Python API, one numba call a frame)."""
+    from autopilot import loop
     from autopilot.controllers.autopilots import build_autopilot
 
     s = _bench_scenario(frames / 120.0)
     profile, t0, model, lateral, session = loop.prepare(s)
     try:
-        gets = [session.node(p).get_double_value for p in loop._READ]
+        nodes = [session.node(p) for p in loop._READ]
+        gets = [nd.get_double_value for nd in nodes]
         g = tuple(gets)
-        sets = [session.node(p).set_double_value for p in (profile.elevator_cmd, profile.throttle_cmd,
-                                                          profile.aileron_cmd, profile.rudder_cmd)]
+        wnodes = [session.node(p) for p in (profile.elevator_cmd, profile.throttle_cmd,
+                                            profile.aileron_cmd, profile.rudder_cmd)]
+        sets = [nd.set_double_value for nd in wnodes]
         ap = build_autopilot("fpid-lqr", profile, model, dt=session.dt_s)
         h_ref, v_ref = loop.reference_schedule(s, t0, frames, session.dt_s)
         plan = frame.FramePlan(s, profile, t0, t0, session.dt_s, frames, ap=ap, hold=None,
@@ -117,6 +126,7 @@ def frame_profile_us(frames: int = 20000, repeats: int = 5) -> dict[str, float]:
         x = [f() for f in gets]
         kern = frame.frame_truth
         run = session.fdm.run
+        nat = native.bind(session.fdm, nodes, wnodes)
 
         def reads():
             for _ in range(frames):
@@ -137,20 +147,67 @@ def frame_profile_us(frames: int = 20000, repeats: int = 5) -> dict[str, float]:
             for _ in range(frames):
                 run()
 
-        import time as _t
-
+        parts = {"python": (("17 property reads", reads), ("the compiled frame call", call),
+                            ("4 command writes", writes), (RUN, step))}
+        if nat is not None:
+            jsb = nat.jsb
+            # The same trimmed commands written back: the flight is not disturbed.
+            cmd = np.array([nd.get_double_value() for nd in wnodes])
+            parts["compiled"] = (
+                ("17 property reads", lambda: _native_reads(jsb, frames)),
+                ("the frame (no dispatch)", lambda: _native_frames(st, pa, tab, aux, stab, table,
+                                                                   frames, np.array(x))),
+                ("4 command writes", lambda: _native_writes(jsb, cmd, frames)),
+                (RUN, lambda: _native_runs(jsb, frames)))
         out = {}
-        for name, fn in (("17 property reads", reads), ("the compiled frame call", call),
-                         ("4 command writes", writes), (RUN, step)):
-            best = math.inf
-            for _ in range(repeats):
-                t = _t.perf_counter()
-                fn()
-                best = min(best, (_t.perf_counter() - t) / frames)
-            out[name] = best * 1e6
+        for way, fns in parts.items():
+            out[way] = {}
+            for name, fn in fns:
+                fn()        # compiled helpers: loaded before they are timed
+                best = math.inf
+                for _ in range(repeats):
+                    t = time.perf_counter()
+                    fn()
+                    best = min(best, (time.perf_counter() - t) / frames)
+                out[way][name] = best * 1e6
         return out
     finally:
         session.close()
+
+
+# The compiled loop's parts, each alone (frame_profile_us): probes of the bench, not laws.
+# Keyed on the sources they reach (autopilot.kernel_cache), as the frame kernels are.
+
+@cache_on_sources
+@njit(cache=True)
+def _native_reads(jsb, n):
+    acc = 0.0
+    for _ in range(n):
+        acc += frame._state(jsb)[0]
+    return acc
+
+
+@cache_on_sources
+@njit(cache=True)
+def _native_writes(jsb, cmd, n):
+    for _ in range(n):
+        for i in range(4):
+            native.set_double(jsb[native.SET], jsb[native.WRITES + i], cmd[i])
+
+
+@cache_on_sources
+@njit(cache=True)
+def _native_runs(jsb, n):
+    for _ in range(n):
+        native.run(jsb[native.RUN], jsb[native.FDM])
+
+
+@cache_on_sources
+@njit(cache=True)
+def _native_frames(st, pa, tab, aux, stab, cols, n, x):
+    for k in range(n):
+        frame.frame_truth(st, pa, tab, aux, stab, cols, k, x[0], x[1], x[2], x[3], x[4], x[5],
+                          x[6], x[7], x[8], x[9], x[10], x[11], x[12], x[13], x[14], x[15], x[16])
 
 
 def _paper_noise() -> dict:
@@ -311,14 +368,20 @@ def run_bench(*, seconds: float = 30.0, repeats: int = 3, rss: bool = True) -> i
               f"{m['flight']:.0f} MB; a 1 s flight {m['baseline_1s']:.0f} MB; so "
               f"{(m['flight'] - m['baseline_1s']) / (m['duration_s'] / 60):.1f} MB per simulated minute "
               f"(children's ru_maxrss {m['children_ru_maxrss_mb']:.0f} MB)")
-    prof = frame_profile_us()
+    profiles = frame_profile_us()
     print("one frame, part by part (fpid-lqr on the true state, each part timed alone):")
-    for name, us in prof.items():
-        print(f"  {name + ':':28s} {us:6.2f} us")
-    over = sum(prof.values()) - prof[RUN]
-    print(f"  on top of JSBSim's step:     {over:6.2f} us, a ceiling of "
-          f"{prof[RUN] / sum(prof.values()):.3f} for the ratio "
-          f"before the loop's own bookkeeping")
+    for way, title in (("compiled", "the compiled loop, JSBSim's C++ entry points (what runs fly)"),
+                       ("python", "through JSBSim's Python API, one numba call a frame")):
+        prof = profiles.get(way)
+        if prof is None:
+            print(f"  {title}: not available here (autopilot.plant.native.bind)")
+            continue
+        print(f"  {title}:")
+        for name, us in prof.items():
+            print(f"    {name + ':':28s} {us:6.2f} us")
+        over = sum(prof.values()) - prof[RUN]
+        print(f"    on top of JSBSim's step:     {over:6.2f} us, a ceiling of "
+              f"{prof[RUN] / sum(prof.values()):.3f} for the ratio before the log")
     print(f"closed/raw ratio (fpid-lqr, logging on): {med[configs[1][0]]:.3f}")
     return 0
 

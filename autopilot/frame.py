@@ -33,8 +33,9 @@ from autopilot.controllers.cascade import cascade_step
 from autopilot.controllers.tecs import tecs_step
 from autopilot.estimation import kernels
 from autopilot.kernel_cache import cache_on_sources
+from autopilot.plant import native
 
-__all__ = ["frame_truth", "frame_sensed", "Kind", "Code", "AUX_SLOTS", "COLUMNS", "SCHEDULE",
+__all__ = ["frame_truth", "frame_sensed", "fly_truth", "fly_sensed", "NO_WIND", "FLOWN", "Kind", "Code", "AUX_SLOTS", "COLUMNS", "SCHEDULE",
            "LAT_P", "LAT_S", "SH_P", "SH_S", "NO_TABLE"]
 
 
@@ -75,7 +76,8 @@ SH_S = SH_P + shaping.P_SLOTS
 TRUTH = SH_S + shaping.S_SLOTS          # the sensed frame's true [u w q theta h], scratch
 X_EST = TRUTH + 5                       # the filter's estimate x (`FramePlan.sensed` binds it)
 X_NEW = X_EST + 5                       # and the frame's new one, scratch
-AUX_SLOTS = X_NEW + 5
+FLOWN = X_NEW + 5                       # frames flown by `fly_truth` / `fly_sensed` so far
+AUX_SLOTS = FLOWN + 1
 
 #: The columns of a frame row: FRAME_FIELDS of autopilot.loop, in order (checked there).
 COLUMNS = ("u_fps", "w_fps", "q_rad_s", "theta_rad", "h_ft", "vt_fps", "alpha_rad", "elevator",
@@ -300,6 +302,95 @@ def frame_sensed(st, pa, tab, aux, stab, cols, k, u, w, q, th, h, vt, al, agl, v
             e[8 + i] = v_inn[i]
     return _actuate(aux, cols, k, out, hr, hds, vr, u, w, q, th, h, vt, al, v, p, r, phi, psi,
                     beta, nz, hdot, vc)
+
+
+# -- the frame loop itself, through JSBSim's C++ entry points (autopilot.plant.native) ------
+
+#: The ``wind`` argument of a run without a vertical gust (never read).
+NO_WIND = np.zeros(1)
+_COL_ELEVATOR = COLUMNS.index("elevator")
+_COL_H_SHAPED = COLUMNS.index("h_shaped_ft")
+
+
+@njit(cache=True)
+def _state(jsb):
+    """JSBSim's values the frame reads (`autopilot.loop._READ`, in its order)."""
+    g = jsb[native.GET]
+    n = native.READS
+    return (native.get_double(g, jsb[n]), native.get_double(g, jsb[n + 1]),
+            native.get_double(g, jsb[n + 2]), native.get_double(g, jsb[n + 3]),
+            native.get_double(g, jsb[n + 4]), native.get_double(g, jsb[n + 5]),
+            native.get_double(g, jsb[n + 6]), native.get_double(g, jsb[n + 7]),
+            native.get_double(g, jsb[n + 8]), native.get_double(g, jsb[n + 9]),
+            native.get_double(g, jsb[n + 10]), native.get_double(g, jsb[n + 11]),
+            native.get_double(g, jsb[n + 12]), native.get_double(g, jsb[n + 13]),
+            native.get_double(g, jsb[n + 14]), native.get_double(g, jsb[n + 15]),
+            native.get_double(g, jsb[n + 16]))
+
+
+@njit(cache=True)
+def _command(jsb, aux, cols, k, el, thr, ail, rud, wind, terrain):
+    """Frame k's commands to JSBSim, in the Python loop's order: elevator, throttle, the
+    lateral hold's aileron and rudder, the gust's vertical wind, jsbsim-ap's setpoint (and
+    its elevator into the row, as the loop logs it)."""
+    s = jsb[native.SET]
+    w = native.WRITES
+    native.set_double(s, jsb[w], el)
+    native.set_double(s, jsb[w + 1], thr)
+    if aux[HAS_LAT] != 0.0:
+        native.set_double(s, jsb[w + 2], ail)
+        native.set_double(s, jsb[w + 3], rud)
+    if jsb[native.WIND] != 0:
+        native.set_double(s, jsb[native.WIND], wind[k])
+    if jsb[native.AP_SETPOINT] != 0:
+        native.set_double(s, jsb[native.AP_SETPOINT], cols[k, _COL_H_SHAPED] - terrain)
+        cols[k, _COL_ELEVATOR] = native.get_double(jsb[native.GET], jsb[native.AP_ELEVATOR])
+
+
+@cache_on_sources
+@njit(cache=True)
+def fly_truth(st, pa, tab, aux, stab, cols, a, b, jsb, wind, terrain):
+    """Frames a .. b - 1 of `frame_truth`, JSBSim called directly: returns (the frame
+    reached, its code, the frame's elevator or the filter's status).
+
+    A frame is: JSBSim's step of the frame before (``Run()``), the reads, the frame, the
+    commands. So a call starts with the step frame a - 1 left (none before frame 0) and
+    leaves frame b - 1's step to the next call, or to the loop after the last frame: the
+    loop packs a full chunk once the next frame exists, before that frame's step, as the
+    Python loop does. ``jsb``: `autopilot.plant.native`'s layout; ``wind``: the vertical
+    wind each frame (`NO_WIND` without a gust); ``terrain``: jsbsim-ap's terrain height.
+    """
+    for k in range(a, b):
+        if k > 0:
+            native.run(jsb[native.RUN], jsb[native.FDM])
+        u, w, q, th, h, vt, al, agl, v, p, r, phi, psi, beta, nz, hdot, vc = _state(jsb)
+        code, el, thr, ail, rud = frame_truth(st, pa, tab, aux, stab, cols, k, u, w, q, th, h,
+                                              vt, al, agl, v, p, r, phi, psi, beta, nz, hdot, vc)
+        if code != 0:
+            return k, code, el
+        aux[FLOWN] = k + 1
+        _command(jsb, aux, cols, k, el, thr, ail, rud, wind, terrain)
+    return b, 0, 0.0
+
+
+@cache_on_sources
+@njit(cache=True)
+def fly_sensed(st, pa, tab, aux, stab, cols, a, b, jsb, wind, terrain, codes, est_state,
+               est_model, est_ints, estimator):
+    """`fly_truth` of `frame_sensed` (its trailing arguments as there)."""
+    for k in range(a, b):
+        if k > 0:
+            native.run(jsb[native.RUN], jsb[native.FDM])
+        u, w, q, th, h, vt, al, agl, v, p, r, phi, psi, beta, nz, hdot, vc = _state(jsb)
+        code, el, thr, ail, rud = frame_sensed(st, pa, tab, aux, stab, cols, k, u, w, q, th, h,
+                                               vt, al, agl, v, p, r, phi, psi, beta, nz, hdot,
+                                               vc, codes, est_state, est_model, est_ints,
+                                               estimator)
+        if code != 0:
+            return k, code, el
+        aux[FLOWN] = k + 1
+        _command(jsb, aux, cols, k, el, thr, ail, rud, wind, terrain)
+    return b, 0, 0.0
 
 
 # -- the Python side: a run's arrays, laid out for the kernels ---------------------------------

@@ -28,6 +28,7 @@ from autopilot.plant.trim import TrimPoint, set_state, trim
 from autopilot.profile import AircraftProfile, load_profile
 from autopilot.run_metrics import command_limits, frame_envelope, frame_metrics, frame_warnings
 from autopilot.scenario import Scenario, check_references_in_envelope, default_log_path
+from autopilot.plant import native
 from autopilot.plant import properties as jp
 
 __all__ = ["RunResult", "run_scenario", "FRAME_FIELDS", "FRAME_TOPIC", "reference_schedule",
@@ -64,6 +65,8 @@ _TERMINATION = {frame.Code.NAN: Termination.NAN, frame.Code.GROUND: Termination.
                 frame.Code.STALL: Termination.STALL, frame.Code.OVERSPEED: Termination.OVERSPEED,
                 frame.Code.BANK: Termination.BANK, frame.Code.LOAD: Termination.LOAD,
                 frame.Code.NAN_COMMAND: Termination.NAN_COMMAND}
+#: Frames a compiled call flies at most without logging (with it: a chunk's).
+NATIVE_SPAN = 4096
 _ELEVATOR = FRAME_FIELDS.index("elevator")
 _H_SHAPED = FRAME_FIELDS.index("h_shaped_ft")
 _READ = (jp.VELOCITIES_U_FPS, jp.VELOCITIES_W_FPS, jp.VELOCITIES_Q_RAD_SEC, jp.ATTITUDE_THETA_RAD,
@@ -316,7 +319,7 @@ def _engage_trim(session: JSBSimSession, s: Scenario, profile: AircraftProfile,
 
 def run_scenario(s: Scenario, *, controller: str | None = None, estimator: str | None = None,
                  log_path: str | Path | None = None, log: bool = True,
-                 fuzzy_rules_text: str | None = None) -> RunResult:
+                 fuzzy_rules_text: str | None = None, native_loop: bool = True) -> RunResult:
     """Fly scenario s on JSBSim and return what happened (metrics from the flown frames).
 
     Parameters
@@ -329,6 +332,10 @@ def run_scenario(s: Scenario, *, controller: str | None = None, estimator: str |
         False skips the MCAP (benchmarks of the loop without logging).
     fuzzy_rules_text : str, optional
         The profile's fuzzy.rules file's contents, instead of the file (`prepare`).
+    native_loop : bool
+        True (the default) flies the frames in compiled calls that call JSBSim's C++ entry
+        points directly, where `autopilot.plant.native.bind` finds them; False, or where it
+        does not, through JSBSim's Python API frame by frame (the same bits).
     """
     wall0 = time.perf_counter()
     if controller is not None or estimator is not None:
@@ -341,12 +348,13 @@ def run_scenario(s: Scenario, *, controller: str | None = None, estimator: str |
     profile, t0, model, lateral, session = prepare(s, fuzzy_rules_text=fuzzy_rules_text)
     try:
         return _fly(s, profile, t0, model, session, log_path=log_path, log=log, wall0=wall0,
-                    lateral=lateral)
+                    lateral=lateral, native_loop=native_loop)
     finally:
         session.close()
 
 
-def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None) -> RunResult:
+def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None,
+         native_loop=True) -> RunResult:
     fdm = session.fdm
     dt = session.dt_s
     n = s.frames
@@ -420,6 +428,12 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None) 
     set_wind = (session.node(jp.ATMOSPHERE_WIND_DOWN_FPS).set_double_value if gust is not None
                 else None)
     run = fdm.run
+    nat = None if not native_loop else native.bind(
+        fdm, nodes, [session.node(p) for p in (profile.elevator_cmd, profile.throttle_cmd,
+                                               profile.aileron_cmd, profile.rudder_cmd)],
+        wind=session.node(jp.ATMOSPHERE_WIND_DOWN_FPS) if gust is not None else None,
+        ap_setpoint=session.node(jp.AP_ALTITUDE_SETPOINT) if jsbsim_ap else None,
+        ap_elevator=session.node(jp.AP_ELEVATOR_CMD) if jsbsim_ap else None)
     t_ns = np.rint(np.arange(n) * 1e9 / s.rate_hz).astype(np.int64)   # as round(k * 1e9 / rate)
     cols = plan.cols
     st, pa, tab, aux, stab, table = plan.args
@@ -460,33 +474,59 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None) 
     k = 0
     loop0 = time.perf_counter()
     try:
-        for k in range(n):
-            code, el, thr, ail, rud = kernel(
-                st, pa, tab, aux, stab, table, k, g_u(), g_w(), g_q(), g_th(), g_h(),
-                g_vt(), g_al(), g_agl(), g_v(), g_p(), g_r(), g_phi(), g_psi(), g_beta(), g_nz(),
-                g_hdot(), g_vc(), *extra)
-            if code:
-                terminated = (plan.estimator_failure(int(el), k, est) if code == frame.Code.ESTIMATOR
-                              else _TERMINATION[code])
-                break
-            frames = k + 1
-            set_el(el)
-            set_thr(thr)
-            if lat:
-                set_ail(ail)
-                set_rud(rud)
-            if set_wind is not None:
-                set_wind(base_wind + gust[k])
-            if jsbsim_ap:
-                ap.fdm[jp.AP_ALTITUDE_SETPOINT] = cols[k, _H_SHAPED] - ap.terrain_ft
-                cols[k, _ELEVATOR] = ap_el()
-            if k - logged == per_chunk:
-                # Row k opens the next chunk: the full one goes to disk now, packed at once.
-                writer.write_rows(t_ns[logged:k], plan.rows(logged, k), more=True)
-                logged = k
-            run()
+        if nat is not None:
+            # The frames in compiled calls, JSBSim called directly (autopilot.plant.native):
+            # a call a chunk with logging, so the chunk is packed as the Python loop packs
+            # it, and at most NATIVE_SPAN frames a call without, so a Ctrl-C is taken
+            # promptly. A call leaves its last frame's step to the next (frame.fly_truth).
+            fly = frame.fly_truth if sensors is None else frame.fly_sensed
+            wind = frame.NO_WIND if gust is None else base_wind + gust
+            terrain = ap.terrain_ft if jsbsim_ap else 0.0
+            jsb = nat.jsb
+            while k < n:
+                b = min(n, logged + per_chunk + 1 if writer is not None else k + NATIVE_SPAN)
+                k, code, value = fly(st, pa, tab, aux, stab, table, k, b, jsb, wind, terrain,
+                                     *extra)
+                frames = k
+                if code:
+                    terminated = (plan.estimator_failure(int(value), k, est)
+                                  if code == frame.Code.ESTIMATOR else _TERMINATION[code])
+                    break
+                if k - 1 - logged == per_chunk:
+                    # Frame k - 1 opens the next chunk: the full one goes to disk now.
+                    writer.write_rows(t_ns[logged:k - 1], plan.rows(logged, k - 1), more=True)
+                    logged = k - 1
+            else:
+                if n:
+                    run()       # the last frame's step, as the Python loop takes it
         else:
-            k = n
+            for k in range(n):
+                code, el, thr, ail, rud = kernel(
+                    st, pa, tab, aux, stab, table, k, g_u(), g_w(), g_q(), g_th(), g_h(),
+                    g_vt(), g_al(), g_agl(), g_v(), g_p(), g_r(), g_phi(), g_psi(), g_beta(),
+                    g_nz(), g_hdot(), g_vc(), *extra)
+                if code:
+                    terminated = (plan.estimator_failure(int(el), k, est)
+                                  if code == frame.Code.ESTIMATOR else _TERMINATION[code])
+                    break
+                frames = k + 1
+                set_el(el)
+                set_thr(thr)
+                if lat:
+                    set_ail(ail)
+                    set_rud(rud)
+                if set_wind is not None:
+                    set_wind(base_wind + gust[k])
+                if jsbsim_ap:
+                    ap.fdm[jp.AP_ALTITUDE_SETPOINT] = cols[k, _H_SHAPED] - ap.terrain_ft
+                    cols[k, _ELEVATOR] = ap_el()
+                if k - logged == per_chunk:
+                    # Row k opens the next chunk: the full one goes to disk now, packed at once.
+                    writer.write_rows(t_ns[logged:k], plan.rows(logged, k), more=True)
+                    logged = k
+                run()
+            else:
+                k = n
         if writer is not None and frames > logged:
             writer.write_rows(t_ns[logged:frames], plan.rows(logged, frames))
             logged = frames
@@ -511,6 +551,8 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None) 
             if terminated is not None:
                 writer.event(int(t_ns[min(k, n - 1)]), "terminated", terminated)
     except KeyboardInterrupt as exc:   # Ctrl-C, or SIGTERM through the CLI's handler
+        if nat is not None:
+            frames = max(frames, int(aux[frame.FLOWN]))   # as far as the last call flew
         if writer is not None:
             logged = writer.frames
             if frames > logged:   # every frame flown so far goes into the log

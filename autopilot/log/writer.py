@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import array
 import enum
 import functools
 import errno
@@ -12,6 +13,7 @@ import re
 import signal
 import stat
 import struct
+import sys
 import zlib
 from collections.abc import Mapping, Sequence
 from importlib import metadata as _dist
@@ -438,7 +440,11 @@ class RunLogWriter:
         self._msg_length, self._frame_dtype, self._frame_layout = _frame_layout(checked, self._ids)
         self._frame_bytes = self._frame_dtype.itemsize
         n_channels = self._events_id
-        self._index: dict[int, list[int]] = {cid: [] for cid in range(1, n_channels + 1)}
+        # The chunk in progress's message index, (log time, offset) pairs a channel, as
+        # machine int64 (every value is >= 0, so its bytes are those of MCAP's uint64).
+        self._index: dict[int, array.array] = {cid: array.array("q")
+                                               for cid in range(1, n_channels + 1)}
+        self._template: np.ndarray | None = None   # `_pack_rows`' constant fields
         self._counts = {cid: 0 for cid in range(1, n_channels + 1)}
         self._buf = bytearray()
         self._frame = 0
@@ -567,24 +573,31 @@ class RunLogWriter:
     def _pack_rows(self, t_ns: np.ndarray, rows: Sequence[np.ndarray]) -> None:
         """Pack whole frames into the chunk in progress (one structured array)."""
         m = t_ns.shape[0]
-        block = np.zeros(m, dtype=self._frame_dtype)
+        if self._template is None or self._template.shape[0] < m:
+            # The fields every frame has the same: made once, copied a chunk.
+            template = np.zeros(max(m, self.frames_per_chunk()), dtype=self._frame_dtype)
+            for cid, _ in self._frame_layout:
+                msg = template[f"m{cid}"]
+                msg["op"] = Opcode.MESSAGE
+                msg["length"] = self._msg_length[cid]
+                msg["channel"] = cid
+                msg["cdr"] = np.frombuffer(_CDR_LE, dtype=np.uint8)
+            self._template = template
+        block = self._template[:m].copy()
         seq = np.arange(self._frame + 1, self._frame + 1 + m, dtype=np.uint32)
         base = len(self._buf)
+        pairs = np.empty((m, 2), dtype=np.int64)
+        pairs[:, 0] = t_ns
+        step = self._frame_bytes * np.arange(m)
         for (cid, off), r in zip(self._frame_layout, rows):
             msg = block[f"m{cid}"]
-            msg["op"] = Opcode.MESSAGE
-            msg["length"] = self._msg_length[cid]
-            msg["channel"] = cid
             msg["sequence"] = seq
             msg["log_time"] = t_ns
             msg["publish_time"] = t_ns
-            msg["cdr"] = np.frombuffer(_CDR_LE, dtype=np.uint8)
             msg["values"] = r
-            index = self._index[cid]
-            pairs = np.empty((m, 2), dtype=np.int64)
-            pairs[:, 0] = t_ns
-            pairs[:, 1] = base + off + self._frame_bytes * np.arange(m)
-            index.extend(pairs.ravel().tolist())
+            pairs[:, 1] = step
+            pairs[:, 1] += base + off
+            self._index[cid].frombytes(memoryview(pairs).cast("B"))
         self._buf += block.tobytes()
         self._frame += m
 
@@ -812,12 +825,14 @@ class RunLogWriter:
         for cid in used:
             index = self._index[cid]
             n = len(index)
-            piece = struct.pack(f"<BQHI{n}Q", Opcode.MESSAGE_INDEX, 6 + 8 * n, cid, 8 * n, *index)
+            if sys.byteorder != "little":
+                index.byteswap()
+            piece = struct.pack("<BQHI", Opcode.MESSAGE_INDEX, 6 + 8 * n, cid, 8 * n) + index.tobytes()
             offsets[cid] = position
             position += len(piece)
             pieces.append(piece)
             self._counts[cid] += n // 2
-            index.clear()
+            del index[:]
         self._emit(b"".join(pieces))
         try:
             self._file.flush()

@@ -1,0 +1,179 @@
+"""JSBSim's own C++ entry points, called from the compiled frame loop (issue 14).
+
+A frame through JSBSim's Python API crosses from Python into C++ 22 times (17 property
+reads, 4 command writes, ``run()``) and into numba once; those crossings, not the frame's
+arithmetic, were the loop's cost. The jsbsim wheel exports the three C++ functions those
+calls end in, ``SGPropertyNode::getDoubleValue() const``, ``SGPropertyNode::setDoubleValue
+(double)`` and ``JSBSim::FGFDMExec::Run()``, and its Python objects hold the C++ pointers
+they are called on. With their addresses, `autopilot.frame.fly_truth` and
+`autopilot.frame.fly_sensed` fly whole chunks of frames in one call: the same C++
+functions called in the same order with the same values as the Python loop
+(`autopilot.loop`), so the same bits (tested on every shipped kind of run).
+
+The pointers are read from the objects' memory, at the offsets of the jsbsim wheel this
+project pins (1.3.3's ``python/jsbsim.pyx.in``: ``FGFDMExec`` holds ``baseptr`` and
+``thisptr``, the same pointer, after the object header; ``FGPropertyNode`` its
+``SGSharedPtr`` after the header and the Cython vtable). Before they are used, `bind`
+checks what can be checked without calling through them: the jsbsim version, the object
+sizes, the two FGFDMExec words equal, every node a different pointer; then each node's
+value read through the pointer must equal its Python read, bit for bit. Anything else
+(another jsbsim, a platform whose library does not export the symbols, ``NUMBA_DISABLE_JIT``)
+gives None, and the loop flies through the Python API as before.
+
+One difference remains: the Python wrapper turns a C++ exception thrown by ``Run()`` into a
+Python one, and a compiled caller cannot. JSBSim throws there only for configuration errors
+met while a model loads (`autopilot.plant.session` loads and checks the model before any of
+this), so a flight does not meet it; if one did, the process would abort.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import sys
+
+import numpy as np
+from llvmlite import ir
+from numba import types
+from numba.extending import intrinsic
+
+__all__ = ["bind", "NativeJSBSim", "get_double", "set_double", "run", "RUN", "GET", "SET",
+           "FDM", "WIND", "AP_SETPOINT", "AP_ELEVATOR", "READS", "WRITES", "SLOTS",
+           "CHECKED_VERSIONS"]
+
+#: The jsbsim wheels whose object layout below was read from their source and checked.
+CHECKED_VERSIONS = ("1.3.3",)
+_HEAD = object.__basicsize__                     # the PyObject header: 16 bytes on 64-bit
+_FDM_SIZE = _HEAD + 3 * 8                        # baseptr, thisptr, properties_cache
+_FDM_WORDS = (_HEAD, _HEAD + 8)                  # baseptr and thisptr: the same FGFDMExec*
+_NODE_SIZE = _HEAD + 2 * 8                       # the vtable, the SGSharedPtr
+_NODE_WORD = _HEAD + 8
+_SYMBOLS = {"get": "_ZNK14SGPropertyNode14getDoubleValueEv",
+            "set": "_ZN14SGPropertyNode14setDoubleValueEd",
+            "run": "_ZN6JSBSim9FGFDMExec3RunEv"}
+
+#: The layout of a run's ``jsb`` array (int64): the three functions' addresses, the
+#: FGFDMExec, the nodes the loop reads (`autopilot.loop._READ`, in order) and writes
+#: (elevator, throttle, aileron, rudder commands), then the nodes of the optional parts
+#: (0: not flown): the vertical wind of a gust, and jsbsim-ap's altitude setpoint and
+#: elevator command.
+RUN, GET, SET, FDM = range(4)
+READS = 4
+N_READS = 17
+WRITES = READS + N_READS
+WIND = WRITES + 4
+AP_SETPOINT = WIND + 1
+AP_ELEVATOR = WIND + 2
+SLOTS = WIND + 3
+
+
+def _word(obj, offset: int) -> int:
+    return ctypes.c_void_p.from_address(id(obj) + offset).value or 0
+
+
+def _functions() -> dict[str, int] | None:
+    """The three functions' addresses in the loaded jsbsim library, or None."""
+    import jsbsim
+
+    if jsbsim.__version__ not in CHECKED_VERSIONS or sys.maxsize <= 2 ** 32 or _HEAD != 16:
+        return None
+    try:
+        lib = ctypes.CDLL(jsbsim._jsbsim.__file__)
+        return {k: ctypes.cast(lib[name], ctypes.c_void_p).value for k, name in _SYMBOLS.items()}
+    except (OSError, AttributeError, KeyError):
+        return None
+
+
+_FUNCTIONS: dict[str, int] | None | bool = False   # not looked up yet
+
+
+class NativeJSBSim:
+    """One run's ``jsb`` array and the Python objects whose pointers it holds (kept alive:
+    a node's C++ object lives as long as its wrapper)."""
+
+    def __init__(self, jsb: np.ndarray, keep: list) -> None:
+        self.jsb = jsb
+        self._keep = keep
+
+
+def bind(fdm, reads, writes, *, wind=None, ap_setpoint=None, ap_elevator=None) -> NativeJSBSim | None:
+    """The run's ``jsb`` array for these FGPropertyNode objects, or None when the native
+    loop is not available here or a check fails (the loop then uses the Python API).
+
+    ``AUTOPILOT_NATIVE=0`` in the environment turns it off (for comparisons).
+    """
+    global _FUNCTIONS
+    import jsbsim
+    from numba.core.config import DISABLE_JIT
+
+    if DISABLE_JIT or os.environ.get("AUTOPILOT_NATIVE", "1") == "0":
+        return None
+    if _FUNCTIONS is False:
+        _FUNCTIONS = _functions()
+    fn = _FUNCTIONS
+    if not fn or len(reads) != N_READS or len(writes) != 4:
+        return None
+    if not isinstance(fdm, jsbsim.FGFDMExec) or jsbsim.FGFDMExec.__basicsize__ != _FDM_SIZE \
+            or jsbsim.FGPropertyNode.__basicsize__ != _NODE_SIZE:
+        return None
+    this = [_word(fdm, off) for off in _FDM_WORDS]
+    if not this[0] or this[0] != this[1] or this[0] % 8:
+        return None
+    nodes = list(reads) + list(writes) + [wind, ap_setpoint, ap_elevator]
+    ptrs = []
+    for nd in nodes:
+        if nd is None:
+            ptrs.append(0)
+            continue
+        if type(nd) is not jsbsim.FGPropertyNode:
+            return None
+        p = _word(nd, _NODE_WORD)
+        if not p or p % 8:
+            return None
+        ptrs.append(p)
+    named = [p for p in ptrs if p]
+    if len(set(named)) != len(named):
+        return None
+    get = ctypes.CFUNCTYPE(ctypes.c_double, ctypes.c_void_p)(fn["get"])
+    for nd, p in zip(nodes, ptrs):
+        if nd is not None:
+            a, b = np.float64(get(p)), np.float64(nd.get_double_value())
+            if a.tobytes() != b.tobytes():
+                return None
+    jsb = np.zeros(SLOTS, dtype=np.int64)
+    jsb[RUN], jsb[GET], jsb[SET], jsb[FDM] = fn["run"], fn["get"], fn["set"], this[0]
+    jsb[READS:] = ptrs
+    return NativeJSBSim(jsb, [fdm, *nodes])
+
+
+# -- the calls, for numba: the addresses are arguments, so the machine code caches ----------
+
+_PTR = ir.IntType(8).as_pointer()
+
+
+@intrinsic
+def get_double(typingctx, fn, node):
+    """``SGPropertyNode::getDoubleValue() const`` at address fn, on the node at address node."""
+    def codegen(context, builder, signature, args):
+        f = builder.inttoptr(args[0], ir.FunctionType(ir.DoubleType(), [_PTR]).as_pointer())
+        return builder.call(f, [builder.inttoptr(args[1], _PTR)])
+    return types.float64(types.int64, types.int64), codegen
+
+
+@intrinsic
+def set_double(typingctx, fn, node, value):
+    """``SGPropertyNode::setDoubleValue(double)``: its bool, as 0 or 1."""
+    def codegen(context, builder, signature, args):
+        f = builder.inttoptr(args[0], ir.FunctionType(ir.IntType(8), [_PTR, ir.DoubleType()]).as_pointer())
+        ok = builder.call(f, [builder.inttoptr(args[1], _PTR), args[2]])
+        return builder.zext(ok, ir.IntType(64))
+    return types.int64(types.int64, types.int64, types.float64), codegen
+
+
+@intrinsic
+def run(typingctx, fn, fdm):
+    """``JSBSim::FGFDMExec::Run()``: its bool, as 0 or 1."""
+    def codegen(context, builder, signature, args):
+        f = builder.inttoptr(args[0], ir.FunctionType(ir.IntType(8), [_PTR]).as_pointer())
+        return builder.zext(builder.call(f, [builder.inttoptr(args[1], _PTR)]), ir.IntType(64))
+    return types.int64(types.int64, types.int64), codegen

@@ -1,0 +1,155 @@
+"""The frame loop through JSBSim's C++ entry points (issue 14, autopilot/plant/native.py): it
+is taken on this platform, and it writes the bytes the loop through JSBSim's Python API
+writes, for every kind of run the frame can fly."""
+
+from __future__ import annotations
+
+import textwrap
+
+import numpy as np
+import pytest
+
+from autopilot import frame, loop
+from autopilot.plant import native
+from autopilot.plant import properties as jp
+from autopilot.plant.session import JSBSimSession
+from autopilot.plant.trim import trim
+from autopilot.profile import load_profile
+from autopilot.scenario import load_scenario
+
+_BASE = """
+[scenario]
+name = "native-{name}"
+seed = 7
+duration_s = {duration}
+{scenario}
+[trim]
+altitude_ft = 5000
+airspeed_kts = 100
+[[reference]]
+signal = "h_ft"
+kind = "step"
+t_s = 0.5
+change = 100
+[[reference]]
+signal = "vt_fps"
+kind = "step"
+t_s = 2.0
+change = -8
+"""
+
+_NOISE = """
+[sensors.noise_std]
+q_rad_s = 0.002
+theta_rad = 0.002
+vt_fps = 0.5
+h_ft = 2.0
+"""
+
+# One case a kind of run: what the compiled loop does differently from frame to frame.
+CASES = {
+    "truth-shaped": ("", ""),
+    "paper-raw-step": ('shaping = "none"', ""),
+    "aukf": ('estimator = "aukf"', _NOISE),
+    "ukf": ('estimator = "ukf"', _NOISE),
+    "raw-sensors": ('estimator = "none"', _NOISE),
+    "gust-pulse-holds": ("", """
+[[disturbance]]
+kind = "vertical_gust"
+t_s = 1.0
+duration_s = 1.5
+amplitude = 5.0
+[[disturbance]]
+kind = "elevator_pulse"
+t_s = 2.0
+duration_s = 0.5
+amplitude = 0.05
+[[override]]
+input = "throttle"
+t_s = 3.0
+end_s = 3.5
+value = 0.1
+"""),
+    "jsbsim-ap-c172x": ('controller = "jsbsim-ap"\naircraft = "c172x"', ""),
+    "tecs-free-lateral": ('controller = "tecs"', '[lateral]\nmode = "free"\n'),
+    "cascade-pid": ('controller = "cascade-pid"', ""),
+    "pid-lqr-scheduled": ('controller = "pid-lqr"\nschedule = "scheduled"', ""),
+    "fpid-c172x": ('controller = "fpid"\naircraft = "c172x"', ""),
+    "engaged-turbulence": ("", """
+[engage]
+altitude_ft = 4900
+airspeed_kts = 97
+climb_fpm = 0
+[atmosphere]
+turbulence_severity = 3
+"""),
+    # A run that ends early: a held full pull-up leaves the load-factor envelope.
+    "terminated": ("", """
+[[override]]
+input = "elevator"
+t_s = 0.5
+value = -1.0
+"""),
+}
+
+
+def _scenario(tmp_path, name):
+    head, tail = CASES[name]
+    path = tmp_path / f"{name}.toml"
+    path.write_text(_BASE.format(name=name, duration=4.0, scenario=head) + textwrap.dedent(tail))
+    return load_scenario(path)
+
+
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_the_compiled_loop_writes_the_bytes_of_the_python_loop(tmp_path, name):
+    s = _scenario(tmp_path, name)
+    runs = {nat: loop.run_scenario(s, log_path=tmp_path / f"{nat}.mcap", native_loop=nat)
+            for nat in (True, False)}
+    a, b = runs[True], runs[False]
+    assert (a.frames, a.terminated) == (b.frames, b.terminated)
+    assert (tmp_path / "True.mcap").read_bytes() == (tmp_path / "False.mcap").read_bytes()
+    if name == "terminated":
+        assert a.terminated is not None and 0 < a.frames < s.frames
+    else:
+        assert a.terminated is None and a.frames == s.frames
+
+
+def test_the_compiled_loop_is_taken_on_this_platform():
+    """bind finds the entry points and checks them out here (Linux x86-64, jsbsim 1.3.3): the
+    comparisons above compare two loops, not one loop with itself."""
+    p = load_profile("c172p")
+    with JSBSimSession(p) as s:
+        trim(s, altitude_ft=5000, airspeed_kts=100)
+        reads = [s.node(q) for q in loop._READ]
+        writes = [s.node(q) for q in (p.elevator_cmd, p.throttle_cmd, p.aileron_cmd, p.rudder_cmd)]
+        nat = native.bind(s.fdm, reads, writes)
+        assert nat is not None
+        jsb = nat.jsb
+        assert jsb[native.FDM] != 0 and np.all(jsb[native.READS:native.WIND] != 0)
+        assert np.all(jsb[native.WIND:] == 0)       # no gust, no jsbsim-ap
+        # One frame's values through the pointers are those of the Python API.
+        vals = frame._state(jsb)
+        assert [np.float64(v).tobytes() for v in vals] == \
+               [np.float64(nd.get_double_value()).tobytes() for nd in reads]
+
+
+def test_bind_declines_rather_than_guesses(monkeypatch):
+    """Turned off, or handed what its layout checks cannot vouch for, bind gives None and
+    the loop flies through the Python API."""
+    p = load_profile("c172p")
+    with JSBSimSession(p) as s:
+        trim(s, altitude_ft=5000, airspeed_kts=100)
+        reads = [s.node(q) for q in loop._READ]
+        writes = [s.node(q) for q in (p.elevator_cmd, p.throttle_cmd, p.aileron_cmd, p.rudder_cmd)]
+        assert native.bind(s.fdm, reads[:-1], writes) is None           # not the loop's reads
+        assert native.bind(s.fdm, reads, writes[:1] * 4) is None        # a node twice
+        assert native.bind(object(), reads, writes) is None             # not an FGFDMExec
+        assert native.bind(s.fdm, reads[:-1] + [s.fdm], writes) is None  # not a node
+        monkeypatch.setenv("AUTOPILOT_NATIVE", "0")
+        assert native.bind(s.fdm, reads, writes) is None
+        monkeypatch.delenv("AUTOPILOT_NATIVE")
+        monkeypatch.setattr(native, "_FUNCTIONS", False)
+        import jsbsim
+        monkeypatch.setattr(jsbsim, "__version__", "9.9.9")
+        assert native.bind(s.fdm, reads, writes) is None                # an unchecked wheel
+        assert s.fdm[jp.POSITION_H_SL_FT] == pytest.approx(5000.0, abs=1.0)
