@@ -23,11 +23,17 @@ def _rows(rng, m, topics):
     return [rng.standard_normal((m, len(f))) for f in topics.values()]
 
 
+@pytest.mark.parametrize("packer", ["compiled", "numpy"])
 @pytest.mark.parametrize("ntopics", [1, 2, 3])
 @pytest.mark.parametrize("chunk", [1024, 1500, 16 * 1024])
-def test_write_rows_gives_the_bytes_of_frame_by_frame_writes(tmp_path, ntopics, chunk):
+def test_write_rows_gives_the_bytes_of_frame_by_frame_writes(tmp_path, ntopics, chunk, packer,
+                                                             monkeypatch):
     """Blocks of any size, closed early or not, with events after them: the same file as
-    the `write` calls of every frame."""
+    the `write` calls of every frame, packed by autopilot.log.pack's kernel or by numpy's
+    structured fields (a big-endian machine's way)."""
+    import autopilot.log.writer as writer
+
+    monkeypatch.setattr(writer, "_LITTLE_ENDIAN", packer == "compiled")
     topics = dict(list(TOPICS.items())[:ntopics])
     rng = np.random.default_rng(ntopics * 7 + chunk)
     n = 700

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import _signal
 import array
 import enum
 import functools
@@ -42,6 +43,7 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 
 from autopilot import __version__
 from autopilot.errors import STOP_SIGNALS, LogError
+from autopilot.log.pack import pack_topic
 
 __all__ = [
     "LOG_FORMAT_VERSION",
@@ -346,6 +348,10 @@ def _frame_layout(checked: list[tuple[str, tuple[str, ...]]], ids: Mapping[str, 
 
 
 _HELD = {signal.SIGINT, *STOP_SIGNALS}   # the signals a chunk or the footer is written through
+# The C function under signal.pthread_sigmask: the wrapper turns the old mask into a set of enum
+# members, 1.8 us of the 2.6 a chunk pays for holding its signals.
+_sigmask = _signal.pthread_sigmask
+_LITTLE_ENDIAN = sys.byteorder == "little"   # pack_topic's stores are the machine's
 
 
 class RunLogWriter:
@@ -552,7 +558,7 @@ class RunLogWriter:
         if m and (t_ns[0] < 0 or bool((t_ns[1:] < t_ns[:-1]).any())):
             raise LogError("write_rows: t_ns must be non-negative integer nanoseconds, in order")
         # Held throughout: an interruption never leaves part of a block in the chunk.
-        old = signal.pthread_sigmask(signal.SIG_BLOCK, _HELD)
+        old = _sigmask(signal.SIG_BLOCK, _HELD)
         try:
             i = 0
             while i < m:
@@ -565,16 +571,20 @@ class RunLogWriter:
             if more and len(self._buf) >= self._chunk_size_bytes:
                 self._close_chunk()
         finally:
-            signal.pthread_sigmask(signal.SIG_SETMASK, old)
+            _sigmask(signal.SIG_SETMASK, old)
 
     def _row_shapes(self, m: int) -> list[tuple[int, int]]:
         return [(m, len(self._fields[topic])) for topic in self._topics]
 
     def _pack_rows(self, t_ns: np.ndarray, rows: Sequence[np.ndarray]) -> None:
-        """Pack whole frames into the chunk in progress (one structured array)."""
+        """Pack whole frames into the chunk in progress: a copy of the frames' constant bytes,
+        then each topic's changing fields by `autopilot.log.pack.pack_topic` (numpy's
+        structured fields on a big-endian machine)."""
         m = t_ns.shape[0]
-        if self._template is None or self._template.shape[0] < m:
-            # The fields every frame has the same: made once, copied a chunk.
+        fb = self._frame_bytes
+        if self._template is None or self._template.shape[0] < m * fb:
+            # The bytes every frame has the same, made once and copied a chunk (as bytes: a
+            # structured copy costs ten times a memcpy).
             template = np.zeros(max(m, self.frames_per_chunk()), dtype=self._frame_dtype)
             for cid, _ in self._frame_layout:
                 msg = template[f"m{cid}"]
@@ -582,34 +592,35 @@ class RunLogWriter:
                 msg["length"] = self._msg_length[cid]
                 msg["channel"] = cid
                 msg["cdr"] = np.frombuffer(_CDR_LE, dtype=np.uint8)
-            self._template = template
-        block = self._template[:m].copy()
-        seq = np.arange(self._frame + 1, self._frame + 1 + m, dtype=np.uint32)
+            self._template = template.view(np.uint8)
+        raw = self._template[:m * fb].copy()
         base = len(self._buf)
         pairs = np.empty((m, 2), dtype=np.int64)
-        pairs[:, 0] = t_ns
-        step = self._frame_bytes * np.arange(m)
         for (cid, off), r in zip(self._frame_layout, rows):
-            msg = block[f"m{cid}"]
-            msg["sequence"] = seq
-            msg["log_time"] = t_ns
-            msg["publish_time"] = t_ns
-            msg["values"] = r
-            pairs[:, 1] = step
-            pairs[:, 1] += base + off
+            if _LITTLE_ENDIAN:      # the compiled packer: the same bytes (tests/test_frame.py)
+                pack_topic(raw, fb, off, t_ns, self._frame + 1, np.asarray(r, dtype=np.float64),
+                           pairs, base)
+            else:
+                msg = raw.view(self._frame_dtype)[f"m{cid}"]
+                msg["sequence"] = np.arange(self._frame + 1, self._frame + 1 + m, dtype=np.uint32)
+                msg["log_time"] = t_ns
+                msg["publish_time"] = t_ns
+                msg["values"] = r
+                pairs[:, 0] = t_ns
+                pairs[:, 1] = base + off + fb * np.arange(m)
             self._index[cid].frombytes(memoryview(pairs).cast("B"))
-        self._buf += block.tobytes()
+        self._buf += raw.data
         self._frame += m
 
     def _close_held(self) -> None:
         """Close the chunk in progress. A Ctrl-C or SIGTERM between the chunk on disk and its
         index and counts would leave a summary that disagrees with the chunks: they are held
         meanwhile (two system calls a chunk, every 0.5 s of flight)."""
-        old = signal.pthread_sigmask(signal.SIG_BLOCK, _HELD)
+        old = _sigmask(signal.SIG_BLOCK, _HELD)
         try:
             self._close_chunk()
         finally:
-            signal.pthread_sigmask(signal.SIG_SETMASK, old)
+            _sigmask(signal.SIG_SETMASK, old)
 
     def event(self, t_ns: int, kind: str, detail: str = "") -> None:
         """Append one event on `EVENTS_TOPIC` (JSON ``{"t_s", "kind", "detail"}``).
@@ -658,7 +669,7 @@ class RunLogWriter:
             return
         # A second Ctrl-C or a SIGTERM while the summary is written would tear the log that
         # the first one is finishing: the signals wait until the footer is on disk.
-        old = signal.pthread_sigmask(signal.SIG_BLOCK, _HELD)
+        old = _sigmask(signal.SIG_BLOCK, _HELD)
         try:
             if self._failed:
                 # The disk refused a write: the chunks before it are the log (replay recovers
@@ -679,7 +690,7 @@ class RunLogWriter:
                 if not self._failed:
                     raise self._write_failed(exc) from None
             finally:
-                signal.pthread_sigmask(signal.SIG_SETMASK, old)
+                _sigmask(signal.SIG_SETMASK, old)
 
     def __enter__(self) -> RunLogWriter:
         return self
