@@ -2,8 +2,11 @@
 schedule, the command shaping, the controller, the command limits, the scenario's holds and
 pulses, the lateral hold, and (for `frame_sensed`) the sensors and the estimator.
 
-Python's part of a frame (autopilot/loop.py) is: read the JSBSim properties through cached
-nodes, make this call, write the commands, ``fdm.run()``. The call writes the frame's row
+A run's frames are flown by `fly_truth` / `fly_sensed`: a chunk of frames in one compiled
+call, which reads the JSBSim properties, calls the frame, writes the commands and steps
+JSBSim through JSBSim's own C++ entry points (`autopilot.plant.native`). Where those are not
+found, autopilot/loop.py makes the same calls through JSBSim's Python API, the frame one
+numba call each (the same bits). The frame writes the frame's row
 into preallocated columns (``cols``, one row a frame, `autopilot.loop.FRAME_FIELDS` order;
 the sensed kernel also the measurement and estimate rows), so a run keeps no per-frame
 Python objects and the log packs a chunk of rows at a time.

@@ -52,7 +52,7 @@ def test_the_packages_keep_their_own_layers(tmp_path):
             "\n\ndef _hidden():\n    from autopilot.log.reader import read_run_log\n    return read_run_log\n")
     r = _lint(root)
     assert r.returncode == 1, r.stdout + r.stderr
-    assert "The log package: the reader over the scan over the writer BROKEN" in r.stdout
+    assert "The log package: reader over scan over writer over packer BROKEN" in r.stdout
     assert "autopilot.log.writer is not allowed to import autopilot.log.reader" in r.stdout
 
 

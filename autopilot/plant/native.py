@@ -15,8 +15,9 @@ project pins (1.3.3's ``python/jsbsim.pyx.in``: ``FGFDMExec`` holds ``baseptr`` 
 ``thisptr``, the same pointer, after the object header; ``FGPropertyNode`` its
 ``SGSharedPtr`` after the header and the Cython vtable). Before they are used, `bind`
 checks what can be checked without calling through them: the jsbsim version, the object
-sizes, the two FGFDMExec words equal, every node a different pointer; then each node's
-value read through the pointer must equal its Python read, bit for bit. Anything else
+sizes, the two FGFDMExec words equal, every node's vtable word the same and its pointer a
+different one; then each node's value read through the pointer must equal its Python read,
+bit for bit. Anything else
 (another jsbsim, a platform whose library does not export the symbols, ``NUMBA_DISABLE_JIT``)
 gives None, and the loop flies through the Python API as before.
 
@@ -121,18 +122,20 @@ def bind(fdm, reads, writes, *, wind=None, ap_setpoint=None, ap_elevator=None) -
         return None
     nodes = list(reads) + list(writes) + [wind, ap_setpoint, ap_elevator]
     ptrs = []
+    vtables = set()
     for nd in nodes:
         if nd is None:
             ptrs.append(0)
             continue
         if type(nd) is not jsbsim.FGPropertyNode:
             return None
+        vtables.add(_word(nd, _HEAD))      # the class's Cython vtable: one, the same for all
         p = _word(nd, _NODE_WORD)
         if not p or p % 8:
             return None
         ptrs.append(p)
     named = [p for p in ptrs if p]
-    if len(set(named)) != len(named):
+    if len(set(named)) != len(named) or len(vtables) != 1 or 0 in vtables:
         return None
     get = ctypes.CFUNCTYPE(ctypes.c_double, ctypes.c_void_p)(fn["get"])
     for nd, p in zip(nodes, ptrs):
