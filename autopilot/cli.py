@@ -16,6 +16,7 @@ import numpy as np
 from pathlib import Path
 
 from autopilot.campaign.spec import load_campaign
+from autopilot.config import native_loop_enabled
 from autopilot.errors import AutopilotError, ConfigError, interruption, signals_interrupt
 from autopilot.outputs import OutputFile, check_folder, json_text, one_line
 
@@ -472,6 +473,11 @@ def main(argv: list[str] | None = None) -> int:
                   "results (redirect it, e.g. >/dev/null)", file=sys.stderr)
         return 2
     args = build_parser().parse_args(argv)
+    try:
+        native_loop_enabled()
+    except ConfigError as exc:
+        print(f"autopilot: error: {exc}", file=sys.stderr)
+        return 2
     logging.basicConfig(level=logging.INFO if args.verbose else logging.ERROR + 10,
                         format="%(name)s: %(message)s", stream=sys.stderr)
     raw_stdout, sys.stdout = sys.stdout, _Stdout(sys.stdout)

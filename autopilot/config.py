@@ -7,6 +7,7 @@ user can fix the file from the one line the command prints.
 from __future__ import annotations
 
 import math
+import os
 import json
 import re
 import tomllib
@@ -51,6 +52,17 @@ class Table:
     fields: Mapping[str, "Field | Table"]
     required: bool = True
     open: bool = False
+
+
+def native_loop_enabled() -> bool:
+    """The environment's ``AUTOPILOT_NATIVE``: 1 (unset: the default) flies runs in the
+    compiled frame loop (`autopilot.plant.native`), 0 through JSBSim's Python API; anything
+    else is a ConfigError. Read by the command line before anything is flown."""
+    switch = os.environ.get("AUTOPILOT_NATIVE", "1")
+    if switch not in ("0", "1"):
+        raise ConfigError(f"environment AUTOPILOT_NATIVE = {switch!r}: expected 1 (the compiled "
+                          "frame loop, the default) or 0 (JSBSim's Python API)")
+    return switch == "1"
 
 
 def is_file(path: str | Path) -> bool:

@@ -4,18 +4,23 @@ writes, for every kind of run the frame can fly."""
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 import textwrap
 
 import numpy as np
 import pytest
 
 from autopilot import frame, loop
+from autopilot.errors import ConfigError
 from autopilot.plant import native
 from autopilot.plant import properties as jp
 from autopilot.plant.session import JSBSimSession
 from autopilot.plant.trim import trim
 from autopilot.profile import load_profile
 from autopilot.scenario import load_scenario
+from tests.conftest import REPO
 
 _BASE = """
 [scenario]
@@ -147,9 +152,25 @@ def test_bind_declines_rather_than_guesses(monkeypatch):
         assert native.bind(s.fdm, reads[:-1] + [s.fdm], writes) is None  # not a node
         monkeypatch.setenv("AUTOPILOT_NATIVE", "0")
         assert native.bind(s.fdm, reads, writes) is None
+        monkeypatch.setenv("AUTOPILOT_NATIVE", "no")
+        with pytest.raises(ConfigError, match=r"AUTOPILOT_NATIVE = 'no': expected 1 .* or 0"):
+            native.bind(s.fdm, reads, writes)
         monkeypatch.delenv("AUTOPILOT_NATIVE")
         monkeypatch.setattr(native, "_FUNCTIONS", False)
         import jsbsim
         monkeypatch.setattr(jsbsim, "__version__", "9.9.9")
         assert native.bind(s.fdm, reads, writes) is None                # an unchecked wheel
         assert s.fdm[jp.POSITION_H_SL_FT] == pytest.approx(5000.0, abs=1.0)
+
+
+def test_a_wrong_native_switch_is_one_line_before_anything_flies(tmp_path):
+    out = tmp_path / "x.mcap"
+    env = dict(os.environ, AUTOPILOT_NATIVE="yes")
+    p = subprocess.run([sys.executable, "-m", "autopilot", "run",
+                        str(REPO / "scenarios" / "paper" / "altitude_step.toml"), "--out", str(out)],
+                       capture_output=True, text=True, cwd=tmp_path, env=env, timeout=300)
+    assert p.returncode == 2, p.stderr
+    assert p.stderr.splitlines() == ["autopilot: error: environment AUTOPILOT_NATIVE = 'yes': "
+                                     "expected 1 (the compiled frame loop, the default) or 0 "
+                                     "(JSBSim's Python API)"]
+    assert not out.exists()

@@ -30,13 +30,14 @@ this), so a flight does not meet it; if one did, the process would abort.
 from __future__ import annotations
 
 import ctypes
-import os
 import sys
 
 import numpy as np
 from llvmlite import ir
 from numba import types
 from numba.extending import intrinsic
+
+from autopilot.config import native_loop_enabled
 
 __all__ = ["bind", "NativeJSBSim", "get_double", "set_double", "run", "RUN", "GET", "SET",
            "FDM", "WIND", "AP_SETPOINT", "AP_ELEVATOR", "READS", "WRITES", "SLOTS",
@@ -101,13 +102,14 @@ def bind(fdm, reads, writes, *, wind=None, ap_setpoint=None, ap_elevator=None) -
     """The run's ``jsb`` array for these FGPropertyNode objects, or None when the native
     loop is not available here or a check fails (the loop then uses the Python API).
 
-    ``AUTOPILOT_NATIVE=0`` in the environment turns it off (for comparisons).
+    ``AUTOPILOT_NATIVE=0`` in the environment turns it off (for comparisons;
+    `autopilot.config.native_loop_enabled`).
     """
     global _FUNCTIONS
     import jsbsim
     from numba.core.config import DISABLE_JIT
 
-    if DISABLE_JIT or os.environ.get("AUTOPILOT_NATIVE", "1") == "0":
+    if not native_loop_enabled() or DISABLE_JIT:
         return None
     if _FUNCTIONS is False:
         _FUNCTIONS = _functions()
