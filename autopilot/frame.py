@@ -263,7 +263,7 @@ def frame_sensed(st, pa, tab, aux, stab, cols, k, u, w, q, th, h, vt, al, agl, v
     z = cols[k, SENSED + m:SENSED + 2 * m]
     for i in range(m):
         z[i] = cols[k, SENSED + i]
-    truth = aux[TRUTH:AUX_SLOTS]   # no allocation a frame
+    truth = aux[TRUTH:X_EST]   # no allocation a frame
     truth[0] = u
     truth[1] = w
     truth[2] = q
@@ -278,7 +278,7 @@ def frame_sensed(st, pa, tab, aux, stab, cols, k, u, w, q, th, h, vt, al, agl, v
     else:
         ua = aux[U_EL:U_THR + 1]      # the input applied since the last frame, a view
         x = aux[X_EST:X_NEW]
-        x_new = aux[X_NEW:AUX_SLOTS]
+        x_new = aux[X_NEW:FLOWN]
         if estimator == 1:
             status = kernels.ukf_frame(z, ua, x, x_new, est_state, est_model, est_ints)
         else:

@@ -552,7 +552,11 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None,
                 writer.event(int(t_ns[min(k, n - 1)]), "terminated", terminated)
     except KeyboardInterrupt as exc:   # Ctrl-C, or SIGTERM through the CLI's handler
         if nat is not None:
-            frames = max(frames, int(aux[frame.FLOWN]))   # as far as the last call flew
+            # As far as the last call flew: the interruption can land before its result is
+            # assigned, and the event is stamped at the last frame flown, as the Python
+            # loop stamps it (replay --resim compares up to there).
+            frames = max(frames, int(aux[frame.FLOWN]))
+            k = max(k, frames - 1)
         if writer is not None:
             logged = writer.frames
             if frames > logged:   # every frame flown so far goes into the log

@@ -174,3 +174,35 @@ def test_a_wrong_native_switch_is_one_line_before_anything_flies(tmp_path):
                                      "expected 1 (the compiled frame loop, the default) or 0 "
                                      "(JSBSim's Python API)"]
     assert not out.exists()
+
+
+@pytest.mark.parametrize("native_loop", [True, False])
+def test_an_interrupted_run_is_stamped_at_its_last_frame_in_either_loop(tmp_path, monkeypatch,
+                                                                        native_loop):
+    """A Ctrl-C is taken between two calls, and can land after a call has flown its frames but
+    before its result is assigned (CPython checks for signals as the call returns). Every frame
+    flown is logged and the interruption is stamped at the last of them, in either loop
+    (replay --resim compares up to there). The interruption is injected just there: the
+    call's work done, its result never seen."""
+    from autopilot.log.reader import read_run_log
+    from autopilot.replay import interrupted_frame
+
+    path = tmp_path / "s.toml"
+    path.write_text(_BASE.format(name="interrupted", duration=30.0, scenario=""))
+    s = load_scenario(path)
+    name = "fly_truth" if native_loop else "frame_truth"
+    real, calls = getattr(frame, name), []
+
+    def interrupted_on_return(*args):
+        out = real(*args)
+        calls.append(1)
+        if len(calls) == (20 if native_loop else 1500):
+            raise KeyboardInterrupt
+        return out
+
+    monkeypatch.setattr(frame, name, interrupted_on_return)
+    with pytest.raises(KeyboardInterrupt):
+        loop.run_scenario(s, log_path=tmp_path / "x.mcap", native_loop=native_loop)
+    log = read_run_log(tmp_path / "x.mcap")
+    assert 1000 < log.frames < s.frames
+    assert log.frames - 1 <= interrupted_frame(log) <= log.frames

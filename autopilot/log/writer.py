@@ -447,8 +447,8 @@ class RunLogWriter:
         self._frame_bytes = self._frame_dtype.itemsize
         n_channels = self._events_id
         # The chunk in progress's message index, (log time, offset) pairs a channel, as
-        # machine int64 (every value is >= 0, so its bytes are those of MCAP's uint64).
-        self._index: dict[int, array.array] = {cid: array.array("q")
+        # machine uint64 (MCAP's; `_pack_rows` appends int64 pairs, all >= 0: the same bytes).
+        self._index: dict[int, array.array] = {cid: array.array("Q")
                                                for cid in range(1, n_channels + 1)}
         self._template: np.ndarray | None = None   # `_pack_rows`' constant fields
         self._counts = {cid: 0 for cid in range(1, n_channels + 1)}

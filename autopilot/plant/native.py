@@ -15,9 +15,11 @@ project pins (1.3.3's ``python/jsbsim.pyx.in``: ``FGFDMExec`` holds ``baseptr`` 
 ``thisptr``, the same pointer, after the object header; ``FGPropertyNode`` its
 ``SGSharedPtr`` after the header and the Cython vtable). Before they are used, `bind`
 checks what can be checked without calling through them: the jsbsim version, the object
-sizes, the two FGFDMExec words equal, every node's vtable word the same and its pointer a
-different one; then each node's value read through the pointer must equal its Python read,
-bit for bit. Anything else
+sizes, the two FGFDMExec words equal, the word before each node's pointer the same in every
+node (the class's vtable, where the layout puts it) and the pointers all different; then each
+node's value read through its pointer must equal its Python read, bit for bit. That last
+check calls C++ through the pointers, so it is a check of the values, not of the layout: a
+wrong layout would crash there rather than fall back, which is why the version comes first. Anything else
 (another jsbsim, a platform whose library does not export the symbols, ``NUMBA_DISABLE_JIT``)
 gives None, and the loop flies through the Python API as before.
 
@@ -114,7 +116,8 @@ def bind(fdm, reads, writes, *, wind=None, ap_setpoint=None, ap_elevator=None) -
     if _FUNCTIONS is False:
         _FUNCTIONS = _functions()
     fn = _FUNCTIONS
-    if not fn or len(reads) != N_READS or len(writes) != 4:
+    if not fn or len(reads) != N_READS or len(writes) != 4 \
+            or (ap_setpoint is None) != (ap_elevator is None):
         return None
     if not isinstance(fdm, jsbsim.FGFDMExec) or jsbsim.FGFDMExec.__basicsize__ != _FDM_SIZE \
             or jsbsim.FGPropertyNode.__basicsize__ != _NODE_SIZE:
@@ -131,7 +134,7 @@ def bind(fdm, reads, writes, *, wind=None, ap_setpoint=None, ap_elevator=None) -
             continue
         if type(nd) is not jsbsim.FGPropertyNode:
             return None
-        vtables.add(_word(nd, _HEAD))      # the class's Cython vtable: one, the same for all
+        vtables.add(_word(nd, _HEAD))      # the word before the pointer: the class's vtable
         p = _word(nd, _NODE_WORD)
         if not p or p % 8:
             return None
