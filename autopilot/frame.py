@@ -38,8 +38,9 @@ from autopilot.estimation import kernels
 from autopilot.kernel_cache import cache_on_sources
 from autopilot.plant import native
 
-__all__ = ["frame_truth", "frame_sensed", "fly_truth", "fly_sensed", "NO_WIND", "FLOWN", "Kind", "Code", "AUX_SLOTS", "COLUMNS", "SCHEDULE",
-           "LAT_P", "LAT_S", "SH_P", "SH_S", "NO_TABLE"]
+__all__ = ["frame_truth", "frame_sensed", "fly_truth", "fly_sensed", "NO_WIND", "FLOWN", "Kind",
+           "Code", "AUX_SLOTS", "COLUMNS", "SCHEDULE", "LAT_P", "LAT_S", "SH_P", "SH_S",
+           "NO_TABLE"]
 
 
 class Kind:

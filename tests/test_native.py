@@ -166,8 +166,8 @@ def test_bind_declines_rather_than_guesses(monkeypatch):
 def test_a_wrong_native_switch_is_one_line_before_anything_flies(tmp_path):
     out = tmp_path / "x.mcap"
     env = dict(os.environ, AUTOPILOT_NATIVE="yes")
-    p = subprocess.run([sys.executable, "-m", "autopilot", "run",
-                        str(REPO / "scenarios" / "paper" / "altitude_step.toml"), "--out", str(out)],
+    scen = REPO / "scenarios" / "paper" / "altitude_step.toml"
+    p = subprocess.run([sys.executable, "-m", "autopilot", "run", str(scen), "--out", str(out)],
                        capture_output=True, text=True, cwd=tmp_path, env=env, timeout=300)
     assert p.returncode == 2, p.stderr
     assert p.stderr.splitlines() == ["autopilot: error: environment AUTOPILOT_NATIVE = 'yes': "

@@ -838,7 +838,8 @@ class RunLogWriter:
             n = len(index)
             if sys.byteorder != "little":
                 index.byteswap()
-            piece = struct.pack("<BQHI", Opcode.MESSAGE_INDEX, 6 + 8 * n, cid, 8 * n) + index.tobytes()
+            piece = (struct.pack("<BQHI", Opcode.MESSAGE_INDEX, 6 + 8 * n, cid, 8 * n)
+                     + index.tobytes())
             offsets[cid] = position
             position += len(piece)
             pieces.append(piece)

@@ -8,7 +8,7 @@ calls end in, ``SGPropertyNode::getDoubleValue() const``, ``SGPropertyNode::setD
 they are called on. With their addresses, `autopilot.frame.fly_truth` and
 `autopilot.frame.fly_sensed` fly whole chunks of frames in one call: the same C++
 functions called in the same order with the same values as the Python loop
-(`autopilot.loop`), so the same bits (tested on every shipped kind of run).
+(`autopilot.loop`), so the same bits (tests/test_native.py compares the two loops' logs).
 
 The pointers are read from the objects' memory, at the offsets of the jsbsim wheel this
 project pins (1.3.3's ``python/jsbsim.pyx.in``: ``FGFDMExec`` holds ``baseptr`` and
@@ -18,10 +18,10 @@ checks what can be checked without calling through them: the jsbsim version, the
 sizes, the two FGFDMExec words equal, the word before each node's pointer the same in every
 node (the class's vtable, where the layout puts it) and the pointers all different; then each
 node's value read through its pointer must equal its Python read, bit for bit. That last
-check calls C++ through the pointers, so it is a check of the values, not of the layout: a
-wrong layout would crash there rather than fall back, which is why the version comes first. Anything else
-(another jsbsim, a platform whose library does not export the symbols, ``NUMBA_DISABLE_JIT``)
-gives None, and the loop flies through the Python API as before.
+check calls C++ through the pointers, so it checks the values, not the layout: a wrong
+layout would crash there rather than fall back, which is why the version comes first.
+Anything else (another jsbsim, a platform whose library does not export the symbols,
+``NUMBA_DISABLE_JIT``) gives None, and the loop flies through the Python API as before.
 
 One difference remains: the Python wrapper turns a C++ exception thrown by ``Run()`` into a
 Python one, and a compiled caller cannot. JSBSim throws there only for configuration errors
@@ -100,7 +100,8 @@ class NativeJSBSim:
         self._keep = keep
 
 
-def bind(fdm, reads, writes, *, wind=None, ap_setpoint=None, ap_elevator=None) -> NativeJSBSim | None:
+def bind(fdm, reads, writes, *, wind=None, ap_setpoint=None,
+         ap_elevator=None) -> NativeJSBSim | None:
     """The run's ``jsb`` array for these FGPropertyNode objects, or None when the native
     loop is not available here or a check fails (the loop then uses the Python API).
 
@@ -172,7 +173,8 @@ def get_double(typingctx, fn, node):
 def set_double(typingctx, fn, node, value):
     """``SGPropertyNode::setDoubleValue(double)``: its bool, as 0 or 1."""
     def codegen(context, builder, signature, args):
-        f = builder.inttoptr(args[0], ir.FunctionType(ir.IntType(8), [_PTR, ir.DoubleType()]).as_pointer())
+        fty = ir.FunctionType(ir.IntType(8), [_PTR, ir.DoubleType()])
+        f = builder.inttoptr(args[0], fty.as_pointer())
         ok = builder.call(f, [builder.inttoptr(args[1], _PTR), args[2]])
         return builder.zext(ok, ir.IntType(64))
     return types.int64(types.int64, types.int64, types.float64), codegen
