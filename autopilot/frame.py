@@ -38,7 +38,8 @@ from autopilot.estimation import kernels
 from autopilot.kernel_cache import cache_on_sources
 from autopilot.plant import native
 
-__all__ = ["frame_truth", "frame_sensed", "fly_truth", "fly_sensed", "NO_WIND", "FLOWN", "Kind",
+__all__ = ["frame_truth", "frame_sensed", "fly_truth", "fly_sensed", "NO_WIND", "FLOWN", "COL_ELEVATOR",
+           "COL_H_SHAPED", "Kind",
            "Code", "AUX_SLOTS", "COLUMNS", "SCHEDULE", "LAT_P", "LAT_S", "SH_P", "SH_S",
            "NO_TABLE"]
 
@@ -312,8 +313,9 @@ def frame_sensed(st, pa, tab, aux, stab, cols, k, u, w, q, th, h, vt, al, agl, v
 
 #: The ``wind`` argument of a run without a vertical gust (never read).
 NO_WIND = np.zeros(1)
-_COL_ELEVATOR = COLUMNS.index("elevator")
-_COL_H_SHAPED = COLUMNS.index("h_shaped_ft")
+#: jsbsim-ap's columns: its setpoint is the shaped altitude, its elevator JSBSim's own.
+COL_ELEVATOR = COLUMNS.index("elevator")
+COL_H_SHAPED = COLUMNS.index("h_shaped_ft")
 
 
 @njit(cache=True)
@@ -347,8 +349,8 @@ def _command(jsb, aux, cols, k, el, thr, ail, rud, wind, terrain):
     if jsb[native.WIND] != 0:
         native.set_double(s, jsb[native.WIND], wind[k])
     if jsb[native.AP_SETPOINT] != 0:
-        native.set_double(s, jsb[native.AP_SETPOINT], cols[k, _COL_H_SHAPED] - terrain)
-        cols[k, _COL_ELEVATOR] = native.get_double(jsb[native.GET], jsb[native.AP_ELEVATOR])
+        native.set_double(s, jsb[native.AP_SETPOINT], cols[k, COL_H_SHAPED] - terrain)
+        cols[k, COL_ELEVATOR] = native.get_double(jsb[native.GET], jsb[native.AP_ELEVATOR])
 
 
 @cache_on_sources

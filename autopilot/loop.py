@@ -67,8 +67,6 @@ _TERMINATION = {frame.Code.NAN: Termination.NAN, frame.Code.GROUND: Termination.
                 frame.Code.NAN_COMMAND: Termination.NAN_COMMAND}
 #: Frames a compiled call flies at most without logging (with it: a chunk's).
 NATIVE_SPAN = 4096
-_ELEVATOR = FRAME_FIELDS.index("elevator")
-_H_SHAPED = FRAME_FIELDS.index("h_shaped_ft")
 _READ = (jp.VELOCITIES_U_FPS, jp.VELOCITIES_W_FPS, jp.VELOCITIES_Q_RAD_SEC, jp.ATTITUDE_THETA_RAD,
          jp.POSITION_H_SL_FT, jp.VELOCITIES_VT_FPS, jp.AERO_ALPHA_RAD, jp.POSITION_H_AGL_FT,
          jp.VELOCITIES_V_FPS, jp.VELOCITIES_P_RAD_SEC, jp.VELOCITIES_R_RAD_SEC, jp.ATTITUDE_PHI_RAD,
@@ -97,6 +95,7 @@ class RunResult:
     envelope: FlownEnvelope | None = None
     lateral_mode: str = "hold"
     frame_loop_s: float = 0.0     # wall time of the frames alone (autopilot bench), not in as_dict
+    engage_trim: TrimPoint | None = None   # the steady flight [engage] took over, not in as_dict
 
     def as_dict(self) -> dict[str, Any]:
         return {"scenario": self.scenario, "controller": self.controller,
@@ -425,6 +424,8 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None,
     set_rud = session.node(profile.rudder_cmd).set_double_value
     jsbsim_ap = isinstance(ap, JSBSimAltitudeHold)
     ap_el = session.node(jp.AP_ELEVATOR_CMD).get_double_value if jsbsim_ap else None
+    # The vertical wind each frame of a gust (the same sums either loop writes).
+    wind = frame.NO_WIND if gust is None else base_wind + gust
     set_wind = (session.node(jp.ATMOSPHERE_WIND_DOWN_FPS).set_double_value if gust is not None
                 else None)
     run = fdm.run
@@ -480,7 +481,6 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None,
             # it, and at most NATIVE_SPAN frames a call without, so a Ctrl-C is taken
             # promptly. A call leaves its last frame's step to the next (frame.fly_truth).
             fly = frame.fly_truth if sensors is None else frame.fly_sensed
-            wind = frame.NO_WIND if gust is None else base_wind + gust
             terrain = ap.terrain_ft if jsbsim_ap else 0.0
             jsb = nat.jsb
             while k < n:
@@ -489,8 +489,7 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None,
                                      *extra)
                 frames = k
                 if code:
-                    terminated = (plan.estimator_failure(int(value), k, est)
-                                  if code == frame.Code.ESTIMATOR else _TERMINATION[code])
+                    terminated = _termination(plan, code, value, k, est)
                     break
                 if k - 1 - logged == per_chunk:
                     # Frame k - 1 opens the next chunk: the full one goes to disk now.
@@ -506,8 +505,7 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None,
                     g_vt(), g_al(), g_agl(), g_v(), g_p(), g_r(), g_phi(), g_psi(), g_beta(),
                     g_nz(), g_hdot(), g_vc(), *extra)
                 if code:
-                    terminated = (plan.estimator_failure(int(el), k, est)
-                                  if code == frame.Code.ESTIMATOR else _TERMINATION[code])
+                    terminated = _termination(plan, code, el, k, est)
                     break
                 frames = k + 1
                 set_el(el)
@@ -516,10 +514,10 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None,
                     set_ail(ail)
                     set_rud(rud)
                 if set_wind is not None:
-                    set_wind(base_wind + gust[k])
+                    set_wind(wind[k])
                 if jsbsim_ap:
-                    ap.fdm[jp.AP_ALTITUDE_SETPOINT] = cols[k, _H_SHAPED] - ap.terrain_ft
-                    cols[k, _ELEVATOR] = ap_el()
+                    ap.fdm[jp.AP_ALTITUDE_SETPOINT] = cols[k, frame.COL_H_SHAPED] - ap.terrain_ft
+                    cols[k, frame.COL_ELEVATOR] = ap_el()
                 if k - logged == per_chunk:
                     # Row k opens the next chunk: the full one goes to disk now, packed at once.
                     writer.write_rows(t_ns[logged:k], plan.rows(logged, k), more=True)
@@ -572,7 +570,16 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None,
                      terminated=terminated, log=str(path) if path else None, metrics=metrics,
                      trim=t0, wall_time_s=time.perf_counter() - wall0, data=data,
                      warnings=tuple(warnings), envelope=frame_envelope(data),
-                     lateral_mode="hold" if hold is not None else "free", frame_loop_s=loop_s)
+                     lateral_mode="hold" if hold is not None else "free", frame_loop_s=loop_s,
+                     engage_trim=te)
+
+
+def _termination(plan: frame.FramePlan, code: int, value: float, k: int, est) -> str:
+    """Why frame k ended the run: its code's Termination, or the filter's own message (the
+    frame returns the filter's status as its elevator)."""
+    if code == frame.Code.ESTIMATOR:
+        return plan.estimator_failure(int(value), k, est)
+    return _TERMINATION[code]
 
 
 def _mode_changes(mode: np.ndarray) -> list[tuple[int, float]]:

@@ -15,7 +15,8 @@ import numpy as np
 from autopilot.metrics import (FlightWarning, FlownEnvelope, RunMetrics, envelope_flown,
                                flight_warnings, protection_warnings, run_metrics)
 
-__all__ = ["command_limits", "frame_metrics", "frame_envelope", "frame_warnings"]
+__all__ = ["command_limits", "frame_metrics", "frame_envelope", "frame_warnings",
+           "preselect_figures"]
 
 
 def command_limits(
@@ -97,3 +98,23 @@ def frame_warnings(
                           lateral_hold=lateral_hold)
     out += protection_warnings(data, warn_s=saturation_warn_s)
     return tuple(sorted(out, key=lambda w: (w.t_s, w.kind, w.detail)))
+
+
+def preselect_figures(data: Mapping[str, np.ndarray], change_ft: float, *, vs_fpm: float = 500.0,
+                      rate_hz: float = 120.0) -> tuple[np.ndarray, float, float, float]:
+    """What issue 10 measures of an altitude preselect flown with shaping: (the vertical
+    speeds of its steady part, from 15 s after the climb or descent began at ``vs_fpm``, fpm;
+    the capture overshoot, ft; the largest altitude error from 20 s after the capture began,
+    ft; the largest airspeed error, kt). ``data``: a run's frame columns."""
+    from autopilot.controllers.shaping import Mode
+    from autopilot.controllers.tecs import KT_FPS
+
+    steady = (data["mode"] == Mode.CLIMB) | (data["mode"] == Mode.DESCENT)
+    steady &= np.isclose(np.abs(data["hdot_ref_fps"]), vs_fpm / 60, rtol=1e-9)
+    vs = np.abs(data["hdot_fps"][steady][int(15 * rate_hz):]) * 60
+    target = data["h_ref_ft"][-1]
+    sign = 1.0 if change_ft >= 0 else -1.0
+    k20 = np.flatnonzero(data["mode"] == Mode.CAPTURE)[0] + int(20 * rate_hz)
+    return (vs, float(np.max(sign * (data["h_ft"] - target))),
+            float(np.max(np.abs(data["h_ft"][k20:] - target))),
+            float(np.max(np.abs(data["vt_fps"] - data["vt_ref_fps"]))) / KT_FPS)

@@ -14,6 +14,7 @@ from autopilot.controllers.shaping import (ACCEL, CAPTURE_FRACTION, G_FPS2, HOLD
 from autopilot.errors import ConfigError
 from autopilot.loop import run_scenario
 from autopilot.profile import load_profile
+from autopilot.run_metrics import preselect_figures
 from autopilot.scenario import load_scenario, scenario_from_dict
 from tests.conftest import REPO, run_cli, trimmed_model
 
@@ -302,8 +303,6 @@ def test_unknown_shaping_is_one_line(tmp_path):
 
 # -- flights: issue 10's goals, c172p at 5000 ft / 100 KCAS unless named ----------------------
 
-KT = 1.6878098571011957
-
 
 def _fly(doc):
     return run_scenario(scenario_from_dict(doc, source="<shaped>"), log=False)
@@ -323,22 +322,6 @@ def test_100_ft_step_behind_the_shaping_layer():
     assert run_scenario(raw, log=False).metrics.handling.dnz_max_g > 0.3
 
 
-def _preselect(r, change):
-    """What issue 10 measures of a 1000 ft preselect: (vertical speeds in the steady part,
-    fpm; the capture overshoot, ft; the largest error from 20 s after the capture began, ft;
-    the largest airspeed error, kt)."""
-    d = r.data
-    steady = (d["mode"] == Mode.CLIMB) | (d["mode"] == Mode.DESCENT)
-    steady &= np.isclose(np.abs(d["hdot_ref_fps"]), 500 / 60, rtol=1e-9)
-    vs = np.abs(d["hdot_fps"][steady][15 * 120:]) * 60    # the steady part: 15 s after the entry
-    target = d["h_ref_ft"][-1]
-    sign = math.copysign(1.0, change)
-    k20 = np.flatnonzero(d["mode"] == Mode.CAPTURE)[0] + 20 * 120
-    return (vs, float(np.max(sign * (d["h_ft"] - target))),
-            float(np.max(np.abs(d["h_ft"][k20:] - target))),
-            float(np.max(np.abs(d["vt_fps"] - d["vt_ref_fps"]))) / KT)
-
-
 @pytest.mark.parametrize("aircraft", ["c172p", "c172x"])
 @pytest.mark.parametrize("controller", ["fpid-lqr", "tecs", "cascade-pid"])
 @pytest.mark.parametrize("change", [1000.0, -1000.0])
@@ -350,7 +333,7 @@ def test_1000_ft_steps_are_flown_as_an_altitude_preselect(aircraft, controller, 
     (before the layer crossed its elevator's play: 320-679 fpm, and fpid-lqr 0.142 g)."""
     r = _fly(_doc(change, controller=controller, aircraft=aircraft, duration_s=200.0))
     assert r.terminated is None
-    vs, overshoot_ft, late_ft, dv_kt = _preselect(r, change)
+    vs, overshoot_ft, late_ft, dv_kt = preselect_figures(r.data, change)
     assert vs.size > 60 * 120 and np.all(np.abs(vs - 500.0) <= 50.0)
     assert overshoot_ft <= 20.0 and late_ft <= 5.0 and dv_kt <= 5.0
     assert r.metrics.handling.dnz_max_g <= 0.1
@@ -380,14 +363,8 @@ def _engaged(controller="fpid-lqr", *, aircraft="c172p", altitude_ft=4700.0, air
     doc = _doc(0.0, controller=controller, aircraft=aircraft, duration_s=duration_s)
     doc["reference"] = []
     doc["engage"] = {"altitude_ft": altitude_ft, "airspeed_kts": airspeed_kts, "climb_fpm": climb_fpm}
-    s = scenario_from_dict(doc, source="<engage>")
-    profile, t0, model, lateral, session = loop.prepare(s)
-    te = session.engage_trim
-    try:
-        r = loop._fly(s, profile, t0, model, session, log_path=None, log=False, wall0=0.0,
-                      lateral=lateral)
-    finally:
-        session.close()
+    r = loop.run_scenario(scenario_from_dict(doc, source="<engage>"), log=False)
+    t0, te = r.trim, r.engage_trim
     assert r.terminated is None
     d = r.data
     assert te.h_ft == pytest.approx(altitude_ft) and te.throttle > t0.throttle

@@ -17,10 +17,9 @@ import math
 import numpy as np
 
 from autopilot import loop
-from autopilot.controllers.shaping import Mode
+from autopilot.run_metrics import preselect_figures
 from autopilot.scenario import scenario_from_dict
 
-KT = 1.6878098571011957
 CONTROLLERS = ("fpid-lqr", "tecs", "cascade-pid")
 
 
@@ -35,22 +34,6 @@ def _doc(change, controller, aircraft, duration_s, altitude_ft=5000.0, airspeed_
 
 def _fly(doc):
     return loop.run_scenario(scenario_from_dict(doc, source="<shaping_table>"), log=False)
-
-
-def preselect(r, change):
-    """What issue 10 measures of a 1000 ft preselect (as tests/test_shaping.py): (steady
-    vertical speeds, fpm; capture overshoot, ft; largest error from 20 s after the capture
-    began, ft; largest airspeed error, kt)."""
-    d = r.data
-    steady = (d["mode"] == Mode.CLIMB) | (d["mode"] == Mode.DESCENT)
-    steady &= np.isclose(np.abs(d["hdot_ref_fps"]), 500 / 60, rtol=1e-9)
-    vs = np.abs(d["hdot_fps"][steady][15 * 120:]) * 60
-    target = d["h_ref_ft"][-1]
-    sign = math.copysign(1.0, change)
-    k20 = np.flatnonzero(d["mode"] == Mode.CAPTURE)[0] + 20 * 120
-    return (vs, float(np.max(sign * (d["h_ft"] - target))),
-            float(np.max(np.abs(d["h_ft"][k20:] - target))),
-            float(np.max(np.abs(d["vt_fps"] - d["vt_ref_fps"]))) / KT)
 
 
 def _within_from_s(r, band_ft):
@@ -82,7 +65,7 @@ def goals_table() -> None:
             vs_all, over, late20, dv, nz = [], [], [], [], []
             for change in (1000.0, -1000.0):
                 r = _fly(_doc(change, c, aircraft, 200.0))
-                vs, o, l20, v = preselect(r, change)
+                vs, o, l20, v = preselect_figures(r.data, change)
                 vs_all.append(vs)
                 over.append(o)
                 late20.append(l20)
@@ -127,16 +110,10 @@ def engaged(controller, aircraft="c172p", climb_fpm=500.0, airspeed_kts=110.0, g
     if gains:
         doc["gains"] = gains
     doc["engage"] = {"altitude_ft": 4700.0, "airspeed_kts": airspeed_kts, "climb_fpm": climb_fpm}
-    s = scenario_from_dict(doc, source="<shaping_table>")
-    profile, t0, model, lateral, session = loop.prepare(s)
-    te = session.engage_trim
-    try:
-        r = loop._fly(s, profile, t0, model, session, log_path=None, log=False, wall0=0.0,
-                      lateral=lateral)
-    finally:
-        session.close()
-    d = r.data
-    return r, (abs(d["elevator"][0] - (te.elevator - t0.elevator)), abs(d["throttle"][0] - te.throttle))
+    r = loop.run_scenario(scenario_from_dict(doc, source="<shaping_table>"), log=False)
+    d, te = r.data, r.engage_trim
+    return r, (abs(d["elevator"][0] - (te.elevator - r.trim.elevator)),
+               abs(d["throttle"][0] - te.throttle))
 
 
 def engage_figures() -> None:

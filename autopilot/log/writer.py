@@ -836,7 +836,7 @@ class RunLogWriter:
         for cid in used:
             index = self._index[cid]
             n = len(index)
-            if sys.byteorder != "little":
+            if not _LITTLE_ENDIAN:
                 index.byteswap()
             piece = (struct.pack("<BQHI", Opcode.MESSAGE_INDEX, 6 + 8 * n, cid, 8 * n)
                      + index.tobytes())
