@@ -27,6 +27,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 
 import numpy as np
+from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from autopilot.errors import ConfigError, LogError
@@ -418,6 +419,9 @@ def _series(t_s: ArrayLike, y: ArrayLike, *, name: str = "y") -> tuple[NDArray, 
         )
     if t.size < 2:
         raise LogError(f"a time series needs at least 2 samples; found {t.size}")
+    if _finite_increasing(t, v):
+        return t, v
+    # Which check fails, and where: the same tests again, one at a time.
     if not np.all(np.isfinite(t)):
         raise LogError("t_s has non-finite values; expected finite times in s")
     bad = np.flatnonzero(~np.isfinite(v))
@@ -434,6 +438,18 @@ def _series(t_s: ArrayLike, y: ArrayLike, *, name: str = "y") -> tuple[NDArray, 
             f"follows t_s[{k}] = {t[k]:g} s"
         )
     return t, v
+
+
+@njit(cache=True)
+def _finite_increasing(t: NDArray, v: NDArray) -> bool:
+    """Whether t and v are finite and t strictly increasing: `_series`' checks in one pass
+    (a run's metrics check the same 2,400-sample clock some 30 times)."""
+    for i in range(t.shape[0]):
+        if not (math.isfinite(t[i]) and math.isfinite(v[i])):
+            return False
+        if i and not t[i] - t[i - 1] > 0.0:
+            return False
+    return True
 
 
 def _final_mean(t: NDArray, y: NDArray, *, t_from_s: float, window_s: float) -> float:
@@ -889,11 +905,25 @@ def envelope_flown(frames: Mapping[str, ArrayLike]) -> FlownEnvelope:
 WARNING_GAP_S = 1.0
 
 
+@njit(cache=True)
+def _runs(mask: NDArray) -> tuple[NDArray, NDArray]:
+    """First and last index of each run of True, in one pass."""
+    a = np.empty(mask.shape[0], dtype=np.int64)
+    b = np.empty(mask.shape[0], dtype=np.int64)
+    m = 0
+    for i in range(mask.shape[0]):
+        if mask[i] and (i == 0 or not mask[i - 1]):
+            a[m] = i
+        if mask[i] and (i + 1 == mask.shape[0] or not mask[i + 1]):
+            b[m] = i
+            m += 1
+    return a[:m].copy(), b[:m].copy()
+
+
 def _stretches(mask: NDArray, t: NDArray | None = None) -> tuple[NDArray, NDArray]:
     """First and last index of each run of True in a boolean array; with the sample times
     ``t``, runs less than ``WARNING_GAP_S`` apart are merged."""
-    d = np.diff(np.concatenate(([0], mask.astype(np.int8), [0])))
-    a, b = np.flatnonzero(d == 1), np.flatnonzero(d == -1) - 1
+    a, b = _runs(np.asarray(mask, dtype=np.bool_))
     if t is not None and a.size > 1:
         keep = t[a[1:]] - t[b[:-1]] >= WARNING_GAP_S   # gap before each later run
         a = a[np.concatenate(([True], keep))]
@@ -1009,7 +1039,19 @@ def _ref_tol(r: NDArray) -> float:
 
 def _change_indices(r: NDArray) -> NDArray:
     """Indices of the samples where the reference differs from the one before."""
-    return np.flatnonzero(np.abs(np.diff(r)) > _ref_tol(r)) + 1
+    return _above_steps(r, _ref_tol(r))
+
+
+@njit(cache=True)
+def _above_steps(r: NDArray, tol: float) -> NDArray:
+    """Indices i >= 1 where ``|r[i] - r[i - 1]| > tol``, in one pass."""
+    out = np.empty(max(r.shape[0] - 1, 0), dtype=np.int64)
+    m = 0
+    for i in range(1, r.shape[0]):
+        if abs(r[i] - r[i - 1]) > tol:
+            out[m] = i
+            m += 1
+    return out[:m].copy()
 
 
 def _field(frames: Mapping[str, ArrayLike], name: str, n: int | None) -> NDArray:

@@ -26,11 +26,13 @@ def _rows(rng, m, topics):
 @pytest.mark.parametrize("packer", ["compiled", "numpy"])
 @pytest.mark.parametrize("ntopics", [1, 2, 3])
 @pytest.mark.parametrize("chunk", [1024, 1500, 16 * 1024])
+@pytest.mark.parametrize("blocks", ["random", "chunks"])
 def test_write_rows_gives_the_bytes_of_frame_by_frame_writes(tmp_path, ntopics, chunk, packer,
-                                                             monkeypatch):
-    """Blocks of any size, closed early or not, with events after them: the same file as
-    the `write` calls of every frame, packed by autopilot.log.pack's kernel or by numpy's
-    structured fields (a big-endian machine's way)."""
+                                                             blocks, monkeypatch):
+    """Blocks of any size, closed early or not, or whole chunks as the frame loop writes
+    them (`RunLogWriter._write_chunk`, an event in the middle), with events after them: the
+    same file as the `write` calls of every frame, packed by autopilot.log.pack's kernels or
+    by numpy's structured fields (a big-endian machine's way)."""
     import autopilot.log.writer as writer
 
     monkeypatch.setattr(writer, "_LITTLE_ENDIAN", packer == "compiled")
@@ -39,16 +41,35 @@ def test_write_rows_gives_the_bytes_of_frame_by_frame_writes(tmp_path, ntopics, 
     n = 700
     rows = _rows(rng, n, topics)
     t = np.rint(np.arange(n) * 1e9 / 120).astype(np.int64)
+    with RunLogWriter(tmp_path / "block.mcap", topics=topics, chunk_size_bytes=chunk) as w:
+        f = w.frames_per_chunk()
+        if blocks == "random":
+            cuts = np.unique(np.concatenate([[0, n], rng.integers(0, n, 12)]))
+            middle = None
+        else:
+            cuts = np.unique(np.r_[np.arange(0, n, f), n])
+            middle = int(cuts[len(cuts) // 2])  # an event in that chunk
+        direct = 0
+        for a, b in zip(cuts[:-1], cuts[1:]):
+            if a == middle:     # a frame, an event, the rest: the general path
+                w.write_rows(t[a:a + 1], [r[a:a + 1] for r in rows], more=True)
+                w.event(int(t[a]), "mode", "capture")
+                a += 1
+            before = len(w._chunk_indexes)
+            w.write_rows(t[a:b], [r[a:b] for r in rows], more=bool(b < n))
+            direct += b - a == f and len(w._chunk_indexes) == before + 1
+        w.event(int(t[3]), "mode", "climb")
+        packed_direct = w._out is not None
     with RunLogWriter(tmp_path / "one.mcap", topics=topics, chunk_size_bytes=chunk) as w:
         for k in range(n):
             for cid, r in enumerate(rows, start=1):
                 w.write(cid, int(t[k]), r[k].tolist())
+            if k == middle:
+                w.event(int(t[k]), "mode", "capture")
         w.event(int(t[3]), "mode", "climb")
-    with RunLogWriter(tmp_path / "block.mcap", topics=topics, chunk_size_bytes=chunk) as w:
-        cuts = np.unique(np.concatenate([[0, n], rng.integers(0, n, 12)]))
-        for a, b in zip(cuts[:-1], cuts[1:]):
-            w.write_rows(t[a:b], [r[a:b] for r in rows], more=bool(b < n))
-        w.event(int(t[3]), "mode", "climb")
+    if blocks == "chunks":
+        assert direct >= len(cuts) - 3     # all but the event's chunk and the last
+        assert packed_direct == (packer == "compiled")
     assert (tmp_path / "one.mcap").read_bytes() == (tmp_path / "block.mcap").read_bytes()
 
 

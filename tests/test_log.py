@@ -259,6 +259,16 @@ def test_same_inputs_give_identical_bytes(tmp_path, compression):
     assert a.read_bytes() != b.read_bytes()
 
 
+def test_a_log_written_over_a_longer_file_is_only_itself(tmp_path):
+    """An existing file is emptied before the new log goes in (a new file, empty already,
+    is not truncated: ext4 would flush a truncated file when it is closed)."""
+    a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    write_log(a, 1000, compression=Compression.NONE)
+    write_log(a, 100, compression=Compression.NONE)
+    write_log(b, 100, compression=Compression.NONE)
+    assert a.read_bytes() == b.read_bytes()
+
+
 def test_context_manager_finishes_when_the_run_raises(tmp_path):
     path = tmp_path / "run.mcap"
     with pytest.raises(RuntimeError, match="NaN guard"):

@@ -538,3 +538,26 @@ def test_flight_warnings_bad_options(kwargs, match):
     kwargs = {"commands": LIMITS, **kwargs}
     with pytest.raises(ConfigError, match=match):
         flight_warnings(_warning_frames(), **kwargs)
+
+
+def test_the_one_pass_scans_find_what_numpy_finds():
+    """`_runs` and `_above_steps` (compiled loops, issue 14) against the numpy expressions
+    they replace, on random masks and references with their edge cases."""
+    from autopilot import metrics as m
+
+    rng = np.random.default_rng(5)
+    masks = [np.zeros(0, bool), np.zeros(5, bool), np.ones(5, bool), np.array([True]),
+             *(rng.random(n) < p for n in (2, 7, 300) for p in (0.1, 0.5, 0.9))]
+    for mask in masks:
+        d = np.diff(np.concatenate(([0], mask.astype(np.int8), [0])))
+        a, b = m._runs(mask)
+        assert np.array_equal(a, np.flatnonzero(d == 1))
+        assert np.array_equal(b, np.flatnonzero(d == -1) - 1)
+    for r in [np.zeros(1), np.full(9, 3.0), np.repeat(rng.normal(0, 100, 12), 20),
+              np.cumsum(rng.normal(0, 1e-8, 500)), rng.normal(0, 1, 50)]:
+        tol = m._ref_tol(r)
+        assert np.array_equal(m._change_indices(r), np.flatnonzero(np.abs(np.diff(r)) > tol) + 1)
+    t = np.arange(6) * 0.1
+    for bad in (np.array([0, 1, 2, np.nan, 4, 5.0]), np.array([0, 1, np.inf, 3, 4, 5.0])):
+        assert not m._finite_increasing(t, bad) and not m._finite_increasing(bad * 0.1, t)
+    assert m._finite_increasing(t, t) and not m._finite_increasing(t[::-1].copy(), t)

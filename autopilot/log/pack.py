@@ -4,7 +4,9 @@ written straight into the chunk's bytes.
 `RunLogWriter.write_rows` fills a block of frames from a template that holds every byte
 that is the same in each frame (opcodes, record lengths, channel ids, the CDR header), then
 calls `pack_topic` once a data topic for the bytes that change: the message's sequence, its
-two times and its values. The layout is the writer's (`autopilot.log.writer._frame_layout`,
+two times and its values. A whole chunk, as the frame loop writes them, is `pack_chunk`:
+the template, `pack_topic` a topic and the message indexes, straight into the bytes that go to
+disk. The layout is the writer's (`autopilot.log.writer._frame_layout`,
 MCAP's Message record): at a message's offset, op (1 byte), record length (8), channel (2),
 sequence (4), log time (8), publish time (8), the CDR header (4), the float64 values. The
 stores are the machine's, little-endian as MCAP and CDR_LE require only on a little-endian
@@ -22,7 +24,7 @@ from numba import njit, types
 from numba.core.config import DISABLE_JIT
 from numba.extending import intrinsic
 
-__all__ = ["pack_topic", "SEQUENCE", "LOG_TIME", "PUBLISH_TIME", "VALUES"]
+__all__ = ["pack_topic", "pack_chunk", "times_in_order", "SEQUENCE", "LOG_TIME", "PUBLISH_TIME", "VALUES"]
 
 #: Byte offsets of the changing fields inside a Message record.
 SEQUENCE = 1 + 8 + 2
@@ -57,22 +59,50 @@ if DISABLE_JIT:
 
 
 @njit(cache=True)
-def pack_topic(block, frame_bytes, offset, t_ns, seq0, rows, index, base):
-    """Frames 0 .. m - 1 of one topic into ``block`` (uint8, m x frame_bytes, the template's
-    bytes already in it): frame i's message at ``i * frame_bytes + offset`` gets sequence
-    ``seq0 + i``, log and publish time ``t_ns[i]`` and the values of ``rows[i]``; ``index``
-    (m, 2) int64 gets the chunk's message index entries, (t_ns[i], its offset in the chunk,
-    ``base`` being the block's). The caller checks the sizes; nothing here does."""
+def pack_topic(block, at, frame_bytes, offset, t_ns, seq0, rows, index, index_at, base):
+    """Frames 0 .. m - 1 of one topic into ``block`` (uint8, the template's bytes already in
+    it from byte ``at``, m x frame_bytes): frame i's message at ``at + i * frame_bytes +
+    offset`` gets sequence ``seq0 + i``, log and publish time ``t_ns[i]`` and the values of
+    ``rows[i]``; the chunk's message index entries, (t_ns[i], the message's offset in the
+    chunk, ``base`` being the block's), go to ``index`` (uint8) from byte ``index_at`` as
+    int64 pairs. The caller checks the sizes; nothing here does."""
     m = t_ns.shape[0]
     nf = rows.shape[1]
     for i in range(m):
         b = i * frame_bytes + offset
-        index[i, 0] = t_ns[i]
-        index[i, 1] = base + b
-        _store(block, b + SEQUENCE, np.uint32(seq0 + i))
         t = t_ns[i]
+        _store(index, index_at + 16 * i, t)
+        _store(index, index_at + 16 * i + 8, np.int64(base + b))
+        b += at
+        _store(block, b + SEQUENCE, np.uint32(seq0 + i))
         _store(block, b + LOG_TIME, t)
         _store(block, b + PUBLISH_TIME, t)
         v = b + VALUES
         for j in range(nf):
             _store(block, v + 8 * j, rows[i, j])
+
+
+@njit(cache=True)
+def pack_chunk(out, at, template, copy, frame_bytes, offsets, t_ns, seq0, rows, index_at,
+               index_stride):
+    """A whole chunk of m frames (`RunLogWriter.write_rows`' common case) into ``out``: the
+    template's first ``copy`` frames at byte ``at`` (0 when the m frames' constant bytes are
+    there already), then every topic's fields by `pack_topic` (``rows[c]`` is topic c's, at
+    ``offsets[c]`` in a frame), topic c's message index entries from byte ``index_at + c *
+    index_stride``. The record heads around them are the writer's."""
+    size = copy * frame_bytes
+    out[at:at + size] = template[:size]
+    for c in range(len(rows)):
+        pack_topic(out, at, frame_bytes, offsets[c], t_ns, seq0, rows[c], out,
+                   index_at + c * index_stride, 0)
+
+
+@njit(cache=True)
+def times_in_order(t_ns):
+    """Whether the int64 times are non-negative and never decrease."""
+    if t_ns.shape[0] and t_ns[0] < 0:
+        return False
+    for i in range(1, t_ns.shape[0]):
+        if t_ns[i] < t_ns[i - 1]:
+            return False
+    return True

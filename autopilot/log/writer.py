@@ -43,7 +43,7 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 
 from autopilot import __version__
 from autopilot.errors import STOP_SIGNALS, LogError
-from autopilot.log.pack import pack_topic
+from autopilot.log.pack import pack_chunk, pack_topic, times_in_order
 
 __all__ = [
     "LOG_FORMAT_VERSION",
@@ -106,6 +106,7 @@ _CDR_LE = b"\x00\x01\x00\x00"
 _MESSAGE_FIXED = 2 + 4 + 8 + 8  # channel_id, sequence, log_time, publish_time
 _CHUNK_HEAD = struct.Struct("<BQQQQII")  # opcode, length, start, end, size, crc, len(c)
 _U64 = struct.Struct("<Q")
+_INDEX_HEAD = struct.Struct("<BQHI")     # opcode, length, channel id, byte length of the pairs
 _EVENT_HEAD = struct.Struct("<BQHIQQ")
 
 _TOPIC_RE = re.compile(r"^/[a-z][a-z0-9_]*(/[a-z][a-z0-9_]*)*$")
@@ -305,7 +306,8 @@ def _open_exclusive(path: Path) -> Any:
                            "expected a regular file or a new name") from None
         raise LogError(f"cannot create run log '{path}': {err.strerror}") from None
     try:
-        if not stat.S_ISREG(os.fstat(fd).st_mode):
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
             raise LogError(f"cannot create run log '{path}': it is not a regular file "
                            "(a FIFO, socket or device); expected a regular file or a new name")
         try:
@@ -313,7 +315,11 @@ def _open_exclusive(path: Path) -> Any:
         except BlockingIOError:
             raise LogError(f"cannot create run log '{path}': another run is writing it; "
                            "expected an --out no other run is using") from None
-        os.ftruncate(fd, 0)
+        if st.st_size:
+            # Only a file that has bytes: ext4 takes a truncation as a file being replaced,
+            # and writes a truncated file's new blocks out when it is closed (auto_da_alloc),
+            # about 1 ms of a run for a new log.
+            os.ftruncate(fd, 0)
         fcntl.fcntl(fd, fcntl.F_SETFL, fcntl.fcntl(fd, fcntl.F_GETFL) & ~os.O_NONBLOCK)
         return os.fdopen(fd, "wb")
     except BaseException:
@@ -428,6 +434,7 @@ class RunLogWriter:
             )
         self._compress = _compressor(compression)
         self._compression = compression
+        self._compression_name = compression.value     # (an enum's value is a property)
         self._chunk_size_bytes = chunk_size_bytes
         self._path = Path(path)
 
@@ -450,7 +457,16 @@ class RunLogWriter:
         # machine uint64 (MCAP's; `_pack_rows` appends int64 pairs, all >= 0: the same bytes).
         self._index: dict[int, array.array] = {cid: array.array("Q")
                                                for cid in range(1, n_channels + 1)}
-        self._template: np.ndarray | None = None   # `_pack_rows`' constant fields
+        self._template: np.ndarray | None = None   # `_frame_template`
+        self._per_chunk = self.frames_per_chunk()
+        self._widths = [len(self._fields[topic]) for topic in self._topics]
+        self._offsets = np.array([off for _, off in self._frame_layout], dtype=np.int64)
+        # `_write_chunk`: whole chunks packed where they are written (uncompressed, on a
+        # little-endian machine, as pack_chunk's stores are the machine's).
+        self._direct = compression is Compression.NONE and _LITTLE_ENDIAN
+        self._chunk_head = _CHUNK_HEAD.size + 8      # with no compression name
+        self._out: np.ndarray | None = None
+        self._out_frames = 0      # the frames whose constant bytes `_out` holds
         self._counts = {cid: 0 for cid in range(1, n_channels + 1)}
         self._buf = bytearray()
         self._frame = 0
@@ -551,15 +567,19 @@ class RunLogWriter:
             raise LogError(f"run log '{self._path}' is finished; no more messages")
         t_ns = np.asarray(t_ns, dtype=np.int64)
         m = t_ns.shape[0]
-        shapes = [np.shape(r) for r in rows]
-        if shapes != self._row_shapes(m):
+        shapes = [getattr(r, "shape", None) or np.shape(r) for r in rows]
+        if shapes != [(m, w) for w in self._widths]:
             raise LogError(f"write_rows: expected one ({m}, n_fields) array per topic "
                            f"{dict(self._fields)}; got shapes {shapes}")
-        if m and (t_ns[0] < 0 or bool((t_ns[1:] < t_ns[:-1]).any())):
+        if not times_in_order(t_ns):
             raise LogError("write_rows: t_ns must be non-negative integer nanoseconds, in order")
         # Held throughout: an interruption never leaves part of a block in the chunk.
         old = _sigmask(signal.SIG_BLOCK, _HELD)
         try:
+            if more and m == self._per_chunk and not self._buf and self._direct:
+                # Exactly one full chunk, nothing in progress: the loop's case, straight to disk.
+                self._write_chunk(t_ns, rows)
+                return
             i = 0
             while i < m:
                 if len(self._buf) >= self._chunk_size_bytes:
@@ -573,19 +593,37 @@ class RunLogWriter:
         finally:
             _sigmask(signal.SIG_SETMASK, old)
 
-    def _row_shapes(self, m: int) -> list[tuple[int, int]]:
-        return [(m, len(self._fields[topic])) for topic in self._topics]
-
     def _pack_rows(self, t_ns: np.ndarray, rows: Sequence[np.ndarray]) -> None:
         """Pack whole frames into the chunk in progress: a copy of the frames' constant bytes,
         then each topic's changing fields by `autopilot.log.pack.pack_topic` (numpy's
         structured fields on a big-endian machine)."""
         m = t_ns.shape[0]
         fb = self._frame_bytes
-        if self._template is None or self._template.shape[0] < m * fb:
-            # The bytes every frame has the same, made once and copied a chunk (as bytes: a
-            # structured copy costs ten times a memcpy).
-            template = np.zeros(max(m, self.frames_per_chunk()), dtype=self._frame_dtype)
+        raw = self._frame_template(m)[:m * fb].copy()
+        base = len(self._buf)
+        pairs = np.empty(16 * m, dtype=np.uint8)
+        for (cid, off), r in zip(self._frame_layout, rows):
+            if _LITTLE_ENDIAN:      # the compiled packer: the same bytes (tests/test_frame.py)
+                pack_topic(raw, 0, fb, off, t_ns, self._frame + 1,
+                           np.asarray(r, dtype=np.float64), pairs, 0, base)
+            else:
+                msg = raw.view(self._frame_dtype)[f"m{cid}"]
+                msg["sequence"] = np.arange(self._frame + 1, self._frame + 1 + m, dtype=np.uint32)
+                msg["log_time"] = t_ns
+                msg["publish_time"] = t_ns
+                msg["values"] = r
+                p = pairs.view(np.int64).reshape(m, 2)
+                p[:, 0] = t_ns
+                p[:, 1] = base + off + fb * np.arange(m)
+            self._index[cid].frombytes(pairs)
+        self._buf += raw.data
+        self._frame += m
+
+    def _frame_template(self, m: int) -> np.ndarray:
+        """At least m frames of the bytes every frame has the same (uint8), made once and
+        copied a chunk (as bytes: a structured copy costs ten times a memcpy)."""
+        if self._template is None or self._template.shape[0] < m * self._frame_bytes:
+            template = np.zeros(max(m, self._per_chunk), dtype=self._frame_dtype)
             for cid, _ in self._frame_layout:
                 msg = template[f"m{cid}"]
                 msg["op"] = Opcode.MESSAGE
@@ -593,24 +631,53 @@ class RunLogWriter:
                 msg["channel"] = cid
                 msg["cdr"] = np.frombuffer(_CDR_LE, dtype=np.uint8)
             self._template = template.view(np.uint8)
-        raw = self._template[:m * fb].copy()
-        base = len(self._buf)
-        pairs = np.empty((m, 2), dtype=np.int64)
-        for (cid, off), r in zip(self._frame_layout, rows):
-            if _LITTLE_ENDIAN:      # the compiled packer: the same bytes (tests/test_frame.py)
-                pack_topic(raw, fb, off, t_ns, self._frame + 1, np.asarray(r, dtype=np.float64),
-                           pairs, base)
-            else:
-                msg = raw.view(self._frame_dtype)[f"m{cid}"]
-                msg["sequence"] = np.arange(self._frame + 1, self._frame + 1 + m, dtype=np.uint32)
-                msg["log_time"] = t_ns
-                msg["publish_time"] = t_ns
-                msg["values"] = r
-                pairs[:, 0] = t_ns
-                pairs[:, 1] = base + off + fb * np.arange(m)
-            self._index[cid].frombytes(memoryview(pairs).cast("B"))
-        self._buf += raw.data
+        return self._template
+
+    def _write_chunk(self, t_ns: np.ndarray, rows: Sequence[np.ndarray]) -> None:
+        """One full chunk of m frames as `_pack_rows` then `_close_chunk` would write it, with
+        nothing in progress and no compression: its Chunk record and its Message Index records
+        packed in one buffer (`autopilot.log.pack.pack_chunk`) and written at once."""
+        m = t_ns.shape[0]
+        size = m * self._frame_bytes
+        pairs = 16 * m
+        stride = _INDEX_HEAD.size + pairs
+        at = self._chunk_head
+        index_at = at + size
+        total = index_at + len(self._frame_layout) * stride
+        if self._out is None or self._out.shape[0] < total:
+            self._out = np.empty(total, dtype=np.uint8)
+            self._out_frames = 0
+        out = self._out
+        # The frames' constant bytes stay in the buffer from the chunk before: pack_chunk
+        # copies the template only when they are not there yet.
+        pack_chunk(out, at, self._frame_template(m), m if self._out_frames != m else 0,
+                   self._frame_bytes, self._offsets, t_ns, self._frame + 1,
+                   tuple(np.ascontiguousarray(r, dtype=np.float64) for r in rows),
+                   index_at + _INDEX_HEAD.size, stride)
+        self._out_frames = m
+        view = out.data
+        crc = zlib.crc32(view[at:index_at])
+        start, end = int(t_ns[0]), int(t_ns[-1])
+        _CHUNK_HEAD.pack_into(out, 0, Opcode.CHUNK, 8 + 8 + 8 + 4 + 4 + 0 + 8 + size,
+                              start, end, size, crc, 0)
+        _U64.pack_into(out, _CHUNK_HEAD.size, size)
+        chunk_start = self._pos
+        offsets = {}
+        for c, (cid, _) in enumerate(self._frame_layout):
+            _INDEX_HEAD.pack_into(out, index_at + c * stride, Opcode.MESSAGE_INDEX, 6 + pairs,
+                                  cid, pairs)
+            offsets[cid] = chunk_start + index_at + c * stride
+            self._counts[cid] += m
+        self._emit(view[:total])
+        try:
+            self._file.flush()
+        except OSError as exc:
+            raise self._write_failed(exc) from None
         self._frame += m
+        self._frames_on_disk = self._frame
+        # compressed_size 0, as `_close_chunk` records an uncompressed chunk (its records,
+        # cleared, are its data): the same summary bytes.
+        self._chunk_done(start, end, chunk_start, index_at, offsets, total - index_at, 0, size)
 
     def _close_held(self) -> None:
         """Close the chunk in progress. A Ctrl-C or SIGTERM between the chunk on disk and its
@@ -818,7 +885,7 @@ class RunLogWriter:
         size = len(records)
         crc = zlib.crc32(records)
         data = self._compress(records) if self._compress else records
-        name = self._compression.value.encode()
+        name = self._compression_name.encode()
         head = _CHUNK_HEAD.pack(
             Opcode.CHUNK,
             8 + 8 + 8 + 4 + 4 + len(name) + 8 + len(data),
@@ -838,8 +905,7 @@ class RunLogWriter:
             n = len(index)
             if not _LITTLE_ENDIAN:
                 index.byteswap()
-            piece = (struct.pack("<BQHI", Opcode.MESSAGE_INDEX, 6 + 8 * n, cid, 8 * n)
-                     + index.tobytes())
+            piece = _INDEX_HEAD.pack(Opcode.MESSAGE_INDEX, 6 + 8 * n, cid, 8 * n) + index.tobytes()
             offsets[cid] = position
             position += len(piece)
             pieces.append(piece)
@@ -852,6 +918,13 @@ class RunLogWriter:
             raise self._write_failed(exc) from None
         self._frames_on_disk = self._frame
         records.clear()
+        self._chunk_done(start, end, chunk_start, chunk_length, offsets,
+                         position - chunk_start - chunk_length, len(data), size)
+
+    def _chunk_done(self, start: int, end: int, chunk_start: int, chunk_length: int,
+                    offsets: dict[int, int], index_length: int, compressed: int,
+                    size: int) -> None:
+        """A chunk on disk: its times in the statistics, its index for the summary."""
         if not self._chunk_indexes:
             self._start_ns = start
         self._start_ns = min(self._start_ns, start)
@@ -863,9 +936,9 @@ class RunLogWriter:
                 chunk_start_offset=chunk_start,
                 chunk_length=chunk_length,
                 message_index_offsets=offsets,
-                message_index_length=position - chunk_start - chunk_length,
-                compression=self._compression.value,
-                compressed_size=len(data),
+                message_index_length=index_length,
+                compression=self._compression_name,
+                compressed_size=compressed,
                 uncompressed_size=size,
             )
         )
