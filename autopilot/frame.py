@@ -4,7 +4,8 @@ pulses, the lateral hold, and (for `frame_sensed`) the sensors and the estimator
 
 A run's frames are flown by `fly_truth` / `fly_sensed`: a chunk of frames in one compiled
 call, which reads the JSBSim properties, calls the frame, writes the commands and steps
-JSBSim through JSBSim's own C++ entry points (`autopilot.plant.native`). Where those are not
+JSBSim through JSBSim's own C++ entry points (`autopilot.plant.native`), and writes the
+log's full chunks (`autopilot.log.pack.write_chunk`). Where those entry points are not
 found, autopilot/loop.py makes the same calls through JSBSim's Python API, the frame one
 numba call each (the same bits). The frame writes the frame's row
 into preallocated columns (``cols``, one row a frame, `autopilot.loop.FRAME_FIELDS` order;
@@ -36,6 +37,7 @@ from autopilot.controllers.cascade import cascade_step
 from autopilot.controllers.tecs import tecs_step
 from autopilot.estimation import kernels
 from autopilot.kernel_cache import cache_on_sources
+from autopilot.log import pack
 from autopilot.plant import native
 
 __all__ = ["frame_truth", "frame_sensed", "fly_truth", "fly_sensed", "NO_WIND", "FLOWN", "COL_ELEVATOR",
@@ -313,6 +315,11 @@ def frame_sensed(st, pa, tab, aux, stab, cols, k, u, w, q, th, h, vt, al, agl, v
 
 #: The ``wind`` argument of a run without a vertical gust (never read).
 NO_WIND = np.zeros(1)
+#: The log arguments of `fly_truth` / `fly_sensed` for a run whose loop writes no chunks
+#: (``wl[W_ON]`` 0): stand-ins of `autopilot.log.writer.DirectChunks`' arrays, one signature.
+NO_LOG = (np.zeros(pack.W_SLOTS, dtype=np.int64), np.zeros(1, dtype=np.uint8),
+          np.zeros(1, dtype=np.uint8), np.zeros((1, 4), dtype=np.int64),
+          np.zeros(3, dtype=np.int64))
 #: jsbsim-ap's columns: its setpoint is the shaped altitude, its elevator JSBSim's own.
 COL_ELEVATOR = COLUMNS.index("elevator")
 COL_H_SHAPED = COLUMNS.index("h_shaped_ft")
@@ -353,9 +360,29 @@ def _command(jsb, aux, cols, k, el, thr, ail, rud, wind, terrain):
         cols[k, COL_ELEVATOR] = native.get_double(jsb[native.GET], jsb[native.AP_ELEVATOR])
 
 
+@njit(cache=True)
+def _log_chunk(wl, out, template, lay, t_ns, table, k, io):
+    """Frames ``wl[W_LOGGED]`` .. k - 1, a full chunk, to the log now that frame k exists
+    (where either loop closes it): `autopilot.log.pack.write_chunk` from the run's columns.
+    False if the write failed (its errno and bytes in ``wl``; the loop writes no more)."""
+    lg = wl[pack.W_LOGGED]
+    m = k - lg
+    err, done = pack.write_chunk(out, template, wl[pack.W_COPIED] != m, wl[pack.W_FRAME_BYTES],
+                                 lay, t_ns[lg:k], lg + 1, table, lg, wl[pack.W_FD], io)
+    wl[pack.W_COPIED] = m
+    if err != 0:
+        wl[pack.W_ERR] = err
+        wl[pack.W_DONE] = done
+        wl[pack.W_ON] = 0
+        return False
+    wl[pack.W_LOGGED] = k
+    return True
+
+
 @cache_on_sources
 @njit(cache=True)
-def fly_truth(st, pa, tab, aux, stab, cols, a, b, jsb, wind, terrain):
+def fly_truth(st, pa, tab, aux, stab, cols, a, b, jsb, wind, terrain, wl, out, template, lay,
+              io, t_ns):
     """Frames a .. b - 1 of `frame_truth`, JSBSim called directly: returns (the frame
     reached, its code, the frame's elevator or the filter's status).
 
@@ -365,6 +392,11 @@ def fly_truth(st, pa, tab, aux, stab, cols, a, b, jsb, wind, terrain):
     loop packs a full chunk once the next frame exists, before that frame's step, as the
     Python loop does. ``jsb``: `autopilot.plant.native`'s layout; ``wind``: the vertical
     wind each frame (`NO_WIND` without a gust); ``terrain``: jsbsim-ap's terrain height.
+
+    With ``wl[W_ON]`` (`autopilot.log.writer.RunLogWriter.direct`: ``wl, out, template,
+    lay, io``; ``t_ns`` the frames' times) the call writes the log's full chunks itself, at
+    the same frames (`_log_chunk`), so it need not return a chunk; a failed write ends the
+    call after the frame that opened the chunk, its errno in ``wl``.
     """
     for k in range(a, b):
         if k > 0:
@@ -376,13 +408,16 @@ def fly_truth(st, pa, tab, aux, stab, cols, a, b, jsb, wind, terrain):
             return k, code, el
         aux[FLOWN] = k + 1
         _command(jsb, aux, cols, k, el, thr, ail, rud, wind, terrain)
+        if wl[pack.W_ON] != 0 and k - wl[pack.W_LOGGED] == wl[pack.W_PER_CHUNK]:
+            if not _log_chunk(wl, out, template, lay, t_ns, cols, k, io):
+                return k + 1, 0, 0.0
     return b, 0, 0.0
 
 
 @cache_on_sources
 @njit(cache=True)
-def fly_sensed(st, pa, tab, aux, stab, cols, a, b, jsb, wind, terrain, codes, est_state,
-               est_model, est_ints, estimator):
+def fly_sensed(st, pa, tab, aux, stab, cols, a, b, jsb, wind, terrain, wl, out, template, lay,
+               io, t_ns, codes, est_state, est_model, est_ints, estimator):
     """`fly_truth` of `frame_sensed` (its trailing arguments as there)."""
     for k in range(a, b):
         if k > 0:
@@ -396,6 +431,9 @@ def fly_sensed(st, pa, tab, aux, stab, cols, a, b, jsb, wind, terrain, codes, es
             return k, code, el
         aux[FLOWN] = k + 1
         _command(jsb, aux, cols, k, el, thr, ail, rud, wind, terrain)
+        if wl[pack.W_ON] != 0 and k - wl[pack.W_LOGGED] == wl[pack.W_PER_CHUNK]:
+            if not _log_chunk(wl, out, template, lay, t_ns, cols, k, io):
+                return k + 1, 0, 0.0
     return b, 0, 0.0
 
 
@@ -436,12 +474,15 @@ class FramePlan:
         self.cols = table[:, :len(COLUMNS)]
         self.mcols = None
         self.ecols = None
+        self._spans = [(0, len(COLUMNS))]
         self._sensors, self._est = sensors, est
         if sensors is not None:
             table[:n, SENSED:SENSED + m] = sensors.noise_rows(n)
             self.mcols = table[:, SENSED + m:SENSED + 2 * m]
+            self._spans.append((SENSED + m, SENSED + 2 * m))
         if est is not None:
             self.ecols = table[:, SENSED + 2 * m:]
+            self._spans.append((SENSED + 2 * m, width))
         aux = np.zeros(AUX_SLOTS)
         aux[ALPHA_MAX] = math.radians(profile.alpha_max_deg)
         aux[VT_MAX] = profile.vt_max_fps
@@ -487,6 +528,11 @@ class FramePlan:
         est._x = x                           # the kernel updates the estimate in place
         adaptive = getattr(est, "adaptive", False)
         return self._sensors._codes, est._state, est._model, est._ints, 2 if adaptive else 1
+
+    def spans(self) -> np.ndarray:
+        """(first, last + 1) column of ``table`` of each logged topic, in `rows`' order: where
+        the compiled loop's chunks take their values (`_log_chunk`)."""
+        return np.array(self._spans, dtype=np.int64)
 
     def rows(self, a: int, b: int) -> list[np.ndarray]:
         """Frames a .. b - 1 of every logged topic (frame, measurement, estimate)."""

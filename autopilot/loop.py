@@ -19,6 +19,7 @@ from autopilot.controllers.shaping import Mode, Shaper
 from autopilot.design import LINEARISABLE, design_report
 from autopilot.errors import ConfigError, EstimatorError, interruption
 from autopilot.interfaces import Termination
+from autopilot.log import pack
 from autopilot.log.writer import RunLogWriter
 from autopilot.metrics import FlightWarning, FlownEnvelope, RunMetrics
 from autopilot.plant.lateral import LateralModel, linearise_lateral
@@ -473,6 +474,7 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None,
     terminated = None
     frames = 0
     k = 0
+    direct = None
     loop0 = time.perf_counter()
     try:
         if nat is not None:
@@ -480,18 +482,31 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None,
             # a call a chunk with logging, so the chunk is packed as the Python loop packs
             # it, and at most NATIVE_SPAN frames a call without, so a Ctrl-C is taken
             # promptly. A call leaves its last frame's step to the next (frame.fly_truth).
+            # With a writer that lets it (RunLogWriter.direct), the compiled call writes the
+            # full chunks itself, at the same frames; the writer takes them in after each call.
             fly = frame.fly_truth if sensors is None else frame.fly_sensed
             terrain = ap.terrain_ft if jsbsim_ap else 0.0
             jsb = nat.jsb
+            direct = writer.direct() if writer is not None else None
+            if direct is not None:
+                direct.lay[:, pack.L_LO:pack.L_HI + 1] = plan.spans()
+                direct.wl[pack.W_ON] = 1
+                logargs = (direct.wl, direct.out, direct.template, direct.lay, direct.io, t_ns)
+            else:
+                logargs = (*frame.NO_LOG, t_ns)
+            chunked = writer is not None and direct is None   # a call a chunk, as before
             while k < n:
-                b = min(n, logged + per_chunk + 1 if writer is not None else k + NATIVE_SPAN)
+                b = min(n, logged + per_chunk + 1 if chunked else k + NATIVE_SPAN)
                 k, code, value = fly(st, pa, tab, aux, stab, table, k, b, jsb, wind, terrain,
-                                     *extra)
+                                     *logargs, *extra)
                 frames = k
+                if direct is not None:
+                    writer.direct_sync(t_ns)
+                    logged = writer.frames
                 if code:
                     terminated = _termination(plan, code, value, k, est)
                     break
-                if k - 1 - logged == per_chunk:
+                if chunked and k - 1 - logged == per_chunk:
                     # Frame k - 1 opens the next chunk: the full one goes to disk now.
                     writer.write_rows(t_ns[logged:k - 1], plan.rows(logged, k - 1), more=True)
                     logged = k - 1
@@ -556,6 +571,8 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None,
             frames = max(frames, int(aux[frame.FLOWN]))
             k = max(k, frames - 1)
         if writer is not None:
+            if direct is not None:
+                writer.direct_sync(t_ns)      # the chunks the compiled loop wrote
             logged = writer.frames
             if frames > logged:   # every frame flown so far goes into the log
                 writer.write_rows(t_ns[logged:frames], plan.rows(logged, frames))

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from autopilot.errors import LogError
-from autopilot.log.writer import RunLogWriter
+from autopilot.log.writer import Compression, RunLogWriter
 from autopilot.kernel_cache import kernel_sources
 from tests.conftest import REPO
 
@@ -71,6 +71,24 @@ def test_write_rows_gives_the_bytes_of_frame_by_frame_writes(tmp_path, ntopics, 
         assert direct >= len(cuts) - 3     # all but the event's chunk and the last
         assert packed_direct == (packer == "compiled")
     assert (tmp_path / "one.mcap").read_bytes() == (tmp_path / "block.mcap").read_bytes()
+
+
+def test_whole_chunks_are_written_by_the_compiled_kernel_here(tmp_path):
+    """zlib's and libc's entry points are found on this platform, so an uncompressed log's
+    full chunks go through `autopilot.log.pack.write_chunk` (the frame loop's way); a
+    compressed one, or one with an event in progress, packs in Python."""
+    from autopilot.log import pack
+
+    io = pack.native_io()
+    assert io is not None and np.all(io != 0)
+    with RunLogWriter(tmp_path / "a.mcap", topics=TOPICS) as w:
+        d = w.direct()
+        assert d is not None and d.out.shape[0] >= pack.chunk_bytes(
+            w.frames_per_chunk(), w._frame_bytes, len(TOPICS))
+        w.event(0, "mode", "climb")
+        assert w.direct() is None
+    with RunLogWriter(tmp_path / "b.mcap", topics=TOPICS, compression=Compression.ZSTD) as w:
+        assert w.direct() is None
 
 
 def test_the_loop_closes_a_full_chunk_as_soon_as_the_next_frame_exists(tmp_path):

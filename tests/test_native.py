@@ -188,7 +188,8 @@ def test_an_interrupted_run_is_stamped_at_its_last_frame_in_either_loop(tmp_path
     from autopilot.replay import interrupted_frame
 
     path = tmp_path / "s.toml"
-    path.write_text(_BASE.format(name="interrupted", duration=30.0, scenario=""))
+    # Longer than a compiled call's NATIVE_SPAN frames: two calls, each writing its chunks.
+    path.write_text(_BASE.format(name="interrupted", duration=60.0, scenario=""))
     s = load_scenario(path)
     name = "fly_truth" if native_loop else "frame_truth"
     real, calls = getattr(frame, name), []
@@ -196,7 +197,7 @@ def test_an_interrupted_run_is_stamped_at_its_last_frame_in_either_loop(tmp_path
     def interrupted_on_return(*args):
         out = real(*args)
         calls.append(1)
-        if len(calls) == (20 if native_loop else 1500):
+        if len(calls) == (1 if native_loop else 1500):
             raise KeyboardInterrupt
         return out
 
@@ -204,5 +205,7 @@ def test_an_interrupted_run_is_stamped_at_its_last_frame_in_either_loop(tmp_path
     with pytest.raises(KeyboardInterrupt):
         loop.run_scenario(s, log_path=tmp_path / "x.mcap", native_loop=native_loop)
     log = read_run_log(tmp_path / "x.mcap")
-    assert 1000 < log.frames < s.frames
+    assert 1000 < log.frames < s.frames and not log.truncated
+    if native_loop:     # the chunks the call wrote, and the frames after them
+        assert log.frames == loop.NATIVE_SPAN
     assert log.frames - 1 <= interrupted_frame(log) <= log.frames

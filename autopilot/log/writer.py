@@ -20,7 +20,7 @@ from collections.abc import Mapping, Sequence
 from importlib import metadata as _dist
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from mcap.data_stream import RecordBuilder
@@ -43,7 +43,9 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 
 from autopilot import __version__
 from autopilot.errors import STOP_SIGNALS, LogError
-from autopilot.log.pack import pack_chunk, pack_topic, times_in_order
+from autopilot.log.pack import (CHUNK_HEAD, INDEX_HEAD, W_COPIED, W_DONE, W_ERR, W_FD,
+                                W_FRAME_BYTES, W_LOGGED, W_PER_CHUNK, W_SLOTS, chunk_bytes,
+                                native_io, pack_topic, times_in_order, write_chunk)
 
 __all__ = [
     "LOG_FORMAT_VERSION",
@@ -360,6 +362,20 @@ _sigmask = _signal.pthread_sigmask
 _LITTLE_ENDIAN = sys.byteorder == "little"   # pack_topic's stores are the machine's
 
 
+class DirectChunks(NamedTuple):
+    """`RunLogWriter.direct`: the arrays of `autopilot.log.pack.write_chunk` for a frame loop
+    that writes the log's full chunks itself. ``wl``: the writer's state (the ``W_`` slots of
+    `autopilot.log.pack`); ``out`` and ``template``: the chunk's buffer and its constant
+    bytes; ``lay``: the layout (`autopilot.log.pack.L_OFFSET` ...), its value columns to be
+    set to the loop's; ``io``: `autopilot.log.pack.native_io`."""
+
+    wl: np.ndarray
+    out: np.ndarray
+    template: np.ndarray
+    lay: np.ndarray
+    io: np.ndarray
+
+
 class RunLogWriter:
     """Writes one closed-loop run to an MCAP file, a chunk at a time.
 
@@ -369,8 +385,9 @@ class RunLogWriter:
     Messages are CDR (little-endian) against a generated ros2msg schema of float64
     fields, which Foxglove decodes natively; events are JSON against a jsonschema.
 
-    Message, Chunk and Message Index records are packed here with one precompiled
-    `struct.Struct` a topic (about a fifth of the cost of `mcap.writer.Writer`); the
+    Message, Chunk and Message Index records are packed here: a whole uncompressed chunk by
+    `autopilot.log.pack.write_chunk` (which the compiled frame loop also calls itself, see
+    `direct`), anything else with one precompiled `struct.Struct` a topic; the
     header, schemas, channels, metadata, attachments, statistics, indexes and footer
     are serialised by the mcap library's record classes. No wall-clock time is written
     anywhere: the same inputs give the same bytes.
@@ -457,16 +474,7 @@ class RunLogWriter:
         # machine uint64 (MCAP's; `_pack_rows` appends int64 pairs, all >= 0: the same bytes).
         self._index: dict[int, array.array] = {cid: array.array("Q")
                                                for cid in range(1, n_channels + 1)}
-        self._template: np.ndarray | None = None   # `_frame_template`
-        self._per_chunk = self.frames_per_chunk()
-        self._widths = [len(self._fields[topic]) for topic in self._topics]
-        self._offsets = np.array([off for _, off in self._frame_layout], dtype=np.int64)
-        # `_write_chunk`: whole chunks packed where they are written (uncompressed, on a
-        # little-endian machine, as pack_chunk's stores are the machine's).
-        self._direct = compression is Compression.NONE and _LITTLE_ENDIAN
-        self._chunk_head = _CHUNK_HEAD.size + 8      # with no compression name
-        self._out: np.ndarray | None = None
-        self._out_frames = 0      # the frames whose constant bytes `_out` holds
+        self._init_direct(compression)
         self._counts = {cid: 0 for cid in range(1, n_channels + 1)}
         self._buf = bytearray()
         self._frame = 0
@@ -481,6 +489,7 @@ class RunLogWriter:
         self._finished = False
 
         self._file = _open_exclusive(self._path)
+        self._wl[W_FD] = self._file.fileno()
         self._failed = False      # a write failed (a full disk): nothing more is written
         self._frames_on_disk = 0  # the frames of the chunks flushed so far
         try:
@@ -488,6 +497,23 @@ class RunLogWriter:
         except BaseException:
             self._file.close()
             raise
+
+    def _init_direct(self, compression: Compression) -> None:
+        """The chunk template, the frames a chunk, and `_write_chunk`'s state: whole chunks packed and written by pack.write_chunk
+        (uncompressed, on a little-endian machine, as its stores are the machine's)."""
+        self._template: np.ndarray | None = None   # `_frame_template`
+        self._per_chunk = self.frames_per_chunk()
+        self._widths = [len(self._fields[topic]) for topic in self._topics]
+        self._io = native_io() if compression is Compression.NONE and _LITTLE_ENDIAN else None
+        self._direct = self._io is not None
+        bounds = np.cumsum([0, *self._widths])
+        self._lay = np.array([[off, cid, lo, hi] for (cid, off), lo, hi
+                              in zip(self._frame_layout, bounds[:-1], bounds[1:])],
+                             dtype=np.int64).reshape(-1, 4)
+        self._wl = np.zeros(W_SLOTS, dtype=np.int64)
+        self._wl[W_PER_CHUNK] = self._per_chunk
+        self._wl[W_FRAME_BYTES] = self._frame_bytes
+        self._out: np.ndarray | None = None
 
     # -- public ---------------------------------------------------------------------
 
@@ -635,49 +661,76 @@ class RunLogWriter:
 
     def _write_chunk(self, t_ns: np.ndarray, rows: Sequence[np.ndarray]) -> None:
         """One full chunk of m frames as `_pack_rows` then `_close_chunk` would write it, with
-        nothing in progress and no compression: its Chunk record and its Message Index records
-        packed in one buffer (`autopilot.log.pack.pack_chunk`) and written at once."""
+        nothing in progress and no compression: packed and written by
+        `autopilot.log.pack.write_chunk`, as the frame loop writes its chunks."""
         m = t_ns.shape[0]
-        size = m * self._frame_bytes
-        pairs = 16 * m
-        stride = _INDEX_HEAD.size + pairs
-        at = self._chunk_head
-        index_at = at + size
-        total = index_at + len(self._frame_layout) * stride
+        src = rows[0] if len(rows) == 1 else np.hstack(rows)
+        out = self.chunk_buffer(m)
+        wl = self._wl
+        err, done = write_chunk(out, self._frame_template(m), wl[W_COPIED] != m,
+                                self._frame_bytes, self._lay, t_ns, self._frame + 1,
+                                np.asarray(src, dtype=np.float64), 0, wl[W_FD], self._io)
+        wl[W_COPIED] = m
+        if err:
+            self._pos += done
+            raise self._write_failed(OSError(err, os.strerror(err)))
+        self._direct_done(t_ns)
+
+    def chunk_buffer(self, m: int) -> np.ndarray:
+        """The buffer `write_chunk` packs chunks of m frames in (kept from chunk to chunk,
+        with the frames' constant bytes in it once ``W_COPIED`` says so)."""
+        total = chunk_bytes(m, self._frame_bytes, len(self._frame_layout))
         if self._out is None or self._out.shape[0] < total:
             self._out = np.empty(total, dtype=np.uint8)
-            self._out_frames = 0
-        out = self._out
-        # The frames' constant bytes stay in the buffer from the chunk before: pack_chunk
-        # copies the template only when they are not there yet.
-        pack_chunk(out, at, self._frame_template(m), m if self._out_frames != m else 0,
-                   self._frame_bytes, self._offsets, t_ns, self._frame + 1,
-                   tuple(np.ascontiguousarray(r, dtype=np.float64) for r in rows),
-                   index_at + _INDEX_HEAD.size, stride)
-        self._out_frames = m
-        view = out.data
-        crc = zlib.crc32(view[at:index_at])
-        start, end = int(t_ns[0]), int(t_ns[-1])
-        _CHUNK_HEAD.pack_into(out, 0, Opcode.CHUNK, 8 + 8 + 8 + 4 + 4 + 0 + 8 + size,
-                              start, end, size, crc, 0)
-        _U64.pack_into(out, _CHUNK_HEAD.size, size)
-        chunk_start = self._pos
-        offsets = {}
-        for c, (cid, _) in enumerate(self._frame_layout):
-            _INDEX_HEAD.pack_into(out, index_at + c * stride, Opcode.MESSAGE_INDEX, 6 + pairs,
-                                  cid, pairs)
-            offsets[cid] = chunk_start + index_at + c * stride
-            self._counts[cid] += m
-        self._emit(view[:total])
-        try:
-            self._file.flush()
-        except OSError as exc:
-            raise self._write_failed(exc) from None
-        self._frame += m
-        self._frames_on_disk = self._frame
-        # compressed_size 0, as `_close_chunk` records an uncompressed chunk (its records,
-        # cleared, are its data): the same summary bytes.
-        self._chunk_done(start, end, chunk_start, index_at, offsets, total - index_at, 0, size)
+            self._wl[W_COPIED] = 0
+        return self._out
+
+    def direct(self) -> DirectChunks | None:
+        """What the compiled frame loop needs to write this log's full chunks itself
+        (`autopilot.log.pack.write_chunk`, ``autopilot.frame.fly_truth``), or None when this
+        writer packs its chunks in Python (compression, a big-endian machine, no zlib or libc
+        entry points). The loop then calls `direct_sync` after each compiled call, and before
+        anything else is written."""
+        if not self._direct or self._finished or self._buf:
+            return None
+        self._wl[W_LOGGED] = self._frame
+        return DirectChunks(self._wl, self.chunk_buffer(self._per_chunk),
+                            self._frame_template(self._per_chunk), self._lay.copy(), self._io)
+
+    def direct_sync(self, t_ns: np.ndarray) -> None:
+        """Take in the chunks the frame loop wrote (``W_LOGGED``: the frames on disk; ``t_ns``
+        the run's frame times), and raise the error of a write that failed there."""
+        logged = int(self._wl[W_LOGGED])
+        if logged > self._frame:
+            self._direct_done(t_ns[self._frame:logged])
+        err = int(self._wl[W_ERR])
+        if err:
+            self._wl[W_ERR] = 0
+            self._pos += int(self._wl[W_DONE])
+            raise self._write_failed(OSError(err, os.strerror(err)))
+
+    def _direct_done(self, t_ns: np.ndarray) -> None:
+        """The bookkeeping of whole chunks `write_chunk` put on disk, `_per_chunk` frames each
+        (``t_ns``: their frames' times): the positions, counts and chunk indexes
+        `_close_chunk` keeps."""
+        m = self._per_chunk
+        size = m * self._frame_bytes
+        index_at = CHUNK_HEAD + size
+        total = chunk_bytes(m, self._frame_bytes, len(self._frame_layout))
+        stride = INDEX_HEAD + 16 * m
+        for a in range(0, t_ns.shape[0], m):
+            chunk_start = self._pos
+            offsets = {}
+            for c, (cid, _) in enumerate(self._frame_layout):
+                offsets[cid] = chunk_start + index_at + c * stride
+                self._counts[cid] += m
+            self._pos += total
+            self._frame += m
+            self._frames_on_disk = self._frame
+            # compressed_size 0, as `_close_chunk` records an uncompressed chunk (its
+            # records, cleared, are its data): the same summary bytes.
+            self._chunk_done(int(t_ns[a]), int(t_ns[a + m - 1]), chunk_start, index_at,
+                             offsets, total - index_at, 0, size)
 
     def _close_held(self) -> None:
         """Close the chunk in progress. A Ctrl-C or SIGTERM between the chunk on disk and its
