@@ -8,9 +8,9 @@ logged scenario again and compares every message bit for bit.
 
 A log cut short (the writer was killed) is read up to its last complete chunk. The writer
 closes a chunk once it holds `autopilot.log.writer.DEFAULT_CHUNK_SIZE_BYTES` (16 KiB), and a SIGKILL
-loses at most the chunk in progress: with the 17-double ``/frame`` of `autopilot.loop` alone
-that is 96 frames (0.8 s at 120 Hz); with the estimator's ``/measurement`` (4 doubles) and
-``/estimate`` (12) as well, 45 frames (0.37 s). A message of n doubles takes 35 + 8 n bytes.
+loses at most the chunk in progress: with the 32-double ``/frame`` of `autopilot.loop` alone
+that is 57 frames (0.475 s at 120 Hz); with the estimator's ``/measurement`` (4 doubles) and
+``/estimate`` (12) as well, 34 frames (0.28 s). A message of n doubles takes 35 + 8 n bytes.
 """
 
 from __future__ import annotations

@@ -91,9 +91,9 @@ METADATA_CRC_KEY = "metadata_crc32"
 DEFAULT_CHUNK_SIZE_BYTES = 16 * 1024
 """A chunk closes at the first frame that starts past this size.
 
-A message of n doubles takes 35 + 8 n bytes. With the closed loop's 17-double /frame alone
-(171 bytes a frame) a chunk is 96 frames, 0.8 s at 120 Hz; with the estimator's 4-double
-/measurement and 12-double /estimate as well (369 bytes) it is 45 frames, 0.37 s. A SIGKILL
+A message of n doubles takes 35 + 8 n bytes. With the closed loop's 32-double /frame alone
+(291 bytes a frame) a chunk is 57 frames, 0.475 s at 120 Hz; with the estimator's 4-double
+/measurement and 12-double /estimate as well (489 bytes) it is 34 frames, 0.28 s. A SIGKILL
 loses at most the chunk in progress, that is at most ceil(chunk_size_bytes / frame bytes)
 frames. 16 KiB costs about 0.2 us a frame more than 32 KiB (tools/bench_log.py).
 """
@@ -702,7 +702,12 @@ class RunLogWriter:
         the run's frame times), and raise the error of a write that failed there."""
         logged = int(self._wl[W_LOGGED])
         if logged > self._frame:
-            self._direct_done(t_ns[self._frame:logged])
+            # Held: an interruption never leaves the summary's bookkeeping half done.
+            old = _sigmask(signal.SIG_BLOCK, _HELD)
+            try:
+                self._direct_done(t_ns[self._frame:logged])
+            finally:
+                _sigmask(signal.SIG_SETMASK, old)
         err = int(self._wl[W_ERR])
         if err:
             self._wl[W_ERR] = 0
