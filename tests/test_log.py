@@ -420,3 +420,33 @@ def test_a_disk_that_refuses_a_write_is_one_line_and_keeps_the_chunks_before_it(
     log = read_run_log(out)
     assert log.truncated and log.frames == frames > 0 and chunks > 0
     assert out.stat().st_size <= 1_000_000
+
+
+def test_the_struct_packed_records_are_the_mcap_librarys():
+    """The writer packs its Chunk Index and Attachment records itself (a log has one a chunk
+    and several of the other): the bytes of the mcap library's record classes."""
+    from mcap.data_stream import RecordBuilder
+    from mcap.records import ChunkIndex
+
+    from autopilot.log import writer as w
+
+    def mcap_bytes(record):
+        b = RecordBuilder()
+        record.write(b)
+        return b.end()
+
+    rng = np.random.default_rng(3)
+    for k in range(50):
+        big = int(rng.integers(0, 2**63))
+        ci = ChunkIndex(message_start_time=big, message_end_time=big + k,
+                        chunk_start_offset=int(rng.integers(0, 2**40)), chunk_length=k * 977,
+                        message_index_offsets={int(c): int(rng.integers(0, 2**40))
+                                               for c in rng.permutation(5)[:k % 4]},
+                        message_index_length=k * 15, compression=["", "lz4", "zstd"][k % 3],
+                        compressed_size=k * 7, uncompressed_size=k * 11)
+        assert w._chunk_index_record(ci) == mcap_bytes(ci)
+        content = rng.bytes(int(rng.integers(0, 3000)))
+        name = ["trim.json", "a b.toml", "é.txt"][k % 3]
+        assert w._attachment_record(name, "text/plain", content) == mcap_bytes(
+            Attachment(log_time=0, create_time=0, name=name, media_type="text/plain",
+                       data=content))
