@@ -487,7 +487,7 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None,
             fly = frame.fly_truth if sensors is None else frame.fly_sensed
             terrain = ap.terrain_ft if jsbsim_ap else 0.0
             jsb = nat.jsb
-            direct = writer.direct() if writer is not None else None
+            direct = writer.direct(t_ns) if writer is not None else None
             if direct is not None:
                 direct.lay[:, pack.L_LO:pack.L_HI + 1] = plan.spans()
                 direct.wl[pack.W_ON] = 1
@@ -501,7 +501,7 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None,
                                      *logargs, *extra)
                 frames = k
                 if direct is not None:
-                    writer.direct_sync(t_ns)
+                    writer.direct_sync()
                     logged = writer.frames
                 if code:
                     terminated = _termination(plan, code, value, k, est)
@@ -572,7 +572,7 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None,
             k = max(k, frames - 1)
         if writer is not None:
             if direct is not None:
-                writer.direct_sync(t_ns)      # the chunks the compiled loop wrote
+                writer.direct_sync()      # the chunks the compiled loop wrote
             logged = writer.frames
             if frames > logged:   # every frame flown so far goes into the log
                 writer.write_rows(t_ns[logged:frames], plan.rows(logged, frames))

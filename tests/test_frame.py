@@ -82,13 +82,13 @@ def test_whole_chunks_are_written_by_the_compiled_kernel_here(tmp_path):
     io = pack.native_io()
     assert io is not None and np.all(io != 0)
     with RunLogWriter(tmp_path / "a.mcap", topics=TOPICS) as w:
-        d = w.direct()
+        d = w.direct(np.arange(10))
         assert d is not None and d.out.shape[0] >= pack.chunk_bytes(
             w.frames_per_chunk(), w._frame_bytes, len(TOPICS))
         w.event(0, "mode", "climb")
-        assert w.direct() is None
+        assert w.direct(np.arange(10)) is None
     with RunLogWriter(tmp_path / "b.mcap", topics=TOPICS, compression=Compression.ZSTD) as w:
-        assert w.direct() is None
+        assert w.direct(np.arange(10)) is None
 
 
 def test_the_loop_closes_a_full_chunk_as_soon_as_the_next_frame_exists(tmp_path):

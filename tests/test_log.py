@@ -269,6 +269,53 @@ def test_a_log_written_over_a_longer_file_is_only_itself(tmp_path):
     assert a.read_bytes() == b.read_bytes()
 
 
+def test_a_file_written_by_another_writer_before_the_lock_is_emptied(tmp_path, monkeypatch):
+    """The size that decides the truncation is read under the lock: another run that locks,
+    writes and closes the file just before this writer's lock leaves nothing behind."""
+    import fcntl
+
+    path = tmp_path / "race.mcap"
+    real = fcntl.flock
+
+    def flock(fd, op):
+        if op & fcntl.LOCK_EX and not getattr(flock, "done", False):
+            flock.done = True
+            with open(path, "r+b") as other:     # the other run, all of it, in between
+                real(other.fileno(), fcntl.LOCK_EX)
+                other.write(b"X" * 200_000)
+        return real(fd, op)
+
+    monkeypatch.setattr(fcntl, "flock", flock)
+    write_log(path, 20, compression=Compression.NONE)
+    monkeypatch.setattr(fcntl, "flock", real)
+    write_log(tmp_path / "alone.mcap", 20, compression=Compression.NONE)
+    assert path.read_bytes() == (tmp_path / "alone.mcap").read_bytes()
+
+
+def test_a_disk_that_refuses_the_header_is_one_line(tmp_path):
+    """A write refused while the header and attachments go in (here RLIMIT_FSIZE's EFBIG
+    at 1000 bytes): one line and exit 2, not the traceback of closing the file after it."""
+    import resource
+    import signal as _signal
+    import subprocess
+    import sys
+
+    from tests.conftest import REPO
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (1000, 1000))
+        _signal.signal(_signal.SIGXFSZ, _signal.SIG_IGN)
+
+    out = tmp_path / "full.mcap"
+    p = subprocess.run([sys.executable, "-m", "autopilot", "run",
+                        str(REPO / "scenarios" / "paper" / "altitude_step.toml"), "--out",
+                        str(out)], capture_output=True, text=True, timeout=300, cwd=tmp_path,
+                       preexec_fn=limit)
+    assert p.returncode == 2, p.stderr
+    (line,) = p.stderr.splitlines()
+    assert line.startswith(f"autopilot: error: run log '{out}': cannot be written (File too large)")
+
+
 def test_context_manager_finishes_when_the_run_raises(tmp_path):
     path = tmp_path / "run.mcap"
     with pytest.raises(RuntimeError, match="NaN guard"):

@@ -209,3 +209,35 @@ def test_an_interrupted_run_is_stamped_at_its_last_frame_in_either_loop(tmp_path
     if native_loop:     # the chunks the call wrote, and the frames after them
         assert log.frames == loop.NATIVE_SPAN
     assert log.frames - 1 <= interrupted_frame(log) <= log.frames
+
+
+def test_an_error_out_of_a_compiled_call_leaves_a_log_of_the_chunks_it_wrote(tmp_path,
+                                                                           monkeypatch):
+    """The compiled loop writes its chunks itself; an exception other than an interruption
+    out of a call that wrote some (numba raises ZeroDivisionError out of compiled code, say)
+    still ends in a valid log: `finish` takes in the chunks on disk before the summary, which
+    indexes every one of them."""
+    from mcap.reader import make_reader
+
+    from autopilot.log.reader import read_run_log
+
+    path = tmp_path / "s.toml"
+    path.write_text(_BASE.format(name="raising", duration=60.0, scenario=""))
+    s = load_scenario(path)
+    real = frame.fly_truth
+
+    def raising_on_return(*args):
+        real(*args)
+        raise ZeroDivisionError("division by zero")
+
+    monkeypatch.setattr(frame, "fly_truth", raising_on_return)
+    with pytest.raises(ZeroDivisionError):
+        loop.run_scenario(s, log_path=tmp_path / "x.mcap", native_loop=True)
+    with open(tmp_path / "x.mcap", "rb") as f:
+        r = make_reader(f, validate_crcs=True)
+        chunks = r.get_summary().chunk_indexes
+        frames = sum(1 for _, c, _ in r.iter_messages(topics=["/frame"]))
+    per_chunk = loop.NATIVE_SPAN // len(chunks)
+    assert frames == len(chunks) * per_chunk and loop.NATIVE_SPAN - per_chunk < frames
+    log = read_run_log(tmp_path / "x.mcap")
+    assert log.frames == frames and not log.truncated

@@ -307,8 +307,7 @@ def _open_exclusive(path: Path) -> Any:
                            "expected a regular file or a new name") from None
         raise LogError(f"cannot create run log '{path}': {err.strerror}") from None
     try:
-        st = os.fstat(fd)
-        if not stat.S_ISREG(st.st_mode):
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
             raise LogError(f"cannot create run log '{path}': it is not a regular file "
                            "(a FIFO, socket or device); expected a regular file or a new name")
         try:
@@ -316,8 +315,9 @@ def _open_exclusive(path: Path) -> Any:
         except BlockingIOError:
             raise LogError(f"cannot create run log '{path}': another run is writing it; "
                            "expected an --out no other run is using") from None
-        if st.st_size:
-            # Only a file that has bytes: ext4 takes a truncation as a file being replaced,
+        if os.fstat(fd).st_size:
+            # Only a file that has bytes (looked at under the lock: another writer may have
+            # written it meanwhile): ext4 takes a truncation as a file being replaced,
             # and writes a truncated file's new blocks out when it is closed (auto_da_alloc),
             # about 1 ms of a run for a new log.
             os.ftruncate(fd, 0)
@@ -522,11 +522,7 @@ class RunLogWriter:
         self._wl[W_FD] = self._file.fileno()
         self._failed = False      # a write failed (a full disk): nothing more is written
         self._frames_on_disk = 0  # the frames of the chunks flushed so far
-        try:
-            self._write_start(checked, run_metadata, blobs)
-        except BaseException:
-            self._file.close()
-            raise
+        self._write_start(checked, run_metadata, blobs)
 
     def _init_direct(self, compression: Compression) -> None:
         """The chunk template, the frames a chunk, and `_write_chunk`'s state: whole chunks packed and written by pack.write_chunk
@@ -544,6 +540,7 @@ class RunLogWriter:
         self._wl[W_PER_CHUNK] = self._per_chunk
         self._wl[W_FRAME_BYTES] = self._frame_bytes
         self._out: np.ndarray | None = None
+        self._direct_t: np.ndarray | None = None   # the frame times of `direct`'s loop
 
     # -- public ---------------------------------------------------------------------
 
@@ -621,6 +618,7 @@ class RunLogWriter:
         """
         if self._finished:
             raise LogError(f"run log '{self._path}' is finished; no more messages")
+        self._catch_up()
         t_ns = np.asarray(t_ns, dtype=np.int64)
         m = t_ns.shape[0]
         shapes = [getattr(r, "shape", None) or np.shape(r) for r in rows]
@@ -715,34 +713,45 @@ class RunLogWriter:
             self._wl[W_COPIED] = 0
         return self._out
 
-    def direct(self) -> DirectChunks | None:
+    def direct(self, t_ns: np.ndarray) -> DirectChunks | None:
         """What the compiled frame loop needs to write this log's full chunks itself
         (`autopilot.log.pack.write_chunk`, ``autopilot.frame.fly_truth``), or None when this
         writer packs its chunks in Python (compression, a big-endian machine, no zlib or libc
-        entry points). The loop then calls `direct_sync` after each compiled call, and before
-        anything else is written."""
+        entry points). ``t_ns``: the run's frame times. The loop calls `direct_sync` after
+        each compiled call; whatever the writer writes next (and `finish`, also after an
+        exception) takes in the loop's chunks first."""
         if not self._direct or self._finished or self._buf:
             return None
         self._wl[W_LOGGED] = self._frame
+        self._direct_t = np.asarray(t_ns, dtype=np.int64)
         return DirectChunks(self._wl, self.chunk_buffer(self._per_chunk),
                             self._frame_template(self._per_chunk), self._lay.copy(), self._io)
 
-    def direct_sync(self, t_ns: np.ndarray) -> None:
-        """Take in the chunks the frame loop wrote (``W_LOGGED``: the frames on disk; ``t_ns``
-        the run's frame times), and raise the error of a write that failed there."""
+    def direct_sync(self) -> None:
+        """Take in the chunks the frame loop wrote (``W_LOGGED``: the frames on disk), and
+        raise the error of a write that failed there."""
+        self._catch_up(raise_failure=True)
+
+    def _catch_up(self, *, raise_failure: bool = True) -> None:
+        """`direct_sync`; without ``raise_failure`` a failed write only marks the log
+        failed (`finish`, which must not write after it)."""
+        if self._direct_t is None:
+            return
         logged = int(self._wl[W_LOGGED])
         if logged > self._frame:
             # Held: an interruption never leaves the summary's bookkeeping half done.
             old = _sigmask(signal.SIG_BLOCK, _HELD)
             try:
-                self._direct_done(t_ns[self._frame:logged])
+                self._direct_done(self._direct_t[self._frame:logged])
             finally:
                 _sigmask(signal.SIG_SETMASK, old)
         err = int(self._wl[W_ERR])
         if err:
             self._wl[W_ERR] = 0
             self._pos += int(self._wl[W_DONE])
-            raise self._write_failed(OSError(err, os.strerror(err)))
+            failure = self._write_failed(OSError(err, os.strerror(err)))
+            if raise_failure:
+                raise failure
 
     def _direct_done(self, t_ns: np.ndarray) -> None:
         """The bookkeeping of whole chunks `write_chunk` put on disk, `_per_chunk` frames each
@@ -791,6 +800,7 @@ class RunLogWriter:
         """
         if self._finished:
             raise LogError(f"run log '{self._path}' is finished; no more events")
+        self._catch_up()
         if not isinstance(kind, str) or not kind:
             raise LogError(f"event kind = {kind!r}; expected a non-empty str")
         if not isinstance(detail, str):
@@ -811,8 +821,10 @@ class RunLogWriter:
 
     def flush(self) -> None:
         """Close the chunk in progress and push it to the OS (after a rare, vital event)."""
-        if not self._finished and self._buf:
-            self._close_chunk()
+        if not self._finished:
+            self._catch_up()
+            if self._buf:
+                self._close_chunk()
 
     def finish(self) -> None:
         """Write the last chunk, the summary and the footer, and close the file.
@@ -826,6 +838,9 @@ class RunLogWriter:
         # the first one is finishing: the signals wait until the footer is on disk.
         old = _sigmask(signal.SIG_BLOCK, _HELD)
         try:
+            # The frame loop's chunks on disk, whatever ended the run (an exception out of a
+            # compiled call included): the summary must index them.
+            self._catch_up(raise_failure=False)
             if self._failed:
                 # The disk refused a write: the chunks before it are the log (replay recovers
                 # them, marked truncated); writing more would only fail again.
@@ -876,7 +891,23 @@ class RunLogWriter:
         run_metadata: dict[str, str],
         blobs: list[tuple[str, str, bytes]],
     ) -> None:
-        """Header, schemas, channels, metadata and attachments, flushed at once."""
+        """Header, schemas, channels, metadata and attachments, flushed at once; the file
+        closed if that fails."""
+        try:
+            self._write_head(checked, run_metadata, blobs)
+        except BaseException:
+            try:
+                self._file.close()
+            except OSError:
+                pass    # the flush of what the disk refused fails again: the first error stands
+            raise
+
+    def _write_head(
+        self,
+        checked: list[tuple[str, tuple[str, ...]]],
+        run_metadata: dict[str, str],
+        blobs: list[tuple[str, str, bytes]],
+    ) -> None:
         self._emit(MAGIC)
         library = f"autopilot {__version__} run log {LOG_FORMAT_VERSION}"
         self._emit(_record(Header(profile="", library=library)))
