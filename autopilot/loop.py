@@ -66,7 +66,7 @@ _TERMINATION = {frame.Code.NAN: Termination.NAN, frame.Code.GROUND: Termination.
                 frame.Code.STALL: Termination.STALL, frame.Code.OVERSPEED: Termination.OVERSPEED,
                 frame.Code.BANK: Termination.BANK, frame.Code.LOAD: Termination.LOAD,
                 frame.Code.NAN_COMMAND: Termination.NAN_COMMAND}
-#: Frames a compiled call flies at most without logging (with it: a chunk's).
+#: Frames a compiled call flies at most (a chunk's, when the log's chunks are packed in Python).
 NATIVE_SPAN = 4096
 _READ = (jp.VELOCITIES_U_FPS, jp.VELOCITIES_W_FPS, jp.VELOCITIES_Q_RAD_SEC, jp.ATTITUDE_THETA_RAD,
          jp.POSITION_H_SL_FT, jp.VELOCITIES_VT_FPS, jp.AERO_ALPHA_RAD, jp.POSITION_H_AGL_FT,
@@ -478,12 +478,12 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None,
     loop0 = time.perf_counter()
     try:
         if nat is not None:
-            # The frames in compiled calls, JSBSim called directly (autopilot.plant.native):
-            # a call a chunk with logging, so the chunk is packed as the Python loop packs
-            # it, and at most NATIVE_SPAN frames a call without, so a Ctrl-C is taken
-            # promptly. A call leaves its last frame's step to the next (frame.fly_truth).
-            # With a writer that lets it (RunLogWriter.direct), the compiled call writes the
-            # full chunks itself, at the same frames; the writer takes them in after each call.
+            # The frames in compiled calls, JSBSim called directly (autopilot.plant.native),
+            # at most NATIVE_SPAN frames a call, so a Ctrl-C is taken promptly. With a writer
+            # that lets it (RunLogWriter.direct), a call writes the log's full chunks itself,
+            # at the frames the Python loop writes them, and the writer takes them in after
+            # each call; with another writer (compression, say), a call a chunk, packed in
+            # Python. A call leaves its last frame's step to the next (frame.fly_truth).
             fly = frame.fly_truth if sensors is None else frame.fly_sensed
             terrain = ap.terrain_ft if jsbsim_ap else 0.0
             jsb = nat.jsb

@@ -34,7 +34,8 @@ from numba.extending import intrinsic
 __all__ = ["pack_topic", "write_chunk", "chunk_bytes", "native_io", "times_in_order",
            "CHUNK_HEAD", "INDEX_HEAD", "CRC32", "WRITE", "ERRNO", "L_OFFSET", "L_CHANNEL",
            "L_LO", "L_HI", "W_LOGGED", "W_PER_CHUNK", "W_COPIED", "W_ERR", "W_DONE",
-           "W_FD", "W_ON", "W_FRAME_BYTES", "W_SLOTS", "SEQUENCE", "LOG_TIME", "PUBLISH_TIME", "VALUES"]
+           "W_FD", "W_ON", "W_FRAME_BYTES", "W_SLOTS", "SEQUENCE", "LOG_TIME", "PUBLISH_TIME",
+           "VALUES"]
 
 #: Byte offsets of the changing fields inside a Message record.
 SEQUENCE = 1 + 8 + 2

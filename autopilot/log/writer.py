@@ -525,8 +525,9 @@ class RunLogWriter:
         self._write_start(checked, run_metadata, blobs)
 
     def _init_direct(self, compression: Compression) -> None:
-        """The chunk template, the frames a chunk, and `_write_chunk`'s state: whole chunks packed and written by pack.write_chunk
-        (uncompressed, on a little-endian machine, as its stores are the machine's)."""
+        """The frames' constant bytes, the frames a full chunk holds, and `_write_chunk`'s
+        state: whole chunks packed and written by pack.write_chunk (uncompressed, on a
+        little-endian machine, as its stores are the machine's)."""
         self._template: np.ndarray | None = None   # `_frame_template`
         self._per_chunk = self.frames_per_chunk()
         self._widths = [len(self._fields[topic]) for topic in self._topics]
@@ -585,6 +586,8 @@ class RunLogWriter:
         values : (n_fields,) sequence of float
             The topic's fields in order.
         """
+        if self._direct_t is not None:
+            self._catch_up()
         buf = self._buf
         try:
             if topic_id == 1:
@@ -693,7 +696,7 @@ class RunLogWriter:
         `autopilot.log.pack.write_chunk`, as the frame loop writes its chunks."""
         m = t_ns.shape[0]
         src = rows[0] if len(rows) == 1 else np.hstack(rows)
-        out = self.chunk_buffer(m)
+        out = self._chunk_buffer(m)
         wl = self._wl
         err, done = write_chunk(out, self._frame_template(m), wl[W_COPIED] != m,
                                 self._frame_bytes, self._lay, t_ns, self._frame + 1,
@@ -704,7 +707,7 @@ class RunLogWriter:
             raise self._write_failed(OSError(err, os.strerror(err)))
         self._direct_done(t_ns)
 
-    def chunk_buffer(self, m: int) -> np.ndarray:
+    def _chunk_buffer(self, m: int) -> np.ndarray:
         """The buffer `write_chunk` packs chunks of m frames in (kept from chunk to chunk,
         with the frames' constant bytes in it once ``W_COPIED`` says so)."""
         total = chunk_bytes(m, self._frame_bytes, len(self._frame_layout))
@@ -724,7 +727,7 @@ class RunLogWriter:
             return None
         self._wl[W_LOGGED] = self._frame
         self._direct_t = np.asarray(t_ns, dtype=np.int64)
-        return DirectChunks(self._wl, self.chunk_buffer(self._per_chunk),
+        return DirectChunks(self._wl, self._chunk_buffer(self._per_chunk),
                             self._frame_template(self._per_chunk), self._lay.copy(), self._io)
 
     def direct_sync(self) -> None:
