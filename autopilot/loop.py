@@ -19,7 +19,6 @@ from autopilot.controllers.shaping import Mode, Shaper
 from autopilot.design import LINEARISABLE, design_report
 from autopilot.errors import ConfigError, EstimatorError, interruption
 from autopilot.interfaces import Termination
-from autopilot.log import pack
 from autopilot.log.writer import RunLogWriter
 from autopilot.metrics import FlightWarning, FlownEnvelope, RunMetrics
 from autopilot.plant.lateral import LateralModel, linearise_lateral
@@ -487,11 +486,9 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None,
             fly = frame.fly_truth if sensors is None else frame.fly_sensed
             terrain = ap.terrain_ft if jsbsim_ap else 0.0
             jsb = nat.jsb
-            direct = writer.direct(t_ns) if writer is not None else None
+            direct = writer.direct(t_ns, plan.spans()) if writer is not None else None
             if direct is not None:
-                direct.lay[:, pack.L_LO:pack.L_HI + 1] = plan.spans()
-                direct.wl[pack.W_ON] = 1
-                logargs = (direct.wl, direct.out, direct.template, direct.lay, direct.io, t_ns)
+                logargs = (*direct, t_ns)
             else:
                 logargs = (*frame.NO_LOG, t_ns)
             chunked = writer is not None and direct is None   # a call a chunk, as before

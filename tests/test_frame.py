@@ -73,6 +73,9 @@ def test_write_rows_gives_the_bytes_of_frame_by_frame_writes(tmp_path, ntopics, 
     assert (tmp_path / "one.mcap").read_bytes() == (tmp_path / "block.mcap").read_bytes()
 
 
+SPANS = np.array([[0, 3], [3, 5], [5, 11]])     # TOPICS' values, side by side
+
+
 def test_whole_chunks_are_written_by_the_compiled_kernel_here(tmp_path):
     """zlib's and libc's entry points are found on this platform, so an uncompressed log's
     full chunks go through `autopilot.log.pack.write_chunk` (the frame loop's way); a
@@ -82,13 +85,13 @@ def test_whole_chunks_are_written_by_the_compiled_kernel_here(tmp_path):
     io = pack.native_io()
     assert io is not None and np.all(io != 0)
     with RunLogWriter(tmp_path / "a.mcap", topics=TOPICS) as w:
-        d = w.direct(np.arange(10))
+        d = w.direct(np.arange(10), SPANS)
         assert d is not None and d.out.shape[0] >= pack.chunk_bytes(
             w.frames_per_chunk(), w._frame_bytes, len(TOPICS))
         w.event(0, "mode", "climb")
-        assert w.direct(np.arange(10)) is None
+        assert w.direct(np.arange(10), SPANS) is None
     with RunLogWriter(tmp_path / "b.mcap", topics=TOPICS, compression=Compression.ZSTD) as w:
-        assert w.direct(np.arange(10)) is None
+        assert w.direct(np.arange(10), SPANS) is None
 
 
 def test_the_loop_closes_a_full_chunk_as_soon_as_the_next_frame_exists(tmp_path):

@@ -220,6 +220,7 @@ def test_an_error_out_of_a_compiled_call_leaves_a_log_of_the_chunks_it_wrote(tmp
     from mcap.reader import make_reader
 
     from autopilot.log.reader import read_run_log
+    from autopilot.log.writer import RunLogWriter
 
     path = tmp_path / "s.toml"
     path.write_text(_BASE.format(name="raising", duration=60.0, scenario=""))
@@ -237,7 +238,10 @@ def test_an_error_out_of_a_compiled_call_leaves_a_log_of_the_chunks_it_wrote(tmp
         r = make_reader(f, validate_crcs=True)
         chunks = r.get_summary().chunk_indexes
         frames = sum(1 for _, c, _ in r.iter_messages(topics=["/frame"]))
-    per_chunk = loop.NATIVE_SPAN // len(chunks)
-    assert frames == len(chunks) * per_chunk and loop.NATIVE_SPAN - per_chunk < frames
+    # The call flew NATIVE_SPAN frames; the chunks are the full ones the frames after them
+    # opened (the last frame's chunk still in progress when the exception came).
+    with RunLogWriter(tmp_path / "p.mcap", topics={loop.FRAME_TOPIC: loop.FRAME_FIELDS}) as w:
+        per_chunk = w.frames_per_chunk()
+    assert frames == (loop.NATIVE_SPAN - 1) // per_chunk * per_chunk == len(chunks) * per_chunk
     log = read_run_log(tmp_path / "x.mcap")
     assert log.frames == frames and not log.truncated

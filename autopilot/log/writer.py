@@ -42,9 +42,10 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 
 from autopilot import __version__
 from autopilot.errors import STOP_SIGNALS, LogError
-from autopilot.log.pack import (CHUNK_HEAD, INDEX_HEAD, W_COPIED, W_DONE, W_ERR, W_FD,
-                                W_FRAME_BYTES, W_LOGGED, W_PER_CHUNK, W_SLOTS, chunk_bytes,
-                                native_io, pack_topic, times_in_order, write_chunk)
+from autopilot.log.pack import (CHUNK_HEAD, INDEX_HEAD, L_HI, L_LO, W_COPIED, W_DONE, W_ERR,
+                                W_FD, W_FRAME_BYTES, W_LOGGED, W_ON, W_PER_CHUNK, W_SLOTS,
+                                chunk_bytes, native_io, pack_topic, times_in_order,
+                                write_chunk)
 
 __all__ = [
     "LOG_FORMAT_VERSION",
@@ -396,8 +397,8 @@ class DirectChunks(NamedTuple):
     """`RunLogWriter.direct`: the arrays of `autopilot.log.pack.write_chunk` for a frame loop
     that writes the log's full chunks itself. ``wl``: the writer's state (the ``W_`` slots of
     `autopilot.log.pack`); ``out`` and ``template``: the chunk's buffer and its constant
-    bytes; ``lay``: the layout (`autopilot.log.pack.L_OFFSET` ...), its value columns to be
-    set to the loop's; ``io``: `autopilot.log.pack.native_io`."""
+    bytes; ``lay``: the layout (`autopilot.log.pack.L_OFFSET` ...), with the loop's value
+    columns; ``io``: `autopilot.log.pack.native_io`."""
 
     wl: np.ndarray
     out: np.ndarray
@@ -703,8 +704,7 @@ class RunLogWriter:
                                 np.asarray(src, dtype=np.float64), 0, wl[W_FD], self._io)
         wl[W_COPIED] = m
         if err:
-            self._pos += done
-            raise self._write_failed(OSError(err, os.strerror(err)))
+            raise self._refused(err, done)
         self._direct_done(t_ns)
 
     def _chunk_buffer(self, m: int) -> np.ndarray:
@@ -716,19 +716,23 @@ class RunLogWriter:
             self._wl[W_COPIED] = 0
         return self._out
 
-    def direct(self, t_ns: np.ndarray) -> DirectChunks | None:
+    def direct(self, t_ns: np.ndarray, spans: np.ndarray) -> DirectChunks | None:
         """What the compiled frame loop needs to write this log's full chunks itself
         (`autopilot.log.pack.write_chunk`, ``autopilot.frame.fly_truth``), or None when this
         writer packs its chunks in Python (compression, a big-endian machine, no zlib or libc
-        entry points). ``t_ns``: the run's frame times. The loop calls `direct_sync` after
-        each compiled call; whatever the writer writes next (and `finish`, also after an
-        exception) takes in the loop's chunks first."""
+        entry points). ``t_ns``: the run's frame times; ``spans``: (first, last + 1) column of
+        each topic's values in the loop's table, in topic order. The loop calls `direct_sync`
+        after each compiled call; whatever the writer writes next (and `finish`, also after
+        an exception) takes in the loop's chunks first."""
         if not self._direct or self._finished or self._buf:
             return None
         self._wl[W_LOGGED] = self._frame
+        self._wl[W_ON] = 1
         self._direct_t = np.asarray(t_ns, dtype=np.int64)
+        lay = self._lay.copy()
+        lay[:, L_LO:L_HI + 1] = spans
         return DirectChunks(self._wl, self._chunk_buffer(self._per_chunk),
-                            self._frame_template(self._per_chunk), self._lay.copy(), self._io)
+                            self._frame_template(self._per_chunk), lay, self._io)
 
     def direct_sync(self) -> None:
         """Take in the chunks the frame loop wrote (``W_LOGGED``: the frames on disk), and
@@ -751,10 +755,14 @@ class RunLogWriter:
         err = int(self._wl[W_ERR])
         if err:
             self._wl[W_ERR] = 0
-            self._pos += int(self._wl[W_DONE])
-            failure = self._write_failed(OSError(err, os.strerror(err)))
+            failure = self._refused(err, int(self._wl[W_DONE]))
             if raise_failure:
                 raise failure
+
+    def _refused(self, err: int, done: int) -> LogError:
+        """`_write_failed` of a chunk `write_chunk` could write only ``done`` bytes of."""
+        self._pos += done
+        return self._write_failed(OSError(err, os.strerror(err)))
 
     def _direct_done(self, t_ns: np.ndarray) -> None:
         """The bookkeeping of whole chunks `write_chunk` put on disk, `_per_chunk` frames each
@@ -888,16 +896,10 @@ class RunLogWriter:
                         f"the {len(self._chunk_indexes)} chunks before it ({self._frames_on_disk} "
                         "frames) are kept: autopilot replay recovers them, marked truncated")
 
-    def _write_start(
-        self,
-        checked: list[tuple[str, tuple[str, ...]]],
-        run_metadata: dict[str, str],
-        blobs: list[tuple[str, str, bytes]],
-    ) -> None:
-        """Header, schemas, channels, metadata and attachments, flushed at once; the file
-        closed if that fails."""
+    def _write_start(self, *head: Any) -> None:
+        """`_write_head` (its arguments), the file closed if that fails."""
         try:
-            self._write_head(checked, run_metadata, blobs)
+            self._write_head(*head)
         except BaseException:
             try:
                 self._file.close()
@@ -911,6 +913,7 @@ class RunLogWriter:
         run_metadata: dict[str, str],
         blobs: list[tuple[str, str, bytes]],
     ) -> None:
+        """Header, schemas, channels, metadata and attachments, flushed at once."""
         self._emit(MAGIC)
         library = f"autopilot {__version__} run log {LOG_FORMAT_VERSION}"
         self._emit(_record(Header(profile="", library=library)))
