@@ -20,14 +20,12 @@ from dataclasses import dataclass
 from types import MappingProxyType
 
 import numpy as np
-from numba import njit
-
 from mcap.well_known import MessageEncoding, SchemaEncoding
 
 from autopilot.log.writer import (_CDR_LE, DEFAULT_CHUNK_SIZE_BYTES, Compression, RunLogWriter,
                                   _check_topics, ros2msg_schema, schema_name)
 from autopilot import frame
-from autopilot.kernel_cache import cache_on_sources
+from autopilot.kernel_cache import cache_on_sources, kernel
 from autopilot.plant import native
 from autopilot.plant.linearise import linearise
 from autopilot.plant.session import JSBSimSession
@@ -179,7 +177,7 @@ def frame_profile_us(frames: int = 20000, repeats: int = 5) -> dict[str, dict[st
 # Keyed on the sources they reach (autopilot.kernel_cache), as the frame kernels are.
 
 @cache_on_sources
-@njit(cache=True)
+@kernel
 def _native_reads(jsb, n):
     acc = 0.0
     for _ in range(n):
@@ -188,7 +186,7 @@ def _native_reads(jsb, n):
 
 
 @cache_on_sources
-@njit(cache=True)
+@kernel
 def _native_writes(jsb, cmd, n):
     for _ in range(n):
         for i in range(4):
@@ -196,14 +194,14 @@ def _native_writes(jsb, cmd, n):
 
 
 @cache_on_sources
-@njit(cache=True)
+@kernel
 def _native_runs(jsb, n):
     for _ in range(n):
         native.run(jsb[native.RUN], jsb[native.FDM])
 
 
 @cache_on_sources
-@njit(cache=True)
+@kernel
 def _native_frames(st, pa, tab, aux, stab, cols, n, x):
     for k in range(n):
         frame.frame_truth(st, pa, tab, aux, stab, cols, k, x[0], x[1], x[2], x[3], x[4], x[5],

@@ -30,13 +30,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
 from autopilot.controllers import fast, lateral, shaping
 from autopilot.controllers.cascade import cascade_step
 from autopilot.controllers.tecs import tecs_step
 from autopilot.estimation import kernels
-from autopilot.kernel_cache import cache_on_sources
+from autopilot.kernel_cache import cache_on_sources, kernel
 from autopilot.log import pack
 from autopilot.plant import native
 
@@ -109,7 +108,7 @@ NO_TABLE = np.zeros((1, fast.SCHED_COLS))
 NO_TABLE.flags.writeable = False
 
 
-@njit(cache=True)
+@kernel
 def _envelope(aux, u, w, q, th, h, vt, al, agl, phi, nz):
     """The termination code of this state (Code.OK inside the envelope)."""
     if u != u or w != w or q != q or th != th or h != h or phi != phi or nz != nz:
@@ -127,7 +126,7 @@ def _envelope(aux, u, w, q, th, h, vt, al, agl, phi, nz):
     return 0
 
 
-@njit(cache=True)
+@kernel
 def _references(st, pa, aux, stab, cols, k, vc, h):
     """The gain schedule at this flight condition, and the references the controller flies:
     (h, hdot, vt) shaped, or the scenario's targets."""
@@ -143,7 +142,7 @@ def _references(st, pa, aux, stab, cols, k, vc, h):
     return hr, aux[HDS], vr
 
 
-@njit(cache=True)
+@kernel
 def _control(st, pa, tab, aux, u, w, q, th, h, vt, hr, hds, vr):
     """The controller of slot KIND on these inputs: (elevator, throttle, the six gains)."""
     kind = int(aux[KIND])
@@ -158,7 +157,7 @@ def _control(st, pa, tab, aux, u, w, q, th, h, vt, hr, hds, vr):
     return cascade_step(st, pa, u, w, q, th, h, vt, hr, vr, hds)
 
 
-@njit(cache=True)
+@kernel
 def _actuate(aux, cols, k, out, hr, hds, vr, u, w, q, th, h, vt, al, v, p, r, phi, psi,
              beta, nz, hdot, vc):
     """The command limits, holds and pulse, the lateral hold, the non-finite-command check
@@ -227,7 +226,7 @@ def _actuate(aux, cols, k, out, hr, hds, vr, u, w, q, th, h, vt, al, v, p, r, ph
 
 
 @cache_on_sources
-@njit(cache=True)
+@kernel
 def frame_truth(st, pa, tab, aux, stab, cols, k, u, w, q, th, h, vt, al, agl, v, p, r, phi,
                 psi, beta, nz, hdot, vc):
     """One frame on the true state: returns (code, elevator, throttle, aileron, rudder).
@@ -247,7 +246,7 @@ def frame_truth(st, pa, tab, aux, stab, cols, k, u, w, q, th, h, vt, al, agl, v,
 
 
 @cache_on_sources
-@njit(cache=True)
+@kernel
 def frame_sensed(st, pa, tab, aux, stab, cols, k, u, w, q, th, h, vt, al, agl, v, p, r, phi,
                  psi, beta, nz, hdot, vc, codes, est_state, est_model, est_ints, estimator):
     """One frame through the sensors (and the estimator): as `frame_truth`, plus
@@ -325,7 +324,7 @@ COL_ELEVATOR = COLUMNS.index("elevator")
 COL_H_SHAPED = COLUMNS.index("h_shaped_ft")
 
 
-@njit(cache=True)
+@kernel
 def _state(jsb):
     """JSBSim's values the frame reads (`autopilot.loop._READ`, in its order)."""
     g = jsb[native.GET]
@@ -341,7 +340,7 @@ def _state(jsb):
             native.get_double(g, jsb[n + 16]))
 
 
-@njit(cache=True)
+@kernel
 def _command(jsb, aux, cols, k, el, thr, ail, rud, wind, terrain):
     """Frame k's commands to JSBSim, in the Python loop's order: elevator, throttle, the
     lateral hold's aileron and rudder, the gust's vertical wind, jsbsim-ap's setpoint (and
@@ -360,7 +359,7 @@ def _command(jsb, aux, cols, k, el, thr, ail, rud, wind, terrain):
         cols[k, COL_ELEVATOR] = native.get_double(jsb[native.GET], jsb[native.AP_ELEVATOR])
 
 
-@njit(cache=True)
+@kernel
 def _log_chunk(wl, out, template, lay, t_ns, table, k, io):
     """Frames ``wl[W_LOGGED]`` .. k - 1, a full chunk, to the log now that frame k exists
     (where either loop closes it): `autopilot.log.pack.write_chunk` from the run's columns.
@@ -380,7 +379,7 @@ def _log_chunk(wl, out, template, lay, t_ns, table, k, io):
 
 
 @cache_on_sources
-@njit(cache=True)
+@kernel
 def fly_truth(st, pa, tab, aux, stab, cols, a, b, jsb, wind, terrain, wl, out, template, lay,
               io, t_ns):
     """Frames a .. b - 1 of `frame_truth`, JSBSim called directly: returns (the frame
@@ -415,7 +414,7 @@ def fly_truth(st, pa, tab, aux, stab, cols, a, b, jsb, wind, terrain, wl, out, t
 
 
 @cache_on_sources
-@njit(cache=True)
+@kernel
 def fly_sensed(st, pa, tab, aux, stab, cols, a, b, jsb, wind, terrain, wl, out, template, lay,
                io, t_ns, codes, est_state, est_model, est_ints, estimator):
     """`fly_truth` of `frame_sensed` (its trailing arguments as there)."""

@@ -10,22 +10,68 @@ So is every cached kernel it reaches that itself reaches another file. A kernel 
 middle of a chain (``frame_truth`` -> ``frame._control`` -> ``tecs.tecs_step``) is compiled
 from its own cache when the top one recompiles: keyed by numba on frame.py alone, it served
 the machine code of an older tecs.py to a freshly compiled frame.
+
+Every kernel of the package is declared with `kernel`: ``numba.njit(cache=True)`` whose disk
+cache is best effort. A cache that cannot be written (a full disk, a quota, RLIMIT_FSIZE, a
+folder made read-only) or read (a damaged index) costs a compilation, not the run: numba
+raises the error out of the call that compiles the kernel, and a first run on a full disk
+ended in that traceback instead of the log's one-line error. The first such failure in a
+process is one note on stderr.
 """
 
 from __future__ import annotations
 
 import hashlib
 import inspect
+import sys
 import types
 from pathlib import Path
 
+from numba import njit
 from numba.core.caching import (CompileResultCacheImpl, FunctionCache, InTreeCacheLocator,
                                  NullCache)
 from numba.core.registry import CPUDispatcher
 
-__all__ = ["cache_on_sources", "kernel_sources", "sources_stamp"]
+__all__ = ["cache_on_sources", "kernel", "kernel_sources", "sources_stamp"]
 
 _PACKAGE = __name__.split(".")[0]
+
+
+class BestEffortCache(FunctionCache):
+    """numba's cache of a kernel, whose failures to read or write its files are not errors:
+    the kernel compiled in memory runs either way."""
+
+    noted = False       # the process's one note, for the first failure of any kernel
+
+    def load_overload(self, sig, target_context):
+        try:
+            return super().load_overload(sig, target_context)
+        except Exception as e:      # unreadable, or not a pickle numba wrote: compile instead
+            self._note("read", e)
+            return None
+
+    def save_overload(self, sig, data):
+        try:
+            super().save_overload(sig, data)
+        except Exception as e:      # its index is read again first, so the same as above
+            self._note("written", e)
+
+    def _note(self, what: str, e: Exception) -> None:
+        if BestEffortCache.noted:
+            return
+        BestEffortCache.noted = True
+        reason = e.strerror if isinstance(e, OSError) and e.strerror else type(e).__name__
+        print(f"autopilot: note: numba's kernel cache '{self._cache_path}' cannot be {what} "
+              f"({reason}); its kernels are compiled in this process instead", file=sys.stderr)
+
+
+def kernel(fn):
+    """``numba.njit(cache=True)`` with a `BestEffortCache`. Under ``NUMBA_DISABLE_JIT=1``
+    the plain function."""
+    dispatcher = njit(cache=True)(fn)
+    if isinstance(dispatcher, CPUDispatcher):
+        dispatcher._cache = BestEffortCache(dispatcher.py_func)
+    return dispatcher
 
 
 def _package_file(obj) -> str | None:
@@ -82,8 +128,8 @@ def sources_stamp(files) -> str:
 
 
 def cache_on_sources(dispatcher):
-    """Give a ``@njit(cache=True)`` kernel a disk cache keyed on `kernel_sources` (applied
-    above ``@njit``, after the imports of every module the kernel calls into). Under
+    """Give a `kernel` a disk cache keyed on `kernel_sources` (applied
+    above ``@kernel``, after the imports of every module the kernel calls into). Under
     ``NUMBA_DISABLE_JIT=1`` the plain function is returned as it is."""
     if not isinstance(dispatcher, CPUDispatcher):
         return dispatcher
@@ -109,7 +155,7 @@ def _key_on_sources(dispatcher, sources: tuple[str, ...]) -> None:
         # whose files do not change without a reinstall).
         _locator_classes = [Locator, *CompileResultCacheImpl._locator_classes]
 
-    class Cache(FunctionCache):
+    class Cache(BestEffortCache):
         _impl_class = Impl
 
     dispatcher._cache = Cache(dispatcher.py_func)

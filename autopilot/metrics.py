@@ -27,10 +27,10 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 
 import numpy as np
-from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from autopilot.errors import ConfigError, LogError
+from autopilot.kernel_cache import kernel
 
 __all__ = [
     "StepBasis",
@@ -440,7 +440,7 @@ def _series(t_s: ArrayLike, y: ArrayLike, *, name: str = "y") -> tuple[NDArray, 
     return t, v
 
 
-@njit(cache=True)
+@kernel
 def _finite_increasing(t: NDArray, v: NDArray) -> bool:
     """Whether t and v are finite and t strictly increasing: `_series`' checks in one pass
     (a run's metrics check the same 2,400-sample clock some 30 times)."""
@@ -905,7 +905,7 @@ def envelope_flown(frames: Mapping[str, ArrayLike]) -> FlownEnvelope:
 WARNING_GAP_S = 1.0
 
 
-@njit(cache=True)
+@kernel
 def _runs(mask: NDArray) -> tuple[NDArray, NDArray]:
     """First and last index of each run of True, in one pass."""
     a = np.empty(mask.shape[0], dtype=np.int64)
@@ -1042,7 +1042,7 @@ def _change_indices(r: NDArray) -> NDArray:
     return _above_steps(r, _ref_tol(r))
 
 
-@njit(cache=True)
+@kernel
 def _above_steps(r: NDArray, tol: float) -> NDArray:
     """Indices i >= 1 where ``|r[i] - r[i - 1]| > tol``, in one pass."""
     out = np.empty(max(r.shape[0] - 1, 0), dtype=np.int64)

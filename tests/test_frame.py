@@ -195,17 +195,16 @@ def test_the_frame_compiled_and_as_plain_python_write_the_same_log(tmp_path):
 
 
 _CALLEE = """
-from numba import njit
-@njit(cache=True)
+from autopilot.kernel_cache import kernel
+@kernel
 def f(x):
     return x + {delta}
 """
 _CALLER = """
-from numba import njit
-from autopilot.kernel_cache import cache_on_sources
+from autopilot.kernel_cache import cache_on_sources, kernel
 import {pkg}.callee as callee
 @cache_on_sources
-@njit(cache=True)
+@kernel
 def g(x):
     return callee.f(x) * 2.0
 print(g(1.0), g.stats.cache_hits)
@@ -228,13 +227,17 @@ def _probe(tmp_path, caller: str):
     env = dict(os.environ, PYTHONPATH=str(tmp_path / "root"))
     env.pop("NUMBA_DISABLE_JIT", None)
 
-    def run(delta):
+    def run(delta, limit=None, notes=()):
         (probe / "callee.py").write_text(_CALLEE.format(delta=delta))
         p = subprocess.run([sys.executable, "-c", "import autopilot.probe.caller"], env=env,
-                           cwd=tmp_path, capture_output=True, text=True, timeout=300)
+                           cwd=tmp_path, capture_output=True, text=True, timeout=300,
+                           preexec_fn=limit)
         assert p.returncode == 0, p.stderr[-2000:]
+        assert [line[:len(n)] for line, n in zip(p.stderr.splitlines(), notes)] == list(notes)
+        assert len(p.stderr.splitlines()) == len(notes), p.stderr[-2000:]
         value, hits = p.stdout.split(None, 1)
         return float(value), hits.strip()
+    run.cache = probe / "__pycache__"
     return run
 
 
@@ -248,15 +251,41 @@ def test_a_change_to_a_callee_in_another_file_recompiles_the_caller(tmp_path):
     assert run(2.0)[0] == 6.0                                # not the stale 4.0
 
 
+def _no_file_bytes():
+    import resource
+    import signal
+
+    resource.setrlimit(resource.RLIMIT_FSIZE, (0, 0))
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+
+
+def test_a_kernel_cache_that_cannot_be_written_or_read_costs_a_compilation_not_the_run(
+        tmp_path):
+    """numba raises a cache file's OSError out of the call that compiled the kernel (found
+    when CI's first run under RLIMIT_FSIZE ended in that traceback). `kernel`'s cache is best
+    effort: the kernel runs, one note names the cache, and the cache works again after."""
+    run = _probe(tmp_path, _CALLER)
+    note = f"autopilot: note: numba's kernel cache '{run.cache}' cannot be"
+
+    assert run(1.0, limit=_no_file_bytes, notes=[note + " written (File too large)"]) == \
+        (4.0, "Counter()")
+    assert not list(run.cache.glob("*.nb*"))                 # nothing half-written left
+    assert run(1.0) == (4.0, "Counter()")                    # compiled, and now saved
+    assert run(1.0) == (4.0, "Counter({(float64,): 1})")     # served from the disk cache
+
+    for index in run.cache.glob("caller.*.nbi"):
+        index.write_bytes(b"not a pickle")
+    assert run(1.0, notes=[note + " read (UnpicklingError)"]) == (4.0, "Counter()")
+
+
 _MIDDLE = """
-from numba import njit
-from autopilot.kernel_cache import cache_on_sources
+from autopilot.kernel_cache import cache_on_sources, kernel
 import {pkg}.callee as callee
-@njit(cache=True)
+@kernel
 def h(x):
     return callee.f(x)
 @cache_on_sources
-@njit(cache=True)
+@kernel
 def g(x):
     return h(x) * 2.0
 print(g(1.0), g.stats.cache_hits, h.stats.cache_hits)

@@ -292,6 +292,17 @@ def test_a_file_written_by_another_writer_before_the_lock_is_emptied(tmp_path, m
     assert path.read_bytes() == (tmp_path / "alone.mcap").read_bytes()
 
 
+def _the_error_line(stderr: str) -> str:
+    """The run's one error line. The limit refuses numba's cache files too, where a kernel is
+    compiled for the first time in this checkout: that is one note before it, no more."""
+    *notes, line = stderr.splitlines()
+    assert len(notes) <= 1, stderr
+    assert all(n.startswith("autopilot: note: numba's kernel cache '") and
+               n.endswith("cannot be written (File too large); its kernels are compiled in "
+                          "this process instead") for n in notes), stderr
+    return line
+
+
 def test_a_disk_that_refuses_the_header_is_one_line(tmp_path):
     """A write refused while the header and attachments go in (here RLIMIT_FSIZE's EFBIG
     at 1000 bytes): one line and exit 2, not the traceback of closing the file after it."""
@@ -312,7 +323,7 @@ def test_a_disk_that_refuses_the_header_is_one_line(tmp_path):
                         str(out)], capture_output=True, text=True, timeout=300, cwd=tmp_path,
                        preexec_fn=limit)
     assert p.returncode == 2, p.stderr
-    (line,) = p.stderr.splitlines()
+    line = _the_error_line(p.stderr)
     assert line.startswith(f"autopilot: error: run log '{out}': cannot be written (File too large)")
 
 
@@ -460,7 +471,7 @@ def test_a_disk_that_refuses_a_write_is_one_line_and_keeps_the_chunks_before_it(
                         str(REPO / "scenarios" / "paper" / scenario), "--out", str(out)],
                        capture_output=True, text=True, timeout=300, cwd=tmp_path, preexec_fn=limit)
     assert p.returncode == 2, p.stderr
-    (line,) = p.stderr.splitlines()
+    line = _the_error_line(p.stderr)
     assert line.startswith(f"autopilot: error: run log '{out}': cannot be written (File too large)")
     chunks, frames = (int(v) for v in re.search(r"the (\d+) chunks before it \((\d+) frames\)",
                                                  line).groups())

@@ -22,9 +22,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
 from autopilot.errors import ConfigError
+from autopilot.kernel_cache import kernel
 
 __all__ = ["CascadePID", "cascade_step", "N_PARAMS", "N_STATE"]
 
@@ -38,7 +38,7 @@ VS_I, SPD_I, PITCH_SAT, EL_SAT, THR_SAT = range(5)
 N_STATE = 5
 
 
-@njit(cache=True)
+@kernel
 def cascade_step(st, pa, u, w, q, theta, h, vt, h_ref, vt_ref, hdot_ref):
     """One frame of cascade-pid: returns (elevator, throttle, 6 gains).
 

@@ -24,8 +24,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
+from autopilot.kernel_cache import kernel
 from autopilot.kernel_reference import reference_of
 
 __all__ = ["LOOP_PARAMS", "LOOP_STATE", "surface_lookup", "pid_step", "dual_step",
@@ -81,7 +81,7 @@ NO_SURFACE = np.zeros((4, 3))
 NO_SURFACE.flags.writeable = False
 
 
-@njit(cache=True)
+@kernel
 def surface_lookup(tab, row, n, inv_h, e, de):
     """(dKp, dKi, dKd) bilinearly at normalised (e, de), clipped onto [-1, 1].
 
@@ -132,7 +132,7 @@ def surface_lookup(tab, row, n, inv_h, e, de):
     return dkp, dki, dkd
 
 
-@njit(cache=True)
+@kernel
 def _integrate(integrator, di, v, u_min, u_max, hold):
     """Conditional integration: the new integral term and where the output landed (+-1, 0).
 
@@ -167,7 +167,7 @@ def _integrate(integrator, di, v, u_min, u_max, hold):
     return integrator, landed
 
 
-@njit(cache=True)
+@kernel
 def pid_step(st, o, pa, p, tab, e, de, has_de, hold):
     """One frame of the (fuzzy-)PID law of pid.py on the state at st[o:], parameters at pa[p:].
 
@@ -220,7 +220,7 @@ def pid_step(st, o, pa, p, tab, e, de, has_de, hold):
     return u
 
 
-@njit(cache=True)
+@kernel
 def _clip_flag(x, lo, hi):
     """x clipped onto [lo, hi] and the side it was clipped at (+1 hi, -1 lo, 0 inside)."""
     if x > hi:
@@ -230,7 +230,7 @@ def _clip_flag(x, lo, hi):
     return x, 0.0
 
 
-@njit(cache=True)
+@kernel
 def dual_step(st, pa, tab, u, w, q, theta, h, vt, h_ref, vt_ref, hdot_ref):
     """fpid-lqr / pid-lqr, one frame (autopilots.py's docstring): returns (elevator about
     trim, throttle, alt kp ki kd, spd kp ki kd). A non-finite input gives a NaN elevator.
@@ -277,7 +277,7 @@ def dual_step(st, pa, tab, u, w, q, theta, h, vt, h_ref, vt_ref, hdot_ref):
             st[SPD_S + KI], st[SPD_S + KD])
 
 
-@njit(cache=True)
+@kernel
 def schedule_step(pa, table, vc, h):
     """Write the gain schedule's values at (vc KCAS, h ft) into fpid-lqr's slots, bilinearly.
 
@@ -333,7 +333,7 @@ def schedule_step(pa, table, vc, h):
     pa[D_EL0] = w00 * a[last] + w01 * b[last] + w10 * c[last] + w11 * d[last]
 
 
-@njit(cache=True)
+@kernel
 def direct_step(st, pa, tab, u, w, q, theta, h, vt, h_ref, vt_ref, hdot_ref):
     """fpid / pid, one frame: the loops straight to the actuators; returns as `dual_step`.
     The altitude error's rate is hdot_ref - h' (no feedforward: the paper's structure has
@@ -351,7 +351,7 @@ def direct_step(st, pa, tab, u, w, q, theta, h, vt, h_ref, vt_ref, hdot_ref):
             st[SPD_S + KI], st[SPD_S + KD])
 
 
-@njit(cache=True)
+@kernel
 def throttle_pi_step(st, pa, tab, vt, vt_ref):
     """jsbsim-ap's throttle, one frame: returns (0 elevator, throttle, the six gains).
 

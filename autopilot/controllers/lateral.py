@@ -28,10 +28,10 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
 from autopilot.controllers.lqr import lqr_gain
 from autopilot.errors import ConfigError
+from autopilot.kernel_cache import kernel
 from autopilot.plant.lateral import LateralModel
 from autopilot.profile import AircraftProfile
 
@@ -50,7 +50,7 @@ S_SLOTS = 2
 _TWO_PI = 2.0 * math.pi
 
 
-@njit(cache=True)
+@kernel
 def lateral_step(st, pa, v, p, r, phi, psi):
     """One frame of the lateral hold: returns (aileron, rudder, phi_ref), commands absolute.
 

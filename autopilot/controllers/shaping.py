@@ -69,7 +69,8 @@ import enum
 import math
 
 import numpy as np
-from numba import njit
+
+from autopilot.kernel_cache import kernel
 
 __all__ = ["Mode", "Shaper", "shape_step", "limit_step", "CAPTURE_FRACTION", "G_FPS2", "HOLD_FT"]
 
@@ -118,7 +119,7 @@ _MODE_CAPTURE = 4.0
 _MODE_SPEED = 5.0
 
 
-@njit(cache=True)
+@kernel
 def shape_step(st, pa, h_target, vs_fps, vt_target, vc_kts, h_ft):
     """One frame of the reference shaping: returns (h_s, hd_s, v_s, mode).
 
@@ -189,7 +190,7 @@ def shape_step(st, pa, h_target, vs_fps, vt_target, vc_kts, h_ft):
     return h, hd, v, mode
 
 
-@njit(cache=True)
+@kernel
 def _toward(x, target, step):
     """``x`` moved toward ``target`` by at most ``step`` (the rate limit of both profiles)."""
     if target > x + step:
@@ -199,7 +200,7 @@ def _toward(x, target, step):
     return target
 
 
-@njit(cache=True)
+@kernel
 def _speed(pa, target, v, vd, dt):
     """The airspeed demand one frame on: (v, its rate), with |rate| <= the acceleration limit
     and the rate moving at most the jerk per s (the module docstring's speed profile)."""
@@ -220,20 +221,20 @@ def _speed(pa, target, v, vd, dt):
     return v + vd * dt, vd
 
 
-@njit(cache=True)
+@kernel
 def _surface(pa, cmd):
     """The surface angle (rad, before the play) of an elevator command about the trim."""
     x = min(max(cmd + pa[BL_TRIM], -1.0), 1.0)      # JSBSim's pitch-trim-sum clip
     return x * (pa[BL_KUP] if x >= 0.0 else pa[BL_KDN])
 
 
-@njit(cache=True)
+@kernel
 def _command(pa, rad):
     """The elevator command about the trim that the surface map takes to ``rad``."""
     return rad / (pa[BL_KUP] if rad >= 0.0 else pa[BL_KDN]) - pa[BL_TRIM]
 
 
-@njit(cache=True)
+@kernel
 def _backlash(st, pa, el):
     """The servo command for the controller's ``el`` (the surface it wants): past that surface
     by BL_LEAD on the side the surface has to move to, where it was if it is there."""
@@ -245,7 +246,7 @@ def _backlash(st, pa, el):
     return st[EL_PREV]
 
 
-@njit(cache=True)
+@kernel
 def _follow_actuator(st, pa, el):
     """The declared actuator driven by the command sent: its lag (Tustin, as JSBSim's), then
     the play (the output moves only once the input is half the play beyond it)."""
@@ -263,7 +264,7 @@ def _follow_actuator(st, pa, el):
     st[BL_Y] = y
 
 
-@njit(cache=True)
+@kernel
 def limit_step(st, pa, el, thr):
     """The controller's commands as sent: the elevator through the backlash compensation (a
     profile that declares play), then both rate limited. Returns (el, thr); a NaN passes

@@ -73,9 +73,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
 from autopilot.errors import ConfigError
+from autopilot.kernel_cache import kernel
 
 __all__ = ["TECS", "tecs_step", "N_PARAMS", "N_STATE"]
 
@@ -99,7 +99,7 @@ N_STATE = 19
 ENGAGING = 2.0
 
 
-@njit(cache=True)
+@kernel
 def _clip(x, lo, hi):
     if x < lo:
         return lo
@@ -108,7 +108,7 @@ def _clip(x, lo, hi):
     return x
 
 
-@njit(cache=True)
+@kernel
 def _init_state(st, pa, theta, h, vt, hdot):
     """The first frame: filters and demands start at the flown state, throttle at trim."""
     st[INIT] = 1.0
@@ -125,7 +125,7 @@ def _init_state(st, pa, theta, h, vt, hdot):
     st[SINK_SCALE] = 1.0
 
 
-@njit(cache=True)
+@kernel
 def _underspeed(st, pa, vt, h, tas_min, dt):
     """1.0 while underspeed (AP_TECS), else 0.0; kept in st[UNDERSPEED]."""
     us = st[UNDERSPEED]
@@ -142,7 +142,7 @@ def _underspeed(st, pa, vt, h, tas_min, dt):
     return us
 
 
-@njit(cache=True)
+@kernel
 def _height_demand(st, pa, h_ref, hdot_ref, dt):
     """The height reference's rate this frame (step 1); st[H_DEM] moved on by it."""
     a = pa[REF_ALPHA]
@@ -169,7 +169,7 @@ def _height_demand(st, pa, h_ref, hdot_ref, dt):
     return hd_dem
 
 
-@njit(cache=True)
+@kernel
 def _throttle(st, pa, ste_sp_raw, ste, us, ste_min, ste_max, dt):
     """The throttle from the total energy rate (step 3)."""
     st[STE_F] += pa[STE_ALPHA] * (ste - st[STE_F])
@@ -204,7 +204,7 @@ def _throttle(st, pa, ste_sp_raw, ste, us, ste_min, ste_max, dt):
     return thr
 
 
-@njit(cache=True)
+@kernel
 def _pitch_and_elevator(st, pa, theta, q, spe_sp, ske_sp, spe, ske, v, us, dt, engaging):
     """The pitch demand from the energy balance rate (step 4) and its elevator (step 5)."""
     k = 2.0 if us != 0.0 else pa[SPD_WEIGHT]
@@ -240,7 +240,7 @@ def _pitch_and_elevator(st, pa, theta, q, spe_sp, ske_sp, spe, ske, v, us, dt, e
     return el
 
 
-@njit(cache=True)
+@kernel
 def tecs_step(st, pa, u, w, q, theta, h, vt, h_ref, vt_ref, hdot_ref):
     """One frame of the TECS law: returns (elevator, throttle, 6 gains).
 

@@ -30,9 +30,9 @@ import math
 from enum import IntEnum
 
 import numpy as np
-from numba import njit
 from numpy.lib.stride_tricks import as_strided
 
+from autopilot.kernel_cache import kernel
 from autopilot.kernel_reference import reference_of
 
 __all__ = ["Status", "STATUS_MESSAGES", "Q_RATE", "THETA", "VT", "H", "ALPHA",
@@ -70,7 +70,7 @@ OK, BAD_Z, BAD_U, BAD_P, BAD_P_PRED, BAD_S = (int(s) for s in Status)
 Q_RATE, THETA, VT, H, ALPHA = range(5)
 
 
-@njit(cache=True)
+@kernel
 def h_channel(x, c):
     """One channel of eq. 9's h(x), x = [u w q theta h]."""
     if c == Q_RATE:
@@ -84,28 +84,28 @@ def h_channel(x, c):
     return math.atan2(x[1], x[0])
 
 
-@njit(cache=True)
+@kernel
 def h_into(x, codes, out):
     """Write h(x) for the coded channels into out (eq. 9, nonlinear for vt and alpha)."""
     for j in range(codes.shape[0]):
         out[j] = h_channel(x, codes[j])
 
 
-@njit(cache=True)
+@kernel
 def add_h(x, codes, z):
     """Add h(x) to z in place: z already holds bias + noise."""
     for j in range(codes.shape[0]):
         z[j] += h_channel(x, codes[j])
 
 
-@njit(cache=True)
+@kernel
 def h_rows(X, codes, Z):
     """h of every row of X (N, 5) into Z (N, m)."""
     for r in range(X.shape[0]):
         h_into(X[r], codes, Z[r])
 
 
-@njit(cache=True)
+@kernel
 def h_dev_into(x, d, codes, out):
     """Write h(x + d) - h(x) into out, without the cancellation of the plain difference."""
     for j in range(codes.shape[0]):
@@ -128,14 +128,14 @@ def h_dev_into(x, d, codes, out):
                 out[j] = math.atan2(u * d[1] - w * d[0], u * u1 + w * w1)
 
 
-@njit(cache=True)
+@kernel
 def h_dev_rows(x, D, codes, DZ):
     """h(x + d) - h(x) of every row d of D (N, 5) into DZ (N, m)."""
     for r in range(D.shape[0]):
         h_dev_into(x, D[r], codes, DZ[r])
 
 
-@njit(cache=True)
+@kernel
 def chol_lower(A, L):
     """L L^T = A for symmetric A; False (L undefined) if A is not positive definite."""
     n = A.shape[0]
@@ -157,7 +157,7 @@ def chol_lower(A, L):
     return True
 
 
-@njit(cache=True)
+@kernel
 def deviations(c2P, D, L):
     """Fill D (2n+1, n) with 0, +L[:, j], -L[:, j] for L = chol(c2P); False if not PD."""
     n = c2P.shape[0]
@@ -172,7 +172,7 @@ def deviations(c2P, D, L):
     return True
 
 
-@njit(cache=True)
+@kernel
 def predict_core(x, P, u, Ad, Bd, x_trim, u_trim, Q, Wm, Wc, c2, phi,
                   x_pred, P_pred):
     """Eq. 8 through Table 1: x_pred, P_pred = phi * spread + Q. Returns a status code."""
@@ -239,7 +239,7 @@ def predict_core(x, P, u, Ad, Bd, x_trim, u_trim, Q, Wm, Wc, c2, phi,
     return OK
 
 
-@njit(cache=True)
+@kernel
 def gain_and_correct(x_pred, P_pred, z, Pxz, S, Ls, K, v, z_pred, x_new, P_new):
     """Table 1's gain K = Pxz S^-1 (Ls the lower Cholesky factor of S), innovation v,
     x_new = x_pred + K v and P_new = P_pred - K S K^T, re-symmetrised."""
@@ -286,7 +286,7 @@ def gain_and_correct(x_pred, P_pred, z, Pxz, S, Ls, K, v, z_pred, x_new, P_new):
 
 
 
-@njit(cache=True)
+@kernel
 def update_core(x_pred, P_pred, z, R, r_scale, codes, Wm, Wc, c2,
                  x_new, P_new, K, S, v, z_pred, Ls):
     """Table 1's update from redrawn sigma points, R scaled by r_scale. Returns a status."""
@@ -345,7 +345,7 @@ def update_core(x_pred, P_pred, z, R, r_scale, codes, Wm, Wc, c2,
     return OK
 
 
-@njit(cache=True)
+@kernel
 def _matrix(flat, o, rows, cols):
     """flat[o:o + rows * cols] as a (rows, cols) matrix stored row by row: a view.
 
@@ -357,19 +357,19 @@ def _matrix(flat, o, rows, cols):
     return as_strided(a, shape=(rows, cols), strides=(cols * a.itemsize, a.itemsize))
 
 
-@njit(cache=True)
+@kernel
 def model_size(n, p, m):
     """Floats of the UKF's part of ``model``."""
     return n * n + n * p + n + p + n * n + m * m + 2 * (2 * n + 1) + 1
 
 
-@njit(cache=True)
+@kernel
 def state_size(n, m):
     """Floats of the UKF's part of ``state``."""
     return n * n + n * m + m * m + 2 * m
 
 
-@njit(cache=True)
+@kernel
 def model_views(model, ints):
     """Views of the packed constant buffer: Ad, Bd, x_trim, u_trim, Q, R, Wm, Wc, c2."""
     n, p, m = ints[0], ints[1], ints[2]
@@ -395,7 +395,7 @@ def model_views(model, ints):
     return Ad, Bd, x_trim, u_trim, Q, R, Wm, Wc, c2
 
 
-@njit(cache=True)
+@kernel
 def state_views(state, ints):
     """Views of the packed per-frame buffer: P, K, S, innovation, z_pred."""
     n, m = ints[0], ints[2]
@@ -412,7 +412,7 @@ def state_views(state, ints):
     return P, K, S, v, z_pred
 
 
-@njit(cache=True)
+@kernel
 def ukf_frame(z, u, x, x_new, state, model, ints):
     """One frame: predict with u, update with z; P is overwritten only on success.
 
@@ -440,7 +440,7 @@ def ukf_frame(z, u, x, x_new, state, model, ints):
     return OK
 
 
-@njit(cache=True)
+@kernel
 def trapezoid(x, a, b, c, d):
     if x < a or x > d:
         return 0.0
@@ -453,7 +453,7 @@ def trapezoid(x, a, b, c, d):
     return 0.0
 
 
-@njit(cache=True)
+@kernel
 def ring_view(ints):
     """The AUKF's ring, after the UKF's part of ``ints``: sets of mu, sets of xi, window
     length, frames in the window, head."""
@@ -461,7 +461,7 @@ def ring_view(ints):
     return ints[o:o + 5]
 
 
-@njit(cache=True)
+@kernel
 def fuzzy_views(model, ints):
     """Views of the AUKF's fuzzy part of ``model``: params, mu sets, xi sets, the two rule
     tables."""
@@ -480,7 +480,7 @@ def fuzzy_views(model, ints):
     return params, mf_mu, mf_xi, rules_r, rules_f
 
 
-@njit(cache=True)
+@kernel
 def memory_views(state, ints):
     """Views of the AUKF's memory, after the UKF's part of ``state``: [s, phi, mu, xi] and
     the (N, m) window."""
@@ -490,7 +490,7 @@ def memory_views(state, ints):
     return memory[0:4], _matrix(memory, 4, N, m)
 
 
-@njit(cache=True)
+@kernel
 def fuzzy_rules(mu, xi, mf_mu, mf_xi, rules_r, rules_f):
     """The Sugeno system of Table 2's softening factor: (mu, xi) -> (d, f), weighted mean
     of the rule consequents, AND = product of the trapezoid memberships."""
@@ -512,7 +512,7 @@ def fuzzy_rules(mu, xi, mf_mu, mf_xi, rules_r, rules_f):
     return d, f
 
 
-@njit(cache=True)
+@kernel
 def adapt_core(v, Ls, window, ring, adapt, params, mf_mu, mf_xi, rules_r, rules_f
                 ):
     """Whiten v, push it into the window, and update adapt = [s, phi, mu, xi] in place."""
@@ -555,7 +555,7 @@ def adapt_core(v, Ls, window, ring, adapt, params, mf_mu, mf_xi, rules_r, rules_
     adapt[3] = xi
 
 
-@njit(cache=True)
+@kernel
 def aukf_frame(z, u, x, x_new, state, model, ints):
     """One AUKF frame: faded predict, R-scaled update, then the Table 2 adaptation."""
     Ad, Bd, x_trim, u_trim, Q, R, Wm, Wc, c2 = model_views(model, ints)

@@ -27,9 +27,11 @@ import zlib
 
 import numpy as np
 from llvmlite import ir
-from numba import njit, types
+from numba import types
 from numba.core.config import DISABLE_JIT
 from numba.extending import intrinsic
+
+from autopilot.kernel_cache import kernel
 
 __all__ = ["pack_topic", "write_chunk", "chunk_bytes", "native_io", "times_in_order",
            "CHUNK_HEAD", "INDEX_HEAD", "CRC32", "WRITE", "ERRNO", "L_OFFSET", "L_CHANNEL",
@@ -162,12 +164,12 @@ def native_io() -> np.ndarray | None:
 _IO: np.ndarray | None | bool = False      # not looked up yet
 
 
-@njit(cache=True)
+@kernel
 def _probe_crc(io, buf):
     return _crc32(io[CRC32], buf, 0, buf.shape[0])
 
 
-@njit(cache=True)
+@kernel
 def pack_topic(block, at, frame_bytes, offset, t_ns, seq0, rows, index, index_at, base):
     """Frames 0 .. m - 1 of one topic into ``block`` (uint8, the template's bytes already in
     it from byte ``at``, m x frame_bytes): frame i's message at ``at + i * frame_bytes +
@@ -212,14 +214,14 @@ W_SLOTS = 8
 L_OFFSET, L_CHANNEL, L_LO, L_HI = range(4)
 
 
-@njit(cache=True)
+@kernel
 def chunk_bytes(m, frame_bytes, ntopics):
     """The bytes `write_chunk` writes for m frames: the Chunk record, then a Message Index
     record a topic."""
     return CHUNK_HEAD + m * frame_bytes + ntopics * (INDEX_HEAD + 16 * m)
 
 
-@njit(cache=True)
+@kernel
 def write_chunk(out, template, copy, frame_bytes, lay, t_ns, seq0, src, row0, fd, io):
     """A whole uncompressed chunk of m frames packed into ``out`` and written to the file
     descriptor ``fd``: (0, bytes written), or (errno, bytes written before the error).
@@ -268,7 +270,7 @@ def write_chunk(out, template, copy, frame_bytes, lay, t_ns, seq0, src, row0, fd
     return 0, total
 
 
-@njit(cache=True)
+@kernel
 def times_in_order(t_ns):
     """Whether the int64 times are non-negative and never decrease."""
     if t_ns.shape[0] and t_ns[0] < 0:
