@@ -211,8 +211,19 @@ def test_sigkilled_run_is_replayed_up_to_its_last_chunk(flown, tmp_path):
         f"mid-run): {log.frames} frames in {log.chunks} complete chunks recovered, up to "
         f"t = {(log.frames - 1) / RATE_HZ:.3f} s of 600 s; each chunk holds {per_chunk} frames "
         f"({per_chunk * r['sim_time_s'] / r['frames']:.2f} s), at most one chunk after that was lost")
-    # The frames recovered are the first frames of the same seed's complete 60 s run.
-    full = read_run_log(flown[0])
+    # The frames recovered are the first frames of the same seed's complete run: the 60 s one,
+    # or, when the kill landed past 60 s (a loaded machine: a compiled call flies 4,096 frames
+    # between the poll's reads), a complete run long enough to hold them.
+    full_path = flown[0]
+    if log.frames > 60.0 * RATE_HZ:
+        seconds = math.ceil(log.frames / RATE_HZ) + 1.0
+        cover = tmp_path / "cover.toml"
+        cover.write_text(text.replace("duration_s = 60.0", f"duration_s = {seconds}"))
+        full_path = tmp_path / "cover.mcap"
+        q = run_cli("run", str(cover), "--out", str(full_path), cwd=tmp_path)
+        assert q.returncode == 0, q.stderr
+    full = read_run_log(full_path)
+    assert not full.truncated and full.frames >= log.frames
     assert compare_logs(log, full) is None
     np.testing.assert_array_equal(log[FRAME_TOPIC].values,
                                   full[FRAME_TOPIC].values[: log.frames])
