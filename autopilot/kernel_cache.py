@@ -12,11 +12,12 @@ from its own cache when the top one recompiles: keyed by numba on frame.py alone
 the machine code of an older tecs.py to a freshly compiled frame.
 
 Every kernel of the package is declared with `kernel`: ``numba.njit(cache=True)`` whose disk
-cache is best effort. A cache that cannot be written (a full disk, a quota, RLIMIT_FSIZE, a
-folder made read-only) or read (a damaged index) costs a compilation, not the run: numba
-raises the error out of the call that compiles the kernel, and a first run on a full disk
-ended in that traceback instead of the log's one-line error. The first such failure in a
-process is one note on stderr.
+cache is best effort. A cache that cannot be written (a full disk, a quota, RLIMIT_FSIZE) or
+read (a damaged index) costs a compilation, not the run: numba raises the error out of the
+call that compiles the kernel, and a first run on a full disk ended in that traceback instead
+of the log's one-line error. A kernel whose file has no folder numba can cache in (a read-only
+install and home), which numba refuses at import, is compiled uncached. The first such
+failure in a process is one note on stderr.
 """
 
 from __future__ import annotations
@@ -41,37 +42,45 @@ class BestEffortCache(FunctionCache):
     """numba's cache of a kernel, whose failures to read or write its files are not errors:
     the kernel compiled in memory runs either way."""
 
-    noted = False       # the process's one note, for the first failure of any kernel
-
     def load_overload(self, sig, target_context):
         try:
             return super().load_overload(sig, target_context)
         except Exception as e:      # unreadable, or not a pickle numba wrote: compile instead
-            self._note("read", e)
+            _note(f"'{self._cache_path}' cannot be read ({_reason(e)})")
             return None
 
     def save_overload(self, sig, data):
         try:
             super().save_overload(sig, data)
         except Exception as e:      # its index is read again first, so the same as above
-            self._note("written", e)
-
-    def _note(self, what: str, e: Exception) -> None:
-        if BestEffortCache.noted:
-            return
-        BestEffortCache.noted = True
-        reason = e.strerror if isinstance(e, OSError) and e.strerror else type(e).__name__
-        print(f"autopilot: note: numba's kernel cache '{self._cache_path}' cannot be {what} "
-              f"({reason}); its kernels are compiled in this process instead", file=sys.stderr)
+            _note(f"'{self._cache_path}' cannot be written ({_reason(e)})")
 
 
 def kernel(fn):
-    """``numba.njit(cache=True)`` with a `BestEffortCache`. Under ``NUMBA_DISABLE_JIT=1``
-    the plain function."""
-    dispatcher = njit(cache=True)(fn)
+    """``numba.njit(cache=True)`` with a `BestEffortCache`; with no cache at all (and the
+    note) where numba finds no folder it can write for the kernel's file. Under
+    ``NUMBA_DISABLE_JIT=1`` the plain function."""
+    dispatcher = njit(fn)
     if isinstance(dispatcher, CPUDispatcher):
-        dispatcher._cache = BestEffortCache(dispatcher.py_func)
+        try:
+            dispatcher._cache = BestEffortCache(dispatcher.py_func)   # njit(cache=True)'s step
+        except RuntimeError as e:   # numba: "no locator available for file ..."
+            _note(f"for '{inspect.getfile(fn)}' has no folder it can write ({e})")
     return dispatcher
+
+
+_noted = []     # the process's one note, for the first failure of any kernel's cache
+
+
+def _note(what: str) -> None:
+    if not _noted:
+        _noted.append(what)
+        print(f"autopilot: note: numba's kernel cache {what}; its kernels are compiled in this "
+              f"process instead", file=sys.stderr)
+
+
+def _reason(e: Exception) -> str:
+    return e.strerror if isinstance(e, OSError) and e.strerror else type(e).__name__
 
 
 def _package_file(obj) -> str | None:
@@ -131,8 +140,8 @@ def cache_on_sources(dispatcher):
     """Give a `kernel` a disk cache keyed on `kernel_sources` (applied
     above ``@kernel``, after the imports of every module the kernel calls into). Under
     ``NUMBA_DISABLE_JIT=1`` the plain function is returned as it is."""
-    if not isinstance(dispatcher, CPUDispatcher):
-        return dispatcher
+    if not isinstance(dispatcher, CPUDispatcher) or isinstance(dispatcher._cache, NullCache):
+        return dispatcher           # the plain function, or a kernel with nowhere to cache
     _key_on_sources(dispatcher, kernel_sources(dispatcher))
     # The cached kernels it reaches that reach another file: compiled from their own cache
     # when this one recompiles, they must not be keyed on their own file alone.

@@ -226,18 +226,20 @@ def _probe(tmp_path, caller: str):
     (probe / "caller.py").write_text(caller.format(pkg="autopilot.probe"))
     env = dict(os.environ, PYTHONPATH=str(tmp_path / "root"))
     env.pop("NUMBA_DISABLE_JIT", None)
+    env.pop("NUMBA_CACHE_DIR", None)        # the caches are the probe's own __pycache__
 
-    def run(delta, limit=None, notes=()):
+    def run(delta, limit=None, notes=(), **more_env):
         (probe / "callee.py").write_text(_CALLEE.format(delta=delta))
-        p = subprocess.run([sys.executable, "-c", "import autopilot.probe.caller"], env=env,
-                           cwd=tmp_path, capture_output=True, text=True, timeout=300,
-                           preexec_fn=limit)
+        p = subprocess.run([sys.executable, "-c", "import autopilot.probe.caller"],
+                           env={**env, **more_env}, cwd=tmp_path, capture_output=True,
+                           text=True, timeout=300, preexec_fn=limit)
         assert p.returncode == 0, p.stderr[-2000:]
         assert [line[:len(n)] for line, n in zip(p.stderr.splitlines(), notes)] == list(notes)
         assert len(p.stderr.splitlines()) == len(notes), p.stderr[-2000:]
         value, hits = p.stdout.split(None, 1)
         return float(value), hits.strip()
     run.cache = probe / "__pycache__"
+    run.callee = probe / "callee.py"
     return run
 
 
@@ -276,6 +278,19 @@ def test_a_kernel_cache_that_cannot_be_written_or_read_costs_a_compilation_not_t
     for index in run.cache.glob("caller.*.nbi"):
         index.write_bytes(b"not a pickle")
     assert run(1.0, notes=[note + " read (UnpicklingError)"]) == (4.0, "Counter()")
+
+
+def test_a_kernel_with_no_folder_to_cache_in_is_compiled_not_an_import_error(tmp_path):
+    """numba.njit(cache=True) raises at import where no folder for the file's cache can be
+    written (its __pycache__ and the user's cache folder both unusable): `kernel` keeps the
+    kernel uncached, with one note."""
+    run = _probe(tmp_path, _CALLER)
+    run.cache.mkdir(exist_ok=True)
+    run.cache.rmdir()
+    run.cache.write_text("a file where numba's folder would be")
+    note = f"autopilot: note: numba's kernel cache for '{run.callee}' has no folder it can write"
+    assert run(1.0, notes=[note], XDG_CACHE_HOME="/dev/null/cache") == (4.0, "Counter()")
+    assert run(2.0, notes=[note], XDG_CACHE_HOME="/dev/null/cache") == (6.0, "Counter()")
 
 
 _MIDDLE = """
