@@ -141,36 +141,6 @@ def test_zero_order_hold_matches_scipy():
     np.testing.assert_allclose(Bd, Bd_s, rtol=1e-12, atol=1e-15)
 
 
-def test_a_kept_zero_order_hold_is_the_computed_one_and_the_callers_own():
-    """discretise_zoh keeps its exponentials per process (a campaign's runs filter on one
-    model): the kept result is the bits of a fresh computation, a copy that the caller may
-    change, and a model that differs in one bit, or another frame period, is computed anew."""
-    from autopilot.estimation import ukf
-
-    def fresh(F_, G_, dt):
-        block = np.zeros((7, 7))
-        block[:5, :5], block[:5, 5:] = F_, G_
-        E = scipy.linalg.expm(block * dt)
-        return E[:5, :5], E[:5, 5:]
-
-    ukf._ZOH.clear()
-    first = discretise_zoh(F, G, DT)
-    first[0][0, 0] = np.nan                       # the caller's copy, not the kept one
-    again = discretise_zoh(F, G, DT)
-    assert len(ukf._ZOH) == 1
-    for got, want in zip(again, fresh(F, G, DT)):
-        assert got.tobytes() == want.tobytes()
-    F2 = np.array(F, dtype=float)
-    F2[0, 0] = np.nextafter(F2[0, 0], np.inf)
-    for args in ((F2, G, DT), (F, G, DT / 2)):
-        for got, want in zip(discretise_zoh(*args), fresh(*args)):
-            assert got.tobytes() == want.tobytes()
-    assert len(ukf._ZOH) == 3
-    for i in range(ukf._ZOH_KEPT + 5):            # bounded: the oldest go first
-        discretise_zoh(F, G, DT * (1.0 + i * 1e-3))
-    assert len(ukf._ZOH) == ukf._ZOH_KEPT
-
-
 def test_default_sensors_make_the_linearised_pair_observable_at_trim():
     f = make_ukf()
     H = measurement_jacobian(X_TRIM)

@@ -252,27 +252,14 @@ def discretise_zoh(F: np.ndarray, G: np.ndarray, dt_s: float) -> tuple[np.ndarra
     Bd : (n, p) ndarray
         integral_0^dt exp(F s) ds G, from the exponential of the block matrix [[F, G], [0, 0]].
     """
-    F = np.ascontiguousarray(F, dtype=np.float64)
-    G = np.ascontiguousarray(G, dtype=np.float64)
+    F = np.asarray(F, dtype=np.float64)
+    G = np.asarray(G, dtype=np.float64)
     n, p = G.shape
-    # Every run of a campaign draw filters on the same model: the exponential (about 0.8 ms,
-    # a seventh of an estimated run's start and end) is kept per process, keyed on the bytes
-    # that determine it, so a kept one is the same bits as a computed one.
-    key = (F.shape, G.shape, F.tobytes(), G.tobytes(), float(dt_s))
-    kept = _ZOH.get(key)
-    if kept is None:
-        block = np.zeros((n + p, n + p))
-        block[:n, :n] = F
-        block[:n, n:] = G
-        E = scipy.linalg.expm(block * dt_s)
-        if len(_ZOH) >= _ZOH_KEPT:
-            _ZOH.pop(next(iter(_ZOH)))
-        kept = _ZOH[key] = (E[:n, :n].copy(), E[:n, n:].copy())
-    return kept[0].copy(), kept[1].copy()
-
-
-_ZOH: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
-_ZOH_KEPT = 64      # models: a campaign flies one a draw, a worker a few draws at a time
+    block = np.zeros((n + p, n + p))
+    block[:n, :n] = F
+    block[:n, n:] = G
+    E = scipy.linalg.expm(block * dt_s)
+    return E[:n, :n].copy(), E[:n, n:].copy()
 
 
 # --------------------------------------------------------------------------------------
