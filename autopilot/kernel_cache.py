@@ -29,8 +29,8 @@ import types
 from pathlib import Path
 
 from numba import njit
-from numba.core.caching import (CompileResultCacheImpl, FunctionCache, InTreeCacheLocator,
-                                 NullCache)
+from numba.core.caching import (CompileResultCacheImpl, FunctionCache, IndexDataCacheFile,
+                                 InTreeCacheLocator, NullCache)
 from numba.core.registry import CPUDispatcher
 
 __all__ = ["cache_on_sources", "kernel", "kernel_sources", "sources_stamp"]
@@ -38,21 +38,41 @@ __all__ = ["cache_on_sources", "kernel", "kernel_sources", "sources_stamp"]
 _PACKAGE = __name__.split(".")[0]
 
 
+class _HealingIndex(IndexDataCacheFile):
+    """numba's index and data files of a kernel, where an index that cannot be read counts as
+    empty instead of raising, so the next save writes it anew (numba reads the index again
+    before every save: a damaged one was never replaced)."""
+
+    def _load_index(self):
+        try:
+            return super()._load_index()
+        except Exception as e:      # unreadable, or not the pickle numba wrote
+            _note(f"'{self._index_path}' cannot be read ({_reason(e)})")
+            return {}
+
+
 class BestEffortCache(FunctionCache):
     """numba's cache of a kernel, whose failures to read or write its files are not errors:
     the kernel compiled in memory runs either way."""
 
+    def __init__(self, py_func):
+        super().__init__(py_func)
+        made = self._cache_file     # numba's own, rebuilt as the healing kind
+        self._cache_file = _HealingIndex(cache_path=self._cache_path,
+                                         filename_base=self._impl.filename_base,
+                                         source_stamp=made._source_stamp)
+
     def load_overload(self, sig, target_context):
         try:
             return super().load_overload(sig, target_context)
-        except Exception as e:      # unreadable, or not a pickle numba wrote: compile instead
+        except Exception as e:      # a data file that cannot be read: compile instead
             _note(f"'{self._cache_path}' cannot be read ({_reason(e)})")
             return None
 
     def save_overload(self, sig, data):
         try:
             super().save_overload(sig, data)
-        except Exception as e:      # its index is read again first, so the same as above
+        except Exception as e:
             _note(f"'{self._cache_path}' cannot be written ({_reason(e)})")
 
 
@@ -64,8 +84,10 @@ def kernel(fn):
     if isinstance(dispatcher, CPUDispatcher):
         try:
             dispatcher._cache = BestEffortCache(dispatcher.py_func)   # njit(cache=True)'s step
-        except RuntimeError as e:   # numba: "no locator available for file ..."
-            _note(f"for '{inspect.getfile(fn)}' has no folder it can write ({e})")
+        except RuntimeError as e:
+            if "no locator available" not in str(e):
+                raise
+            _note(f"has no folder it can write for '{inspect.getfile(fn)}'")
     return dispatcher
 
 
@@ -73,10 +95,17 @@ _noted = []     # the process's one note, for the first failure of any kernel's 
 
 
 def _note(what: str) -> None:
-    if not _noted:
-        _noted.append(what)
-        print(f"autopilot: note: numba's kernel cache {what}; its kernels are compiled in this "
-              f"process instead", file=sys.stderr)
+    """One line on stderr, the first time in the process; never an error itself (a stderr
+    on the same full disk, or closed)."""
+    if _noted:
+        return
+    _noted.append(what)
+    line = f"autopilot: note: numba's kernel cache {what}; kernels are compiled instead"
+    try:
+        if sys.stderr is not None:
+            print(line.replace("\r", "\\r").replace("\n", "\\n"), file=sys.stderr)
+    except (OSError, ValueError):
+        pass
 
 
 def _reason(e: Exception) -> str:

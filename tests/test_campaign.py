@@ -106,12 +106,16 @@ def _start_cluster(folder: Path, *, workers: int = 2, nanny: bool = True):
         assert time.monotonic() < deadline, "the dask scheduler did not start"
         time.sleep(0.05)
     address = json.loads(sched_file.read_text())["address"]
+    # A worker's temporary JSBSim folders under the test's own folder: one SIGKILLed mid-run
+    # (nothing can run on SIGKILL) leaves its empty folder there, not in the machine's /tmp.
+    (folder / "tmp").mkdir(exist_ok=True)
+    worker_env = {**os.environ, "TMPDIR": str(folder / "tmp")}
     for i in range(workers):
         args = [str(DASK), "worker", address, "--nthreads", "1", "--no-dashboard",
                 "--local-directory", str(folder / f"w{i}")]
         if not nanny:
             args.append("--no-nanny")
-        procs.append(subprocess.Popen(args, cwd=folder, stdout=subprocess.DEVNULL,
+        procs.append(subprocess.Popen(args, cwd=folder, env=worker_env, stdout=subprocess.DEVNULL,
                                       stderr=open(folder / f"worker{i}.log", "w"),
                                       start_new_session=True))
     from distributed import Client

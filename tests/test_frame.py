@@ -238,7 +238,7 @@ def _probe(tmp_path, caller: str):
         assert len(p.stderr.splitlines()) == len(notes), p.stderr[-2000:]
         value, hits = p.stdout.split(None, 1)
         return float(value), hits.strip()
-    run.cache = probe / "__pycache__"
+    run.cache, run.env = probe / "__pycache__", env
     run.callee = probe / "callee.py"
     return run
 
@@ -267,17 +267,30 @@ def test_a_kernel_cache_that_cannot_be_written_or_read_costs_a_compilation_not_t
     when CI's first run under RLIMIT_FSIZE ended in that traceback). `kernel`'s cache is best
     effort: the kernel runs, one note names the cache, and the cache works again after."""
     run = _probe(tmp_path, _CALLER)
-    note = f"autopilot: note: numba's kernel cache '{run.cache}' cannot be"
+    note = (f"autopilot: note: numba's kernel cache '{run.cache}' cannot be written (File too "
+            f"large); kernels are compiled instead")
 
-    assert run(1.0, limit=_no_file_bytes, notes=[note + " written (File too large)"]) == \
-        (4.0, "Counter()")
+    assert run(1.0, limit=_no_file_bytes, notes=[note]) == (4.0, "Counter()")
     assert not list(run.cache.glob("*.nb*"))                 # nothing half-written left
     assert run(1.0) == (4.0, "Counter()")                    # compiled, and now saved
     assert run(1.0) == (4.0, "Counter({(float64,): 1})")     # served from the disk cache
 
-    for index in run.cache.glob("caller.*.nbi"):
-        index.write_bytes(b"not a pickle")
-    assert run(1.0, notes=[note + " read (UnpicklingError)"]) == (4.0, "Counter()")
+    (index,) = run.cache.glob("caller.*.nbi")
+    index.write_bytes(b"not a pickle")
+    read = f"autopilot: note: numba's kernel cache '{index}' cannot be read (UnpicklingError)"
+    assert run(1.0, notes=[read]) == (4.0, "Counter()")
+    assert run(1.0) == (4.0, "Counter({(float64,): 1})")     # the index written anew
+
+    # A stderr that cannot take the note either (on the same full disk): still not the run's.
+    (run.cache.parent / "callee.py").write_text(_CALLEE.format(delta=3.0))   # recompiles g
+    for damaged in (False, True):
+        if damaged:
+            index.write_bytes(b"not a pickle")
+        with open("/dev/full", "w") as full:
+            p = subprocess.run([sys.executable, "-c", "import autopilot.probe.caller"],
+                               env=run.env, cwd=tmp_path, stdout=subprocess.PIPE, stderr=full,
+                               text=True, timeout=300, preexec_fn=_no_file_bytes)
+        assert p.returncode == 0 and p.stdout.split()[0] == "8.0"
 
 
 def test_a_kernel_with_no_folder_to_cache_in_is_compiled_not_an_import_error(tmp_path):
@@ -288,7 +301,8 @@ def test_a_kernel_with_no_folder_to_cache_in_is_compiled_not_an_import_error(tmp
     run.cache.mkdir(exist_ok=True)
     run.cache.rmdir()
     run.cache.write_text("a file where numba's folder would be")
-    note = f"autopilot: note: numba's kernel cache for '{run.callee}' has no folder it can write"
+    note = (f"autopilot: note: numba's kernel cache has no folder it can write for "
+            f"'{run.callee}'; kernels are compiled instead")
     assert run(1.0, notes=[note], XDG_CACHE_HOME="/dev/null/cache") == (4.0, "Counter()")
     assert run(2.0, notes=[note], XDG_CACHE_HOME="/dev/null/cache") == (6.0, "Counter()")
 

@@ -298,8 +298,8 @@ def _the_error_line(stderr: str) -> str:
     *notes, line = stderr.splitlines()
     assert len(notes) <= 1, stderr
     assert all(n.startswith("autopilot: note: numba's kernel cache '") and
-               n.endswith("cannot be written (File too large); its kernels are compiled in "
-                          "this process instead") for n in notes), stderr
+               n.endswith("cannot be written (File too large); kernels are compiled instead")
+               for n in notes), stderr
     return line
 
 

@@ -169,14 +169,18 @@ def test_resim_reports_the_first_altered_frame_and_another_version(flown, tmp_pa
 
 
 def test_sigkilled_run_is_replayed_up_to_its_last_chunk(flown, tmp_path):
-    """A 600 s run killed once 6 chunks are on disk: every frame of the complete chunks."""
+    """A 1,800 s run killed once 6 chunks are on disk: every frame of the complete chunks.
+    (1,800 s: the whole flight takes a few seconds now, and a kill that lands late must still
+    land in it.)"""
     long = tmp_path / "long.toml"
     text = SCENARIO.read_text()
     assert "duration_s = 60.0" in text
-    long.write_text(text.replace("duration_s = 60.0", "duration_s = 600.0"))
+    long.write_text(text.replace("duration_s = 60.0", "duration_s = 1800.0"))
     out = tmp_path / "killed.mcap"
+    (tmp_path / "tmp").mkdir()      # its JSBSim folder, which a SIGKILL leaves, kept in here
     proc = subprocess.Popen([sys.executable, "-m", "autopilot", "run", str(long), "--out", str(out)],
-                            cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                            cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            env={**os.environ, "TMPDIR": str(tmp_path / "tmp")})
     try:
         deadline = time.monotonic() + 60.0
         while time.monotonic() < deadline and proc.poll() is None:
@@ -196,7 +200,7 @@ def test_sigkilled_run_is_replayed_up_to_its_last_chunk(flown, tmp_path):
     per_chunk = _frames_per_chunk()
     assert per_chunk == 57   # 16 KiB chunks of 291-byte frames (32 fields since issues 9-10: 0.48 s)
     assert log.truncated and log.chunks >= 6
-    assert log.frames == log.chunks * per_chunk < 72000
+    assert log.frames == log.chunks * per_chunk < 1800 * RATE_HZ
 
     p = run_cli("replay", str(out), "--json")
     assert p.returncode == 0, p.stderr
@@ -209,7 +213,7 @@ def test_sigkilled_run_is_replayed_up_to_its_last_chunk(flown, tmp_path):
     assert line == (
         f"autopilot: warning: run log '{out}' is truncated (no MCAP footer: the writer stopped "
         f"mid-run): {log.frames} frames in {log.chunks} complete chunks recovered, up to "
-        f"t = {(log.frames - 1) / RATE_HZ:.3f} s of 600 s; each chunk holds {per_chunk} frames "
+        f"t = {(log.frames - 1) / RATE_HZ:.3f} s of 1800 s; each chunk holds {per_chunk} frames "
         f"({per_chunk * r['sim_time_s'] / r['frames']:.2f} s), at most one chunk after that was lost")
     # The frames recovered are the first frames of the same seed's complete run: the 60 s one,
     # or, when the kill landed past 60 s (a loaded machine: a compiled call flies 4,096 frames
