@@ -361,11 +361,14 @@ def _command(jsb, aux, cols, k, el, thr, ail, rud, wind, terrain):
 
 @kernel
 def _log_chunk(wl, out, template, lay, t_ns, table, k, io):
-    """Frames ``wl[W_LOGGED]`` .. k - 1, a full chunk, to the log now that frame k exists
-    (where either loop closes it): `autopilot.log.pack.write_chunk` from the run's columns.
-    False if the write failed (its errno and bytes in ``wl``; the loop writes no more)."""
+    """With the loop writing the log (``wl[W_ON]``) and frames ``wl[W_LOGGED]`` .. k - 1 a
+    full chunk, that chunk to the log now that frame k exists (where either loop closes it):
+    `autopilot.log.pack.write_chunk` from the run's columns. False if the write failed (its
+    errno and bytes in ``wl``; the loop writes no more), else True."""
     lg = wl[pack.W_LOGGED]
     m = k - lg
+    if wl[pack.W_ON] == 0 or m != wl[pack.W_PER_CHUNK]:
+        return True
     err, done = pack.write_chunk(out, template, wl[pack.W_COPIED] != m, wl[pack.W_FRAME_BYTES],
                                  lay, t_ns[lg:k], lg + 1, table, lg, wl[pack.W_FD], io)
     wl[pack.W_COPIED] = m
@@ -407,9 +410,8 @@ def fly_truth(st, pa, tab, aux, stab, cols, a, b, jsb, wind, terrain, wl, out, t
             return k, code, el
         aux[FLOWN] = k + 1
         _command(jsb, aux, cols, k, el, thr, ail, rud, wind, terrain)
-        if wl[pack.W_ON] != 0 and k - wl[pack.W_LOGGED] == wl[pack.W_PER_CHUNK]:
-            if not _log_chunk(wl, out, template, lay, t_ns, cols, k, io):
-                return k + 1, 0, 0.0
+        if not _log_chunk(wl, out, template, lay, t_ns, cols, k, io):
+            return k + 1, 0, 0.0
     return b, 0, 0.0
 
 
@@ -430,9 +432,8 @@ def fly_sensed(st, pa, tab, aux, stab, cols, a, b, jsb, wind, terrain, wl, out, 
             return k, code, el
         aux[FLOWN] = k + 1
         _command(jsb, aux, cols, k, el, thr, ail, rud, wind, terrain)
-        if wl[pack.W_ON] != 0 and k - wl[pack.W_LOGGED] == wl[pack.W_PER_CHUNK]:
-            if not _log_chunk(wl, out, template, lay, t_ns, cols, k, io):
-                return k + 1, 0, 0.0
+        if not _log_chunk(wl, out, template, lay, t_ns, cols, k, io):
+            return k + 1, 0, 0.0
     return b, 0, 0.0
 
 

@@ -487,10 +487,7 @@ def _fly(s, profile, t0, model, session, *, log_path, log, wall0, lateral=None,
             terrain = ap.terrain_ft if jsbsim_ap else 0.0
             jsb = nat.jsb
             direct = writer.direct(t_ns, plan.spans()) if writer is not None else None
-            if direct is not None:
-                logargs = (*direct, t_ns)
-            else:
-                logargs = (*frame.NO_LOG, t_ns)
+            logargs = (*(frame.NO_LOG if direct is None else direct), t_ns)
             chunked = writer is not None and direct is None   # a call a chunk, as before
             while k < n:
                 b = min(n, logged + per_chunk + 1 if chunked else k + NATIVE_SPAN)
