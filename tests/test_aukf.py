@@ -1,6 +1,7 @@
 """Tests of autopilot.estimation.aukf: the bounded fuzzy-adaptive UKF of Table 2."""
 
 import copy
+import math
 
 import numpy as np
 import pytest
@@ -11,6 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from autopilot.errors import EstimatorError
+from autopilot.estimation import kernels
 from autopilot.estimation.aukf import (
     MU_SETS,
     RULES_FADING,
@@ -139,6 +141,130 @@ def test_compiled_adaptation_is_its_plain_python_source_bit_for_bit():
         assert np.array_equal(fast.step(z, u), ref.step(z, u))
     assert np.array_equal(fast._memory, ref._memory) and np.array_equal(fast._state, ref._state)
     assert fast.adaptive_factor > 1.5   # the adaptation did act during the comparison
+
+
+def _dot(a, b, s=0.0, sign=1.0):
+    """s + sign * a[k] b[k] for k in order, one rounding a step (what a plain loop does)."""
+    for ak, bk in zip(a, b):
+        s = s + ak * bk if sign > 0 else s - ak * bk
+    return s
+
+
+def _plain_loops_frame(f, st, z, u):
+    """One AUKF frame written as the plain loops over the sigma points: every sum in
+    sigma-point order from 0.0, every sigma point multiplied out, the means subtracted
+    point by point. The kernels fuse these loops (autopilot.estimation.kernels); a log
+    keeps its bits only if the fused sums are these sums. ``st`` holds x, P, the window,
+    its head and count, and [s, phi, mu, xi]; it is updated in place."""
+    Ad, Bd, x_trim, u_trim, Q, R, Wm, Wc, c2 = (np.array(a) for a in
+                                               kernels.model_views(f._model, f._ints))
+    params, mf_mu, mf_xi, rules_r, rules_f = kernels.fuzzy_views(f._model, f._ints)
+    c2, codes, x, P, memory = c2[0], f.codes, st["x"], st["P"], st["memory"]
+    n, m = len(x), len(z)
+    N = 2 * n + 1
+
+    def points(P):
+        L = np.zeros((n, n))
+        assert kernels.chol_lower(c2 * P, L)
+        return [np.zeros(n)] + [L[:, j].copy() for j in range(n)] + [-L[:, j] for j in range(n)]
+
+    def spread(w, rows_a, rows_b, start):
+        out = np.array(start, dtype=float)
+        for r in range(N):
+            out = out + (w[r] * rows_a[r])[:, None] * rows_b[r][None, :]
+        return out
+
+    def mean(rows):
+        out = np.zeros(len(rows[0]))
+        for r in range(N):
+            out = out + Wm[r] * rows[r]
+        return out
+
+    D = points(P)
+    fx = np.array([x_trim[i] + _dot(Ad[i], x - x_trim) + _dot(Bd[i], u - u_trim)
+                   for i in range(n)])
+    DF = [np.array([_dot(Ad[i], d) for i in range(n)]) for d in D]
+    mf = mean(DF)
+    E = [d - mf for d in DF]
+    P_pred = memory[1] * spread(Wc, E, E, np.zeros((n, n))) + Q
+    P_pred = 0.5 * (P_pred + P_pred.T)
+    x_pred = fx + mf
+    D = points(P_pred)
+    DZ = []
+    for d in D:
+        row = np.empty(m)
+        kernels.h_dev_into(x_pred, d, codes, row)
+        DZ.append(row)
+    hx = np.empty(m)
+    kernels.h_into(x_pred, codes, hx)
+    mz, mx = mean(DZ), mean(D)
+    EZ, EX = [dz - mz for dz in DZ], [d - mx for d in D]
+    S = spread(Wc, EZ, EZ, memory[0] * R)
+    Pxz = spread(Wc, EX, EZ, np.zeros((n, m)))
+    Ls = np.zeros((m, m))
+    assert kernels.chol_lower(S, Ls)
+    K = np.empty((n, m))
+    for i in range(n):
+        y = np.empty(m)
+        for j in range(m):
+            y[j] = _dot(Ls[j, :j], y[:j], Pxz[i, j], -1.0) / Ls[j, j]
+        for j in range(m - 1, -1, -1):
+            K[i, j] = _dot(Ls[j + 1:, j], K[i, j + 1:], y[j], -1.0) / Ls[j, j]
+    v = z - (hx + mz)
+    x_new = np.array([x_pred[i] + _dot(K[i], v) for i in range(n)])
+    KS = np.array([[_dot(K[i], S[:, j]) for j in range(m)] for i in range(n)])
+    P_new = np.array([[P_pred[i, j] - _dot(KS[i], K[j]) for j in range(n)] for i in range(n)])
+    st["x"], st["P"] = x_new, 0.5 * (P_new + P_new.T)
+    # Table 2: whiten, push, and the window's statistics once it is full.
+    window, head = st["window"], st["head"]
+    for j in range(m):
+        window[head, j] = _dot(Ls[j, :j], window[head, :j], v[j], -1.0) / Ls[j, j]
+    st["head"], st["count"] = (head + 1) % len(window), min(st["count"] + 1, len(window))
+    if st["count"] < len(window):
+        return
+    Nw = len(window)
+    ebar = np.zeros(m)
+    for r in range(Nw):
+        ebar = ebar + window[r]
+    ebar = ebar / Nw
+    ss = 0.0
+    for r in range(Nw):
+        for j in range(m):
+            ss += (window[r, j] - ebar[j]) * (window[r, j] - ebar[j])
+    xi = ss / (m * (Nw - 1))
+    mu = math.sqrt(Nw / m * _dot(ebar, ebar) / max(xi, 1e-12))
+    d, fade = kernels.fuzzy_rules(mu, xi, mf_mu, mf_xi, rules_r, rules_f)
+    memory[0] = min(max(memory[0] * math.exp(params[0] * d), params[1]), params[2])
+    memory[1] = 1.0 + fade * (params[3] - 1.0)
+    memory[2], memory[3] = mu, xi
+
+
+@pytest.mark.parametrize("channels", [("q_rad_s", "theta_rad", "vt_fps", "h_ft"),
+                                      ("q_rad_s", "theta_rad", "vt_fps", "h_ft", "alpha_rad"),
+                                      ("vt_fps", "h_ft", "theta_rad")])
+def test_the_kernels_fused_sums_are_the_plain_loops_bit_for_bit(channels):
+    us, _, _ = flight(seed=5, frames=400)
+    _, xs, _ = flight(seed=5, frames=400)
+    rng = np.random.default_rng(8)
+    sigma = {**SIGMA, "alpha_rad": 0.002}
+    sensors = SensorModel(sigma={c: sigma[c] for c in channels}, rng=rng, dt_s=DT,
+                          channels=channels, noise_steps=[NoiseStep(time_s=1.5, scale=3.0)])
+    R_c = np.diag([sigma[c] for c in channels]) ** 2
+    config = AdaptationConfig(window_frames=40, rate_per_s=2.0, fading_max=1.05)
+    f = AdaptiveUnscentedKalmanFilter(F, G, **filter_kwargs(R=R_c, channels=channels),
+                                      adaptation=config)
+    st = {"x": f.x.copy(), "P": f.P.copy(), "window": np.zeros((40, len(channels))),
+          "head": 0, "count": 0, "memory": np.array([1.0, 1.0, 0.0, 1.0])}
+    faded = 0
+    for u, x in zip(us, xs):
+        z = sensors.measure(x)
+        got = f.step(z, u)
+        _plain_loops_frame(f, st, z, u)
+        assert got.tobytes() == st["x"].tobytes() and f.P.tobytes() == st["P"].tobytes()
+        memory = np.array([f.adaptive_factor, f.fading_factor, f.dod_mean, f.dod_covariance])
+        assert memory.tobytes() == st["memory"].tobytes()
+        faded += f.fading_factor > 1.0
+    assert f.adaptive_factor > 1.5 and faded > 0   # both factors acted during the comparison
 
 
 def test_compiled_adaptation_matches_the_numpy_formulation_through_a_noise_change():

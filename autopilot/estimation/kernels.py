@@ -174,63 +174,54 @@ def deviations(c2P, D, L):
 
 @kernel
 def predict_core(x, P, u, Ad, Bd, x_trim, u_trim, Q, Wm, Wc, c2, phi,
-                  x_pred, P_pred):
-    """Eq. 8 through Table 1: x_pred, P_pred = phi * spread + Q. Returns a status code."""
+                  x_pred, P_pred, A, L, DF):
+    """Eq. 8 through Table 1: x_pred, P_pred = phi * spread + Q. Returns a status code.
+
+    A, L and DF (N, n) are scratch. The sums are those of the plain loops over the sigma
+    points (every sum in sigma-point order from 0.0) and give their bits: the deviation
+    Ad d of the point 0 is 0.0, L's zero upper triangle adds nothing to a sum begun at 0.0,
+    and Ad (-d) is exactly 0.0 - Ad d (IEEE rounding is symmetric), so the n points -d
+    are not multiplied out again; a sum is kept in a register instead of an array."""
     n = x.shape[0]
     p = u.shape[0]
     N = 2 * n + 1
     for k in range(p):
         if not math.isfinite(u[k]):
             return BAD_U
-    A = np.empty((n, n))
     for i in range(n):
         for j in range(n):
             A[i, j] = c2 * P[i, j]
-    L = np.empty((n, n))
-    D = np.empty((N, n))
-    if not deviations(A, D, L):
+    if not chol_lower(A, L):
         return BAD_P
-    dx = np.empty(n)
-    du = np.empty(p)
-    for j in range(n):
-        dx[j] = x[j] - x_trim[j]
-    for k in range(p):
-        du[k] = u[k] - u_trim[k]
-    fx = np.empty(n)
     for i in range(n):
         s = 0.0
         for j in range(n):
-            s += Ad[i, j] * dx[j]
+            s += Ad[i, j] * (x[j] - x_trim[j])
         t = 0.0
         for k in range(p):
-            t += Bd[i, k] * du[k]
-        fx[i] = x_trim[i] + s + t
-    # Deviations through eq. 8: f(x + d) - f(x) = Ad d.
-    DF = np.empty((N, n))
-    for r in range(N):
+            t += Bd[i, k] * (u[k] - u_trim[k])
+        x_pred[i] = x_trim[i] + s + t
+        DF[0, i] = 0.0
+    for j in range(n):
         for i in range(n):
             s = 0.0
-            for j in range(n):
-                s += Ad[i, j] * D[r, j]
-            DF[r, i] = s
-    mean = np.zeros(n)
-    for r in range(N):
-        for i in range(n):
-            mean[i] += Wm[r] * DF[r, i]
+            for k in range(j, n):
+                s += Ad[i, k] * L[k, j]
+            DF[1 + j, i] = s
+            DF[1 + n + j, i] = 0.0 - s
     for i in range(n):
-        x_pred[i] = fx[i] + mean[i]
-    C = np.zeros((n, n))
-    e = np.empty(n)
-    for r in range(N):
-        for i in range(n):
-            e[i] = DF[r, i] - mean[i]
-        w = Wc[r]
-        for i in range(n):
-            for j in range(n):
-                C[i, j] += w * e[i] * e[j]
+        s = 0.0
+        for r in range(N):
+            s += Wm[r] * DF[r, i]
+        x_pred[i] += s
+        for r in range(N):
+            DF[r, i] -= s
     for i in range(n):
         for j in range(n):
-            P_pred[i, j] = phi * C[i, j] + Q[i, j]
+            s = 0.0
+            for r in range(N):
+                s += Wc[r] * DF[r, i] * DF[r, j]
+            P_pred[i, j] = phi * s + Q[i, j]
     for i in range(n):
         for j in range(i + 1, n):
             s = 0.5 * (P_pred[i, j] + P_pred[j, i])
@@ -240,13 +231,12 @@ def predict_core(x, P, u, Ad, Bd, x_trim, u_trim, Q, Wm, Wc, c2, phi,
 
 
 @kernel
-def gain_and_correct(x_pred, P_pred, z, Pxz, S, Ls, K, v, z_pred, x_new, P_new):
+def gain_and_correct(x_pred, P_pred, z, Pxz, S, Ls, K, v, z_pred, x_new, P_new, y, KS):
     """Table 1's gain K = Pxz S^-1 (Ls the lower Cholesky factor of S), innovation v,
     x_new = x_pred + K v and P_new = P_pred - K S K^T, re-symmetrised."""
     n = x_pred.shape[0]
     m = z.shape[0]
     # K = Pxz S^-1: solve Ls Ls^T K^T = Pxz^T row by row of K.
-    y = np.empty(m)
     for i in range(n):
         for j in range(m):
             t = Pxz[i, j]
@@ -265,7 +255,6 @@ def gain_and_correct(x_pred, P_pred, z, Pxz, S, Ls, K, v, z_pred, x_new, P_new):
         for j in range(m):
             s += K[i, j] * v[j]
         x_new[i] = x_pred[i] + s
-    KS = np.zeros((n, m))
     for i in range(n):
         for j in range(m):
             s = 0.0
@@ -285,63 +274,54 @@ def gain_and_correct(x_pred, P_pred, z, Pxz, S, Ls, K, v, z_pred, x_new, P_new):
             P_new[j, i] = s
 
 
-
 @kernel
 def update_core(x_pred, P_pred, z, R, r_scale, codes, Wm, Wc, c2,
-                 x_new, P_new, K, S, v, z_pred, Ls):
-    """Table 1's update from redrawn sigma points, R scaled by r_scale. Returns a status."""
+                 x_new, P_new, K, S, v, z_pred, Ls, A, L, D, DZ, Pxz, y, KS):
+    """Table 1's update from redrawn sigma points, R scaled by r_scale. Returns a status.
+
+    A, L, D (N, n), DZ (N, m), Pxz, y and KS are scratch; the sums as in `predict_core`."""
     n = x_pred.shape[0]
     m = z.shape[0]
     N = 2 * n + 1
     for j in range(m):
         if not math.isfinite(z[j]):
             return BAD_Z
-    A = np.empty((n, n))
     for i in range(n):
         for j in range(n):
             A[i, j] = c2 * P_pred[i, j]
-    L = np.empty((n, n))
-    D = np.empty((N, n))
     if not deviations(A, D, L):
         return BAD_P_PRED
-    DZ = np.empty((N, m))
-    row = np.empty(m)
     for r in range(N):
-        h_dev_into(x_pred, D[r], codes, row)
-        for j in range(m):
-            DZ[r, j] = row[j]
-    hx = np.empty(m)
-    h_into(x_pred, codes, hx)
-    mz = np.zeros(m)
-    mx = np.zeros(n)
-    for r in range(N):
-        for j in range(m):
-            mz[j] += Wm[r] * DZ[r, j]
-        for i in range(n):
-            mx[i] += Wm[r] * D[r, i]
+        h_dev_into(x_pred, D[r], codes, DZ[r])
+    h_into(x_pred, codes, z_pred)
     for j in range(m):
-        z_pred[j] = hx[j] + mz[j]
+        s = 0.0
+        for r in range(N):
+            s += Wm[r] * DZ[r, j]
+        z_pred[j] += s
+        for r in range(N):
+            DZ[r, j] -= s
+    for i in range(n):
+        s = 0.0
+        for r in range(N):
+            s += Wm[r] * D[r, i]
+        for r in range(N):
+            D[r, i] -= s
     for i in range(m):
         for j in range(m):
-            S[i, j] = r_scale * R[i, j]
-    Pxz = np.zeros((n, m))
-    ez = np.empty(m)
-    ex = np.empty(n)
-    for r in range(N):
-        w = Wc[r]
+            s = r_scale * R[i, j]
+            for r in range(N):
+                s += Wc[r] * DZ[r, i] * DZ[r, j]
+            S[i, j] = s
+    for i in range(n):
         for j in range(m):
-            ez[j] = DZ[r, j] - mz[j]
-        for i in range(n):
-            ex[i] = D[r, i] - mx[i]
-        for i in range(m):
-            for j in range(m):
-                S[i, j] += w * ez[i] * ez[j]
-        for i in range(n):
-            for j in range(m):
-                Pxz[i, j] += w * ex[i] * ez[j]
+            s = 0.0
+            for r in range(N):
+                s += Wc[r] * D[r, i] * DZ[r, j]
+            Pxz[i, j] = s
     if not chol_lower(S, Ls):
         return BAD_S
-    gain_and_correct(x_pred, P_pred, z, Pxz, S, Ls, K, v, z_pred, x_new, P_new)
+    gain_and_correct(x_pred, P_pred, z, Pxz, S, Ls, K, v, z_pred, x_new, P_new, y, KS)
     return OK
 
 
@@ -413,31 +393,61 @@ def state_views(state, ints):
 
 
 @kernel
+def work_size(n, m):
+    """Floats of one frame's scratch (`filter_frame`)."""
+    N = 2 * n + 1
+    return 4 * n * n + n + N * n + N * m + 2 * n * m + m * m + m
+
+
+@kernel
+def filter_frame(z, u, x, x_new, state, model, ints, phi, r_scale):
+    """Table 1's frame, predict with u (spread faded by phi), update with z (R scaled by
+    r_scale); P is overwritten only on success. Its scratch is one allocation."""
+    Ad, Bd, x_trim, u_trim, Q, R, Wm, Wc, c2 = model_views(model, ints)
+    P, K, S, v, z_pred = state_views(state, ints)
+    n = x.shape[0]
+    m = z.shape[0]
+    N = 2 * n + 1
+    w = np.empty(work_size(n, m))
+    A = _matrix(w, 0, n, n)
+    L = _matrix(w, n * n, n, n)
+    P_pred = _matrix(w, 2 * n * n, n, n)
+    P_new = _matrix(w, 3 * n * n, n, n)
+    o = 4 * n * n
+    x_pred = w[o:o + n]
+    o += n
+    D = _matrix(w, o, N, n)
+    o += N * n
+    DZ = _matrix(w, o, N, m)
+    o += N * m
+    Pxz = _matrix(w, o, n, m)
+    o += n * m
+    KS = _matrix(w, o, n, m)
+    o += n * m
+    Ls = _matrix(w, o, m, m)
+    o += m * m
+    y = w[o:o + m]
+    status = predict_core(x, P, u, Ad, Bd, x_trim, u_trim, Q, Wm, Wc, c2[0], phi,
+                           x_pred, P_pred, A, L, D)
+    if status != OK:
+        return status, Ls
+    status = update_core(x_pred, P_pred, z, R, r_scale, ints[3:3 + m], Wm, Wc, c2[0],
+                          x_new, P_new, K, S, v, z_pred, Ls, A, L, D, DZ, Pxz, y, KS)
+    if status != OK:
+        return status, Ls
+    for i in range(n):
+        for j in range(n):
+            P[i, j] = P_new[i, j]
+    return OK, Ls
+
+
+@kernel
 def ukf_frame(z, u, x, x_new, state, model, ints):
     """One frame: predict with u, update with z; P is overwritten only on success.
 
     The arguments are packed buffers because a numba call costs about 120 ns an array.
     """
-    Ad, Bd, x_trim, u_trim, Q, R, Wm, Wc, c2 = model_views(model, ints)
-    P, K, S, v, z_pred = state_views(state, ints)
-    n = x.shape[0]
-    m = z.shape[0]
-    x_pred = np.empty(n)
-    P_pred = np.empty((n, n))
-    status = predict_core(x, P, u, Ad, Bd, x_trim, u_trim, Q, Wm, Wc, c2[0], 1.0,
-                           x_pred, P_pred)
-    if status != OK:
-        return status
-    P_new = np.empty((n, n))
-    Ls = np.empty((m, m))
-    status = update_core(x_pred, P_pred, z, R, 1.0, ints[3:3 + m], Wm, Wc, c2[0],
-                          x_new, P_new, K, S, v, z_pred, Ls)
-    if status != OK:
-        return status
-    for i in range(n):
-        for j in range(n):
-            P[i, j] = P_new[i, j]
-    return OK
+    return filter_frame(z, u, x, x_new, state, model, ints, 1.0, 1.0)[0]
 
 
 @kernel
@@ -530,21 +540,30 @@ def adapt_core(v, Ls, window, ring, adapt, params, mf_mu, mf_xi, rules_r, rules_
         ring[3] += 1
     if ring[3] < N:
         return
-    ebar = np.zeros(m)
-    for r in range(N):
-        for j in range(m):
-            ebar[j] += window[r, j]
+    ebar = np.empty(m)
+    # Each channel's sum in row order, two channels a pass (independent chains).
+    for j in range(0, m - 1, 2):
+        s0 = 0.0
+        s1 = 0.0
+        for r in range(N):
+            s0 += window[r, j]
+            s1 += window[r, j + 1]
+        ebar[j] = s0 / N
+        ebar[j + 1] = s1 / N
+    if m % 2:
+        s0 = 0.0
+        for r in range(N):
+            s0 += window[r, m - 1]
+        ebar[m - 1] = s0 / N
+    e2 = 0.0
     for j in range(m):
-        ebar[j] /= N
+        e2 += ebar[j] * ebar[j]
     ss = 0.0
     for r in range(N):
         for j in range(m):
             t = window[r, j] - ebar[j]
             ss += t * t
     xi = ss / (m * (N - 1))
-    e2 = 0.0
-    for j in range(m):
-        e2 += ebar[j] * ebar[j]
     mu = math.sqrt(N / m * e2 / max(xi, 1e-12))
     d, f = fuzzy_rules(mu, xi, mf_mu, mf_xi, rules_r, rules_f)
     eta, s_min, s_max, phi_max = params[0], params[1], params[2], params[3]
@@ -558,29 +577,13 @@ def adapt_core(v, Ls, window, ring, adapt, params, mf_mu, mf_xi, rules_r, rules_
 @kernel
 def aukf_frame(z, u, x, x_new, state, model, ints):
     """One AUKF frame: faded predict, R-scaled update, then the Table 2 adaptation."""
-    Ad, Bd, x_trim, u_trim, Q, R, Wm, Wc, c2 = model_views(model, ints)
-    P, K, S, v, z_pred = state_views(state, ints)
-    params, mf_mu, mf_xi, rules_r, rules_f = fuzzy_views(model, ints)
-    ring = ring_view(ints)
-    n = x.shape[0]
-    m = z.shape[0]
     adapt, window = memory_views(state, ints)
-    x_pred = np.empty(n)
-    P_pred = np.empty((n, n))
-    status = predict_core(x, P, u, Ad, Bd, x_trim, u_trim, Q, Wm, Wc, c2[0], adapt[1],
-                           x_pred, P_pred)
+    status, Ls = filter_frame(z, u, x, x_new, state, model, ints, adapt[1], adapt[0])
     if status != OK:
         return status
-    P_new = np.empty((n, n))
-    Ls = np.empty((m, m))
-    status = update_core(x_pred, P_pred, z, R, adapt[0], ints[3:3 + m], Wm, Wc, c2[0],
-                          x_new, P_new, K, S, v, z_pred, Ls)
-    if status != OK:
-        return status
-    for i in range(n):
-        for j in range(n):
-            P[i, j] = P_new[i, j]
-    adapt_core(v, Ls, window, ring, adapt, params, mf_mu, mf_xi, rules_r, rules_f)
+    params, mf_mu, mf_xi, rules_r, rules_f = fuzzy_views(model, ints)
+    _, _, _, v, _ = state_views(state, ints)
+    adapt_core(v, Ls, window, ring_view(ints), adapt, params, mf_mu, mf_xi, rules_r, rules_f)
     return OK
 
 
