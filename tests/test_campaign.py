@@ -241,10 +241,14 @@ def test_ctrl_c_leaves_a_folder_that_resume_finishes_with_only_the_missing_runs(
     path = _campaign(tmp_path, body, duration_s=240.0)
     out = tmp_path / "out"
     # Its own session, and SIGINT to the whole group: what a terminal's Ctrl-C does, workers
-    # of the local pool included.
+    # of the local pool included. Its own temporary folder, which must end empty: the runs
+    # the closing pool kills mid-flight leave no JSBSim folder behind.
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
     proc = subprocess.Popen([sys.executable, "-m", "autopilot", "campaign", str(path), "--out",
                              str(out), "--workers", "2"], cwd=tmp_path, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+                            stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            env={**os.environ, "TMPDIR": str(tmp)})
     deadline = time.monotonic() + 180     # a bound on the wait on a loaded machine, not a figure
     while len(_rows(out)) < 2:
         assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
@@ -259,6 +263,7 @@ def test_ctrl_c_leaves_a_folder_that_resume_finishes_with_only_the_missing_runs(
     k = len(before) - 1
     assert 2 <= k < 12
     assert not (out / "summary.json").exists() and not list((out / "runs").glob("*.part"))
+    assert list(tmp.iterdir()) == []
     for r in _rows(out):
         assert (out / r["log"]).exists()
 
@@ -273,6 +278,25 @@ def test_ctrl_c_leaves_a_folder_that_resume_finishes_with_only_the_missing_runs(
 
     again = run_cli("campaign", str(path), "--out", str(out), cwd=tmp_path)
     assert again.returncode == 2 and "already holds 12 runs: pass --resume" in again.stderr
+
+
+def test_a_local_pools_temporary_folders_go_with_the_pool(tmp_path, monkeypatch):
+    """A run the closing pool kills mid-flight cannot remove its JSBSim folder: the local
+    pool's workers make their temporary folders in its scratch folder, which goes with it,
+    and Dask's own scratch is there too."""
+    import tempfile
+
+    from autopilot.campaign.executor import open_pool
+
+    monkeypatch.setenv("TMPDIR", str(tmp_path))        # the workers' machine temporary folder
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))     # and this process's
+    with open_pool(workers=1) as pool:
+        (workdir,) = pool.client.run(tempfile.gettempdir).values()
+        (left,) = pool.client.run(tempfile.mkdtemp, prefix="autopilot-jsbsim-").values()
+        assert Path(left).is_dir() and Path(workdir) != tmp_path
+        assert Path(workdir).is_relative_to(tmp_path)
+    assert not Path(left).exists()          # what a killed run would have left
+    assert list(tmp_path.iterdir()) == []   # no dask-scratch-space either
 
 
 def test_seeds_come_from_one_seed_sequence_and_draws_are_shared_by_the_grid(tmp_path):

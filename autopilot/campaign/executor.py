@@ -218,8 +218,11 @@ def open_pool(*, workers: int | None = None, scheduler: str | None = None) -> It
             try:
                 # The worker's statistical profiler samples the flying thread every 10 ms:
                 # 4 % of a run here, for a profile nobody reads.
+                # Dask's own scratch (its lock files in "dask-scratch-space") in the pool's
+                # scratch folder too, not left in the machine's temporary folder.
                 with dask.config.set({"distributed.scheduler.allowed-failures": 0,
-                                      "distributed.worker.profile.enabled": False}):
+                                      "distributed.worker.profile.enabled": False,
+                                      "temporary-directory": scratch}):
                     # Dask serves HTTP whatever the dashboard setting (on 8787 by default):
                     # any free port, so that campaigns side by side do not collide.
                     cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,

@@ -11,7 +11,8 @@ exception.
 terminal's process group, so a Ctrl-C meant for the campaign would reach them too and kill
 them mid-run (the nanny then hangs restarting them); they ignore SIGINT and the campaign
 process stops them itself. Their stdout goes to stderr, so that nothing a worker prints
-reaches the campaign's stdout. It also imports the loop, so that workers start warm.
+reaches the campaign's stdout; their temporary folders are made in the pool's scratch folder,
+which goes with the pool. It also imports the loop, so that workers start warm.
 """
 
 from __future__ import annotations
@@ -169,6 +170,14 @@ def dask_setup(worker: Any = None) -> None:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
     except ValueError:   # not the main thread: the preload ran elsewhere, nothing to shield
         pass
+    local = getattr(worker, "local_directory", None)
+    if local:
+        # The runs' JSBSim folders (`JSBSimSession.workdir`) inside the pool's scratch folder,
+        # which the campaign removes once the pool is closed: a run the closing pool cuts
+        # short (a Ctrl-C) dies before its session can remove its own folder.
+        import tempfile
+
+        tempfile.tempdir = local
     sys.stdout.flush()
     os.dup2(2, 1)
     # The loop's imports (python-control, the compiled kernels) take a second or so: pay
