@@ -17,7 +17,8 @@ REPO = Path(__file__).resolve().parents[1]
 # for the background job) passes that on to every child, and a Python child whose SIGINT is
 # ignored at start-up never turns it into KeyboardInterrupt, as POSIX expects of a background
 # job: those tests would fail for how the suite was started. A handled signal is reset to the
-# default in an exec'd child, so handling it here gives the children a terminal's SIGINT.
+# default in an exec'd child, so handling it here gives the children a terminal's SIGINT (and
+# the suite itself then takes a Ctrl-C, as one in the foreground does).
 if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
     signal.signal(signal.SIGINT, signal.default_int_handler)
 

@@ -41,7 +41,9 @@ __all__ = ["Status", "STATUS_MESSAGES", "Q_RATE", "THETA", "VT", "H", "ALPHA",
 
 
 class Status(IntEnum):
-    """What a UKF frame kernel returns: OK, or what made it stop (the state is untouched)."""
+    """What a UKF frame kernel returns: OK, or what made it stop. A frame that stops leaves
+    the estimate, P and the adaptation as they were; one stopped at BAD_S has written the
+    innovation covariance S that failed and z_pred, its diagnosis."""
 
     OK = 0
     BAD_Z = 1

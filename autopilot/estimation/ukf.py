@@ -595,7 +595,8 @@ class UnscentedKalmanFilter:
 
     def _frame(self, z: np.ndarray, u: np.ndarray, x_new: np.ndarray) -> int:
         """One frame into x_new (`kernels.ukf_frame`, compiled or as plain Python); a
-        non-zero status names what was wrong, and then nothing was written."""
+        non-zero status names what was wrong, and then x, P and the adaptation are as they
+        were (`kernels.Status`: BAD_S leaves the S that failed and z_pred)."""
         frame = kernels.ukf_frame if self.compiled else kernels.reference(kernels.ukf_frame)
         return frame(z, u, self._x, x_new, self._state, self._model, self._ints)
 
