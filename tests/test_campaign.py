@@ -95,7 +95,10 @@ def _start_cluster(folder: Path, *, workers: int = 2, nanny: bool = True):
     """A real `dask scheduler` and `dask worker`s on 127.0.0.1, as subprocesses."""
     folder.mkdir(parents=True, exist_ok=True)
     sched_file = folder / "scheduler.json"
-    env = {**os.environ, "DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES": "0"}
+    # Dask's scratch (its dask-scratch-space) under the test's folder too, as a local pool's.
+    (folder / "tmp").mkdir(exist_ok=True)
+    env = {**os.environ, "DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES": "0",
+           "TMPDIR": str(folder / "tmp")}
     procs = [subprocess.Popen([str(DASK), "scheduler", "--host", "127.0.0.1", "--port", "0",
                                "--scheduler-file", str(sched_file), "--no-dashboard",
                                "--dashboard-address", "127.0.0.1:0"],
@@ -108,7 +111,6 @@ def _start_cluster(folder: Path, *, workers: int = 2, nanny: bool = True):
     address = json.loads(sched_file.read_text())["address"]
     # A worker's temporary JSBSim folders under the test's own folder: one SIGKILLed mid-run
     # (nothing can run on SIGKILL) leaves its empty folder there, not in the machine's /tmp.
-    (folder / "tmp").mkdir(exist_ok=True)
     worker_env = {**os.environ, "TMPDIR": str(folder / "tmp")}
     for i in range(workers):
         args = [str(DASK), "worker", address, "--nthreads", "1", "--no-dashboard",
