@@ -13,8 +13,8 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 
 # The Ctrl-C tests send SIGINT to the commands they start, as a terminal would. A suite started
-# with SIGINT ignored (`nohup pytest &`, or `(pytest &)` in a script, where the shell ignores it
-# for the background job) passes that on to every child, and a Python child whose SIGINT is
+# with SIGINT ignored (`pytest -q &` in a shell script, or `(pytest -q &)`: a shell without job
+# control ignores it for a background job) passes that on to every child, and a Python child whose SIGINT is
 # ignored at start-up never turns it into KeyboardInterrupt, as POSIX expects of a background
 # job: those tests would fail for how the suite was started. A handled signal is reset to the
 # default in an exec'd child, so handling it here gives the children a terminal's SIGINT (and
