@@ -176,10 +176,10 @@ def deviations(c2P, D, L):
 
 @kernel
 def predict_core(x, P, u, Ad, Bd, x_trim, u_trim, Q, Wm, Wc, c2, phi,
-                  x_pred, P_pred, A, L, DF):
+                  x_pred, P_pred, A, L, DF, dxu):
     """Eq. 8 through Table 1: x_pred, P_pred = phi * spread + Q. Returns a status code.
 
-    A, L and DF (N, n) are scratch. The sums are those of the plain loops over the sigma
+    A, L, DF (N, n) and dxu (n + p: x - x_trim, u - u_trim) are scratch. The sums are those of the plain loops over the sigma
     points (every sum in sigma-point order from 0.0) and give their bits: the deviation
     Ad d of the point 0 is 0.0, L's zero upper triangle adds nothing to a sum begun at 0.0,
     and Ad (-d) is exactly 0.0 - Ad d (IEEE rounding is symmetric), so the n points -d
@@ -195,13 +195,17 @@ def predict_core(x, P, u, Ad, Bd, x_trim, u_trim, Q, Wm, Wc, c2, phi,
             A[i, j] = c2 * P[i, j]
     if not chol_lower(A, L):
         return BAD_P
+    for j in range(n):
+        dxu[j] = x[j] - x_trim[j]
+    for k in range(p):
+        dxu[n + k] = u[k] - u_trim[k]
     for i in range(n):
         s = 0.0
         for j in range(n):
-            s += Ad[i, j] * (x[j] - x_trim[j])
+            s += Ad[i, j] * dxu[j]
         t = 0.0
         for k in range(p):
-            t += Bd[i, k] * (u[k] - u_trim[k])
+            t += Bd[i, k] * dxu[n + k]
         x_pred[i] = x_trim[i] + s + t
         DF[0, i] = 0.0
     for j in range(n):
@@ -340,6 +344,18 @@ def _matrix(flat, o, rows, cols):
 
 
 @kernel
+def _take(flat, o, rows, cols):
+    """`_matrix` at o, and the offset after it: a buffer's layout is the order of its takes."""
+    return _matrix(flat, o, rows, cols), o + rows * cols
+
+
+@kernel
+def _part(flat, o, size):
+    """flat[o:o + size], and the offset after it."""
+    return flat[o:o + size], o + size
+
+
+@kernel
 def model_size(n, p, m):
     """Floats of the UKF's part of ``model``."""
     return n * n + n * p + n + p + n * n + m * m + 2 * (2 * n + 1) + 1
@@ -356,24 +372,15 @@ def model_views(model, ints):
     """Views of the packed constant buffer: Ad, Bd, x_trim, u_trim, Q, R, Wm, Wc, c2."""
     n, p, m = ints[0], ints[1], ints[2]
     N = 2 * n + 1
-    o = 0
-    Ad = _matrix(model, o, n, n)
-    o += n * n
-    Bd = _matrix(model, o, n, p)
-    o += n * p
-    x_trim = model[o:o + n]
-    o += n
-    u_trim = model[o:o + p]
-    o += p
-    Q = _matrix(model, o, n, n)
-    o += n * n
-    R = _matrix(model, o, m, m)
-    o += m * m
-    Wm = model[o:o + N]
-    o += N
-    Wc = model[o:o + N]
-    o += N
-    c2 = model[o:o + 1]
+    Ad, o = _take(model, 0, n, n)
+    Bd, o = _take(model, o, n, p)
+    x_trim, o = _part(model, o, n)
+    u_trim, o = _part(model, o, p)
+    Q, o = _take(model, o, n, n)
+    R, o = _take(model, o, m, m)
+    Wm, o = _part(model, o, N)
+    Wc, o = _part(model, o, N)
+    c2, o = _part(model, o, 1)
     return Ad, Bd, x_trim, u_trim, Q, R, Wm, Wc, c2
 
 
@@ -381,24 +388,19 @@ def model_views(model, ints):
 def state_views(state, ints):
     """Views of the packed per-frame buffer: P, K, S, innovation, z_pred."""
     n, m = ints[0], ints[2]
-    o = 0
-    P = _matrix(state, o, n, n)
-    o += n * n
-    K = _matrix(state, o, n, m)
-    o += n * m
-    S = _matrix(state, o, m, m)
-    o += m * m
-    v = state[o:o + m]
-    o += m
-    z_pred = state[o:o + m]
+    P, o = _take(state, 0, n, n)
+    K, o = _take(state, o, n, m)
+    S, o = _take(state, o, m, m)
+    v, o = _part(state, o, m)
+    z_pred, o = _part(state, o, m)
     return P, K, S, v, z_pred
 
 
 @kernel
-def work_size(n, m):
-    """Floats of one frame's scratch (`filter_frame`)."""
+def work_size(n, p, m):
+    """Floats of one frame's scratch (`filter_frame`, in its order)."""
     N = 2 * n + 1
-    return 4 * n * n + n + N * n + N * m + 2 * n * m + m * m + m
+    return 4 * n * n + n + n + p + N * n + N * m + 2 * n * m + m * m + m
 
 
 @kernel
@@ -408,29 +410,24 @@ def filter_frame(z, u, x, x_new, state, model, ints, phi, r_scale):
     Ad, Bd, x_trim, u_trim, Q, R, Wm, Wc, c2 = model_views(model, ints)
     P, K, S, v, z_pred = state_views(state, ints)
     n = x.shape[0]
+    p = u.shape[0]
     m = z.shape[0]
     N = 2 * n + 1
-    w = np.empty(work_size(n, m))
-    A = _matrix(w, 0, n, n)
-    L = _matrix(w, n * n, n, n)
-    P_pred = _matrix(w, 2 * n * n, n, n)
-    P_new = _matrix(w, 3 * n * n, n, n)
-    o = 4 * n * n
-    x_pred = w[o:o + n]
-    o += n
-    D = _matrix(w, o, N, n)
-    o += N * n
-    DZ = _matrix(w, o, N, m)
-    o += N * m
-    Pxz = _matrix(w, o, n, m)
-    o += n * m
-    KS = _matrix(w, o, n, m)
-    o += n * m
-    Ls = _matrix(w, o, m, m)
-    o += m * m
-    y = w[o:o + m]
+    w = np.empty(work_size(n, p, m))
+    A, o = _take(w, 0, n, n)
+    L, o = _take(w, o, n, n)
+    P_pred, o = _take(w, o, n, n)
+    P_new, o = _take(w, o, n, n)
+    x_pred, o = _part(w, o, n)
+    dxu, o = _part(w, o, n + p)
+    D, o = _take(w, o, N, n)
+    DZ, o = _take(w, o, N, m)
+    Pxz, o = _take(w, o, n, m)
+    KS, o = _take(w, o, n, m)
+    Ls, o = _take(w, o, m, m)
+    y, o = _part(w, o, m)
     status = predict_core(x, P, u, Ad, Bd, x_trim, u_trim, Q, Wm, Wc, c2[0], phi,
-                           x_pred, P_pred, A, L, D)
+                           x_pred, P_pred, A, L, D, dxu)
     if status != OK:
         return status, Ls
     status = update_core(x_pred, P_pred, z, R, r_scale, ints[3:3 + m], Wm, Wc, c2[0],
@@ -480,15 +477,11 @@ def fuzzy_views(model, ints):
     ring = ring_view(ints)
     a, b = ring[0], ring[1]
     fuzzy = model[model_size(ints[0], ints[1], ints[2]):]
-    o = 4
-    params = fuzzy[0:o]
-    mf_mu = _matrix(fuzzy, o, a, 4)
-    o += 4 * a
-    mf_xi = _matrix(fuzzy, o, b, 4)
-    o += 4 * b
-    rules_r = _matrix(fuzzy, o, a, b)
-    o += a * b
-    rules_f = _matrix(fuzzy, o, a, b)
+    params, o = _part(fuzzy, 0, 4)
+    mf_mu, o = _take(fuzzy, o, a, 4)
+    mf_xi, o = _take(fuzzy, o, b, 4)
+    rules_r, o = _take(fuzzy, o, a, b)
+    rules_f, o = _take(fuzzy, o, a, b)
     return params, mf_mu, mf_xi, rules_r, rules_f
 
 
