@@ -175,6 +175,37 @@ def deviations(c2P, D, L):
 
 
 @kernel
+def _centre(X, W, j):
+    """Column j's W-weighted mean over the sigma points (summed in their order from 0.0),
+    subtracted from the column; returns the mean."""
+    s = 0.0
+    for r in range(X.shape[0]):
+        s += W[r] * X[r, j]
+    for r in range(X.shape[0]):
+        X[r, j] -= s
+    return s
+
+
+@kernel
+def _spread(W, X, i, Y, j, s):
+    """s + sum_r W[r] X[r, i] Y[r, j] over the sigma points, in their order: an entry of
+    Table 1's weighted covariance of the centred points X and Y."""
+    for r in range(W.shape[0]):
+        s += W[r] * X[r, i] * Y[r, j]
+    return s
+
+
+@kernel
+def _symmetrise(M):
+    """M and M^T averaged, in place (the rounding's asymmetry of a covariance)."""
+    for i in range(M.shape[0]):
+        for j in range(i + 1, M.shape[0]):
+            s = 0.5 * (M[i, j] + M[j, i])
+            M[i, j] = s
+            M[j, i] = s
+
+
+@kernel
 def predict_core(x, P, u, Ad, Bd, x_trim, u_trim, Q, Wm, Wc, c2, phi,
                   x_pred, P_pred, A, L, DF, dxu):
     """Eq. 8 through Table 1: x_pred, P_pred = phi * spread + Q. Returns a status code.
@@ -186,7 +217,6 @@ def predict_core(x, P, u, Ad, Bd, x_trim, u_trim, Q, Wm, Wc, c2, phi,
     are not multiplied out again; a sum is kept in a register instead of an array."""
     n = x.shape[0]
     p = u.shape[0]
-    N = 2 * n + 1
     for k in range(p):
         if not math.isfinite(u[k]):
             return BAD_U
@@ -216,23 +246,11 @@ def predict_core(x, P, u, Ad, Bd, x_trim, u_trim, Q, Wm, Wc, c2, phi,
             DF[1 + j, i] = s
             DF[1 + n + j, i] = 0.0 - s
     for i in range(n):
-        s = 0.0
-        for r in range(N):
-            s += Wm[r] * DF[r, i]
-        x_pred[i] += s
-        for r in range(N):
-            DF[r, i] -= s
+        x_pred[i] += _centre(DF, Wm, i)
     for i in range(n):
         for j in range(n):
-            s = 0.0
-            for r in range(N):
-                s += Wc[r] * DF[r, i] * DF[r, j]
-            P_pred[i, j] = phi * s + Q[i, j]
-    for i in range(n):
-        for j in range(i + 1, n):
-            s = 0.5 * (P_pred[i, j] + P_pred[j, i])
-            P_pred[i, j] = s
-            P_pred[j, i] = s
+            P_pred[i, j] = phi * _spread(Wc, DF, i, DF, j, 0.0) + Q[i, j]
+    _symmetrise(P_pred)
     return OK
 
 
@@ -273,11 +291,7 @@ def gain_and_correct(x_pred, P_pred, z, Pxz, S, Ls, K, v, z_pred, x_new, P_new, 
             for k in range(m):
                 s += KS[i, k] * K[j, k]
             P_new[i, j] = P_pred[i, j] - s
-    for i in range(n):
-        for j in range(i + 1, n):
-            s = 0.5 * (P_new[i, j] + P_new[j, i])
-            P_new[i, j] = s
-            P_new[j, i] = s
+    _symmetrise(P_new)
 
 
 @kernel
@@ -288,7 +302,6 @@ def update_core(x_pred, P_pred, z, R, r_scale, codes, Wm, Wc, c2,
     A, L, D (N, n), DZ (N, m), Pxz, y and KS are scratch; the sums as in `predict_core`."""
     n = x_pred.shape[0]
     m = z.shape[0]
-    N = 2 * n + 1
     for j in range(m):
         if not math.isfinite(z[j]):
             return BAD_Z
@@ -297,34 +310,19 @@ def update_core(x_pred, P_pred, z, R, r_scale, codes, Wm, Wc, c2,
             A[i, j] = c2 * P_pred[i, j]
     if not deviations(A, D, L):
         return BAD_P_PRED
-    for r in range(N):
+    for r in range(D.shape[0]):
         h_dev_into(x_pred, D[r], codes, DZ[r])
     h_into(x_pred, codes, z_pred)
     for j in range(m):
-        s = 0.0
-        for r in range(N):
-            s += Wm[r] * DZ[r, j]
-        z_pred[j] += s
-        for r in range(N):
-            DZ[r, j] -= s
+        z_pred[j] += _centre(DZ, Wm, j)
     for i in range(n):
-        s = 0.0
-        for r in range(N):
-            s += Wm[r] * D[r, i]
-        for r in range(N):
-            D[r, i] -= s
+        _centre(D, Wm, i)
     for i in range(m):
         for j in range(m):
-            s = r_scale * R[i, j]
-            for r in range(N):
-                s += Wc[r] * DZ[r, i] * DZ[r, j]
-            S[i, j] = s
+            S[i, j] = _spread(Wc, DZ, i, DZ, j, r_scale * R[i, j])
     for i in range(n):
         for j in range(m):
-            s = 0.0
-            for r in range(N):
-                s += Wc[r] * D[r, i] * DZ[r, j]
-            Pxz[i, j] = s
+            Pxz[i, j] = _spread(Wc, D, i, DZ, j, 0.0)
     if not chol_lower(S, Ls):
         return BAD_S
     gain_and_correct(x_pred, P_pred, z, Pxz, S, Ls, K, v, z_pred, x_new, P_new, y, KS)
