@@ -243,8 +243,7 @@ def _plain_loops_frame(f, st, z, u):
                                       ("q_rad_s", "theta_rad", "vt_fps", "h_ft", "alpha_rad"),
                                       ("vt_fps", "h_ft", "theta_rad")])
 def test_the_kernels_fused_sums_are_the_plain_loops_bit_for_bit(channels):
-    us, _, _ = flight(seed=5, frames=400)
-    _, xs, _ = flight(seed=5, frames=400)
+    us, xs, _ = flight(seed=5, frames=400)
     rng = np.random.default_rng(8)
     sigma = {**SIGMA, "alpha_rad": 0.002}
     sensors = SensorModel(sigma={c: sigma[c] for c in channels}, rng=rng, dt_s=DT,
