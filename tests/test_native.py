@@ -163,6 +163,35 @@ def test_bind_declines_rather_than_guesses(monkeypatch):
         assert s.fdm[jp.POSITION_H_SL_FT] == pytest.approx(5000.0, abs=1.0)
 
 
+@pytest.mark.parametrize("aircraft", ["c172p", "c172x"])
+def test_the_engine_settles_in_one_compiled_call_to_the_bits_of_the_python_loop(monkeypatch,
+                                                                                 aircraft):
+    """The linearisation's engine settling (200 steps, each the initial conditions, the two
+    commands, RunIC and Run) is one compiled call where `native.bind_held` binds: it leaves
+    every property of the session in the bits the Python API's loop leaves, and the
+    linearisations are the same bits."""
+    from autopilot.plant.cache import trim_and_linearise
+    from autopilot.plant.linearise import _Probe
+    from tests.test_cache import _assert_lin_equal, _same_bits, _snapshot
+
+    p = load_profile(aircraft)
+    states, lins, held = [], [], []
+    for switch in ("1", "0"):
+        monkeypatch.setenv("AUTOPILOT_NATIVE", switch)
+        with JSBSimSession(p) as s:
+            t = trim(s, altitude_ft=5000, airspeed_kts=100)
+            probe = _Probe(s, t)
+            probe.settle_engine(np.array(t.x) + [0.5, -0.5, 0.005, 0.002, 20.0],
+                                np.array([0.01, t.throttle - 0.01]))
+            held.append(bool(probe._held))
+            states.append(_snapshot(s.fdm))
+        with JSBSimSession(p) as s:
+            lins.append(trim_and_linearise(s, altitude_ft=5000, airspeed_kts=100, gamma_deg=0.0))
+    assert held == [True, False]            # two paths compared, not one with itself
+    assert len(states[0]) > 500 and _same_bits(states[0], states[1]) == []
+    _assert_lin_equal(lins[0], lins[1])
+
+
 def test_a_wrong_native_switch_is_one_line_before_anything_flies(tmp_path):
     out = tmp_path / "x.mcap"
     env = dict(os.environ, AUTOPILOT_NATIVE="yes")

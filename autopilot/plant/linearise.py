@@ -34,8 +34,8 @@ import numpy as np
 
 from autopilot.errors import TrimError
 from autopilot.plant.session import JSBSimSession, native_stdout_to_log
-from autopilot.plant.trim import TrimPoint, set_state, trim as trim_at
-from autopilot.plant import properties as jp
+from autopilot.plant import native, properties as jp
+from autopilot.plant.trim import IC_ORDER, TrimPoint, ic_values, set_state, trim as trim_at
 
 __all__ = ["LongitudinalModel", "Mode", "linearise", "STATES", "STATE_UNITS", "INPUTS",
            "INPUT_UNITS", "OUTPUTS"]
@@ -198,6 +198,7 @@ class _Probe:
         self.t = t
         p = session.profile
         self.el, self.th = p.elevator_cmd, p.throttle_cmd
+        self._held = None       # native.bind_held's array, False where it does not bind
 
     def _apply(self, x, u) -> None:
         fdm = self.fdm
@@ -211,10 +212,25 @@ class _Probe:
         return suspended_accelerations(self.fdm, _ACCEL, iterations=iterations, history=history)
 
     def settle_engine(self, x, u, *, steps: int = 200, dt_s: float = 0.05) -> None:
-        """Run the engine to its steady state at (x, u) with the airframe held at x."""
+        """Run the engine to its steady state at (x, u) with the airframe held at x.
+
+        The 200 steps are most of a linearisation's time: where `autopilot.plant.native`
+        binds, one compiled call makes the same C++ calls with the same values as the Python
+        loop below (its initial conditions, the two commands, ``RunIC()``, ``Run()``), so the
+        same bits (tests/test_native.py), without the Python API's 13 crossings a step.
+        """
         fdm = self.fdm
         fdm.set_dt(dt_s)
         try:
+            if self._held is None:
+                p = self.s.profile
+                self._held = native.bind_held(fdm, [self.s.node(n) for n in IC_ORDER]
+                                              + [self.s.node(p.elevator_cmd),
+                                                 self.s.node(p.throttle_cmd)]) or False
+            if self._held:
+                values = np.array(ic_values(x) + (u[0], u[1]), dtype=np.float64)
+                native.run_held(self._held.jsb, values, steps)
+                return
             for _ in range(steps):
                 self._apply(x, u)
                 fdm.run_ic()

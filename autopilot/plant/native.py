@@ -23,6 +23,12 @@ layout would crash there rather than fall back, which is why the version comes f
 Anything else (another jsbsim, a platform whose library does not export the symbols,
 ``NUMBA_DISABLE_JIT``) gives None, and the loop flies through the Python API as before.
 
+The linearisation's engine settling (`autopilot.plant.linearise`: 200 steps a finite
+difference, each the initial conditions, the two commands, ``RunIC()`` and ``Run()``) goes the
+same way: `bind_held` checks its nodes as `bind` does and `run_held` makes a settling's calls
+in one compiled call, ``FGFDMExec::RunIC()`` the fourth entry point (tests/test_native.py
+compares every property of the session and the models with the Python loop's).
+
 One difference remains: the Python wrapper turns a C++ exception thrown by ``Run()`` into a
 Python one, and a compiled caller cannot. JSBSim throws there only for configuration errors
 met while a model loads (`autopilot.plant.session` loads and checks the model before any of
@@ -40,10 +46,11 @@ from numba import types
 from numba.extending import intrinsic
 
 from autopilot.config import native_loop_enabled
+from autopilot.kernel_cache import kernel
 
-__all__ = ["bind", "NativeJSBSim", "get_double", "set_double", "run", "RUN", "GET", "SET",
-           "FDM", "WIND", "AP_SETPOINT", "AP_ELEVATOR", "READS", "WRITES", "SLOTS",
-           "CHECKED_VERSIONS"]
+__all__ = ["bind", "bind_held", "run_held", "NativeJSBSim", "get_double", "set_double", "run",
+           "RUN", "GET", "SET", "FDM", "WIND", "AP_SETPOINT", "AP_ELEVATOR", "READS", "WRITES",
+           "SLOTS", "H_RUN", "H_RUN_IC", "H_SET", "H_FDM", "H_NODES", "CHECKED_VERSIONS"]
 
 #: The jsbsim wheels whose object layout below was read from their source and checked.
 CHECKED_VERSIONS = ("1.3.3",)
@@ -54,7 +61,8 @@ _NODE_SIZE = _HEAD + 2 * 8                       # the vtable, the SGSharedPtr
 _NODE_WORD = _HEAD + 8
 _SYMBOLS = {"get": "_ZNK14SGPropertyNode14getDoubleValueEv",
             "set": "_ZN14SGPropertyNode14setDoubleValueEd",
-            "run": "_ZN6JSBSim9FGFDMExec3RunEv"}
+            "run": "_ZN6JSBSim9FGFDMExec3RunEv",
+            "run_ic": "_ZN6JSBSim9FGFDMExec5RunICEv"}
 
 #: The layout of a run's ``jsb`` array (int64): the three functions' addresses, the
 #: FGFDMExec, the nodes the loop reads (`autopilot.loop._READ`, in order) and writes
@@ -70,13 +78,17 @@ AP_SETPOINT = WIND + 1
 AP_ELEVATOR = WIND + 2
 SLOTS = WIND + 3
 
+#: The layout of `bind_held`'s array (int64): ``FGFDMExec::Run()``, ``FGFDMExec::RunIC()``,
+#: ``SGPropertyNode::setDoubleValue``, the FGFDMExec, then the nodes `run_held` writes.
+H_RUN, H_RUN_IC, H_SET, H_FDM, H_NODES = range(5)
+
 
 def _word(obj, offset: int) -> int:
     return ctypes.c_void_p.from_address(id(obj) + offset).value or 0
 
 
 def _functions() -> dict[str, int] | None:
-    """The three functions' addresses in the loaded jsbsim library, or None."""
+    """The functions' addresses in the loaded jsbsim library, or None."""
     import jsbsim
 
     if jsbsim.__version__ not in CHECKED_VERSIONS or sys.maxsize <= 2 ** 32 or _HEAD != 16:
@@ -108,6 +120,39 @@ def bind(fdm, reads, writes, *, wind=None, ap_setpoint=None,
     ``AUTOPILOT_NATIVE=0`` in the environment turns it off (for comparisons;
     `autopilot.config.native_loop_enabled`).
     """
+    if len(reads) != N_READS or len(writes) != 4 or (ap_setpoint is None) != (ap_elevator is None):
+        return None
+    nodes = list(reads) + list(writes) + [wind, ap_setpoint, ap_elevator]
+    found = _pointers(fdm, nodes)
+    if found is None:
+        return None
+    fn, this, ptrs = found
+    jsb = np.zeros(SLOTS, dtype=np.int64)
+    jsb[RUN], jsb[GET], jsb[SET], jsb[FDM] = fn["run"], fn["get"], fn["set"], this
+    jsb[READS:] = ptrs
+    return NativeJSBSim(jsb, [fdm, *nodes])
+
+
+def bind_held(fdm, nodes) -> NativeJSBSim | None:
+    """`run_held`'s array for these FGPropertyNode objects (`H_RUN` ... `H_NODES`), or None
+    where `bind` would give None (the caller then makes the same calls through the Python
+    API)."""
+    nodes = list(nodes)
+    if not nodes or any(nd is None for nd in nodes):
+        return None
+    found = _pointers(fdm, nodes)
+    if found is None:
+        return None
+    fn, this, ptrs = found
+    jsb = np.zeros(H_NODES + len(ptrs), dtype=np.int64)
+    jsb[H_RUN], jsb[H_RUN_IC], jsb[H_SET], jsb[H_FDM] = fn["run"], fn["run_ic"], fn["set"], this
+    jsb[H_NODES:] = ptrs
+    return NativeJSBSim(jsb, [fdm, *nodes])
+
+
+def _pointers(fdm, nodes: list) -> tuple[dict[str, int], int, list[int]] | None:
+    """(the functions' addresses, the FGFDMExec's C++ pointer, each node's: 0 for None) after
+    the checks of `bind`, or None."""
     global _FUNCTIONS
     import jsbsim
     from numba.core.config import DISABLE_JIT
@@ -117,8 +162,7 @@ def bind(fdm, reads, writes, *, wind=None, ap_setpoint=None,
     if _FUNCTIONS is False:
         _FUNCTIONS = _functions()
     fn = _FUNCTIONS
-    if not fn or len(reads) != N_READS or len(writes) != 4 \
-            or (ap_setpoint is None) != (ap_elevator is None):
+    if not fn:
         return None
     if not isinstance(fdm, jsbsim.FGFDMExec) or jsbsim.FGFDMExec.__basicsize__ != _FDM_SIZE \
             or jsbsim.FGPropertyNode.__basicsize__ != _NODE_SIZE:
@@ -126,7 +170,6 @@ def bind(fdm, reads, writes, *, wind=None, ap_setpoint=None,
     this = [_word(fdm, off) for off in _FDM_WORDS]
     if not this[0] or this[0] != this[1] or this[0] % 8:
         return None
-    nodes = list(reads) + list(writes) + [wind, ap_setpoint, ap_elevator]
     ptrs = []
     vtables = set()
     for nd in nodes:
@@ -149,10 +192,7 @@ def bind(fdm, reads, writes, *, wind=None, ap_setpoint=None,
             a, b = np.float64(get(p)), np.float64(nd.get_double_value())
             if a.tobytes() != b.tobytes():
                 return None
-    jsb = np.zeros(SLOTS, dtype=np.int64)
-    jsb[RUN], jsb[GET], jsb[SET], jsb[FDM] = fn["run"], fn["get"], fn["set"], this[0]
-    jsb[READS:] = ptrs
-    return NativeJSBSim(jsb, [fdm, *nodes])
+    return fn, this[0], ptrs
 
 
 # -- the calls, for numba: the addresses are arguments, so the machine code caches ----------
@@ -187,3 +227,18 @@ def run(typingctx, fn, fdm):
         f = builder.inttoptr(args[0], ir.FunctionType(ir.IntType(8), [_PTR]).as_pointer())
         return builder.zext(builder.call(f, [builder.inttoptr(args[1], _PTR)]), ir.IntType(64))
     return types.int64(types.int64, types.int64), codegen
+
+
+@kernel
+def run_held(jsb, values, steps):
+    """``steps`` times: write ``values`` to `bind_held`'s nodes in order, ``RunIC()``,
+    ``Run()``, their results unread: the calls that ``fdm[name] = value`` for each,
+    ``fdm.run_ic()`` and ``fdm.run()`` end in through the Python API (its
+    ``SetPropertyValue`` is the node's ``setDoubleValue``), for the linearisation's engine
+    settling (`autopilot.plant.linearise`)."""
+    n = values.size
+    for _ in range(steps):
+        for i in range(n):
+            set_double(jsb[H_SET], jsb[H_NODES + i], values[i])
+        run(jsb[H_RUN_IC], jsb[H_FDM])
+        run(jsb[H_RUN], jsb[H_FDM])

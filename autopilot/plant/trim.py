@@ -16,8 +16,8 @@ from autopilot.plant.session import JSBSimSession, native_stdout_to_log
 from autopilot.profile import AircraftProfile
 from autopilot.plant import properties as jp
 
-__all__ = ["TrimPoint", "trim", "check_operating_point", "set_state", "apply_mixture_schedule",
-           "full_throttle_power_hp", "best_power_mixture"]
+__all__ = ["TrimPoint", "trim", "check_operating_point", "set_state", "ic_values", "IC_ORDER",
+           "apply_mixture_schedule", "full_throttle_power_hp", "best_power_mixture"]
 
 # Largest residual accelerations accepted as a trim: JSBSim's own trim converges far below.
 _UDOT_TOL = 0.05    # ft/s^2
@@ -109,22 +109,25 @@ def check_operating_point(profile: AircraftProfile, *, altitude_ft: float, airsp
         raise ConfigError(f"{source}: {prefix}gamma_deg = {gamma_deg!r}: expected a flight-path angle within +/-10 deg")
 
 
-def set_state(fdm, x, *, phi_rad: float = 0.0, psi_rad: float = 0.0, v_fps: float = 0.0,
-              p_rad_s: float = 0.0, r_rad_s: float = 0.0) -> None:
-    """Write the initial conditions for state x = [u w q theta h] (wings level unless the
+#: The initial conditions `set_state` writes, in its order: attitude first, then body
+#: velocities (the IC keeps body u, w when they come last).
+IC_ORDER = (jp.IC_PHI_RAD, jp.IC_THETA_RAD, jp.IC_PSI_TRUE_RAD, jp.IC_H_SL_FT, jp.IC_U_FPS,
+            jp.IC_V_FPS, jp.IC_W_FPS, jp.IC_P_RAD_SEC, jp.IC_Q_RAD_SEC, jp.IC_R_RAD_SEC)
+
+
+def ic_values(x, *, phi_rad: float = 0.0, psi_rad: float = 0.0, v_fps: float = 0.0,
+              p_rad_s: float = 0.0, r_rad_s: float = 0.0) -> tuple:
+    """The values of `IC_ORDER` for state x = [u w q theta h] (wings level unless the
     lateral-directional state v, p, r, phi, psi is given)."""
     u, w, q, theta, h = x
-    # Attitude first, then body velocities: the IC keeps body u, w when they come last.
-    fdm[jp.IC_PHI_RAD] = phi_rad
-    fdm[jp.IC_THETA_RAD] = theta
-    fdm[jp.IC_PSI_TRUE_RAD] = psi_rad
-    fdm[jp.IC_H_SL_FT] = h
-    fdm[jp.IC_U_FPS] = u
-    fdm[jp.IC_V_FPS] = v_fps
-    fdm[jp.IC_W_FPS] = w
-    fdm[jp.IC_P_RAD_SEC] = p_rad_s
-    fdm[jp.IC_Q_RAD_SEC] = q
-    fdm[jp.IC_R_RAD_SEC] = r_rad_s
+    return (phi_rad, theta, psi_rad, h, u, v_fps, w, p_rad_s, q, r_rad_s)
+
+
+def set_state(fdm, x, **lateral) -> None:
+    """Write the initial conditions for state x = [u w q theta h] (`ic_values`; ``lateral``:
+    its ``phi_rad psi_rad v_fps p_rad_s r_rad_s``)."""
+    for name, value in zip(IC_ORDER, ic_values(x, **lateral)):
+        fdm[name] = value
 
 
 def trim(session: JSBSimSession, *, altitude_ft: float, airspeed_kts: float,
