@@ -443,3 +443,37 @@ def test_shipped_campaigns_expand(name):
     else:
         assert {r.scenario.estimator for r in runs} == {"none", "aukf"} and camp.count == 10
         assert {d.kind for d in runs[0].scenario.disturbances} == {"elevator_pulse", "vertical_gust"}
+
+
+def test_each_operating_point_is_linearised_once_on_two_workers(tmp_path):
+    """A Monte Carlo draw's runs share its mass, so its trim and linearisation: the draw's
+    first run goes first and the others wait for it and hit the cache (two workers used to
+    take two runs of a draw at once and each compute it). With --no-cache every run computes
+    its own; the rows are the same either way."""
+    body = """
+[campaign]
+name = "draws"
+base = "base.toml"
+seed = 5
+
+[[axis]]
+key = "scenario.controller"
+values = ["fpid-lqr", "pid-lqr", "fpid", "pid"]
+
+[monte_carlo]
+count = 3
+
+[[monte_carlo.vary]]
+key = "mass.pointmass_lbs"
+uniform = [120.0, 400.0]
+"""
+    camp = load_campaign(_campaign(tmp_path, body, duration_s=2.0))
+    assert len(camp.runs) == 12
+    on = run_campaign(camp, out=tmp_path / "on", workers=2, progress=False, log=False)
+    off = run_campaign(camp, out=tmp_path / "off", workers=2, progress=False, log=False,
+                       cache=False)
+    assert on.ok == off.ok == 12
+    assert (on.linearised, off.linearised) == (3, 12)
+    assert len(list((tmp_path / "on" / "cache").glob("*.npz"))) == 3
+    by_id = {r["run_id"]: _what(r) for r in _rows(tmp_path / "off")}
+    assert {r["run_id"]: _what(r) for r in _rows(tmp_path / "on")} == by_id

@@ -262,7 +262,7 @@ def long_campaign(folder: Path, *, runs: int, seconds: float, workers: int, cach
     log_bytes = sum(f.stat().st_size for f in (out / "runs").glob("*.mcap"))
     cache_files = len(list((out / "cache").glob("*.npz"))) if (out / "cache").is_dir() else 0
     return {"runs": n, "sim_s_per_run": seconds, "workers": workers, "ok": r.ok, "failed": r.failed,
-            "cache": cache, "cache_entries": cache_files,
+            "cache": cache, "cache_entries": cache_files, "linearised": r.linearised,
             "wall_s": r.wall_time_s, "fly_s": r.fly_time_s,
             "runs_per_s": n / r.fly_time_s, "median_run_wall_s": float(np.median(wall)),
             "sim_s_per_wall_s_per_worker": float(sim.sum() / wall.sum()),
@@ -360,7 +360,8 @@ def _print(res: dict, a) -> int:
     print(f"long campaign: {L['runs']} runs x {L['sim_s_per_run']:g} s on {L['workers']} workers, "
           f"cache {'on' if L['cache'] else 'off'}, logging on: {L['wall_s']:.1f} s wall ({L['fly_s']:.1f} s flying, "
           f"{L['runs_per_s']:.2f} runs/s), {L['ok']} ok, {L['failed']} failed, "
-          f"MCAPs {L['mcap_mb']:.0f} MB")
+          f"MCAPs {L['mcap_mb']:.0f} MB; {L['linearised']} operating points trimmed and linearised "
+          f"({L['cache_entries']} in the cache)")
     print(f"  a run: median {L['median_run_wall_s'] * 1e3:.0f} ms wall on its worker (trim, "
           f"linearise, fly, log); closed loop at {L['closed_loop_vs_raw_jsbsim']:.2f} of raw "
           f"JSBSim speed, counting everything a run does")

@@ -74,6 +74,9 @@ class CampaignReport:
         (no pool start-up, no summary).
     summary : dict or None
         The summary (also in DIR/summary.json); None when interrupted.
+    linearised : int
+        Operating points this call's runs trimmed and linearised (`RunOutcome.linearised`):
+        with the cache on, about one per operating point the campaign flies.
     """
 
     out: Path
@@ -89,6 +92,7 @@ class CampaignReport:
     fly_time_s: float
     pool: str
     summary: dict | None
+    linearised: int = 0
 
 
 # ------------------------------------------------------------------------------ pools
@@ -603,7 +607,7 @@ def _run_locked(campaign: Campaign, *, out: Path, workers: int | None, scheduler
 
     bar = Progress(len(campaign.runs), already=skipped, failed=failed_before, enabled=progress,
                    stream=progress_stream)
-    flown = retried = 0
+    flown = retried = linearised = 0
     fly_time_s = 0.0
     interrupted = False
     desc = "nothing to fly"
@@ -615,7 +619,7 @@ def _run_locked(campaign: Campaign, *, out: Path, workers: int | None, scheduler
                     _check_visible(pool, runs_dir)
                 bar.update(done=skipped, failed=failed_before, force=True)
                 t_fly = time.perf_counter()
-                flown, retried, _, interrupted = _fly_all(
+                flown, retried, _, interrupted, linearised = _fly_all(
                     pool, todo, runs_dir, results, bar, log=log, skipped=skipped,
                     failed_before=failed_before, cache=cache)
                 fly_time_s = time.perf_counter() - t_fly
@@ -631,7 +635,8 @@ def _run_locked(campaign: Campaign, *, out: Path, workers: int | None, scheduler
     return CampaignReport(out=out, total=len(campaign.runs), done=len(final), flown=flown,
                           skipped=skipped, ok=ok, failed=len(final) - ok, retried=retried,
                           interrupted=interrupted, wall_time_s=time.perf_counter() - wall0,
-                          fly_time_s=fly_time_s, pool=desc, summary=summary)
+                          fly_time_s=fly_time_s, pool=desc, summary=summary,
+                          linearised=linearised)
 
 
 def _check_visible(pool: Pool, runs_dir: Path) -> None:
@@ -643,12 +648,71 @@ def _check_visible(pool: Pool, runs_dir: Path) -> None:
                             f"system), or fly with --no-log")
 
 
+def plant_group(run: CampaignRun) -> tuple:
+    """What of a run decides its trim and linearisation (`autopilot.plant.cache.cache_key`),
+    read from its scenario: runs of one group share a cache entry. The executor's guess, not
+    the key itself (that needs the profile loaded and the trim flown): a wrong guess only
+    costs speed, since the worker computes and checks the real key."""
+    from autopilot.plant.cache import PLANT_BLIND_TABLES
+
+    s = run.scenario
+    seen = {k: v for k, v in s.gains.items() if k not in PLANT_BLIND_TABLES}
+    return (s.aircraft, repr(sorted(seen.items())), float(s.altitude_ft).hex(),
+            float(s.airspeed_kts).hex(), float(s.gamma_deg).hex(), float(s.rate_hz).hex(),
+            repr(sorted(s.mass.items())), repr(sorted(s.design.items())))
+
+
+class _Queue:
+    """The runs not yet submitted, in campaign order, each group's first run ahead of its others.
+
+    A run whose group (`plant_group`) has its first run in flight waits for it: that first run
+    trims and linearises the operating point and leaves it in the campaign's cache, so the
+    others hit it, where started beside it they would each compute it again (the runs of a
+    Monte Carlo draw share its mass, and two workers took two of them at once: 1.86
+    linearisations a draw instead of 1). So each operating point is linearised once. The
+    price: while fewer groups are open than there are workers, a worker can wait for a first
+    run to come back (at most one run's time, once a group).
+    """
+
+    def __init__(self, runs: list[CampaignRun], *, gate: bool) -> None:
+        self._pending = deque(runs)
+        self._gate = gate
+        self._group = {id(r): plant_group(r) for r in runs} if gate else {}
+        self._flying: set[tuple] = set()      # groups whose first run is in flight
+        self._open: set[tuple] = set()        # groups whose first run has come back
+
+    def __bool__(self) -> bool:
+        return bool(self._pending)
+
+    def take(self) -> tuple[CampaignRun, tuple | None] | None:
+        """The next run to submit and its group if it is the group's first (else None), or
+        None while every pending run waits for its group's first."""
+        if not self._gate:
+            return (self._pending.popleft(), None) if self._pending else None
+        for i, run in enumerate(self._pending):
+            g = self._group[id(run)]
+            if g in self._open:
+                del self._pending[i]
+                return run, None
+            if g not in self._flying:
+                del self._pending[i]
+                self._flying.add(g)
+                return run, g
+        return None
+
+    def opened(self, group: tuple | None) -> None:
+        """The first run of ``group`` is back (flown or failed): its others may go."""
+        if group is not None:
+            self._flying.discard(group)
+            self._open.add(group)
+
+
 def _fly_all(pool: Pool, todo: list[CampaignRun], runs_dir: Path, results: ResultsFile,
              bar: Progress, *, log: bool, skipped: int, failed_before: int,
-             cache: bool = True) -> tuple[int, int, int, bool]:
-    pending = deque(todo)
-    inflight: dict[cf.Future, tuple[CampaignRun, RunTask, int]] = {}
-    flown = retried = failed = 0
+             cache: bool = True) -> tuple[int, int, int, bool, int]:
+    pending = _Queue(todo, gate=cache)
+    inflight: dict[cf.Future, tuple[CampaignRun, RunTask, int, tuple | None]] = {}
+    flown = retried = failed = linearised = 0
     no_workers_since: float | None = None
 
     def task_of(run: CampaignRun) -> RunTask:
@@ -669,32 +733,37 @@ def _fly_all(pool: Pool, todo: list[CampaignRun], runs_dir: Path, results: Resul
             else:
                 no_workers_since = None
             while pending and len(inflight) < max(2, 2 * cap):
-                run = pending.popleft()
+                nxt = pending.take()
+                if nxt is None:
+                    break
+                run, group = nxt
                 t = task_of(run)
-                inflight[pool.submit(fly, t)] = (run, t, 1)
+                inflight[pool.submit(fly, t)] = (run, t, 1, group)
             done, _ = cf.wait(list(inflight), timeout=0.25, return_when=cf.FIRST_COMPLETED)
             for fut in done:
-                run, t, attempt = inflight.pop(fut)
+                run, t, attempt, group = inflight.pop(fut)
                 try:
                     outcome = fut.result()
                 except Exception as exc:   # noqa: BLE001 - the worker died or the task was lost
                     reason = f"{type(exc).__name__}: {' '.join(str(exc).split())}"
                     if attempt == 1:
                         retried += 1
-                        inflight[pool.submit(fly, t)] = (run, t, 2)
+                        inflight[pool.submit(fly, t)] = (run, t, 2, group)
                         continue
                     outcome = RunOutcome(run_id=run.run_id, status=RunStatus.FAILED,
                                          error=f"worker lost twice: {reason}",
                                          metrics=dict.fromkeys(METRIC_COLUMNS))
+                pending.opened(group)
                 results.write(_row(run, outcome, attempt, log=log))
                 flown += 1
                 failed += outcome.status != RunStatus.OK
+                linearised += outcome.linearised
             bar.update(done=skipped + flown, failed=failed_before + failed)
     except KeyboardInterrupt:
         for fut in inflight:
             fut.cancel()
-        return flown, retried, failed, True
-    return flown, retried, failed, False
+        return flown, retried, failed, True, linearised
+    return flown, retried, failed, False, linearised
 
 
 def fly_runs(pool: Pool, runs: list[CampaignRun], results: ResultsFile, bar: Progress, *,
@@ -704,6 +773,6 @@ def fly_runs(pool: Pool, runs: list[CampaignRun], results: ResultsFile, bar: Pro
 
     Returns (runs flown, interrupted); ``bar`` is told ``done_before + flown``.
     """
-    flown, _, _, interrupted = _fly_all(pool, list(runs), results.path.parent, results, bar,
+    flown, _, _, interrupted, _ = _fly_all(pool, list(runs), results.path.parent, results, bar,
                                         log=False, skipped=done_before, failed_before=0)
     return flown, interrupted

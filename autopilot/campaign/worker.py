@@ -92,6 +92,9 @@ class RunOutcome:
         ``"<ExceptionType>: <message>"`` of a run that raised, "" if none.
     metrics : dict
         ``METRIC_COLUMNS`` -> float, bool or None (not reached / not measured).
+    linearised : int
+        Operating points the run trimmed and linearised itself (its cache misses, or every
+        one with the cache off; `autopilot.plant.cache.computed`); not a results.csv column.
     """
 
     run_id: str
@@ -103,6 +106,7 @@ class RunOutcome:
     wall_time_s: float = 0.0
     worker: str = ""
     metrics: dict = field(default_factory=dict)
+    linearised: int = 0
 
 
 def _flat_metrics(result) -> dict[str, Any]:
@@ -133,10 +137,11 @@ def _flat_metrics(result) -> dict[str, Any]:
 def fly(task: RunTask) -> RunOutcome:
     """Fly one run; never raises for a problem of the run itself (it is in the outcome)."""
     from autopilot.loop import run_scenario
-    from autopilot.plant.cache import settings as cache_settings
+    from autopilot.plant.cache import computed, settings as cache_settings
     from autopilot.scenario import scenario_from_dict
 
     t0 = time.perf_counter()
+    c0 = computed()
     worker = f"{socket.gethostname()}:{os.getpid()}"
     part = Path(task.log_path + ".part") if task.log_path else None
     try:
@@ -155,11 +160,12 @@ def fly(task: RunTask) -> RunOutcome:
         return RunOutcome(run_id=task.run_id, status=RunStatus.FAILED,
                           error=f"{type(exc).__name__}: {msg}",
                           wall_time_s=time.perf_counter() - t0, worker=worker,
-                          metrics=dict.fromkeys(METRIC_COLUMNS))
+                          metrics=dict.fromkeys(METRIC_COLUMNS), linearised=computed() - c0)
     return RunOutcome(run_id=task.run_id,
                       status=RunStatus.FAILED if r.terminated else RunStatus.OK,
                       terminated=r.terminated or "", frames=r.frames, sim_time_s=r.sim_time_s,
-                      wall_time_s=time.perf_counter() - t0, worker=worker, metrics=_flat_metrics(r))
+                      wall_time_s=time.perf_counter() - t0, worker=worker, metrics=_flat_metrics(r),
+                      linearised=computed() - c0)
 
 
 def dask_setup(worker: Any = None) -> None:

@@ -62,7 +62,7 @@ from autopilot.profile import AircraftProfile
 
 __all__ = ["Linearisation", "LinearisationCache", "CacheWarning", "cache_key", "linearised",
            "settings", "current_settings", "CACHE_FORMAT", "trim_and_linearise",
-           "PLANT_BLIND_TABLES"]
+           "PLANT_BLIND_TABLES", "computed"]
 
 #: Bumped when the file layout changes; part of the key, so old files are never read.
 CACHE_FORMAT = 1
@@ -268,6 +268,14 @@ def write_npz(path: Path, arrays: Mapping[str, np.ndarray], *, what: str) -> Non
 # The process's settings: a campaign worker sets them per task (autopilot.campaign.worker.fly).
 _caches: dict[str | None, LinearisationCache] = {}
 _state = threading.local()
+# Trims and linearisations this process has computed in `linearised` (misses, and every call
+# with the cache off): what a campaign counts of the work its cache did not save.
+_computed = [0]
+
+
+def computed() -> int:
+    """How many operating points `linearised` has trimmed and linearised in this process."""
+    return _computed[0]
 
 
 def _cache_for(folder: str | os.PathLike | None) -> LinearisationCache:
@@ -336,6 +344,7 @@ def linearised(profile: AircraftProfile, t0: TrimPoint, *, rate_hz: float,
             warnings.warn(f"linearisation cache: entry {key[:12]} has a different trim than "
                           f"this session's; recomputing", CacheWarning, stacklevel=2)
             cache.forget(key)
+    _computed[0] += 1
     with JSBSimSession(profile, rate_hz=rate_hz, seed=0) as probe:
         configure(probe)
         lin = trim_and_linearise(probe, altitude_ft=t0.altitude_ft, airspeed_kts=t0.airspeed_kts,
