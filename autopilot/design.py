@@ -484,14 +484,21 @@ def _siso_response(L, w_rad_s: np.ndarray) -> np.ndarray:
     """L(jw) of a SISO state space on a frequency grid: python-control's evaluation
     (``solve(jw I - A, B)``, then ``C x + D``) done for the whole grid in one batched solve,
     the same bits (tests/test_design.py) at a seventh of the time; python-control's own
-    where a point is a pole."""
-    if not isinstance(L, control.StateSpace) or L.nstates < 2:
+    where a point is a pole.
+
+    jw I - A is written directly: 0.0 - A everywhere (an imaginary part of +0.0) and w on
+    the diagonal's imaginary part, which is what the product jw x I (its parts 0, w or +0.0,
+    all exact) less A gives, element for element, for w > 0, without the 2000 complex
+    products and the temporary."""
+    if not isinstance(L, control.StateSpace) or L.nstates < 2 or not np.all(w_rad_s > 0):
         return np.asarray(L(1j * w_rad_s)).ravel()
     A, B, C, D = (np.asarray(M) for M in (L.A, L.B, L.C, L.D))
-    x = (1j * w_rad_s).astype(complex)
+    n, k = A.shape[0], w_rad_s.shape[0]
+    M = np.empty((k, n, n), dtype=complex)
+    M[:] = 0.0 - A
+    M.reshape(k, n * n)[:, ::n + 1].imag = w_rad_s[:, None]
     try:
-        X = np.linalg.solve(x[:, None, None] * np.eye(A.shape[0]) - A,
-                            np.broadcast_to(B, (x.shape[0],) + B.shape))
+        X = np.linalg.solve(M, np.broadcast_to(B, (k,) + B.shape))
     except np.linalg.LinAlgError:
         return np.asarray(L(1j * w_rad_s)).ravel()
     return (C @ X + D)[:, 0, 0]

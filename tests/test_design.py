@@ -425,7 +425,9 @@ def test_stability_margin_is_the_least_distance_from_minus_one():
 
 
 def test_the_batched_frequency_response_is_python_controls_bit_for_bit(c172p_model):
-    """design._siso_response is python-control's StateSpace evaluation, one batched solve."""
+    """design._siso_response is python-control's StateSpace evaluation, one batched solve:
+    the same bytes (signed zeros too), for every controller with a linear law, with and
+    without the elevator's actuator lag."""
     import math
 
     import numpy as np
@@ -437,8 +439,13 @@ def test_the_batched_frequency_response_is_python_controls_bit_for_bit(c172p_mod
     t, model = c172p_model
     profile = load_profile("c172p")
     w = np.logspace(math.log10(design.STATIC_BELOW_RAD_S), 4, 2000)
-    for c in ("fpid-lqr", "fpid"):
+    compared = 0
+    for c in design.LINEARISABLE:
         law = design.linear_law(build_autopilot(c, profile, model, dt=1 / 120))
         for act in design.ACTUATORS:
-            L = design.broken_loop(model, law, act)
-            assert np.array_equal(design._siso_response(L, w), np.asarray(L(1j * w)).ravel())
+            for lag in (None, 20.0):
+                L = design.broken_loop(model, law, act, elevator_lag_rad_s=lag)
+                assert design._siso_response(L, w).tobytes() == \
+                    np.asarray(L(1j * w), dtype=complex).ravel().tobytes()
+                compared += 1
+    assert compared == 4 * len(design.LINEARISABLE)
