@@ -488,9 +488,10 @@ def _siso_response(L, w_rad_s: np.ndarray) -> np.ndarray:
 
     jw I - A is written directly: 0.0 - A everywhere (an imaginary part of +0.0) and w on
     the diagonal's imaginary part, which is what the product jw x I (its parts 0, w or +0.0,
-    all exact) less A gives, element for element, for w > 0, without the 2000 complex
-    products and the temporary."""
-    if not isinstance(L, control.StateSpace) or L.nstates < 2 or not np.all(w_rad_s > 0):
+    all exact) less A gives, element for element, for finite w > 0, without the 2000
+    complex products and the temporary; any other grid is python-control's own evaluation."""
+    if not isinstance(L, control.StateSpace) or L.nstates < 2 \
+            or not np.all((w_rad_s > 0) & np.isfinite(w_rad_s)):
         return np.asarray(L(1j * w_rad_s)).ravel()
     A, B, C, D = (np.asarray(M) for M in (L.A, L.B, L.C, L.D))
     n, k = A.shape[0], w_rad_s.shape[0]

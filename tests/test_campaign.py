@@ -477,3 +477,52 @@ uniform = [120.0, 400.0]
     assert len(list((tmp_path / "on" / "cache").glob("*.npz"))) == 3
     by_id = {r["run_id"]: _what(r) for r in _rows(tmp_path / "off")}
     assert {r["run_id"]: _what(r) for r in _rows(tmp_path / "on")} == by_id
+
+
+def test_the_queue_sends_each_groups_first_run_ahead_and_holds_the_others_until_it_is_back(
+        tmp_path):
+    """`_Queue`, the order runs are submitted in: a plant group's first run goes ahead, its
+    others wait until it is back (`opened`), then go in campaign order; with one worker
+    (``wait=False``) nothing waits; the opened groups are the pool's, so a later batch of the
+    same pool (a tune's) does not wait; with the cache off it is the campaign's order."""
+    from autopilot.campaign.executor import _Queue, plant_group
+
+    body = """
+[campaign]
+name = "q"
+base = "base.toml"
+seed = 2
+
+[[axis]]
+key = "scenario.controller"
+values = ["fpid-lqr", "pid"]
+
+[monte_carlo]
+count = 2
+
+[[monte_carlo.vary]]
+key = "mass.pointmass_lbs"
+uniform = [120.0, 400.0]
+"""
+    runs = list(load_campaign(_campaign(tmp_path, body)).runs)
+    groups = [plant_group(r) for r in runs]
+    assert groups[0] == groups[1] != groups[2] == groups[3]     # one group a draw
+
+    def index(taken):
+        return None if taken is None else (taken[0].index, taken[1])
+
+    opened: set = set()
+    q = _Queue(runs, gate=True, opened=opened)
+    assert index(q.take()) == (0, groups[0]) and index(q.take()) == (2, groups[2])
+    assert q.take() is None                      # runs 1 and 3 wait for their group's first
+    q.opened(groups[2])
+    assert index(q.take()) == (3, None) and q.take() is None
+    assert index(q.take(wait=False)) == (1, None) and not q and q.take() is None
+    q.opened(groups[0])
+    later = _Queue(runs, gate=True, opened=opened)     # the same pool's next batch
+    assert [index(later.take()) for _ in runs] == [(i, None) for i in range(4)]
+    alone = _Queue(runs, gate=True, opened=set())      # one worker: the campaign's order
+    assert [index(alone.take(wait=False)) for _ in runs] == \
+        [(0, groups[0]), (1, None), (2, groups[2]), (3, None)]
+    off = _Queue(runs, gate=False, opened=set())       # --no-cache: nothing to wait for
+    assert [index(off.take()) for _ in runs] == [(i, None) for i in range(4)]

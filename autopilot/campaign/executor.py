@@ -75,8 +75,9 @@ class CampaignReport:
     summary : dict or None
         The summary (also in DIR/summary.json); None when interrupted.
     linearised : int
-        Operating points this call's runs trimmed and linearised (`RunOutcome.linearised`):
-        with the cache on, about one per operating point the campaign flies.
+        Operating points this call's runs trimmed and linearised (`RunOutcome.linearised`;
+        a run lost with its worker is not counted): with the cache on, one per operating
+        point the campaign flies, when no worker died.
     """
 
     out: Path
@@ -106,6 +107,9 @@ class Pool:
         self.description = description
         self._capacity = 0
         self._checked = -math.inf
+        #: The plant groups (`plant_group`) whose first run this pool has flown: their
+        #: operating points are in the cache, so later batches (a tune's) need not wait.
+        self.opened: set[tuple] = set()
 
     def capacity(self) -> int:
         """Worker threads now (asked of the scheduler at most every 2 s)."""
@@ -671,27 +675,32 @@ class _Queue:
     Monte Carlo draw share its mass, and two workers took two of them at once: 1.86
     linearisations a draw instead of 1). So each operating point is linearised once. The
     price: while fewer groups are open than there are workers, a worker can wait for a first
-    run to come back (at most one run's time, once a group).
+    run to come back (at most one run's time, once a group in the pool's life: ``opened`` is
+    the pool's, so a tune's later batches do not wait). With one worker nothing waits and
+    the runs go in campaign order.
     """
 
-    def __init__(self, runs: list[CampaignRun], *, gate: bool) -> None:
+    def __init__(self, runs: list[CampaignRun], *, gate: bool, opened: set[tuple]) -> None:
         self._pending = deque(runs)
         self._gate = gate
         self._group = {id(r): plant_group(r) for r in runs} if gate else {}
         self._flying: set[tuple] = set()      # groups whose first run is in flight
-        self._open: set[tuple] = set()        # groups whose first run has come back
+        self._open = opened                   # groups whose first run has come back
 
     def __bool__(self) -> bool:
         return bool(self._pending)
 
-    def take(self) -> tuple[CampaignRun, tuple | None] | None:
+    def take(self, *, wait: bool = True) -> tuple[CampaignRun, tuple | None] | None:
         """The next run to submit and its group if it is the group's first (else None), or
-        None while every pending run waits for its group's first."""
+        None while every pending run waits for its group's first. ``wait=False`` (one
+        worker): the next run in campaign order, whatever its group."""
+        if not self._pending:
+            return None
         if not self._gate:
-            return (self._pending.popleft(), None) if self._pending else None
+            return self._pending.popleft(), None
         for i, run in enumerate(self._pending):
             g = self._group[id(run)]
-            if g in self._open:
+            if g in self._open or (g in self._flying and not wait):
                 del self._pending[i]
                 return run, None
             if g not in self._flying:
@@ -710,7 +719,6 @@ class _Queue:
 def _fly_all(pool: Pool, todo: list[CampaignRun], runs_dir: Path, results: ResultsFile,
              bar: Progress, *, log: bool, skipped: int, failed_before: int,
              cache: bool = True) -> tuple[int, int, int, bool, int]:
-    pending = _Queue(todo, gate=cache)
     inflight: dict[cf.Future, tuple[CampaignRun, RunTask, int, tuple | None]] = {}
     flown = retried = failed = linearised = 0
     no_workers_since: float | None = None
@@ -722,6 +730,7 @@ def _fly_all(pool: Pool, todo: list[CampaignRun], runs_dir: Path, results: Resul
                        cache=cache, cache_dir=str(runs_dir.parent / "cache") if cache else None)
 
     try:
+        pending = _Queue(todo, gate=cache, opened=pool.opened)
         while pending or inflight:
             cap = pool.capacity()
             if cap == 0:
@@ -733,7 +742,7 @@ def _fly_all(pool: Pool, todo: list[CampaignRun], runs_dir: Path, results: Resul
             else:
                 no_workers_since = None
             while pending and len(inflight) < max(2, 2 * cap):
-                nxt = pending.take()
+                nxt = pending.take(wait=cap > 1)
                 if nxt is None:
                     break
                 run, group = nxt

@@ -344,11 +344,11 @@ def linearised(profile: AircraftProfile, t0: TrimPoint, *, rate_hz: float,
             warnings.warn(f"linearisation cache: entry {key[:12]} has a different trim than "
                           f"this session's; recomputing", CacheWarning, stacklevel=2)
             cache.forget(key)
-    _computed[0] += 1
     with JSBSimSession(profile, rate_hz=rate_hz, seed=0) as probe:
         configure(probe)
         lin = trim_and_linearise(probe, altitude_ft=t0.altitude_ft, airspeed_kts=t0.airspeed_kts,
                                  gamma_deg=t0.gamma_deg)
+    _computed[0] += 1
     if lin.trim != t0:
         # Not expected (a fresh session trims deterministically): never cache such a pair,
         # and design on the models of the flying trim's point all the same.

@@ -229,6 +229,8 @@ class _Probe:
                                                  self.s.node(p.throttle_cmd)]) or False
             if self._held:
                 values = np.array(ic_values(x) + (u[0], u[1]), dtype=np.float64)
+                # One value a bound node: run_held reads jsb[H_NODES + i] unchecked.
+                assert values.size == self._held.jsb.size - native.H_NODES
                 native.run_held(self._held.jsb, values, steps)
                 return
             for _ in range(steps):

@@ -29,10 +29,12 @@ same way: `bind_held` checks its nodes as `bind` does and `run_held` makes a set
 in one compiled call, ``FGFDMExec::RunIC()`` the fourth entry point (tests/test_native.py
 compares every property of the session and the models with the Python loop's).
 
-One difference remains: the Python wrapper turns a C++ exception thrown by ``Run()`` into a
-Python one, and a compiled caller cannot. JSBSim throws there only for configuration errors
-met while a model loads (`autopilot.plant.session` loads and checks the model before any of
-this), so a flight does not meet it; if one did, the process would abort.
+One difference remains: the Python wrapper turns a C++ exception thrown by ``Run()`` or
+``RunIC()`` into a Python one, and a compiled caller cannot. JSBSim throws there for
+configuration errors met while a model loads (`autopilot.plant.session` loads and checks the
+model before any of this), so a flight does not meet it, nor a settling, whose initial
+conditions are a few feet and knots from the trim its session has just found; if one did,
+the process would abort.
 """
 
 from __future__ import annotations
