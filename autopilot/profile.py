@@ -17,7 +17,14 @@ if TYPE_CHECKING:
 
 __all__ = ["AircraftProfile", "LoopGains", "LateralGains", "ShapingLimits", "MixtureSchedule",
            "AirspeedByAltitude", "load_profile", "profile_path", "AIRCRAFT_DIR", "available_profiles",
-           "load_gains", "apply_gains", "flatten_keys"]
+           "load_gains", "apply_gains", "flatten_keys", "PLANT_BLIND_TABLES"]
+
+#: Profile tables that no plant module (session, trim, linearise, lateral) reads: the
+#: controllers' gains and the tune bounds. The plant sees [aircraft], [commands], [envelope]
+#: and [mixture]; every other table stays in the linearisation cache's key
+#: (`autopilot.plant.cache`), needed or not, so that a table the plant comes to read can
+#: never give a wrong hit.
+PLANT_BLIND_TABLES = ("fpid_lqr", "fpid", "jsbsim_ap", "tecs", "cascade_pid", "tune")
 
 AIRCRAFT_DIR = Path(__file__).resolve().parent.parent / "aircraft"
 

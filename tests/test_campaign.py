@@ -526,3 +526,20 @@ uniform = [120.0, 400.0]
         [(0, groups[0]), (1, None), (2, groups[2]), (3, None)]
     off = _Queue(runs, gate=False, opened=set())       # --no-cache: nothing to wait for
     assert [index(off.take()) for _ in runs] == [(i, None) for i in range(4)]
+
+
+def test_ordering_the_runs_loads_no_linearisation_in_the_campaigns_process(tmp_path):
+    """The executor guesses a run's plant group from its scenario alone: the campaign's own
+    process (which validates, submits and records) loads neither the linearisation cache nor
+    python-control (with scipy.signal and matplotlib) for it, about 1.3 s and 80 MB that the
+    workers need and it does not."""
+    path = _campaign(tmp_path, GRID)
+    heavy = ("control", "autopilot.plant.cache", "autopilot.plant.linearise")
+    code = ("import sys; from autopilot.campaign.spec import load_campaign; "
+            "from autopilot.campaign.executor import _Queue; "
+            f"q = _Queue(list(load_campaign({str(path)!r}).runs), gate=True, opened=set()); "
+            "assert q.take() is not None; "
+            f"print(sorted(m for m in {heavy!r} if m in sys.modules), 'jsbsim' in sys.modules)")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.split() == ["[]", "True"]     # JSBSim itself: the envelope checks'

@@ -657,7 +657,8 @@ def plant_group(run: CampaignRun) -> tuple:
     read from its scenario: runs of one group share a cache entry. The executor's guess, not
     the key itself (that needs the profile loaded and the trim flown): a wrong guess only
     costs speed, since the worker computes and checks the real key."""
-    from autopilot.plant.cache import PLANT_BLIND_TABLES
+    # From the profile, not the plant's cache: the campaign's own process imports no JSBSim.
+    from autopilot.profile import PLANT_BLIND_TABLES
 
     s = run.scenario
     seen = {k: v for k, v in s.gains.items() if k not in PLANT_BLIND_TABLES}

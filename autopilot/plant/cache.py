@@ -58,7 +58,7 @@ from autopilot.plant.lateral import LateralModel, linearise_lateral
 from autopilot.plant.linearise import LongitudinalModel, linearise
 from autopilot.plant.session import JSBSimSession
 from autopilot.plant.trim import TrimPoint, trim
-from autopilot.profile import AircraftProfile
+from autopilot.profile import PLANT_BLIND_TABLES, AircraftProfile
 
 __all__ = ["Linearisation", "LinearisationCache", "CacheWarning", "cache_key", "linearised",
            "settings", "current_settings", "CACHE_FORMAT", "trim_and_linearise",
@@ -68,11 +68,6 @@ __all__ = ["Linearisation", "LinearisationCache", "CacheWarning", "cache_key", "
 CACHE_FORMAT = 1
 _PLANT_SOURCES = ("trim.py", "linearise.py", "lateral.py", "session.py")
 _TRIM_FLOATS = tuple(f.name for f in dataclasses.fields(TrimPoint) if f.name != "aircraft")
-#: Profile tables that no plant module (session, trim, linearise, lateral) reads: the
-#: controllers' gains and the tune bounds. The plant sees [aircraft], [commands], [envelope]
-#: and [mixture]; every other table stays in the key, needed or not, so that a table the
-#: plant comes to read can never give a wrong hit.
-PLANT_BLIND_TABLES = ("fpid_lqr", "fpid", "jsbsim_ap", "tecs", "cascade_pid", "tune")
 
 
 class CacheWarning(UserWarning):
