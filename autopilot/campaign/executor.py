@@ -784,5 +784,5 @@ def fly_runs(pool: Pool, runs: list[CampaignRun], results: ResultsFile, bar: Pro
     Returns (runs flown, interrupted); ``bar`` is told ``done_before + flown``.
     """
     flown, _, _, interrupted, _ = _fly_all(pool, list(runs), results.path.parent, results, bar,
-                                        log=False, skipped=done_before, failed_before=0)
+                                           log=False, skipped=done_before, failed_before=0)
     return flown, interrupted

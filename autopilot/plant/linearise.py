@@ -198,7 +198,7 @@ class _Probe:
         self.t = t
         p = session.profile
         self.el, self.th = p.elevator_cmd, p.throttle_cmd
-        self._held = None       # native.bind_held's array, False where it does not bind
+        self._held = None       # native.bind_held's binding; False where it does not bind
 
     def _apply(self, x, u) -> None:
         fdm = self.fdm
@@ -217,7 +217,7 @@ class _Probe:
         The 200 steps are most of a linearisation's time: where `autopilot.plant.native`
         binds, one compiled call makes the same C++ calls with the same values as the Python
         loop below (its initial conditions, the two commands, ``RunIC()``, ``Run()``), so the
-        same bits (tests/test_native.py), without the Python API's 13 crossings a step.
+        same bits (tests/test_native.py), without the Python API's 14 crossings a step.
         """
         fdm = self.fdm
         fdm.set_dt(dt_s)
@@ -229,8 +229,10 @@ class _Probe:
                                                  self.s.node(p.throttle_cmd)]) or False
             if self._held:
                 values = np.array(ic_values(x) + (u[0], u[1]), dtype=np.float64)
-                # One value a bound node: run_held reads jsb[H_NODES + i] unchecked.
-                assert values.size == self._held.jsb.size - native.H_NODES
+                if values.size != self._held.jsb.size - native.H_NODES:
+                    # run_held reads jsb[H_NODES + i] for each value, unchecked.
+                    raise RuntimeError(f"{values.size} values for "
+                                       f"{self._held.jsb.size - native.H_NODES} nodes")
                 native.run_held(self._held.jsb, values, steps)
                 return
             for _ in range(steps):
