@@ -277,38 +277,65 @@ RSS_FLIGHT_S = 1800.0
 def flight_peak_rss_mb(duration_s: float = RSS_FLIGHT_S, *, log: bool = True) -> dict[str, float]:
     """Peak resident memory (MB) of a fresh process that flies one fpid-lqr flight of
     ``duration_s`` with MCAP logging, and of one that flies 1 s (the fixed footprint:
-    Python, JSBSim, numba, the libraries)."""
+    Python, JSBSim, numba, the libraries); with ``log``, also of a fresh process that reads
+    the long flight's log back (`read_run_log`: ``read``, ``read_s``, ``log_mb``)."""
     import json
     import subprocess
     import sys
+    import tempfile
 
     out = {}
-    for label, d in (("baseline_1s", 1.0), ("flight", duration_s)):
-        code = ("import sys; from autopilot.bench import _rss_child; "
-                f"_rss_child({d!r}, log={log!r})")
+
+    def child(code: str) -> dict:
         p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-        out[label] = json.loads(p.stdout.strip().splitlines()[-1])["vmhwm_mb"]
+        return json.loads(p.stdout.strip().splitlines()[-1])
+
+    with tempfile.TemporaryDirectory() as d:
+        for label, sec in (("baseline_1s", 1.0), ("flight", duration_s)):
+            where = str(Path(d) / f"{label}.mcap")
+            out[label] = child("from autopilot.bench import _rss_child; "
+                               f"_rss_child({sec!r}, log={log!r}, path={where!r})")["vmhwm_mb"]
+        if log:
+            r = child(f"from autopilot.bench import _read_child; _read_child({where!r})")
+            out.update(read=r["vmhwm_mb"], read_s=r["seconds"], log_mb=r["log_mb"])
     import resource
 
-    # ru_maxrss of the children (kB on Linux): the largest of the two, i.e. the long flight's.
+    # ru_maxrss of the children (kB on Linux): the largest of them, the long flight's.
     out["children_ru_maxrss_mb"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
     out["duration_s"] = duration_s
     return out
 
 
-def _rss_child(duration_s: float, *, log: bool = True) -> None:
-    """In a child process: fly once and print {"vmhwm_mb": ...} (the kernel's high-water mark)."""
+def _vmhwm_mb() -> float:
+    """This process's peak resident memory (the kernel's high-water mark), MB."""
+    return next(int(line.split()[1]) for line in open("/proc/self/status")
+                if line.startswith("VmHWM")) / 1024
+
+
+def _rss_child(duration_s: float, *, log: bool = True, path: str) -> None:
+    """In a child process: fly once, the log at ``path``, and print {"vmhwm_mb": ...}."""
     import json
-    import tempfile
 
     from autopilot.loop import run_scenario
 
     s = _bench_scenario(duration_s)
-    with tempfile.TemporaryDirectory() as d:
-        r = run_scenario(s, log_path=Path(d) / "rss.mcap", log=log)
-        assert r.terminated is None, r.terminated
-    hwm = next(int(line.split()[1]) for line in open("/proc/self/status") if line.startswith("VmHWM"))
-    print(json.dumps({"vmhwm_mb": hwm / 1024, "frames": r.frames}))
+    r = run_scenario(s, log_path=Path(path), log=log)
+    assert r.terminated is None, r.terminated
+    print(json.dumps({"vmhwm_mb": _vmhwm_mb(), "frames": r.frames}))
+
+
+def _read_child(path: str) -> None:
+    """In a child process: read a run log back whole and print its peak memory and seconds."""
+    import json
+
+    from autopilot.log.reader import read_run_log
+
+    t0 = time.perf_counter()
+    log = read_run_log(path)
+    seconds = time.perf_counter() - t0
+    assert log.damaged is None and not log.truncated
+    print(json.dumps({"vmhwm_mb": _vmhwm_mb(), "seconds": seconds,
+                      "log_mb": Path(path).stat().st_size / 2**20}))
 
 
 def run_bench(*, seconds: float = 30.0, repeats: int = 3, rss: bool = True) -> int:
@@ -366,6 +393,10 @@ def run_bench(*, seconds: float = 30.0, repeats: int = 3, rss: bool = True) -> i
               f"{m['flight']:.0f} MB; a 1 s flight {m['baseline_1s']:.0f} MB; so "
               f"{(m['flight'] - m['baseline_1s']) / (m['duration_s'] / 60):.1f} MB per simulated minute "
               f"(children's ru_maxrss {m['children_ru_maxrss_mb']:.0f} MB)")
+        raw_s = m["duration_s"] * 120.0 / raw
+        print(f"reading its {m['log_mb']:.0f} MB log back (read_run_log, a fresh process): "
+              f"{m['read_s']:.2f} s, {m['read_s'] / raw_s:.2f} x raw JSBSim's time to fly it; "
+              f"peak RSS {m['read']:.0f} MB")
     profiles = frame_profile_us()
     print("one frame, part by part (fpid-lqr on the true state, each part timed alone):")
     for way, title in (("compiled", "the compiled loop, JSBSim's C++ entry points (what runs fly)"),

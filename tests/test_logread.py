@@ -329,3 +329,38 @@ def test_statistics_that_disagree_with_the_chunks_are_damage(tmp_path):
     log = read_run_log(path)
     assert log.frames == 50
     assert log.damaged.startswith("its statistics count 51 messages on '/frame' but its chunks hold 50")
+
+
+def test_the_chunk_walk_finds_what_the_mcap_library_finds(tmp_path):
+    """Every chunk of a real log walked (`walk_chunk`), against the mcap library's own breakup
+    of the chunk (the oracle); and the same bytes cut inside a record, and with a length
+    that runs past the end."""
+    from autopilot.log import scan
+
+    path = tmp_path / "walk.mcap"
+    write(path, make_rows(300, seed=4), compression=Compression.NONE, chunk_size_bytes=1024)
+    with open(path, "rb") as f:
+        chunks = [r for r in StreamReader(f, emit_chunks=True).records if isinstance(r, Chunk)]
+    assert len(chunks) > 10
+    seen = 0
+    for chunk in chunks:
+        data = bytes(chunk.data)
+        (ch, seq, t, start, size), others, status, at = scan.walk_chunk(data)
+        assert (status, at, others) == (scan.WALK_OK, len(data), [])
+        lib = [m for m in breakup_chunk(chunk) if isinstance(m, Message)]
+        assert [(m.channel_id, m.sequence, m.log_time, m.data) for m in lib] == [
+            (c, q, tt, data[a:a + z]) for c, q, tt, a, z in zip(ch, seq, t, start, size)]
+        seen += len(lib)
+        last = start[-1] - scan.MESSAGE_HEAD_BYTES
+        cols, others, status, at = scan.walk_chunk(data[:last + 5])
+        assert (status, at, others, list(cols[0])) == (scan.WALK_CUT, last, [], list(ch[:-1]))
+        past = bytearray(data)
+        for length in (len(data), 2**64 - 1):      # runs past the end, and past any buffer
+            past[last + 1:last + 9] = struct.pack("<Q", length)
+            cols, others, status, at = scan.walk_chunk(bytes(past))
+            assert (status, at, list(cols[1])) == (scan.WALK_PAST, last, list(seq[:-1]))
+        short = bytearray(data)
+        short[last + 1:last + 9] = struct.pack("<Q", scan.MESSAGE_HEAD_BYTES - 10)
+        cols, others, status, _ = scan.walk_chunk(bytes(short[:last + scan.MESSAGE_HEAD_BYTES - 1]))
+        assert (status, others) == (scan.WALK_OK, [(last, last + scan.MESSAGE_HEAD_BYTES - 1, 0x05)])
+    assert seen == 300 * len(TOPICS) + 3     # every frame's messages and the three events

@@ -12,13 +12,13 @@ from types import MappingProxyType
 from typing import Any
 
 import numpy as np
-from mcap.records import Attachment, Channel, Message, Schema
+from mcap.records import Attachment, Channel, Schema
 from mcap.well_known import MessageEncoding, SchemaEncoding
 
 from autopilot.errors import LogError
 from autopilot.files import NotARegularFile, read_file
 from autopilot.log.writer import EVENTS_TOPIC, LOG_FORMAT_VERSION, MAGIC, METADATA_NAME
-from autopilot.log.scan import Scanned, scan_log
+from autopilot.log.scan import MessageBlock, Scanned, scan_log
 
 __all__ = ["TopicData", "LogEvent", "RunLog", "read_run_log", "parse_ros2msg_fields", "time_base",
            "frame_clock_ns"]
@@ -182,31 +182,58 @@ def _decode_attachment(attachment: Attachment) -> Any:
 
 
 class _Collector:
-    """Schemas, channels and per-channel message parts, in file order."""
+    """Schemas, channels and per-channel messages, in file order: a channel's messages are
+    its parts of the chunks' `MessageBlock`s (the block, and the rows that are its)."""
 
     def __init__(self) -> None:
         self.schemas: dict[int, Schema] = {}
         self.channels: dict[int, Channel] = {}
-        self.data: dict[int, list[bytes]] = {}
-        self.times: dict[int, list[int]] = {}
-        self.sequences: dict[int, list[int]] = {}
+        self.parts: dict[int, list[tuple[MessageBlock, np.ndarray]]] = {}
 
     def add(self, record: Any) -> None:
-        if isinstance(record, Message):
-            cid = record.channel_id
-            if cid not in self.channels:
-                raise LogError(f"a message refers to channel {cid}, which is never defined")
-            self.data[cid].append(record.data)
-            self.times[cid].append(record.log_time)
-            self.sequences[cid].append(record.sequence)
-        elif isinstance(record, Schema):
+        if isinstance(record, Schema):
             self.schemas[record.id] = record
         elif isinstance(record, Channel):
-            if record.id not in self.channels:
-                self.data[record.id] = []
-                self.times[record.id] = []
-                self.sequences[record.id] = []
+            self.parts.setdefault(record.id, [])
             self.channels[record.id] = record
+
+    def add_block(self, block: MessageBlock, orphans: dict[int, int]) -> None:
+        """A chunk's messages, each to its channel; those of a channel never defined are
+        counted in ``orphans`` (in the order they are met)."""
+        ids, first = np.unique(block.channel, return_index=True)
+        for cid in ids[np.argsort(first, kind="stable")].tolist():
+            rows = np.flatnonzero(block.channel == cid)
+            if cid in self.channels:
+                self.parts[cid].append((block, rows))
+            else:
+                orphans[cid] = orphans.get(cid, 0) + len(rows)
+
+    def count(self, cid: int) -> int:
+        return sum(len(rows) for _, rows in self.parts.get(cid, ()))
+
+    def column(self, cid: int, name: str, dtype) -> np.ndarray:
+        """A per-message array of the channel's messages (a `MessageBlock` field), in file order."""
+        return np.concatenate([getattr(b, name)[rows] for b, rows in self.parts[cid]]
+                              or [np.zeros(0, dtype)]).astype(dtype, copy=False)
+
+    def payloads(self, cid: int) -> list[bytes]:
+        """The channel's message payloads, in file order (for the few JSON events)."""
+        return [b.payload(i) for b, rows in self.parts[cid] for i in rows.tolist()]
+
+    def values(self, cid: int, size: int) -> np.ndarray | None:
+        """The channel's CDR payloads of ``size`` bytes each (the caller has checked) as an
+        (n, (size - 4) / 8) float64 array, gathered a chunk at a time into one array; None
+        when a payload's encapsulation header is not little-endian plain CDR."""
+        n = self.count(cid)
+        out = np.empty((n, size - 4), np.uint8)
+        at = 0
+        for b, rows in self.parts[cid]:
+            raw = np.frombuffer(b.data, np.uint8)[b.start[rows][:, None] + np.arange(size)]
+            if not (raw[:, :4] == _CDR_LE).all():
+                return None
+            out[at:at + len(rows)] = raw[:, 4:]
+            at += len(rows)
+        return out.view("<f8").astype(np.float64, copy=False)
 
 
 def _topic_data(path: Path, channel: Channel, schema: Schema | None, parts: _Collector
@@ -221,23 +248,22 @@ def _topic_data(path: Path, channel: Channel, schema: Schema | None, parts: _Col
                        "UTF-8 text") from None
     fields = parse_ros2msg_fields(text, topic=topic)
     size = 4 + 8 * len(fields)
-    data = parts.data[channel.id]
-    bad = next((d for d in data if len(d) != size), None)
-    if bad is not None:
+    sizes = parts.column(channel.id, "size", np.int64)
+    bad = np.flatnonzero(sizes != size)
+    if len(bad):
         raise LogError(
-            f"a message on {topic!r} of '{path}' has {len(bad)} bytes; its schema of "
+            f"a message on {topic!r} of '{path}' has {int(sizes[bad[0]])} bytes; its schema of "
             f"{len(fields)} float64 needs {size}"
         )
-    n = len(data)
-    raw = np.frombuffer(b"".join(data), dtype=np.uint8).reshape(n, size)
-    if n and not (raw[:, :4] == _CDR_LE).all():
+    n = len(sizes)
+    values = parts.values(channel.id, size)
+    if values is None:
         raise LogError(
             f"messages on {topic!r} of '{path}' are not little-endian plain CDR "
             "(encapsulation header 00 01 00 00)"
         )
-    values = np.ascontiguousarray(raw[:, 4:]).view("<f8").astype(np.float64)
-    t_ns = np.array(parts.times[channel.id], dtype=np.uint64)
-    sequence = np.array(parts.sequences[channel.id], dtype=np.uint32)
+    t_ns = parts.column(channel.id, "log_time", np.uint64)
+    sequence = parts.column(channel.id, "sequence", np.uint32)
     if n > 1 and (np.diff(t_ns.astype(np.int64)) < 0).any():
         order = np.argsort(t_ns, kind="stable")
         t_ns, sequence, values = t_ns[order], sequence[order], values[order]
@@ -320,11 +346,8 @@ def _collect(path: Path, scanned: Scanned) -> tuple[_Collector, dict[str, Any]]:
     for record in (*scanned.schemas.values(), *scanned.channels.values()):
         parts.add(record)
     orphans: dict[int, int] = {}
-    for m in scanned.messages:
-        if m.channel_id in parts.channels:
-            parts.add(m)
-        else:
-            orphans[m.channel_id] = orphans.get(m.channel_id, 0) + 1
+    for block in scanned.blocks:
+        parts.add_block(block, orphans)
     for cid, n in orphans.items():
         scanned.problems.append(f"{n} messages on channel {cid}, whose channel record is lost, "
                                 "are not read")
@@ -343,8 +366,8 @@ def _topics_and_events(path: Path, parts: _Collector) -> tuple[dict[str, TopicDa
     events: list[LogEvent] = []
     for cid, channel in parts.channels.items():
         if channel.topic == EVENTS_TOPIC and channel.message_encoding == MessageEncoding.JSON:
-            for t_ns, data in sorted(zip(parts.times[cid], parts.data[cid]),
-                                     key=lambda p: p[0]):
+            for t_ns, data in sorted(zip(parts.column(cid, "log_time", np.uint64).tolist(),
+                                         parts.payloads(cid)), key=lambda p: p[0]):
                 try:
                     e = json.loads(data)
                     events.append(LogEvent(t_s=float(e["t_s"]), kind=str(e["kind"]),
@@ -367,7 +390,7 @@ def _check_statistics(parts: _Collector, scanned: Scanned) -> None:
     if statistics is None or scanned.problems or scanned.truncated:
         return
     for cid, count in statistics.channel_message_counts.items():
-        found = len(parts.data.get(cid, ()))
+        found = parts.count(cid)
         if found != count:
             topic = parts.channels[cid].topic if cid in parts.channels else f"#{cid}"
             scanned.problems.append(f"its statistics count {count} messages on {topic!r} but "
@@ -425,6 +448,7 @@ def read_run_log(path: str | Path, *, required_topics: Iterable[str] = ()) -> Ru
     blob = _read_blob(path)
     scanned = scan_log(blob)
     version = _format_version(path, blob, scanned)
+    del blob    # what the frames need is in the scan's blocks: the file's bytes go at once
     metadata = scanned.metadata
     if metadata is None:
         metadata = {}
@@ -444,7 +468,8 @@ def read_run_log(path: str | Path, *, required_topics: Iterable[str] = ()) -> Ru
     frame_topic = metadata.get("frame_topic", next(iter(topics), ""))
     if frame_topic not in topics and scanned.metadata_damaged and topics:
         frame_topic = next(iter(topics))   # the writer's first topic is the frame topic
-    times = [max(t) for t in parts.times.values() if t]
+    times = [int(parts.column(cid, "log_time", np.uint64).max()) for cid in parts.parts
+             if parts.count(cid)]
     rate_hz, clock = time_base(metadata.get("rate_hz"), topics.get(frame_topic))
     if clock is not None and scanned.metadata is not None:   # lost metadata is said already
         scanned.problems.append(clock)

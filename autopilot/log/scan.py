@@ -19,10 +19,16 @@ What a user opening the file later gets (`autopilot.log.reader.read_run_log`):
   differs from it;
 - a one-line reason for every problem met, and the frame count the summary gives, so that
   "480 frames written, 96 read" can be said.
+
+A chunk's messages are kept as a `MessageBlock`: the chunk's bytes and, a message each, its
+channel, sequence, log time and where its payload lies, in arrays (`walk_chunk`; issue 14).
+No Python object is made a message: a 30-minute flight's log holds 648,000 of them, which as
+`mcap.records.Message` objects took 3.5 s to scan and several hundred MB to hold.
 """
 
 from __future__ import annotations
 
+import array
 import io
 import re
 import struct
@@ -30,6 +36,8 @@ import zlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
+
+import numpy as np
 
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import EndOfFile
@@ -54,7 +62,7 @@ from mcap.records import (
 
 from autopilot.log.writer import MAGIC, METADATA_CRC_KEY, METADATA_NAME, metadata_crc32
 
-__all__ = ["Scanned", "Summary", "scan_log", "FOOTER_BYTES"]
+__all__ = ["Scanned", "Summary", "MessageBlock", "scan_log", "walk_chunk", "FOOTER_BYTES"]
 
 FOOTER_BYTES = 1 + 8 + 8 + 8 + 4
 """Opcode, length, summary start, summary offset start, summary CRC."""
@@ -91,13 +99,24 @@ class _Body(ReadDataStream):
         return super().read(length)
 
 
+def _message_index(stream: ReadDataStream) -> MessageIndex:
+    """`MessageIndex.read`'s record and failures, its (log time, offset) pairs unpacked in one
+    call: the library reads them 8 bytes a call, 1.4 million calls in a 30-minute flight's log."""
+    channel_id = stream.read2()
+    length = stream.read4()
+    pairs = -(-length // 16)        # the library reads whole pairs up to the length or past it
+    if 16 * pairs > stream._size - stream.count:
+        raise _Bad("a field of 8 bytes runs past the end of the record")
+    return MessageIndex(channel_id, list(struct.iter_unpack("<QQ", stream.read(16 * pairs))))
+
+
 _READERS: dict[int, Callable[[ReadDataStream, int], Any]] = {
     Opcode.HEADER: lambda s, n: Header.read(s),
     Opcode.SCHEMA: lambda s, n: Schema.read(s),
     Opcode.CHANNEL: lambda s, n: Channel.read(s),
     Opcode.MESSAGE: lambda s, n: Message.read(s, n),
     Opcode.CHUNK: lambda s, n: Chunk.read(s),
-    Opcode.MESSAGE_INDEX: lambda s, n: MessageIndex.read(s),
+    Opcode.MESSAGE_INDEX: lambda s, n: _message_index(s),
     Opcode.CHUNK_INDEX: lambda s, n: ChunkIndex.read(s),
     Opcode.ATTACHMENT: lambda s, n: Attachment.read(s),
     Opcode.ATTACHMENT_INDEX: lambda s, n: AttachmentIndex.read(s),
@@ -125,8 +144,81 @@ def _parse(opcode: int, body: bytes) -> Any:
     return record
 
 
-def _chunk_messages(chunk: Chunk) -> list[Any]:
-    """The records inside a chunk that decompresses to its CRC, or `_Bad` (framed)."""
+#: `walk_chunk`'s status: the records frame the chunk's bytes exactly, or where they do not.
+WALK_OK, WALK_CUT, WALK_PAST = 0, 1, 2
+
+#: The bytes of a message record before its payload: opcode, length, channel, sequence,
+#: log time, publish time.
+MESSAGE_HEAD_BYTES = 1 + 8 + 2 + 4 + 8 + 8
+
+
+def walk_chunk(data: bytes) -> tuple[tuple[array.array, ...], list[tuple[int, int, int]], int, int]:
+    """The records of a chunk's decompressed bytes, in order.
+
+    Returns (messages, others, status, at). ``messages``: for each message record (opcode
+    0x05 with at least its fixed fields), in five arrays, its channel, sequence, log time and
+    the start and size of its payload (``data[start:start + size]``). ``others``: every
+    other record's (start, stop, opcode), a message too short for its fields included.
+    ``status``: `WALK_OK`, or `WALK_CUT` (the record at ``at`` has no whole opcode and
+    length) or `WALK_PAST` (the record at ``at`` runs past the end), with the records before
+    it returned. Plain Python that makes no object a message, an array append a field: about
+    2 us a message. (A numba kernel of it, tried, walked them in next to no time, but loading
+    it made reading a 60 s log 0.34 s and 158 MB of RSS instead of 0.05 s and 108 MB.)
+    """
+    ch, seq, log_time, start, size = (array.array(t) for t in "HIQqq")
+    others: list[tuple[int, int, int]] = []
+    head, message = _RECORD_HEAD.unpack_from, _MESSAGE_HEAD.unpack_from
+    add_ch, add_seq, add_t, add_start, add_size = (ch.append, seq.append, log_time.append,
+                                                   start.append, size.append)
+    fixed = MESSAGE_HEAD_BYTES - 9
+    pos, end = 0, len(data)
+    status = WALK_OK
+    while pos < end:
+        if pos + 9 > end:
+            status = WALK_CUT
+            break
+        opcode, length = head(data, pos)
+        stop = pos + 9 + length
+        if stop > end:
+            status = WALK_PAST
+            break
+        if opcode == Opcode.MESSAGE and length >= fixed:
+            _, _, c, q, t, _ = message(data, pos)
+            add_ch(c)
+            add_seq(q)
+            add_t(t)
+            add_start(pos + MESSAGE_HEAD_BYTES)
+            add_size(length - fixed)
+        else:
+            others.append((pos, stop, opcode))
+        pos = stop
+    return (ch, seq, log_time, start, size), others, status, pos
+
+
+@dataclass(frozen=True)
+class MessageBlock:
+    """The messages of one chunk: its bytes, and a message each (in the chunk's order) its
+    channel id, sequence, log time (uint64 ns) and payload ``data[start:start + size]``."""
+
+    data: bytes
+    channel: np.ndarray
+    sequence: np.ndarray
+    log_time: np.ndarray
+    start: np.ndarray
+    size: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.channel)
+
+    def payload(self, i: int) -> bytes:
+        """Message i's payload bytes."""
+        a = int(self.start[i])
+        return self.data[a:a + int(self.size[i])]
+
+
+def _chunk_messages(chunk: Chunk) -> tuple[MessageBlock, list[Any]]:
+    """The messages inside a chunk that decompresses to its CRC, and its other records, or
+    `_Bad` (framed)."""
     try:
         if chunk.compression == "zstd":
             import zstandard
@@ -146,30 +238,26 @@ def _chunk_messages(chunk: Chunk) -> list[Any]:
         raise _Bad(f"it does not decompress ({' '.join(str(err).split())})", framed=True) from None
     if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
         raise _Bad("it fails its CRC", framed=True)
-    out = []
-    pos, end = 0, len(data)
-    while pos < end:
-        if pos + 9 > end:
-            raise _Bad("its last record is cut", framed=True)
-        opcode, length = _RECORD_HEAD.unpack_from(data, pos)
-        stop = pos + 9 + length
-        if stop > end:
-            raise _Bad("a record inside it runs past its end", framed=True)
-        if opcode == Opcode.MESSAGE and length >= 22:
-            _, _, cid, seq, log_time, publish = _MESSAGE_HEAD.unpack_from(data, pos)
-            out.append(Message(channel_id=cid, sequence=seq, log_time=log_time,
-                               publish_time=publish, data=data[pos + 31:stop]))
-        else:
-            try:
-                out.append(_parse(opcode, data[pos + 9:stop]))
-            except _Bad as err:
-                raise _Bad(f"a record inside it does not parse ({err})", framed=True) from None
-        pos = stop
-    return out
+    data = bytes(data)
+    cols, spans, status, _ = walk_chunk(data)
+    others = []
+    for a, b, opcode in spans:         # in order: the first bad one is said
+        try:
+            others.append(_parse(opcode, data[a + 9:b]))
+        except _Bad as err:
+            raise _Bad(f"a record inside it does not parse ({err})", framed=True) from None
+    if status == WALK_CUT:
+        raise _Bad("its last record is cut", framed=True)
+    if status == WALK_PAST:
+        raise _Bad("a record inside it runs past its end", framed=True)
+    ch, seq, t, st, sz = (np.frombuffer(c, dtype=np.dtype(c.typecode)) if len(c) else
+                          np.zeros(0, np.dtype(c.typecode)) for c in cols)
+    return MessageBlock(data, ch, seq, t, st, sz), others
 
 
 def _check(record: Any, body: bytes) -> Any:
-    """What a record carries once its own check holds: the chunk's records, else the record."""
+    """What a record carries once its own check holds: the chunk's (messages, other
+    records), else the record."""
     if isinstance(record, Chunk):
         return _chunk_messages(record)
     if isinstance(record, Attachment):
@@ -195,8 +283,8 @@ class Summary:
 class Scanned:
     """Every record recovered from a run log file, and what was wrong with it.
 
-    `messages` is the data section's messages in file order (each chunk's in turn), of the
-    chunks kept; `problems` holds one phrase per problem met (empty for a whole file).
+    `blocks` holds the data section's messages in file order, a `MessageBlock` for each
+    chunk kept; `problems` holds one phrase per problem met (empty for a whole file).
     """
 
     header: Header | None = None
@@ -205,7 +293,7 @@ class Scanned:
     metadata: dict[str, str] | None = None
     metadata_damaged: bool = False
     attachments: list[Attachment] = field(default_factory=list)
-    messages: list[Message] = field(default_factory=list)
+    blocks: list[MessageBlock] = field(default_factory=list)
     chunks: int = 0
     chunks_lost: int = 0
     truncated: bool = True
@@ -328,20 +416,22 @@ class _Scanner:
         """Keep what a good record holds; False when a chunk follows missing frames."""
         out = self.out
         if isinstance(record, Chunk):
-            cid = self._frame_channel()
-            frames = [m.sequence for m in content if isinstance(m, Message) and m.channel_id == cid]
-            if frames and min(frames) != self.last_frame + 1:
-                out.problems.append(f"frames {self.last_frame + 1} to {min(frames) - 1} are "
+            block, others = content
+            frames = block.sequence[block.channel == self._frame_channel()]
+            first = int(frames.min()) if len(frames) else None
+            if first is not None and first != self.last_frame + 1:
+                out.problems.append(f"frames {self.last_frame + 1} to {first - 1} are "
                                     f"missing before the chunk at byte {pos}: the frames end "
                                     "there")
                 out.chunks_lost += 1
                 return False
-            self.last_frame = max(frames, default=self.last_frame)
-            for r in content:
+            if first is not None:
+                self.last_frame = int(frames.max())
+            for r in others:
                 self._keep(pos, r, r)
+            if len(block):
+                out.blocks.append(block)
             out.chunks += 1
-        elif isinstance(record, Message):   # inside a chunk
-            out.messages.append(record)
         elif isinstance(record, Header):
             out.header = out.header or record
         elif isinstance(record, Schema):
