@@ -272,7 +272,8 @@ class AdaptiveUnscentedKalmanFilter(UnscentedKalmanFilter):
         n, p, m = self._n, self._p, self._m
         self._ring = kernels.ring_view(self._ints)
         self._fuzzy = self._model[kernels.model_size(n, p, m):]
-        self._memory = self._state[kernels.state_size(n, m):]
+        start = kernels.state_size(n, m)
+        self._memory = self._state[start:start + 4 + self._window_floats]
         (self._params, self._mf_mu, self._mf_xi, self._rules_r,
          self._rules_f) = kernels.fuzzy_views(self._model, self._ints)
         self._window = kernels.memory_views(self._state, self._ints)[1]
@@ -306,7 +307,7 @@ class AdaptiveUnscentedKalmanFilter(UnscentedKalmanFilter):
             return
         kernels.adapt_core(np.ascontiguousarray(v), np.ascontiguousarray(Ls), self._window,
                            self._ring, self._memory[:4], self._params, self._mf_mu,
-                           self._mf_xi, self._rules_r, self._rules_f)
+                           self._mf_xi, self._rules_r, self._rules_f, np.empty(self._m))
 
     def _frame(self, z: np.ndarray, u: np.ndarray, x_new: np.ndarray) -> int:
         """One frame of Table 2: faded predict, R-scaled update, adaptation (see `step`);

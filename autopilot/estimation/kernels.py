@@ -11,15 +11,16 @@ kernel on its own file only, so a chain split over modules could run a stale cal
 issue #1833). Kept together, the cache is always right and needs no workaround.
 
 Three buffers a filter, whichever the filter (built by ukf.py and aukf.py; views cut by
-`model_views`, `state_views`, `fuzzy_views`, `memory_views`, `ring_view`). The AUKF's are
-the UKF's with its adaptation's parts after them, so both frames take the same arguments
-(a numba call costs about 120 ns an array argument):
+`model_views`, `state_views`, `fuzzy_views`, `memory_views`, `ring_view`, `scratch_view`).
+The AUKF's are the UKF's with its adaptation's parts after them, so both frames take the
+same arguments (a numba call costs about 120 ns an array argument):
 
 - ``model`` (constant): Ad, Bd, x_trim, u_trim, Q, R, Wm, Wc, c2 = n + lambda (`model_size`
   floats); the AUKF's fuzzy part: eta, r_scale_min, r_scale_max, fading_max, the mu and xi
   sets, the two rule tables;
 - ``state``: P, K, S, innovation, z_pred (`state_size` floats); the AUKF's memory: s, phi,
-  mu, xi, then the whitened-innovation window;
+  mu, xi, then the whitened-innovation window; last, a frame's scratch (`work_size` floats,
+  preallocated with the filter: a frame allocates nothing);
 - ``ints``: n, p, m, then the m channel codes; the AUKF's ring: sets of mu, sets of xi,
   window length, frames in the window, head.
 """
@@ -396,22 +397,29 @@ def state_views(state, ints):
 
 @kernel
 def work_size(n, p, m):
-    """Floats of one frame's scratch (`filter_frame`, in its order)."""
+    """Floats of one frame's scratch: `filter_frame`'s, in its order, then the m window means
+    of `adapt_core`."""
     N = 2 * n + 1
-    return 4 * n * n + n + n + p + N * n + N * m + 2 * n * m + m * m + m
+    return 4 * n * n + n + n + p + N * n + N * m + 2 * n * m + m * m + m + m
+
+
+@kernel
+def scratch_view(state, ints):
+    """A frame's scratch: the last `work_size` floats of ``state``."""
+    return state[state.shape[0] - work_size(ints[0], ints[1], ints[2]):]
 
 
 @kernel
 def filter_frame(z, u, x, x_new, state, model, ints, phi, r_scale):
     """Table 1's frame, predict with u (spread faded by phi), update with z (R scaled by
-    r_scale); P is overwritten only on success. Its scratch is one allocation."""
+    r_scale); P is overwritten only on success. Its scratch is `scratch_view`'s."""
     Ad, Bd, x_trim, u_trim, Q, R, Wm, Wc, c2 = model_views(model, ints)
     P, K, S, v, z_pred = state_views(state, ints)
     n = x.shape[0]
     p = u.shape[0]
     m = z.shape[0]
     N = 2 * n + 1
-    w = np.empty(work_size(n, p, m))
+    w = scratch_view(state, ints)
     A, o = _take(w, 0, n, n)
     L, o = _take(w, o, n, n)
     P_pred, o = _take(w, o, n, n)
@@ -516,9 +524,9 @@ def fuzzy_rules(mu, xi, mf_mu, mf_xi, rules_r, rules_f):
 
 
 @kernel
-def adapt_core(v, Ls, window, ring, adapt, params, mf_mu, mf_xi, rules_r, rules_f
-                ):
-    """Whiten v, push it into the window, and update adapt = [s, phi, mu, xi] in place."""
+def adapt_core(v, Ls, window, ring, adapt, params, mf_mu, mf_xi, rules_r, rules_f, ebar):
+    """Whiten v, push it into the window, and update adapt = [s, phi, mu, xi] in place;
+    ebar (m) is scratch, the window's means."""
     m = v.shape[0]
     N = window.shape[0]
     head = ring[4]
@@ -533,7 +541,6 @@ def adapt_core(v, Ls, window, ring, adapt, params, mf_mu, mf_xi, rules_r, rules_
         ring[3] += 1
     if ring[3] < N:
         return
-    ebar = np.empty(m)
     # Each channel's sum in row order, two channels a pass (independent chains).
     for j in range(0, m - 1, 2):
         s0 = 0.0
@@ -576,7 +583,9 @@ def aukf_frame(z, u, x, x_new, state, model, ints):
         return status
     params, mf_mu, mf_xi, rules_r, rules_f = fuzzy_views(model, ints)
     _, _, _, v, _ = state_views(state, ints)
-    adapt_core(v, Ls, window, ring_view(ints), adapt, params, mf_mu, mf_xi, rules_r, rules_f)
+    w = scratch_view(state, ints)
+    adapt_core(v, Ls, window, ring_view(ints), adapt, params, mf_mu, mf_xi, rules_r, rules_f,
+               w[w.shape[0] - v.shape[0]:])
     return OK
 
 

@@ -388,12 +388,13 @@ class UnscentedKalmanFilter:
         self.frame = 0
         self._n, self._m, self._p = n, m, p
         # Everything the kernel reads lives in three buffers (their layout:
-        # autopilot.estimation.kernels), each with a subclass's part after the UKF's; the
-        # attributes are views.
+        # autopilot.estimation.kernels), each with a subclass's part after the UKF's (and the
+        # state with a frame's scratch last); the attributes are views.
         ints_tail, model_tail, state_tail = self._buffer_tails()
         self._ints = np.concatenate([[n, p, m], codes, ints_tail]).astype(np.int64)
         self._model = np.concatenate([np.zeros(kernels.model_size(n, p, m)), model_tail])
-        self._state = np.concatenate([np.zeros(kernels.state_size(n, m)), state_tail])
+        self._state = np.concatenate([np.zeros(kernels.state_size(n, m)), state_tail,
+                                      np.zeros(kernels.work_size(n, p, m))])
         self._bind_views()
         self.Ad[:], self.Bd[:], self.x_trim[:], self.u_trim[:] = Ad, Bd, x_trim, u_trim
         self._Q[:], self._R[:], self.Wm[:], self.Wc[:] = Q, R, Wm, Wc
