@@ -277,8 +277,9 @@ RSS_FLIGHT_S = 1800.0
 def flight_peak_rss_mb(duration_s: float = RSS_FLIGHT_S, *, log: bool = True) -> dict[str, float]:
     """Peak resident memory (MB) of a fresh process that flies one fpid-lqr flight of
     ``duration_s`` with MCAP logging, and of one that flies 1 s (the fixed footprint:
-    Python, JSBSim, numba, the libraries); with ``log``, also of a fresh process that reads
-    the long flight's log back (`read_run_log`: ``read``, ``read_s``, ``log_mb``)."""
+    Python, JSBSim, numba, the libraries), and the long flight's ``frames``; with ``log``,
+    also of a fresh process that reads the long flight's log back (`read_run_log`:
+    ``read``, ``read_s``, ``log_mb``)."""
     import json
     import subprocess
     import sys
@@ -291,12 +292,14 @@ def flight_peak_rss_mb(duration_s: float = RSS_FLIGHT_S, *, log: bool = True) ->
         return json.loads(p.stdout.strip().splitlines()[-1])
 
     with tempfile.TemporaryDirectory() as d:
+        paths = {label: str(Path(d) / f"{label}.mcap") for label in ("baseline_1s", "flight")}
         for label, sec in (("baseline_1s", 1.0), ("flight", duration_s)):
-            where = str(Path(d) / f"{label}.mcap")
-            out[label] = child("from autopilot.bench import _rss_child; "
-                               f"_rss_child({sec!r}, log={log!r}, path={where!r})")["vmhwm_mb"]
+            r = child("from autopilot.bench import _rss_child; "
+                      f"_rss_child({sec!r}, log={log!r}, path={paths[label]!r})")
+            out[label] = r["vmhwm_mb"]
+        out["frames"] = r["frames"]
         if log:
-            r = child(f"from autopilot.bench import _read_child; _read_child({where!r})")
+            r = child(f"from autopilot.bench import _read_child; _read_child({paths['flight']!r})")
             out.update(read=r["vmhwm_mb"], read_s=r["seconds"], log_mb=r["log_mb"])
     import resource
 
@@ -393,7 +396,7 @@ def run_bench(*, seconds: float = 30.0, repeats: int = 3, rss: bool = True) -> i
               f"{m['flight']:.0f} MB; a 1 s flight {m['baseline_1s']:.0f} MB; so "
               f"{(m['flight'] - m['baseline_1s']) / (m['duration_s'] / 60):.1f} MB per simulated minute "
               f"(children's ru_maxrss {m['children_ru_maxrss_mb']:.0f} MB)")
-        raw_s = m["duration_s"] * 120.0 / raw
+        raw_s = m["frames"] / raw          # raw JSBSim's time to fly the flight's frames
         print(f"reading its {m['log_mb']:.0f} MB log back (read_run_log, a fresh process): "
               f"{m['read_s']:.2f} s, {m['read_s'] / raw_s:.2f} x raw JSBSim's time to fly it; "
               f"peak RSS {m['read']:.0f} MB")
