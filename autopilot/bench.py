@@ -389,7 +389,7 @@ def run_bench(*, seconds: float = 30.0, repeats: int = 3, rss: bool = True) -> i
     print(f"logging cost per frame:                  {1e6 / withlog - 1e6 / nolog:10.2f} us")
     aukf_us = aukf_frame_us()
     print(f"one AUKF frame (predict, update, adapt): {aukf_us:10.2f} us "
-          f"({aukf_us * raw / 1e6:.2f} raw steps; goal <= 2)")
+          f"({aukf_us * raw / 1e6:.2f} raw steps)")
     if rss:
         m = flight_peak_rss_mb()
         print(f"peak RSS of one {m['duration_s']:g} s flight with logging (a fresh process, VmHWM): "
