@@ -291,15 +291,17 @@ def flight_peak_rss_mb(duration_s: float = RSS_FLIGHT_S, *, log: bool = True) ->
         p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
         return json.loads(p.stdout.strip().splitlines()[-1])
 
+    def fly(seconds: float, path: str) -> dict:
+        return child("from autopilot.bench import _rss_child; "
+                     f"_rss_child({seconds!r}, log={log!r}, path={path!r})")
+
     with tempfile.TemporaryDirectory() as d:
-        paths = {label: str(Path(d) / f"{label}.mcap") for label in ("baseline_1s", "flight")}
-        for label, sec in (("baseline_1s", 1.0), ("flight", duration_s)):
-            r = child("from autopilot.bench import _rss_child; "
-                      f"_rss_child({sec!r}, log={log!r}, path={paths[label]!r})")
-            out[label] = r["vmhwm_mb"]
-        out["frames"] = r["frames"]
+        long_log = str(Path(d) / "flight.mcap")
+        out["baseline_1s"] = fly(1.0, str(Path(d) / "baseline_1s.mcap"))["vmhwm_mb"]
+        flight = fly(duration_s, long_log)
+        out["flight"], out["frames"] = flight["vmhwm_mb"], flight["frames"]
         if log:
-            r = child(f"from autopilot.bench import _read_child; _read_child({paths['flight']!r})")
+            r = child(f"from autopilot.bench import _read_child; _read_child({long_log!r})")
             out.update(read=r["vmhwm_mb"], read_s=r["seconds"], log_mb=r["log_mb"])
     import resource
 
@@ -323,7 +325,8 @@ def _rss_child(duration_s: float, *, log: bool = True, path: str) -> None:
 
     s = _bench_scenario(duration_s)
     r = run_scenario(s, log_path=Path(path), log=log)
-    assert r.terminated is None, r.terminated
+    if r.terminated is not None:        # a figure of a flight that did not fly is no figure
+        raise RuntimeError(f"the bench's flight ended early: {r.terminated}")
     print(json.dumps({"vmhwm_mb": _vmhwm_mb(), "frames": r.frames}))
 
 
@@ -336,7 +339,8 @@ def _read_child(path: str) -> None:
     t0 = time.perf_counter()
     log = read_run_log(path)
     seconds = time.perf_counter() - t0
-    assert log.damaged is None and not log.truncated
+    if log.damaged is not None or log.truncated:
+        raise RuntimeError(f"{path}: the bench's log does not read whole: {log.damaged}")
     print(json.dumps({"vmhwm_mb": _vmhwm_mb(), "seconds": seconds,
                       "log_mb": Path(path).stat().st_size / 2**20}))
 

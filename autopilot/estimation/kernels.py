@@ -211,11 +211,12 @@ def predict_core(x, P, u, Ad, Bd, x_trim, u_trim, Q, Wm, Wc, c2, phi,
                   x_pred, P_pred, A, L, DF, dxu):
     """Eq. 8 through Table 1: x_pred, P_pred = phi * spread + Q. Returns a status code.
 
-    A, L, DF (N, n) and dxu (n + p: x - x_trim, u - u_trim) are scratch. The sums are those of the plain loops over the sigma
-    points (every sum in sigma-point order from 0.0) and give their bits: the deviation
-    Ad d of the point 0 is 0.0, L's zero upper triangle adds nothing to a sum begun at 0.0,
-    and Ad (-d) is exactly 0.0 - Ad d (IEEE rounding is symmetric), so the n points -d
-    are not multiplied out again; a sum is kept in a register instead of an array."""
+    A, L, DF (N, n) and dxu (n + p: x - x_trim, u - u_trim) are scratch. The sums are those
+    of the plain loops over the sigma points (every sum in sigma-point order from 0.0) and
+    give their bits: the deviation Ad d of the point 0 is 0.0, L's zero upper triangle adds
+    nothing to a sum begun at 0.0, and Ad (-d) is exactly 0.0 - Ad d (IEEE rounding is
+    symmetric), so the n points -d are not multiplied out again; a sum is kept in a register
+    instead of an array."""
     n = x.shape[0]
     p = u.shape[0]
     for k in range(p):
@@ -412,7 +413,9 @@ def scratch_view(state, ints):
 @kernel
 def filter_frame(z, u, x, x_new, state, model, ints, phi, r_scale):
     """Table 1's frame, predict with u (spread faded by phi), update with z (R scaled by
-    r_scale); P is overwritten only on success. Its scratch is `scratch_view`'s."""
+    r_scale); P is overwritten only on success. Its scratch is `scratch_view`'s, taken in
+    `work_size`'s order. Returns the status, Ls (S's Cholesky factor) and the scratch's
+    last part, the adaptation's (m: `adapt_core`'s ebar)."""
     Ad, Bd, x_trim, u_trim, Q, R, Wm, Wc, c2 = model_views(model, ints)
     P, K, S, v, z_pred = state_views(state, ints)
     n = x.shape[0]
@@ -432,18 +435,19 @@ def filter_frame(z, u, x, x_new, state, model, ints, phi, r_scale):
     KS, o = _take(w, o, n, m)
     Ls, o = _take(w, o, m, m)
     y, o = _part(w, o, m)
+    ebar, o = _part(w, o, m)
     status = predict_core(x, P, u, Ad, Bd, x_trim, u_trim, Q, Wm, Wc, c2[0], phi,
                            x_pred, P_pred, A, L, D, dxu)
     if status != OK:
-        return status, Ls
+        return status, Ls, ebar
     status = update_core(x_pred, P_pred, z, R, r_scale, ints[3:3 + m], Wm, Wc, c2[0],
                           x_new, P_new, K, S, v, z_pred, Ls, A, L, D, DZ, Pxz, y, KS)
     if status != OK:
-        return status, Ls
+        return status, Ls, ebar
     for i in range(n):
         for j in range(n):
             P[i, j] = P_new[i, j]
-    return OK, Ls
+    return OK, Ls, ebar
 
 
 @kernel
@@ -578,14 +582,13 @@ def adapt_core(v, Ls, window, ring, adapt, params, mf_mu, mf_xi, rules_r, rules_
 def aukf_frame(z, u, x, x_new, state, model, ints):
     """One AUKF frame: faded predict, R-scaled update, then the Table 2 adaptation."""
     adapt, window = memory_views(state, ints)
-    status, Ls = filter_frame(z, u, x, x_new, state, model, ints, adapt[1], adapt[0])
+    status, Ls, ebar = filter_frame(z, u, x, x_new, state, model, ints, adapt[1], adapt[0])
     if status != OK:
         return status
     params, mf_mu, mf_xi, rules_r, rules_f = fuzzy_views(model, ints)
     _, _, _, v, _ = state_views(state, ints)
-    w = scratch_view(state, ints)
     adapt_core(v, Ls, window, ring_view(ints), adapt, params, mf_mu, mf_xi, rules_r, rules_f,
-               w[w.shape[0] - v.shape[0]:])
+               ebar)
     return OK
 
 
