@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 
 import jsbsim
 import numpy as np
@@ -255,3 +256,30 @@ def test_nothing_written_to_working_directory(tmp_path, monkeypatch):
         for _ in range(120):
             s.fdm.run()
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_session_left_open_removes_its_folder_when_dropped_or_at_exit(tmp_path):
+    """The session's JSBSim folder is the session's: one that is never closed (a script's
+    `loop.prepare` without `session.close()`) removes it once it is garbage, or when the
+    process exits, instead of leaving it in the machine's temporary folder; a forked child's
+    copy of the session leaves its parent's folder alone."""
+    import subprocess
+    import sys
+
+    code = ("import gc; from autopilot.plant.session import JSBSimSession; "
+            "from autopilot.profile import load_profile; "
+            "p = load_profile('c172p'); "
+            "s = JSBSimSession(p); import os; assert os.path.isdir(s.workdir); "
+            "del s; gc.collect(); import tempfile; print(len(os.listdir(tempfile.gettempdir()))); "
+            "kept = JSBSimSession(p); pid = os.fork(); "
+            # A forked child (the paper command's pool) drops its copy and exits: the folder
+            # stays its parent's.
+            "exec('del kept; gc.collect(); raise SystemExit(0)') if pid == 0 else None; "
+            "os.waitpid(pid, 0); print(os.path.isdir(kept.workdir))")     # open at exit
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                       env={**os.environ, "TMPDIR": str(tmp)})
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.split() == ["0", "True"]   # dropped: gone at once; a child's copy: kept
+    assert list(tmp.iterdir()) == []         # left open: gone at exit

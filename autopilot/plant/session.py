@@ -8,6 +8,7 @@ import re
 import shutil
 import tempfile
 import threading
+import weakref
 import ctypes
 from contextlib import contextmanager
 from typing import Iterable, Iterator
@@ -102,6 +103,14 @@ def native_stdout_to_log(sink: list[str] | None = None) -> Iterator[list[str]]:
                     log.info("%s", line.strip())
 
 
+def _remove_folder(path: str, pid: int) -> None:
+    """Remove a session's folder, in the process that made it only: a forked child (a fork
+    pool's worker) holds a copy of any session its parent had open, whose folder stays the
+    parent's."""
+    if os.getpid() == pid:
+        shutil.rmtree(path, ignore_errors=True)
+
+
 class JSBSimSession:
     """A stock JSBSim aircraft loaded into a fresh FGFDMExec that lives in its own folder.
 
@@ -128,10 +137,13 @@ class JSBSimSession:
         self.rate_hz = float(rate_hz)
         self.dt_s = 1.0 / self.rate_hz
         self.workdir = tempfile.mkdtemp(prefix="autopilot-jsbsim-")
+        # The folder goes with the session: at close(), or once the session is garbage, or
+        # at the process's exit for one never closed (only a SIGKILL can leave it).
+        self._remove_workdir = weakref.finalize(self, _remove_folder, self.workdir, os.getpid())
         try:
             self._load(profile, seed)
         except BaseException:   # a Ctrl-C or SIGTERM while JSBSim loads: no folder left behind
-            shutil.rmtree(self.workdir, ignore_errors=True)
+            self._remove_workdir()
             raise
 
     def _load(self, profile: AircraftProfile, seed: int | None) -> None:
@@ -231,7 +243,7 @@ class JSBSimSession:
 
     def close(self) -> None:
         self.fdm = None
-        shutil.rmtree(self.workdir, ignore_errors=True)
+        self._remove_workdir()
 
     def __enter__(self) -> "JSBSimSession":
         return self
