@@ -6,6 +6,7 @@ user can fix the file from the one line the command prints.
 
 from __future__ import annotations
 
+import copy
 import math
 import os
 import json
@@ -105,8 +106,19 @@ def check_input_file(flag: str, path: str | Path) -> Path:
     return p
 
 
-def load_toml(path: str | Path) -> tuple[dict[str, Any], str]:
-    """Read a TOML file; return (document, text). Errors name the file and the TOML problem."""
+#: Documents parsed by `load_toml(..., remember=True)`, by their text: a campaign worker's
+#: runs read the same profile each time, and parsing it costs several times what validating
+#: and building the profile does. The same text always parses to the same document.
+_PARSED: dict[str, dict[str, Any]] = {}
+_PARSED_MAX = 16
+
+
+def load_toml(path: str | Path, *, remember: bool = False) -> tuple[dict[str, Any], str]:
+    """Read a TOML file; return (document, text). Errors name the file and the TOML problem.
+
+    With ``remember``, a text this process has parsed before is not parsed again: the
+    document is a deep copy of the one kept (the caller may change it), the file is still
+    read each time, so an edited file is a new text (at most `_PARSED_MAX` texts kept)."""
     p = Path(path)
     if "\x00" in str(p):
         raise ConfigError(f"{str(p)!r}: a path cannot hold a NUL byte")
@@ -123,6 +135,8 @@ def load_toml(path: str | Path) -> tuple[dict[str, Any], str]:
                           f"{exc.start}); expected a TOML file") from None
     except OSError as exc:
         raise ConfigError(f"{p}: cannot read: {exc.strerror or exc}") from None
+    if remember and text in _PARSED:
+        return copy.deepcopy(_PARSED[text]), text
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -134,6 +148,10 @@ def load_toml(path: str | Path) -> tuple[dict[str, Any], str]:
     if _depth(doc) > MAX_DEPTH:   # parsed, but deep enough to overflow what walks it later
         raise ConfigError(f"{p}: tables or arrays nested more than {MAX_DEPTH} levels deep; "
                           f"expected the flat tables of the schema")
+    if remember:
+        if len(_PARSED) >= _PARSED_MAX:
+            del _PARSED[next(iter(_PARSED))]       # the oldest
+        _PARSED[text] = copy.deepcopy(doc)
     return doc, text
 
 

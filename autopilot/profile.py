@@ -546,7 +546,7 @@ def load_profile(name_or_path: str | Path, *, gains: str | Path | Mapping[str, A
     if not is_file(path) and path.parent == AIRCRAFT_DIR:
         raise ConfigError(f"unknown aircraft {str(name_or_path)!r}: expected one of "
                           f"{', '.join(available_profiles())} (profiles in {AIRCRAFT_DIR})")
-    doc, text = load_toml(path)
+    doc, text = load_toml(path, remember=True)
     overlay: dict[str, Any] = {}
     source = str(path)
     if gains is not None:

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from autopilot import loop
+from autopilot.errors import ConfigError
 from autopilot.log.reader import read_run_log
 from autopilot.plant import cache as pc
 from autopilot.plant.cache import CacheWarning, LinearisationCache, cache_key
@@ -227,6 +228,35 @@ def test_the_design_report_and_the_lqr_are_remembered_by_content():
     K1[:] = 0.0                                  # the caller's copy, not the memo's
     K2, _, _ = lqr_gain(model.F[:4, :4], model.G[:4], np.eye(4), np.eye(2))
     assert np.all(K2 != 0.0)
+
+
+def test_a_profile_is_parsed_once_a_process_and_again_once_its_file_changes(tmp_path,
+                                                                           monkeypatch):
+    """A campaign worker loads the run's profile every run; the TOML parse (most of that
+    cost) is remembered by the file's text, never by its name alone."""
+    import tomllib
+
+    from autopilot import config
+
+    parses = []
+    real = tomllib.loads
+    monkeypatch.setattr(config.tomllib, "loads", lambda text: parses.append(1) or real(text))
+    monkeypatch.setattr(config, "_PARSED", {})
+    path = tmp_path / "mine.toml"
+    text = (REPO / "aircraft" / "c172p.toml").read_text()
+    path.write_text(text)
+    a = load_profile(path)
+    b = load_profile(path)
+    shipped = load_profile(REPO / "aircraft" / "c172p.toml")    # the same text, another file
+    assert len(parses) == 1 and a == b and a.doc == shipped.doc and shipped.path != a.path
+    a.doc["lqr"]["q"][0] = -1.0                 # a caller's change stays the caller's
+    assert load_profile(path).doc["lqr"]["q"][0] == b.doc["lqr"]["q"][0] != -1.0
+    path.write_text(text.replace("[lqr]", "[lqr]\n# edited", 1))
+    assert load_profile(path).text != a.text and len(parses) == 2
+    path.write_text(text.replace("[lqr]", "[lqr", 1))           # broken: refused every time
+    for _ in range(2):
+        with pytest.raises(ConfigError, match="not valid TOML"):
+            load_profile(path)
 
 
 def test_an_entry_whose_trim_differs_from_the_sessions_is_stale_and_recomputed(tmp_path):
