@@ -25,6 +25,7 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from autopilot.log.writer import (_CDR_LE, DEFAULT_CHUNK_SIZE_BYTES, Compression, RunLogWriter,
                                   _check_topics, ros2msg_schema, schema_name)
 from autopilot import frame
+from autopilot.estimation import kernels
 from autopilot.kernel_cache import cache_on_sources, kernel
 from autopilot.plant import native
 from autopilot.plant.linearise import linearise
@@ -391,9 +392,15 @@ def run_bench(*, seconds: float = 30.0, repeats: int = 3, rss: bool = True) -> i
               f"{' '.join(f'{r:.3f}' for r in ratios[label])})")
     nolog, withlog = (max(closed[c]) for c, _ in configs[:2])
     print(f"logging cost per frame:                  {1e6 / withlog - 1e6 / nolog:10.2f} us")
-    aukf_us = aukf_frame_us()
-    print(f"one AUKF frame (predict, update, adapt): {aukf_us:10.2f} us "
-          f"({aukf_us * raw / 1e6:.2f} raw steps)")
+    aukf = aukf_frame_parts_us()
+    print(f"one AUKF frame in a compiled loop, as a run's frame calls it, hot in the cache: "
+          f"{aukf['frame']:.2f} us ({aukf['frame'] * raw / 1e6:.2f} raw steps): predict and set-up "
+          f"{aukf['predict']:.2f}, update {aukf['update']:.2f}, adaptation {aukf['adaptation']:.2f} us; "
+          f"called from Python (step): {aukf_frame_us():.2f} us")
+    sensed, truth = (1e6 / max(closed[c]) for c in (configs[3][0], configs[4][0]))
+    print(f"  in the runs above: a frame of the AUKF run {sensed:.2f} us, of the fpid-lqr run "
+          f"{truth:.2f} us (both with logging, frames alone): the sensors, the AUKF and two "
+          f"more topics add {sensed - truth:.2f} us a frame")
     if rss:
         m = flight_peak_rss_mb()
         print(f"peak RSS of one {m['duration_s']:g} s flight with logging (a fresh process, VmHWM): "
@@ -422,8 +429,8 @@ def run_bench(*, seconds: float = 30.0, repeats: int = 3, rss: bool = True) -> i
     return 0
 
 
-def aukf_frame_us() -> float:
-    """Microseconds of one AUKF frame on the c172p design-point model."""
+def _bench_aukf():
+    """The AUKF of the paper's noise experiment on the c172p design-point model, as a run builds it."""
     from autopilot.loop import build_estimation
     from autopilot.scenario import scenario_from_dict
 
@@ -433,8 +440,70 @@ def aukf_frame_us() -> float:
     with JSBSimSession(load_profile("c172p")) as sess:
         t = trim(sess, altitude_ft=design_point()[0], airspeed_kts=design_point()[1])
         model = linearise(sess, t)
-    _, est = build_estimation(s, model, 1 / 120)
-    return benchmark_frame_us(est)
+    return build_estimation(s, model, 1 / 120)[1]
+
+
+def aukf_frame_us() -> float:
+    """Microseconds of one AUKF frame on the c172p design-point model, called from Python
+    (`benchmark_frame_us`: ``step``, a Python method and a numba dispatch a frame)."""
+    return benchmark_frame_us(_bench_aukf())
+
+
+def aukf_frame_parts_us(estimator=None, *, frames: int = 2000, repeats: int = 5,
+                        seed: int = 0) -> dict[str, float]:
+    """Where one AUKF frame's microseconds go when it is called as a run's frame calls it,
+    from compiled code (`_filter_frames`, no dispatch a frame), each the best of
+    ``repeats`` over ``frames`` frames of a copy of ``estimator`` (default: the bench's
+    AUKF), fed `benchmark_frame_us`'s measurements:
+
+    ``frame`` the AUKF frame (`kernels.aukf_frame`); ``predict`` Table 1's predict and the
+    frame's set-up (the UKF frame given a measurement that is not finite, which stops at
+    the update's first check); ``update`` the UKF frame less that; ``adaptation`` the AUKF
+    frame less the UKF frame (Table 2: the whitened window, its statistics, the fuzzy rules).
+    Hot in the cache, as a run's frame never is: JSBSim's step between two frames evicts
+    the filter's buffers, so a run pays more (`run_bench` prints both)."""
+    f = _bench_aukf() if estimator is None else estimator
+    zs, u = _frame_inputs(f, frames, seed)
+
+    def best_us(z: np.ndarray, adaptive: int, failing: int) -> float:
+        best = math.inf
+        for i in range(repeats + 1):              # the first loads the compiled probe
+            g = copy.deepcopy(f)
+            x, x_new = g._x.copy(), np.empty_like(g._x)
+            t0 = time.perf_counter()
+            bad = _filter_frames(z, u, x, x_new, g._state, g._model, g._ints, adaptive)
+            elapsed = time.perf_counter() - t0
+            if bad != failing:
+                raise RuntimeError(f"the bench's filter: {bad} of {frames} frames failed, "
+                                   f"expected {failing}")
+            if i:
+                best = min(best, elapsed / frames)
+        return best * 1e6
+
+    predict = best_us(np.full_like(zs, np.nan), 0, frames)
+    ukf = best_us(zs, 0, 0)
+    aukf = best_us(zs, 1, 0)
+    return {"frame": aukf, "predict": predict, "update": ukf - predict, "adaptation": aukf - ukf}
+
+
+@cache_on_sources
+@kernel
+def _filter_frames(zs, u, x, x_new, state, model, ints, adaptive):
+    """A probe of the bench: the UKF (``adaptive`` 0) or AUKF (1) frame kernel on each row
+    of zs with the input u, a frame's estimate the next one's x; returns the number of
+    frames that did not return OK (their estimate is not taken)."""
+    bad = 0
+    for k in range(zs.shape[0]):
+        if adaptive:
+            status = kernels.aukf_frame(zs[k], u, x, x_new, state, model, ints)
+        else:
+            status = kernels.ukf_frame(zs[k], u, x, x_new, state, model, ints)
+        if status != 0:
+            bad += 1
+            continue
+        for i in range(x.shape[0]):
+            x[i] = x_new[i]
+    return bad
 
 
 # -- the measurement helpers of the log writer and the filters (tools/bench_log.py,
@@ -620,13 +689,7 @@ def benchmark_frame_us(estimator, *, frames: int = 2000,
         Microseconds per frame.
     """
     f = copy.deepcopy(estimator)
-    rng = np.random.default_rng(seed)
-    from autopilot.estimation.sensors import ideal_measurement
-
-    z0 = ideal_measurement(f.x_trim, f.channels)
-    scale = np.sqrt(np.diag(f.R))
-    zs = z0 + 0.1 * scale * rng.standard_normal((frames, z0.shape[0]))
-    u = f.u_trim.copy()
+    zs, u = _frame_inputs(f, frames, seed)
     f.step(zs[0], u)  # compile or load the kernel outside the timing
     best = math.inf
     for _ in range(repeats):
@@ -635,3 +698,14 @@ def benchmark_frame_us(estimator, *, frames: int = 2000,
             f.step(zs[k], u)
         best = min(best, (time.perf_counter() - t0) / frames)
     return best * 1e6
+
+
+def _frame_inputs(f, frames: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """A filter's bench measurements (the trim's, plus a tenth of R's sigma of seeded noise:
+    (frames, m)) and input (the trim's)."""
+    from autopilot.estimation.sensors import ideal_measurement
+
+    rng = np.random.default_rng(seed)
+    z0 = ideal_measurement(f.x_trim, f.channels)
+    scale = np.sqrt(np.diag(f.R))
+    return z0 + 0.1 * scale * rng.standard_normal((frames, z0.shape[0])), f.u_trim.copy()

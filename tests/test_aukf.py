@@ -381,6 +381,35 @@ def test_deepcopy_keeps_the_adaptation_running_identically():
     assert f.adaptive_factor == g.adaptive_factor != 1.0
 
 
+def test_the_benchs_compiled_probe_flies_the_filters_own_frames():
+    """`autopilot bench`'s split of an AUKF frame times `_filter_frames`: it must fly the
+    filter's own frames (the estimate, P and the adaptation to the bit), and its predict
+    probe must stop each frame before the update, the filter left as it was."""
+    from autopilot.bench import _filter_frames, aukf_frame_parts_us
+
+    us, _, zs = flight(seed=5, frames=300, noise_steps=[NoiseStep(time_s=1.0, scale=2.0)])
+    u = us[0]
+    f = AdaptiveUnscentedKalmanFilter(F, G, **filter_kwargs())
+    g = copy.deepcopy(f)
+    for z in zs:
+        f.step(z, u)
+    x, x_new = g._x.copy(), np.empty(5)
+    assert _filter_frames(zs, u, x, x_new, g._state, g._model, g._ints, 1) == 0
+    np.testing.assert_array_equal(x, f.x)
+    np.testing.assert_array_equal(g.P, f.P)
+    assert g.adaptive_factor == f.adaptive_factor != 1.0
+    P, s = g.P.copy(), g.adaptive_factor
+    assert _filter_frames(np.full_like(zs[:10], np.nan), u, x, x_new, g._state, g._model,
+                          g._ints, 0) == 10
+    np.testing.assert_array_equal(g.P, P)
+    np.testing.assert_array_equal(x, f.x)
+    before = f._state.copy()
+    parts = aukf_frame_parts_us(f, frames=200, repeats=1)
+    assert set(parts) == {"frame", "predict", "update", "adaptation"}
+    assert parts["frame"] > 0 and parts["predict"] > 0 and g.adaptive_factor == s
+    np.testing.assert_array_equal(f._state, before)      # the bench flies copies
+
+
 @pytest.mark.parametrize("kwargs, message", [
     ({"window_frames": 1}, r"window_frames must be an int >= 2; got 1"),
     ({"rate_per_s": -1.0}, r"rate_per_s must be finite and >= 0; got -1\.0"),
