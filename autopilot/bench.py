@@ -449,12 +449,12 @@ def aukf_frame_us() -> float:
     return benchmark_frame_us(_bench_aukf())
 
 
-def aukf_frame_parts_us(estimator=None, *, frames: int = 2000, repeats: int = 5,
+def aukf_frame_parts_us(estimator=None, *, frames: int = 10000, repeats: int = 5,
                         seed: int = 0) -> dict[str, float]:
     """Where one AUKF frame's microseconds go when it is called as a run's frame calls it,
     from compiled code (`_filter_frames`, no dispatch a frame), each the best of
     ``repeats`` over ``frames`` frames of a copy of ``estimator`` (default: the bench's
-    AUKF), fed `benchmark_frame_us`'s measurements:
+    AUKF), fed `benchmark_frame_us`'s measurements, the three timings interleaved:
 
     ``frame`` the AUKF frame (`kernels.aukf_frame`); ``predict`` Table 1's predict and the
     frame's set-up (the UKF frame given a measurement that is not finite, which stops at
@@ -464,10 +464,10 @@ def aukf_frame_parts_us(estimator=None, *, frames: int = 2000, repeats: int = 5,
     the filter's buffers, so a run pays more (`run_bench` prints both)."""
     f = _bench_aukf() if estimator is None else estimator
     zs, u = _frame_inputs(f, frames, seed)
-
-    def best_us(z: np.ndarray, adaptive: int, failing: int) -> float:
-        best = math.inf
-        for i in range(repeats + 1):              # the first loads the compiled probe
+    cases = {"predict": (np.full_like(zs, np.nan), 0, frames), "ukf": (zs, 0, 0), "aukf": (zs, 1, 0)}
+    best = dict.fromkeys(cases, math.inf)
+    for i in range(repeats + 1):                  # the first loads the compiled probe
+        for name, (z, adaptive, failing) in cases.items():
             g = copy.deepcopy(f)
             x, x_new = g._x.copy(), np.empty_like(g._x)
             t0 = time.perf_counter()
@@ -477,13 +477,9 @@ def aukf_frame_parts_us(estimator=None, *, frames: int = 2000, repeats: int = 5,
                 raise RuntimeError(f"the bench's filter: {bad} of {frames} frames failed, "
                                    f"expected {failing}")
             if i:
-                best = min(best, elapsed / frames)
-        return best * 1e6
-
-    predict = best_us(np.full_like(zs, np.nan), 0, frames)
-    ukf = best_us(zs, 0, 0)
-    aukf = best_us(zs, 1, 0)
-    return {"frame": aukf, "predict": predict, "update": ukf - predict, "adaptation": aukf - ukf}
+                best[name] = min(best[name], elapsed / frames * 1e6)
+    return {"frame": best["aukf"], "predict": best["predict"],
+            "update": best["ukf"] - best["predict"], "adaptation": best["aukf"] - best["ukf"]}
 
 
 @cache_on_sources
