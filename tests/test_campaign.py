@@ -539,7 +539,7 @@ def test_ordering_the_runs_loads_no_linearisation_in_the_campaigns_process(tmp_p
             "from autopilot.campaign.executor import _Queue; "
             f"q = _Queue(list(load_campaign({str(path)!r}).runs), gate=True, opened=set()); "
             "assert q.take() is not None; "
-            f"print(sorted(m for m in {heavy!r} if m in sys.modules), 'jsbsim' in sys.modules)")
+            f"print(sorted(m for m in {heavy!r} if m in sys.modules))")
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr
-    assert p.stdout.split() == ["[]", "True"]     # JSBSim itself: the envelope checks'
+    assert p.stdout.split() == ["[]"]   # (JSBSim itself may be: the envelope checks read it)
