@@ -69,10 +69,12 @@ def trim_linearise_s(*, aircraft: str = "c172p") -> float:
 
 def closed_loop_steps_per_s(seconds: float, *, controller: str = "fpid-lqr", estimator: str = "none",
                             log: bool = True, tmpdir: str | None = None,
-                            frames_only: bool = False) -> float:
+                            frames_only: bool = False, sensors: bool | None = None) -> float:
     """Steps per second of a flight (trim and linearisation excluded; the log's header and
     attachments and the run's metrics included), or with ``frames_only`` of its frames alone
-    (the frame loop and the log's chunks: the steady cost a longer flight tends to)."""
+    (the frame loop and the log's chunks: the steady cost a longer flight tends to).
+    ``sensors``: the paper's noisy sensors (default: with an estimator); without an
+    estimator the controller then flies the raw measurements."""
     import tempfile
     from pathlib import Path
 
@@ -83,8 +85,11 @@ def closed_loop_steps_per_s(seconds: float, *, controller: str = "fpid-lqr", est
                         "duration_s": seconds, "seed": 1},
            "trim": dict(zip(("altitude_ft", "airspeed_kts"), design_point())),
            "reference": [{"signal": "h_ft", "kind": "step", "t_s": 1.0, "change": 100.0}]}
-    if estimator != "none":
-        doc.update(_paper_noise())
+    if estimator != "none" if sensors is None else sensors:
+        noise = _paper_noise()
+        doc["sensors"] = noise["sensors"]
+        if estimator != "none":
+            doc["estimator"] = noise["estimator"]
     s = scenario_from_dict(doc, source="<bench>")
     profile, t0, model, lateral, session = loop.prepare(s)
     with tempfile.TemporaryDirectory() as d:
@@ -368,7 +373,9 @@ def run_bench(*, seconds: float = 30.0, repeats: int = 3, rss: bool = True) -> i
                ("closed loop fpid-lqr, MCAP logging on", dict(log=True)),
                ("closed loop fpid-lqr + sensors + AUKF, logging on", dict(estimator="aukf", log=True)),
                ("  the same, its frames alone", dict(estimator="aukf", log=True, frames_only=True)),
-               ("fpid-lqr, logging on, its frames alone", dict(log=True, frames_only=True)))
+               ("fpid-lqr, logging on, its frames alone", dict(log=True, frames_only=True)),
+               ("  + sensors, no estimator: frames alone", dict(sensors=True, log=True, frames_only=True)),
+               ("  + sensors + UKF: frames alone", dict(estimator="ukf", log=True, frames_only=True)))
     for _, kw in configs:          # warm: the compiled kernels load on a process's first frame
         closed_loop_steps_per_s(2.0, **kw)
     raws: list[float] = []
@@ -397,10 +404,11 @@ def run_bench(*, seconds: float = 30.0, repeats: int = 3, rss: bool = True) -> i
           f"{aukf['frame']:.2f} us ({aukf['frame'] * raw / 1e6:.2f} raw steps): predict and set-up "
           f"{aukf['predict']:.2f}, update {aukf['update']:.2f}, adaptation {aukf['adaptation']:.2f} us; "
           f"called from Python (step): {aukf_frame_us():.2f} us")
-    sensed, truth = (1e6 / max(closed[c]) for c in (configs[3][0], configs[4][0]))
-    print(f"  in the runs above: a frame of the AUKF run {sensed:.2f} us, of the fpid-lqr run "
-          f"{truth:.2f} us (both with logging, frames alone): the sensors, the AUKF and two "
-          f"more topics add {sensed - truth:.2f} us a frame")
+    truth, raw_z, ukf, sensed = (1e6 / max(closed[configs[i][0]]) for i in (4, 5, 6, 3))
+    print(f"  in the runs above (logging on, frames alone, best): a frame on the true state "
+          f"{truth:.2f} us; the sensors and their topic add {raw_z - truth:.2f}, the UKF and the "
+          f"estimate's topic {ukf - raw_z:.2f}, the adaptation {sensed - ukf:.2f}: the AUKF run's "
+          f"{sensed:.2f} us")
     if rss:
         m = flight_peak_rss_mb()
         print(f"peak RSS of one {m['duration_s']:g} s flight with logging (a fresh process, VmHWM): "
