@@ -369,13 +369,14 @@ def run_bench(*, seconds: float = 30.0, repeats: int = 3, rss: bool = True) -> i
     print(f"  the cache saves {(w0 - w1) * 1e3:.1f} ms wall a run ({w0 / w1:.1f}x), "
           f"{(c0 - c1) * 1e3:.1f} ms CPU ({c0 / c1:.1f}x)")
 
+    truth, sensed, ukf, aukf = FRAME_STEPS
     configs = (("closed loop fpid-lqr, no logging", dict(log=False)),
                ("closed loop fpid-lqr, MCAP logging on", dict(log=True)),
                ("closed loop fpid-lqr + sensors + AUKF, logging on", dict(estimator="aukf", log=True)),
-               ("  the same, its frames alone", dict(estimator="aukf", log=True, frames_only=True)),
-               ("fpid-lqr, logging on, its frames alone", dict(log=True, frames_only=True)),
-               ("  + sensors, no estimator: frames alone", dict(sensors=True, log=True, frames_only=True)),
-               ("  + sensors + UKF: frames alone", dict(estimator="ukf", log=True, frames_only=True)))
+               (truth, dict(log=True, frames_only=True)),
+               (sensed, dict(sensors=True, log=True, frames_only=True)),
+               (ukf, dict(estimator="ukf", log=True, frames_only=True)),
+               (aukf, dict(estimator="aukf", log=True, frames_only=True)))
     for _, kw in configs:          # warm: the compiled kernels load on a process's first frame
         closed_loop_steps_per_s(2.0, **kw)
     raws: list[float] = []
@@ -399,16 +400,7 @@ def run_bench(*, seconds: float = 30.0, repeats: int = 3, rss: bool = True) -> i
               f"{' '.join(f'{r:.3f}' for r in ratios[label])})")
     nolog, withlog = (max(closed[c]) for c, _ in configs[:2])
     print(f"logging cost per frame:                  {1e6 / withlog - 1e6 / nolog:10.2f} us")
-    aukf = aukf_frame_parts_us()
-    print(f"one AUKF frame in a compiled loop, as a run's frame calls it, hot in the cache: "
-          f"{aukf['frame']:.2f} us ({aukf['frame'] * raw / 1e6:.2f} raw steps): predict and set-up "
-          f"{aukf['predict']:.2f}, update {aukf['update']:.2f}, adaptation {aukf['adaptation']:.2f} us; "
-          f"called from Python (step): {aukf_frame_us():.2f} us")
-    truth, raw_z, ukf, sensed = (1e6 / max(closed[configs[i][0]]) for i in (4, 5, 6, 3))
-    print(f"  in the runs above (logging on, frames alone, best): a frame on the true state "
-          f"{truth:.2f} us; the sensors and their topic add {raw_z - truth:.2f}, the UKF and the "
-          f"estimate's topic {ukf - raw_z:.2f}, the adaptation {sensed - ukf:.2f}: the AUKF run's "
-          f"{sensed:.2f} us")
+    _print_aukf_frame(raw, [1e6 / max(closed[label]) for label in FRAME_STEPS])
     if rss:
         m = flight_peak_rss_mb()
         print(f"peak RSS of one {m['duration_s']:g} s flight with logging (a fresh process, VmHWM): "
@@ -419,6 +411,33 @@ def run_bench(*, seconds: float = 30.0, repeats: int = 3, rss: bool = True) -> i
         print(f"reading its {m['log_mb']:.0f} MB log back (read_run_log, a fresh process): "
               f"{m['read_s']:.2f} s, {m['read_s'] / raw_s:.2f} x raw JSBSim's time to fly it; "
               f"peak RSS {m['read']:.0f} MB")
+    _print_frame_profile()
+    print(f"closed/raw ratio (fpid-lqr, logging on): {med[configs[1][0]]:.3f}")
+    return 0
+
+
+#: `run_bench`'s frames-alone flights (logging on) from the true state to the AUKF, a step each.
+FRAME_STEPS = ("fpid-lqr, logging on, its frames alone", "  + sensors, no estimator: frames alone",
+               "  + sensors + UKF: frames alone", "  + sensors + AUKF: frames alone")
+
+
+def _print_aukf_frame(raw: float, frame_us: Sequence[float]) -> None:
+    """`run_bench`'s lines on an AUKF frame: its kernels hot in a compiled loop, and the
+    best microseconds a frame of the `FRAME_STEPS` flights (``frame_us``, in their order)."""
+    aukf = aukf_frame_parts_us()
+    print(f"one AUKF frame in a compiled loop, as a run's frame calls it, hot in the cache: "
+          f"{aukf['frame']:.2f} us ({aukf['frame'] * raw / 1e6:.2f} raw steps): predict and set-up "
+          f"{aukf['predict']:.2f}, update {aukf['update']:.2f}, adaptation {aukf['adaptation']:.2f} us; "
+          f"called from Python (step): {aukf_frame_us():.2f} us")
+    truth, raw_z, ukf, sensed = frame_us
+    print(f"  in the runs above (logging on, frames alone, best): a frame on the true state "
+          f"{truth:.2f} us; the sensors and their topic add {raw_z - truth:.2f}, the UKF and the "
+          f"estimate's topic {ukf - raw_z:.2f}, the adaptation {sensed - ukf:.2f}: the AUKF run's "
+          f"{sensed:.2f} us")
+
+
+def _print_frame_profile() -> None:
+    """`run_bench`'s lines on one fpid-lqr frame, part by part, both ways the loop can call JSBSim."""
     profiles = frame_profile_us()
     print("one frame, part by part (fpid-lqr on the true state, each part timed alone):")
     for way, title in (("compiled", "the compiled loop, JSBSim's C++ entry points (what runs fly)"),
@@ -433,8 +452,6 @@ def run_bench(*, seconds: float = 30.0, repeats: int = 3, rss: bool = True) -> i
         over = sum(prof.values()) - prof[RUN]
         print(f"    on top of JSBSim's step:     {over:6.2f} us, a ceiling of "
               f"{prof[RUN] / sum(prof.values()):.3f} for the ratio before the log")
-    print(f"closed/raw ratio (fpid-lqr, logging on): {med[configs[1][0]]:.3f}")
-    return 0
 
 
 def _bench_aukf():
