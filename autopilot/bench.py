@@ -85,7 +85,8 @@ def closed_loop_steps_per_s(seconds: float, *, controller: str = "fpid-lqr", est
                         "duration_s": seconds, "seed": 1},
            "trim": dict(zip(("altitude_ft", "airspeed_kts"), design_point())),
            "reference": [{"signal": "h_ft", "kind": "step", "t_s": 1.0, "change": 100.0}]}
-    if estimator != "none" if sensors is None else sensors:
+    noisy = estimator != "none" if sensors is None else sensors
+    if noisy:
         noise = _paper_noise()
         doc["sensors"] = noise["sensors"]
         if estimator != "none":

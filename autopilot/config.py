@@ -11,6 +11,7 @@ import math
 import os
 import json
 import re
+import threading
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -111,6 +112,7 @@ def check_input_file(flag: str, path: str | Path) -> Path:
 #: and building the profile does. The same text always parses to the same document.
 _PARSED: dict[str, dict[str, Any]] = {}
 _PARSED_MAX = 16
+_PARSED_LOCK = threading.Lock()     # a worker's threads may load profiles at once
 
 
 def load_toml(path: str | Path, *, remember: bool = False) -> tuple[dict[str, Any], str]:
@@ -135,8 +137,11 @@ def load_toml(path: str | Path, *, remember: bool = False) -> tuple[dict[str, An
                           f"{exc.start}); expected a TOML file") from None
     except OSError as exc:
         raise ConfigError(f"{p}: cannot read: {exc.strerror or exc}") from None
-    if remember and text in _PARSED:
-        return copy.deepcopy(_PARSED[text]), text
+    if remember:
+        with _PARSED_LOCK:
+            kept = _PARSED.get(text)
+        if kept is not None:
+            return copy.deepcopy(kept), text
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -149,9 +154,11 @@ def load_toml(path: str | Path, *, remember: bool = False) -> tuple[dict[str, An
         raise ConfigError(f"{p}: tables or arrays nested more than {MAX_DEPTH} levels deep; "
                           f"expected the flat tables of the schema")
     if remember:
-        if len(_PARSED) >= _PARSED_MAX:
-            del _PARSED[next(iter(_PARSED))]       # the oldest
-        _PARSED[text] = copy.deepcopy(doc)
+        kept = copy.deepcopy(doc)
+        with _PARSED_LOCK:
+            if text not in _PARSED and len(_PARSED) >= _PARSED_MAX:
+                del _PARSED[next(iter(_PARSED))]       # the oldest
+            _PARSED[text] = kept
     return doc, text
 
 
