@@ -68,30 +68,18 @@ def trim_linearise_s(*, aircraft: str = "c172p") -> float:
 
 
 def closed_loop_steps_per_s(seconds: float, *, controller: str = "fpid-lqr", estimator: str = "none",
-                            log: bool = True, tmpdir: str | None = None,
-                            frames_only: bool = False, sensors: bool | None = None) -> float:
-    """Steps per second of a flight (trim and linearisation excluded; the log's header and
-    attachments and the run's metrics included), or with ``frames_only`` of its frames alone
-    (the frame loop and the log's chunks: the steady cost a longer flight tends to).
-    ``sensors``: the paper's noisy sensors (default: with an estimator); without an
-    estimator the controller then flies the raw measurements."""
+                            log: bool = True, frames_only: bool = False,
+                            sensors: bool | None = None) -> float:
+    """Steps per second of a flight of `_bench_scenario` (trim and linearisation excluded;
+    the log's header and attachments and the run's metrics included), or with
+    ``frames_only`` of its frames alone (the frame loop and the log's chunks: the steady cost
+    a longer flight tends to). RuntimeError for a flight that ended early."""
     import tempfile
     from pathlib import Path
 
     from autopilot import loop
-    from autopilot.scenario import scenario_from_dict
 
-    doc = {"scenario": {"name": "bench", "controller": controller, "estimator": estimator,
-                        "duration_s": seconds, "seed": 1},
-           "trim": dict(zip(("altitude_ft", "airspeed_kts"), design_point())),
-           "reference": [{"signal": "h_ft", "kind": "step", "t_s": 1.0, "change": 100.0}]}
-    noisy = estimator != "none" if sensors is None else sensors
-    if noisy:
-        noise = _paper_noise()
-        doc["sensors"] = noise["sensors"]
-        if estimator != "none":
-            doc["estimator"] = noise["estimator"]
-    s = scenario_from_dict(doc, source="<bench>")
+    s = _bench_scenario(seconds, controller=controller, estimator=estimator, sensors=sensors)
     profile, t0, model, lateral, session = loop.prepare(s)
     with tempfile.TemporaryDirectory() as d:
         try:
@@ -101,6 +89,9 @@ def closed_loop_steps_per_s(seconds: float, *, controller: str = "fpid-lqr", est
             elapsed = time.perf_counter() - start
         finally:
             session.close()
+    if r.terminated is not None:        # a figure of a flight that did not fly is no figure
+        raise RuntimeError(f"the bench's flight ({controller}, estimator {estimator}) ended "
+                           f"early: {r.terminated}")
     return r.frames / (r.frame_loop_s if frames_only else elapsed)
 
 
@@ -223,7 +214,11 @@ def _paper_noise() -> dict:
     return {"sensors": {"noise_std": dict(s.noise_std)}, "estimator": dict(s.estimator_options)}
 
 
-def _bench_scenario(seconds: float, *, controller: str = "fpid-lqr", estimator: str = "none"):
+def _bench_scenario(seconds: float, *, controller: str = "fpid-lqr", estimator: str = "none",
+                    sensors: bool | None = None):
+    """The bench's flight: a +100 ft step at 1 s (or half-way) from the design point. With
+    ``sensors`` (default: with an estimator) the paper's noisy sensors, and an estimator
+    the paper's tuning of it; without one the controller flies the raw measurements."""
     from autopilot.scenario import scenario_from_dict
 
     doc = {"scenario": {"name": "bench", "controller": controller, "estimator": estimator,
@@ -231,8 +226,11 @@ def _bench_scenario(seconds: float, *, controller: str = "fpid-lqr", estimator: 
            "trim": dict(zip(("altitude_ft", "airspeed_kts"), design_point())),
            "reference": [{"signal": "h_ft", "kind": "step", "t_s": min(1.0, seconds / 2),
                           "change": 100.0}]}
-    if estimator != "none":
-        doc.update(_paper_noise())
+    if estimator != "none" if sensors is None else sensors:
+        noise = _paper_noise()
+        doc["sensors"] = noise["sensors"]
+        if estimator != "none":
+            doc["estimator"] = noise["estimator"]
     return scenario_from_dict(doc, source="<bench>")
 
 
@@ -425,11 +423,12 @@ FRAME_STEPS = ("fpid-lqr, logging on, its frames alone", "  + sensors, no estima
 def _print_aukf_frame(raw: float, frame_us: Sequence[float]) -> None:
     """`run_bench`'s lines on an AUKF frame: its kernels hot in a compiled loop, and the
     best microseconds a frame of the `FRAME_STEPS` flights (``frame_us``, in their order)."""
-    aukf = aukf_frame_parts_us()
+    est = _bench_aukf()
+    aukf = aukf_frame_parts_us(est)
     print(f"one AUKF frame in a compiled loop, as a run's frame calls it, hot in the cache: "
           f"{aukf['frame']:.2f} us ({aukf['frame'] * raw / 1e6:.2f} raw steps): predict and set-up "
           f"{aukf['predict']:.2f}, update {aukf['update']:.2f}, adaptation {aukf['adaptation']:.2f} us; "
-          f"called from Python (step): {aukf_frame_us():.2f} us")
+          f"called from Python (step): {aukf_frame_us(est):.2f} us")
     truth, raw_z, ukf, sensed = frame_us
     print(f"  in the runs above (logging on, frames alone, best): a frame on the true state "
           f"{truth:.2f} us; the sensors and their topic add {raw_z - truth:.2f}, the UKF and the "
@@ -456,23 +455,20 @@ def _print_frame_profile() -> None:
 
 
 def _bench_aukf():
-    """The AUKF of the paper's noise experiment on the c172p design-point model, as a run builds it."""
-    from autopilot.loop import build_estimation
-    from autopilot.scenario import scenario_from_dict
+    """The filter of `_bench_scenario`'s AUKF flight, as its run builds it (`loop.prepare`,
+    `loop.build_estimation`)."""
+    from autopilot import loop
 
-    doc = {"scenario": {"name": "bench", "estimator": "aukf", "duration_s": 1.0},
-           "trim": dict(zip(("altitude_ft", "airspeed_kts"), design_point())), **_paper_noise()}
-    s = scenario_from_dict(doc, source="<bench>")
-    with JSBSimSession(load_profile("c172p")) as sess:
-        t = trim(sess, altitude_ft=design_point()[0], airspeed_kts=design_point()[1])
-        model = linearise(sess, t)
-    return build_estimation(s, model, 1 / 120)[1]
+    s = _bench_scenario(1.0, estimator="aukf")
+    _, _, model, _, session = loop.prepare(s)
+    session.close()
+    return loop.build_estimation(s, model, 1.0 / s.rate_hz)[1]
 
 
-def aukf_frame_us() -> float:
-    """Microseconds of one AUKF frame on the c172p design-point model, called from Python
-    (`benchmark_frame_us`: ``step``, a Python method and a numba dispatch a frame)."""
-    return benchmark_frame_us(_bench_aukf())
+def aukf_frame_us(estimator=None) -> float:
+    """Microseconds of one AUKF frame (``estimator``, default the bench's), called from
+    Python (`benchmark_frame_us`: ``step``, a Python method and a numba dispatch a frame)."""
+    return benchmark_frame_us(_bench_aukf() if estimator is None else estimator)
 
 
 def aukf_frame_parts_us(estimator=None, *, frames: int = 10000, repeats: int = 5,

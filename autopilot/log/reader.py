@@ -211,6 +211,11 @@ class _Collector:
     def count(self, cid: int) -> int:
         return sum(len(rows) for _, rows in self.parts.get(cid, ()))
 
+    def last_time(self, cid: int) -> int | None:
+        """The channel's latest log time (ns), None without messages."""
+        return max((int(b.log_time[rows].max()) for b, rows in self.parts[cid] if len(rows)),
+                   default=None)
+
     def column(self, cid: int, name: str, dtype) -> np.ndarray:
         """A per-message array of the channel's messages (a `MessageBlock` field), in file order."""
         return np.concatenate([getattr(b, name)[rows] for b, rows in self.parts[cid]]
@@ -468,8 +473,7 @@ def read_run_log(path: str | Path, *, required_topics: Iterable[str] = ()) -> Ru
     frame_topic = metadata.get("frame_topic", next(iter(topics), ""))
     if frame_topic not in topics and scanned.metadata_damaged and topics:
         frame_topic = next(iter(topics))   # the writer's first topic is the frame topic
-    times = [int(parts.column(cid, "log_time", np.uint64).max()) for cid in parts.parts
-             if parts.count(cid)]
+    times = [t for t in map(parts.last_time, parts.parts) if t is not None]
     rate_hz, clock = time_base(metadata.get("rate_hz"), topics.get(frame_topic))
     if clock is not None and scanned.metadata is not None:   # lost metadata is said already
         scanned.problems.append(clock)

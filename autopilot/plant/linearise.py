@@ -229,10 +229,6 @@ class _Probe:
                                                  self.s.node(p.throttle_cmd)]) or False
             if self._held:
                 values = np.array(ic_values(x) + (u[0], u[1]), dtype=np.float64)
-                if values.size != self._held.jsb.size - native.H_NODES:
-                    # run_held reads jsb[H_NODES + i] for each value, unchecked.
-                    raise RuntimeError(f"{values.size} values for "
-                                       f"{self._held.jsb.size - native.H_NODES} nodes")
                 native.run_held(self._held.jsb, values, steps)
                 return
             for _ in range(steps):

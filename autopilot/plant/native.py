@@ -237,8 +237,11 @@ def run_held(jsb, values, steps):
     ``Run()``, their results unread: the calls that ``fdm[name] = value`` for each,
     ``fdm.run_ic()`` and ``fdm.run()`` end in through the Python API (its
     ``SetPropertyValue`` is the node's ``setDoubleValue``), for the linearisation's engine
-    settling (`autopilot.plant.linearise`)."""
+    settling (`autopilot.plant.linearise`). A value for each node, or ValueError: the
+    nodes' pointers are read unchecked."""
     n = values.size
+    if n != jsb.size - H_NODES:
+        raise ValueError("run_held: expected one value for each of bind_held's nodes")
     for _ in range(steps):
         for i in range(n):
             set_double(jsb[H_SET], jsb[H_NODES + i], values[i])
