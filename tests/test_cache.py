@@ -210,6 +210,34 @@ def test_campaign_no_cache_flies_the_same_rows_and_writes_no_cache(tmp_path):
     assert rows[""] == rows["--no-cache"] and len(rows[""]) == 2
 
 
+def test_a_miss_trims_its_probe_session_once_and_its_models_are_the_retrimmed_ones(monkeypatch):
+    """A miss linearises in a session closed next: `linearise`'s closing re-trim (a trim's
+    cost) is left out there, and the models are those of a linearisation that re-trims."""
+    from autopilot.plant import linearise as lin_mod
+    from autopilot.plant.lateral import linearise_lateral
+    from autopilot.plant.session import JSBSimSession
+    from autopilot.plant.trim import trim
+
+    profile = load_profile("c172p")
+    point = dict(altitude_ft=5000.0, airspeed_kts=100.0, gamma_deg=0.0)
+    with JSBSimSession(profile) as s:
+        t = trim(s, **point)
+        old = pc.Linearisation(trim=t, lateral=linearise_lateral(s, t),
+                               longitudinal=lin_mod.linearise(s, t))
+    trims = []
+
+    def counted(*a, **k):
+        trims.append(1)
+        return trim(*a, **k)
+
+    monkeypatch.setattr(lin_mod, "trim_at", counted)
+    monkeypatch.setattr(pc, "trim", counted)
+    with JSBSimSession(profile) as s:
+        new = pc.trim_and_linearise(s, **point)
+    assert len(trims) == 1
+    _assert_lin_equal(new, old)
+
+
 def test_the_design_report_and_the_lqr_are_remembered_by_content():
     from autopilot.controllers.autopilots import build_autopilot
     from autopilot.controllers.lqr import lqr_gain

@@ -302,7 +302,7 @@ def trim_and_linearise(session: JSBSimSession, *, altitude_ft: float, airspeed_k
     """Trim ``session`` and linearise both axes there (the session is left perturbed)."""
     t = trim(session, altitude_ft=altitude_ft, airspeed_kts=airspeed_kts, gamma_deg=gamma_deg)
     lateral = linearise_lateral(session, t)
-    model = linearise(session, t)
+    model = linearise(session, t, retrim=False)
     return Linearisation(trim=t, longitudinal=model, lateral=lateral)
 
 

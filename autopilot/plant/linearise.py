@@ -244,16 +244,18 @@ class _Probe:
         return self.accel(x, u, **kw)
 
 
-def linearise(session: JSBSimSession, t: TrimPoint) -> LongitudinalModel:
+def linearise(session: JSBSimSession, t: TrimPoint, *, retrim: bool = True) -> LongitudinalModel:
     """Linearise the session's aircraft about trim t into the paper's form (eq. 1).
 
-    The session is left re-trimmed at t afterwards.
+    The session is left re-trimmed at t afterwards; with ``retrim=False`` it is left
+    perturbed (for a session closed next: the trim is a fixed cost of its own, and the
+    model is the same either way).
     """
     with native_stdout_to_log():
-        return _linearise(session, t)
+        return _linearise(session, t, retrim=retrim)
 
 
-def _linearise(session: JSBSimSession, t: TrimPoint) -> LongitudinalModel:
+def _linearise(session: JSBSimSession, t: TrimPoint, *, retrim: bool) -> LongitudinalModel:
     probe = _Probe(session, t)
     x0 = np.array(t.x)
     u0 = np.array([0.0, t.throttle])    # elevator about the pitch trim; throttle absolute
@@ -299,6 +301,6 @@ def _linearise(session: JSBSimSession, t: TrimPoint) -> LongitudinalModel:
     C[2, 0], C[2, 1] = t.u_fps / vt, t.w_fps / vt
     C[3, 4] = 1.0
 
-    # Leave the session as the caller gave it: trimmed at t.
-    trim_at(session, altitude_ft=t.altitude_ft, airspeed_kts=t.airspeed_kts, gamma_deg=t.gamma_deg)
+    if retrim:      # leave the session as the caller gave it: trimmed at t
+        trim_at(session, altitude_ft=t.altitude_ft, airspeed_kts=t.airspeed_kts, gamma_deg=t.gamma_deg)
     return LongitudinalModel(trim=t, M=M, A=A, B=B, C=C, mass_slug=mass, iyy_slug_ft2=iyy)
