@@ -604,17 +604,35 @@ def design_report(profile: AircraftProfile, model: LongitudinalModel, controller
         ap = controller
     law = linear_law(ap)
     # Every run logs its design report (design.json); a campaign's runs at one operating point
-    # share one model object (autopilot.plant.cache), so the report is remembered on it, keyed
-    # by everything else it depends on: the law's exact gains, dt, the lag, the aircraft.
+    # share one model object (autopilot.plant.cache), so the analysis is remembered on it,
+    # keyed by everything it depends on: the law's exact gains (not its name: fpid-lqr's law
+    # at zero error is pid-lqr's, bit for bit, and its analysis is the same computation on
+    # the same numbers), dt, the lag. The model is one aircraft's.
     memo = getattr(model, "_cache", None)
     key = None
     if isinstance(memo, dict):
-        key = ("design_report", law.controller, repr(law.altitude), repr(law.airspeed),
+        key = ("design_analysis", repr(law.altitude), repr(law.airspeed),
                float(law.airspeed_tau_d_s).hex(), None if law.K is None else law.K.tobytes(),
-               None if law.N is None else law.N.tobytes(), float(dt).hex(), elevator_lag_rad_s,
-               profile.name)
-        if key in memo:
-            return memo[key]
+               None if law.N is None else law.N.tobytes(), float(dt).hex(),
+               elevator_lag_rad_s)
+    analysis = memo.get(key) if key is not None else None
+    if analysis is None:
+        analysis = _analyse(model, law, dt=dt, elevator_lag_rad_s=elevator_lag_rad_s)
+        if key is not None:
+            memo[key] = analysis
+    states, lam, modes, margins = analysis
+    t = model.trim
+    return DesignReport(controller=law.controller, aircraft=profile.name,
+                        altitude_ft=float(t.altitude_ft), airspeed_kts=float(t.airspeed_kts),
+                        law=law, states=states, closed_loop_eigenvalues=lam.copy(),
+                        modes=dict(modes), margins=dict(margins),
+                        elevator_lag_rad_s=elevator_lag_rad_s)
+
+
+def _analyse(model: LongitudinalModel, law: LinearLaw, *, dt: float,
+             elevator_lag_rad_s: float | None) -> tuple:
+    """`design_report`'s figures of `law` on `model`: the closed loop's states, eigenvalues
+    (by decreasing |l|), modes and each actuator's margins."""
     T = closed_loop(model, law, elevator_lag_rad_s=elevator_lag_rad_s)
     states = tuple(T.state_labels)
     lam = np.linalg.eigvals(T.A)
@@ -623,11 +641,5 @@ def design_report(profile: AircraftProfile, model: LongitudinalModel, controller
     w_max = math.pi / dt
     margins = {act: loop_margins(broken_loop(model, law, act, elevator_lag_rad_s=elevator_lag_rad_s),
                                  w_max_rad_s=w_max) for act in ACTUATORS}
-    t = model.trim
-    report = DesignReport(controller=law.controller, aircraft=profile.name,
-                          altitude_ft=float(t.altitude_ft), airspeed_kts=float(t.airspeed_kts),
-                          law=law, states=states, closed_loop_eigenvalues=lam, modes=modes,
-                          margins=margins, elevator_lag_rad_s=elevator_lag_rad_s)
-    if key is not None:
-        memo[key] = report
-    return report
+    lam.flags.writeable = False
+    return states, lam, modes, margins

@@ -238,20 +238,39 @@ def test_a_miss_trims_its_probe_session_once_and_its_models_are_the_retrimmed_on
     _assert_lin_equal(new, old)
 
 
-def test_the_design_report_and_the_lqr_are_remembered_by_content():
+def test_the_design_report_and_the_lqr_are_remembered_by_content(monkeypatch):
+    """A report's analysis is remembered on the model by the law's numbers: fpid-lqr's law at
+    zero error is pid-lqr's, so a campaign's four controllers at one point cost three, and
+    the remembered figures are the ones computed afresh, bit for bit."""
+    import dataclasses
+    import json
+
+    from autopilot import design
     from autopilot.controllers.autopilots import build_autopilot
     from autopilot.controllers.lqr import lqr_gain
     from autopilot.design import design_report
 
+    analyses = []
+    real = design._analyse
+    monkeypatch.setattr(design, "_analyse", lambda *a, **k: analyses.append(1) or real(*a, **k))
     profile, t0, model, lateral, session = loop.prepare(_scenario(), cache=LinearisationCache())
     session.close()
     dt = 1 / 120
     a = design_report(profile, model, build_autopilot("fpid-lqr", profile, model, dt=dt), dt=dt)
     b = design_report(profile, model, build_autopilot("fpid-lqr", profile, model, dt=dt), dt=dt)
+    assert len(analyses) == 1 and b.as_dict() == a.as_dict()
     c = design_report(profile, model, "pid-lqr", dt=dt)
+    assert len(analyses) == 1 and c.controller == "pid-lqr" and c.law.controller == "pid-lqr"
+    design_report(profile, model, "pid", dt=dt)
     d = design_report(profile, model, "fpid-lqr", dt=1 / 100)
-    assert a is b and c is not a and d is not a
-    assert c.controller == "pid-lqr"
+    assert len(analyses) == 3 and d.as_dict() != a.as_dict()
+    c.closed_loop_eigenvalues[:] = 0.0             # the caller's copy, not the memo's
+    c.margins.clear()
+    again = design_report(profile, model, "pid-lqr", dt=dt)
+    fresh = design_report(profile, dataclasses.replace(model, _cache={}), "pid-lqr", dt=dt)
+    assert len(analyses) == 4
+    assert json.dumps(again.as_dict()) == json.dumps(fresh.as_dict())
+    assert json.dumps(a.as_dict()) == json.dumps({**fresh.as_dict(), "controller": "fpid-lqr"})
     K1, P1, E1 = lqr_gain(model.F[:4, :4], model.G[:4], np.eye(4), np.eye(2))
     K1[:] = 0.0                                  # the caller's copy, not the memo's
     K2, _, _ = lqr_gain(model.F[:4, :4], model.G[:4], np.eye(4), np.eye(2))
