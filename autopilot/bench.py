@@ -424,16 +424,16 @@ def _print_aukf_frame(raw: float, frame_us: Sequence[float]) -> None:
     """`run_bench`'s lines on an AUKF frame: its kernels hot in a compiled loop, and the
     best microseconds a frame of the `FRAME_STEPS` flights (``frame_us``, in their order)."""
     est = _bench_aukf()
-    aukf = aukf_frame_parts_us(est)
+    parts = aukf_frame_parts_us(est)
     print(f"one AUKF frame in a compiled loop, as a run's frame calls it, hot in the cache: "
-          f"{aukf['frame']:.2f} us ({aukf['frame'] * raw / 1e6:.2f} raw steps): predict and set-up "
-          f"{aukf['predict']:.2f}, update {aukf['update']:.2f}, adaptation {aukf['adaptation']:.2f} us; "
+          f"{parts['frame']:.2f} us ({parts['frame'] * raw / 1e6:.2f} raw steps): predict and set-up "
+          f"{parts['predict']:.2f}, update {parts['update']:.2f}, adaptation {parts['adaptation']:.2f} us; "
           f"called from Python (step): {aukf_frame_us(est):.2f} us")
-    truth, raw_z, ukf, sensed = frame_us
+    truth, sensors, ukf, aukf = frame_us
     print(f"  in the runs above (logging on, frames alone, best): a frame on the true state "
-          f"{truth:.2f} us; the sensors and their topic add {raw_z - truth:.2f}, the UKF and the "
-          f"estimate's topic {ukf - raw_z:.2f}, the adaptation {sensed - ukf:.2f}: the AUKF run's "
-          f"{sensed:.2f} us")
+          f"{truth:.2f} us; the sensors and their topic add {sensors - truth:.2f}, the UKF and the "
+          f"estimate's topic {ukf - sensors:.2f}, the adaptation {aukf - ukf:.2f}: the AUKF run's "
+          f"{aukf:.2f} us")
 
 
 def _print_frame_profile() -> None:

@@ -277,6 +277,9 @@ class AdaptiveUnscentedKalmanFilter(UnscentedKalmanFilter):
         (self._params, self._mf_mu, self._mf_xi, self._rules_r,
          self._rules_f) = kernels.fuzzy_views(self._model, self._ints)
         self._window = kernels.memory_views(self._state, self._ints)[1]
+        # The adaptation's window means: the scratch's last m floats, as `filter_frame` hands
+        # them to `adapt_core`.
+        self._ebar = kernels.scratch_view(self._state, self._ints)[-m:]
 
     @property
     def adaptive_factor(self) -> float:
@@ -307,7 +310,7 @@ class AdaptiveUnscentedKalmanFilter(UnscentedKalmanFilter):
             return
         kernels.adapt_core(np.ascontiguousarray(v), np.ascontiguousarray(Ls), self._window,
                            self._ring, self._memory[:4], self._params, self._mf_mu,
-                           self._mf_xi, self._rules_r, self._rules_f, np.empty(self._m))
+                           self._mf_xi, self._rules_r, self._rules_f, self._ebar)
 
     def _frame(self, z: np.ndarray, u: np.ndarray, x_new: np.ndarray) -> int:
         """One frame of Table 2: faded predict, R-scaled update, adaptation (see `step`);
