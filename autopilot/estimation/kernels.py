@@ -545,20 +545,30 @@ def adapt_core(v, Ls, window, ring, adapt, params, mf_mu, mf_xi, rules_r, rules_
         ring[3] += 1
     if ring[3] < N:
         return
-    # Each channel's sum in row order, two channels a pass (independent chains).
-    for j in range(0, m - 1, 2):
+    # Each channel's sum in row order from 0.0, four channels a pass: four independent chains
+    # in registers (a sum's adds wait on each other; the paper's four channels take one pass).
+    j = 0
+    while j + 4 <= m:
         s0 = 0.0
         s1 = 0.0
+        s2 = 0.0
+        s3 = 0.0
         for r in range(N):
             s0 += window[r, j]
             s1 += window[r, j + 1]
+            s2 += window[r, j + 2]
+            s3 += window[r, j + 3]
         ebar[j] = s0 / N
         ebar[j + 1] = s1 / N
-    if m % 2:
+        ebar[j + 2] = s2 / N
+        ebar[j + 3] = s3 / N
+        j += 4
+    while j < m:
         s0 = 0.0
         for r in range(N):
-            s0 += window[r, m - 1]
-        ebar[m - 1] = s0 / N
+            s0 += window[r, j]
+        ebar[j] = s0 / N
+        j += 1
     e2 = 0.0
     for j in range(m):
         e2 += ebar[j] * ebar[j]
