@@ -1254,12 +1254,15 @@ def run_metrics(
         k = int(first[0])
         ramp = int(last[0]) > k
         k_end = window_end(k)
+        if t[k_end - 1] - t[k] >= final_window_s:
+            # The first segment's window: its figures, measured once (by _segments).
+            out[name] = next(g.metrics for g in segments if g.signal == name)
+            continue
+        # Too short to read alone: the pre-issue-12 reading (see the docstring).
+        c = _change_indices(r)
+        k_end = int(c[1]) if c.size > 1 else n
         if t[k_end - 1] - t[k] < final_window_s:
-            # Too short to read alone: the pre-issue-12 reading (see the docstring).
-            c = _change_indices(r)
-            k_end = int(c[1]) if c.size > 1 else n
-            if t[k_end - 1] - t[k] < final_window_s:
-                k_end, ramp = n, True
+            k_end, ramp = n, True
         out[name] = _window_step(t, y, r, k=k, k_end=k_end, ramp=ramp,
                                  settling_band=settling_band, final_window_s=final_window_s,
                                  basis=basis)
