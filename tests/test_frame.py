@@ -55,9 +55,9 @@ def test_write_rows_gives_the_bytes_of_frame_by_frame_writes(tmp_path, ntopics, 
                 w.write_rows(t[a:a + 1], [r[a:a + 1] for r in rows], more=True)
                 w.event(int(t[a]), "mode", "capture")
                 a += 1
-            before = len(w._chunk_indexes)
+            before = w._chunks
             w.write_rows(t[a:b], [r[a:b] for r in rows], more=bool(b < n))
-            direct += b - a == f and len(w._chunk_indexes) == before + 1
+            direct += b - a == f and w._chunks == before + 1
         w.event(int(t[3]), "mode", "climb")
         packed_direct = w._out is not None
     with RunLogWriter(tmp_path / "one.mcap", topics=topics, chunk_size_bytes=chunk) as w:
@@ -102,9 +102,9 @@ def test_the_loop_closes_a_full_chunk_as_soon_as_the_next_frame_exists(tmp_path)
         rows = _rows(np.random.default_rng(1), f, TOPICS)
         t = np.arange(f, dtype=np.int64)
         w.write_rows(t, rows, more=True)
-        assert len(w._chunk_indexes) == 1 and not w._buf
+        assert w._chunks == 1 and not w._buf
         w.write_rows(t[:1] + f, [r[:1] for r in rows])
-        assert len(w._chunk_indexes) == 1 and w._buf
+        assert w._chunks == 1 and w._buf
 
 
 @pytest.mark.parametrize("bad", ["shape", "topics", "order", "negative"])

@@ -502,7 +502,10 @@ def test_the_struct_packed_records_are_the_mcap_librarys():
                                                for c in rng.permutation(5)[:k % 4]},
                         message_index_length=k * 15, compression=["", "lz4", "zstd"][k % 3],
                         compressed_size=k * 7, uncompressed_size=k * 11)
-        assert w._chunk_index_record(ci) == mcap_bytes(ci)
+        assert w._chunk_index_record(
+            ci.message_start_time, ci.message_end_time, ci.chunk_start_offset, ci.chunk_length,
+            ci.message_index_offsets, ci.message_index_length, ci.compression,
+            ci.compressed_size, ci.uncompressed_size) == mcap_bytes(ci)
         content = rng.bytes(int(rng.integers(0, 3000)))
         name = ["trim.json", "a b.toml", "é.txt"][k % 3]
         assert w._attachment_record(name, "text/plain", content) == mcap_bytes(

@@ -28,7 +28,6 @@ from mcap.opcode import Opcode
 from mcap.records import (
     AttachmentIndex,
     Channel,
-    ChunkIndex,
     DataEnd,
     Footer,
     Header,
@@ -345,16 +344,30 @@ _Q_I = struct.Struct("<QI")             # message index length, compression name
 _Q_Q = struct.Struct("<QQ")
 
 
-def _chunk_index_record(ci: ChunkIndex) -> bytes:
-    """``_record(ci)``: a Chunk Index record (the summary holds one a chunk)."""
-    offsets = b"".join(_CI_OFFSET.pack(cid, off)
-                       for cid, off in ci.message_index_offsets.items())
-    name = ci.compression.encode()
-    body = b"".join((_CI_HEAD.pack(ci.message_start_time, ci.message_end_time,
-                                   ci.chunk_start_offset, ci.chunk_length, len(offsets)),
-                     offsets, _Q_I.pack(ci.message_index_length, len(name)), name,
-                     _Q_Q.pack(ci.compressed_size, ci.uncompressed_size)))
+def _chunk_index_record(start: int, end: int, chunk_start: int, chunk_length: int,
+                        offsets: Mapping[int, int], index_length: int, compression: str,
+                        compressed: int, size: int) -> bytes:
+    """The Chunk Index record (the summary holds one a chunk) of a chunk with these fields,
+    in `ChunkIndex`'s order: the bytes of the mcap library's ``ChunkIndex(...)``."""
+    packed = b"".join(_CI_OFFSET.pack(cid, off) for cid, off in offsets.items())
+    name = compression.encode()
+    body = b"".join((_CI_HEAD.pack(start, end, chunk_start, chunk_length, len(packed)),
+                     packed, _Q_I.pack(index_length, len(name)), name,
+                     _Q_Q.pack(compressed, size)))
     return _OP_LEN.pack(Opcode.CHUNK_INDEX, len(body)) + body
+
+
+def _direct_index_dtype(channels: int) -> np.dtype:
+    """`_chunk_index_record`'s bytes as a packed numpy record, for an uncompressed chunk with
+    a message index for each of ``channels`` channels: so `RunLogWriter._direct_done`
+    packs the Chunk Index records of a run of whole chunks at once."""
+    fields = [("op", "u1"), ("length", "<u8"), ("start", "<u8"), ("end", "<u8"),
+              ("chunk_start", "<u8"), ("chunk_length", "<u8"), ("offsets_bytes", "<u4")]
+    for c in range(channels):
+        fields += [(f"cid{c}", "<u2"), (f"offset{c}", "<u8")]
+    fields += [("index_length", "<u8"), ("name_length", "<u4"), ("compressed", "<u8"),
+               ("size", "<u8")]
+    return np.dtype(fields)
 
 
 def _attachment_record(name: str, media_type: str, content: bytes) -> bytes:
@@ -512,7 +525,10 @@ class RunLogWriter:
         self._pos = 0
         self._start_ns = 0
         self._end_ns = 0
-        self._chunk_indexes: list[ChunkIndex] = []
+        # The summary's Chunk Index records, packed as each chunk lands (about 100 bytes a
+        # chunk, not a record object of 550: a 30-minute flight has thousands of chunks).
+        self._chunk_index_bytes = bytearray()
+        self._chunks = 0
         self._attachment_indexes: list[AttachmentIndex] = []
         self._metadata_indexes: list[MetadataIndex] = []
         self._schemas: list[Schema] = []
@@ -769,23 +785,39 @@ class RunLogWriter:
         (``t_ns``: their frames' times): the positions, counts and chunk indexes
         `_close_chunk` keeps."""
         m = self._per_chunk
+        k = t_ns.shape[0] // m
+        if k == 0:
+            return
         size = m * self._frame_bytes
         index_at = CHUNK_HEAD + size
         total = chunk_bytes(m, self._frame_bytes, len(self._frame_layout))
         stride = INDEX_HEAD + 16 * m
-        for a in range(0, t_ns.shape[0], m):
-            chunk_start = self._pos
-            offsets = {}
-            for c, (cid, _) in enumerate(self._frame_layout):
-                offsets[cid] = chunk_start + index_at + c * stride
-                self._counts[cid] += m
-            self._pos += total
-            self._frame += m
-            self._frames_on_disk = self._frame
-            # compressed_size 0, as `_close_chunk` records an uncompressed chunk (its
-            # records, cleared, are its data): the same summary bytes.
-            self._chunk_done(int(t_ns[a]), int(t_ns[a + m - 1]), chunk_start, index_at,
-                             offsets, total - index_at, 0, size)
+        # The k Chunk Index records at once, the bytes `_chunk_done` packs one by one (the
+        # chunks lie back to back from the current position; compressed_size 0, as
+        # `_close_chunk` records an uncompressed chunk, whose records are its data).
+        starts = self._pos + total * np.arange(k, dtype=np.int64)
+        rec = np.empty(k, dtype=_direct_index_dtype(len(self._frame_layout)))
+        rec["op"] = Opcode.CHUNK_INDEX
+        rec["length"] = rec.dtype.itemsize - 9
+        rec["start"] = t_ns[0:k * m:m]
+        rec["end"] = t_ns[m - 1:k * m:m]
+        rec["chunk_start"] = starts
+        rec["chunk_length"] = index_at
+        rec["offsets_bytes"] = _CI_OFFSET.size * len(self._frame_layout)
+        for c, (cid, _) in enumerate(self._frame_layout):
+            rec[f"cid{c}"] = cid
+            rec[f"offset{c}"] = starts + (index_at + c * stride)
+            self._counts[cid] += m * k
+        rec["index_length"] = total - index_at
+        rec["name_length"] = 0
+        rec["compressed"] = 0
+        rec["size"] = size
+        self._times_seen(int(t_ns[0]), int(t_ns[k * m - 1]))
+        self._chunk_index_bytes += rec.tobytes()
+        self._chunks += k
+        self._pos += total * k
+        self._frame += m * k
+        self._frames_on_disk = self._frame
 
     def _close_held(self) -> None:
         """Close the chunk in progress. A Ctrl-C or SIGTERM between the chunk on disk and its
@@ -893,7 +925,7 @@ class RunLogWriter:
         the error says what the file still holds."""
         self._failed = True
         return LogError(f"run log '{self._path}': cannot be written ({exc.strerror or exc}); "
-                        f"the {len(self._chunk_indexes)} chunks before it ({self._frames_on_disk} "
+                        f"the {self._chunks} chunks before it ({self._frames_on_disk} "
                         "frames) are kept: autopilot replay recovers them, marked truncated")
 
     def _write_start(self, *head: Any) -> None:
@@ -1047,23 +1079,18 @@ class RunLogWriter:
                     offsets: dict[int, int], index_length: int, compressed: int,
                     size: int) -> None:
         """A chunk on disk: its times in the statistics, its index for the summary."""
-        if not self._chunk_indexes:
+        self._times_seen(start, end)
+        self._chunk_index_bytes += _chunk_index_record(
+            start, end, chunk_start, chunk_length, offsets, index_length,
+            self._compression_name, compressed, size)
+        self._chunks += 1
+
+    def _times_seen(self, start: int, end: int) -> None:
+        """The statistics' first and last message times, with a chunk's."""
+        if not self._chunks:
             self._start_ns = start
         self._start_ns = min(self._start_ns, start)
         self._end_ns = max(self._end_ns, end)
-        self._chunk_indexes.append(
-            ChunkIndex(
-                message_start_time=start,
-                message_end_time=end,
-                chunk_start_offset=chunk_start,
-                chunk_length=chunk_length,
-                message_index_offsets=offsets,
-                message_index_length=index_length,
-                compression=self._compression_name,
-                compressed_size=compressed,
-                uncompressed_size=size,
-            )
-        )
 
     def _write_summary(self) -> None:
         """Summary groups (each with a Summary Offset), then the footer and the magic."""
@@ -1074,7 +1101,7 @@ class RunLogWriter:
             channel_count=len(self._channels),
             attachment_count=len(self._attachment_indexes),
             metadata_count=len(self._metadata_indexes),
-            chunk_count=len(self._chunk_indexes),
+            chunk_count=self._chunks,
             message_start_time=self._start_ns,
             message_end_time=self._end_ns,
             channel_message_counts=dict(self._counts),
@@ -1083,7 +1110,7 @@ class RunLogWriter:
             (Opcode.SCHEMA, self._schemas),
             (Opcode.CHANNEL, self._channels),
             (Opcode.STATISTICS, [statistics]),
-            (Opcode.CHUNK_INDEX, self._chunk_indexes),
+            (Opcode.CHUNK_INDEX, None),             # packed already: _chunk_index_bytes
             (Opcode.ATTACHMENT_INDEX, self._attachment_indexes),
             (Opcode.METADATA_INDEX, self._metadata_indexes),
         ]
@@ -1091,10 +1118,14 @@ class RunLogWriter:
         offsets = []
         position = summary_start
         for opcode, records in groups:
-            if not records:
+            if opcode == Opcode.CHUNK_INDEX:
+                if not self._chunks:
+                    continue
+                data = bytes(self._chunk_index_bytes)
+            elif not records:
                 continue
-            pack = _chunk_index_record if opcode == Opcode.CHUNK_INDEX else _record
-            data = b"".join(pack(r) for r in records)
+            else:
+                data = b"".join(_record(r) for r in records)
             offsets.append(
                 SummaryOffset(group_opcode=opcode, group_start=position, group_length=len(data))
             )
