@@ -1254,7 +1254,7 @@ def run_metrics(
         k = int(first[0])
         ramp = int(last[0]) > k
         k_end = window_end(k)
-        if t[k_end - 1] - t[k] >= final_window_s:
+        if not t[k_end - 1] - t[k] < final_window_s:
             # The first segment's window: its figures, measured once (by _segments).
             out[name] = next(g.metrics for g in segments if g.signal == name)
             continue
