@@ -334,6 +334,11 @@ def _record(record: Any) -> bytes:
     return builder.end()
 
 
+def _records(records: Sequence[Any]) -> bytes:
+    """The records' bytes, one after another."""
+    return b"".join(_record(r) for r in records)
+
+
 # The two records a log has many of, packed with struct: the bytes of `_record` (the mcap
 # library's record classes, tests/test_log.py compares them), at a fifth of the cost.
 _OP_LEN = struct.Struct("<BQ")
@@ -559,6 +564,27 @@ class RunLogWriter:
         self._wl[W_FRAME_BYTES] = self._frame_bytes
         self._out: np.ndarray | None = None
         self._direct_t: np.ndarray | None = None   # the frame times of `direct`'s loop
+        self._index_record = self._direct_index_record()
+
+    def _direct_index_record(self) -> np.ndarray:
+        """The Chunk Index record of a whole chunk of `_direct_done`, about the chunk: every
+        field a whole chunk fixes, its message index offsets from the chunk's start, its
+        times and its own position left 0 (uncompressed: no compression name, size 0)."""
+        m = self._per_chunk
+        size = m * self._frame_bytes
+        index_at = CHUNK_HEAD + size
+        stride = INDEX_HEAD + 16 * m
+        rec = np.zeros(1, dtype=_direct_index_dtype(len(self._frame_layout)))
+        rec["op"] = Opcode.CHUNK_INDEX
+        rec["length"] = rec.dtype.itemsize - 9
+        rec["chunk_length"] = index_at
+        rec["offsets_bytes"] = _CI_OFFSET.size * len(self._frame_layout)
+        for c, (cid, _) in enumerate(self._frame_layout):
+            rec[f"cid{c}"] = cid
+            rec[f"offset{c}"] = index_at + c * stride
+        rec["index_length"] = chunk_bytes(m, self._frame_bytes, len(self._frame_layout)) - index_at
+        rec["size"] = size
+        return rec
 
     # -- public ---------------------------------------------------------------------
 
@@ -788,30 +814,18 @@ class RunLogWriter:
         k = t_ns.shape[0] // m
         if k == 0:
             return
-        size = m * self._frame_bytes
-        index_at = CHUNK_HEAD + size
         total = chunk_bytes(m, self._frame_bytes, len(self._frame_layout))
-        stride = INDEX_HEAD + 16 * m
-        # The k Chunk Index records at once, the bytes `_chunk_done` packs one by one (the
-        # chunks lie back to back from the current position; compressed_size 0, as
+        # The k Chunk Index records at once, the bytes `_chunk_done` packs one by one: the
+        # chunks lie back to back from the current position (compressed_size 0, as
         # `_close_chunk` records an uncompressed chunk, whose records are its data).
-        starts = self._pos + total * np.arange(k, dtype=np.int64)
-        rec = np.empty(k, dtype=_direct_index_dtype(len(self._frame_layout)))
-        rec["op"] = Opcode.CHUNK_INDEX
-        rec["length"] = rec.dtype.itemsize - 9
+        starts = self._pos + total * np.arange(k, dtype=np.uint64)
+        rec = np.repeat(self._index_record, k)
         rec["start"] = t_ns[0:k * m:m]
         rec["end"] = t_ns[m - 1:k * m:m]
         rec["chunk_start"] = starts
-        rec["chunk_length"] = index_at
-        rec["offsets_bytes"] = _CI_OFFSET.size * len(self._frame_layout)
         for c, (cid, _) in enumerate(self._frame_layout):
-            rec[f"cid{c}"] = cid
-            rec[f"offset{c}"] = starts + (index_at + c * stride)
+            rec[f"offset{c}"] += starts
             self._counts[cid] += m * k
-        rec["index_length"] = total - index_at
-        rec["name_length"] = 0
-        rec["compressed"] = 0
-        rec["size"] = size
         self._times_seen(int(t_ns[0]), int(t_ns[k * m - 1]))
         self._chunk_index_bytes += rec.tobytes()
         self._chunks += k
@@ -1107,25 +1121,19 @@ class RunLogWriter:
             channel_message_counts=dict(self._counts),
         )
         groups = [
-            (Opcode.SCHEMA, self._schemas),
-            (Opcode.CHANNEL, self._channels),
-            (Opcode.STATISTICS, [statistics]),
-            (Opcode.CHUNK_INDEX, None),             # packed already: _chunk_index_bytes
-            (Opcode.ATTACHMENT_INDEX, self._attachment_indexes),
-            (Opcode.METADATA_INDEX, self._metadata_indexes),
+            (Opcode.SCHEMA, _records(self._schemas)),
+            (Opcode.CHANNEL, _records(self._channels)),
+            (Opcode.STATISTICS, _record(statistics)),
+            (Opcode.CHUNK_INDEX, bytes(self._chunk_index_bytes)),   # packed as the chunks landed
+            (Opcode.ATTACHMENT_INDEX, _records(self._attachment_indexes)),
+            (Opcode.METADATA_INDEX, _records(self._metadata_indexes)),
         ]
         pieces = []
         offsets = []
         position = summary_start
-        for opcode, records in groups:
-            if opcode == Opcode.CHUNK_INDEX:
-                if not self._chunks:
-                    continue
-                data = bytes(self._chunk_index_bytes)
-            elif not records:
+        for opcode, data in groups:
+            if not data:        # a group without records
                 continue
-            else:
-                data = b"".join(_record(r) for r in records)
             offsets.append(
                 SummaryOffset(group_opcode=opcode, group_start=position, group_length=len(data))
             )
