@@ -4,16 +4,31 @@
 memory runs out. Every input the user names (scenarios, profiles, campaigns, gains overlays,
 fuzzy rule tables, run logs) is read through `read_file`, which opens without blocking and
 refuses what is not a regular file before reading a byte.
+
+The caches (trims and linearisations, gain schedules, fuzzy surfaces) store their entries
+through `write_npz`: whole or not at all, so a reader finds the old entry, the new one or
+none, never half of one.
 """
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import os
 import stat
+import tempfile
+import warnings
+from collections.abc import Mapping
 from pathlib import Path
 
-__all__ = ["FileTooLarge", "NotARegularFile", "read_file"]
+import numpy as np
+
+__all__ = ["CacheWarning", "FileTooLarge", "NotARegularFile", "default_cache_dir", "read_file",
+           "write_npz"]
+
+
+class CacheWarning(UserWarning):
+    """A cache file was unreadable or stale and has been recomputed."""
 
 
 class NotARegularFile(OSError):
@@ -66,3 +81,33 @@ def read_file(path: str | Path, *, max_bytes: int | None = None) -> bytes:
     finally:
         if fd >= 0:
             os.close(fd)
+
+
+def default_cache_dir() -> Path:
+    """The user's cache folder, for the caches' entries made outside a campaign:
+    ``$AUTOPILOT_CACHE_DIR``, else ``$XDG_CACHE_HOME/autopilot``, else ``~/.cache/autopilot``."""
+    env = os.environ.get("AUTOPILOT_CACHE_DIR")
+    if env:
+        return Path(env)
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    return (Path(xdg) if xdg else Path.home() / ".cache") / "autopilot"
+
+
+def write_npz(path: Path, arrays: Mapping[str, np.ndarray], *, what: str) -> None:
+    """Store a cache entry whole or not at all: a private temporary file in the same folder,
+    renamed over ``path``; a folder that cannot be written warns (CacheWarning) and the
+    entry stays in memory only."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem[:16]}-", suffix=".npz")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                np.savez(f, **arrays)
+            os.replace(tmp, path)
+        except BaseException:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+            raise
+    except OSError as exc:
+        warnings.warn(f"{what}: cannot write {path} ({exc}); keeping it in memory only",
+                      CacheWarning, stacklevel=4)

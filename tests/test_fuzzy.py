@@ -422,3 +422,142 @@ def test_surface_rejects_bad_grid(engine, n):
     message = f"FuzzySurface n = {n!r}; expected an int >= 2"
     with pytest.raises(ConfigError, match=re.escape(message)):
         FuzzySurface(engine, n=n)
+
+
+# --- the surfaces' disk cache --------------------------------------------------------------
+
+
+def _same_surface(a: FuzzySurface, b: FuzzySurface) -> None:
+    """Bit for bit: values, the compiled lookup's table, the range, and the arrays' flags."""
+    assert a.values.tobytes() == b.values.tobytes() and a.table.tobytes() == b.table.tobytes()
+    assert (a.values.shape, a.table.shape, a.inv_h, a.output_range) == \
+        (b.values.shape, b.table.shape, b.inv_h, b.output_range)
+    for x, y in ((a.values, b.values), (a.table, b.table)):
+        assert (x.dtype, x.flags.c_contiguous, x.flags.writeable) == \
+            (y.dtype, y.flags.c_contiguous, y.flags.writeable)
+
+
+def _moved_z(engine: FuzzyEngine) -> FuzzyEngine:
+    """The engine with the output set Z's plateau narrowed: another surface."""
+    knots = list(DEFAULT_PARTITION.knots)
+    knots[6], knots[7] = knots[6] / 2.0, knots[7] / 2.0
+    return FuzzyEngine(engine.rules, output_partition=Partition(knots=tuple(knots)))
+
+
+def test_the_process_default_surface_is_the_computed_one_bit_for_bit(surface, engine):
+    """`default_surface` (read from the package's cache when an earlier process stored it)
+    against the engine evaluated now, with no cache at all."""
+    computed = FuzzySurface(engine, cache_dir=None)
+    assert not computed.from_cache
+    _same_surface(surface, computed)
+
+
+@pytest.mark.parametrize("case", ["default sets", "another output partition"])
+def test_a_stored_surface_reads_back_as_the_computed_one(tmp_path, engine, case):
+    e = engine if case == "default sets" else _moved_z(engine)
+    computed = FuzzySurface(e, n=41, cache_dir=None)
+    first = FuzzySurface(e, n=41, cache_dir=tmp_path)
+    files = list(tmp_path.glob("fuzzy-surface-*.npz"))
+    assert not first.from_cache and len(files) == 1
+    again = FuzzySurface(e, n=41, cache_dir=tmp_path)
+    assert again.from_cache and list(tmp_path.glob("fuzzy-surface-*.npz")) == files
+    _same_surface(first, computed)
+    _same_surface(again, computed)
+    # And the lookups the frame loop makes.
+    x = np.random.default_rng(5).uniform(-1.2, 1.2, (50, 2))
+    assert [again.lookup(a, b) for a, b in x.tolist()] == [computed.lookup(a, b) for a, b in x.tolist()]
+
+
+def test_each_surface_has_its_own_file(tmp_path, engine):
+    """The key covers the grid, the sets and the rules: none is served another's values."""
+    cells = [list(row) for row in engine.rules.cells]
+    cells[3][3] = ("PB", "PB", "PB")
+    other_rules = RuleTable(cells=tuple(tuple(r) for r in cells))
+    variants = {"n=41": (engine, 41), "n=81": (engine, 81), "Z moved": (_moved_z(engine), 41),
+                "one rule": (FuzzyEngine(other_rules), 41)}
+    for name, (e, n) in variants.items():
+        s = FuzzySurface(e, n=n, cache_dir=tmp_path)
+        assert not s.from_cache, name
+        _same_surface(s, FuzzySurface(e, n=n, cache_dir=None))
+    assert len(list(tmp_path.glob("fuzzy-surface-*.npz"))) == len(variants)
+    for name, (e, n) in variants.items():
+        s = FuzzySurface(e, n=n, cache_dir=tmp_path)
+        assert s.from_cache, name
+        _same_surface(s, FuzzySurface(e, n=n, cache_dir=None))
+
+
+@pytest.mark.parametrize("damage", ["truncated", "a byte flipped", "not a zip", "another surface's file"])
+def test_an_unreadable_surface_file_is_recomputed_and_replaced(tmp_path, engine, damage):
+    from autopilot.files import CacheWarning
+
+    computed = FuzzySurface(engine, n=41, cache_dir=None)
+    FuzzySurface(engine, n=41, cache_dir=tmp_path)
+    (path,) = tmp_path.glob("fuzzy-surface-*.npz")
+    data = path.read_bytes()
+    if damage == "truncated":
+        path.write_bytes(data[: len(data) // 2])
+    elif damage == "a byte flipped":
+        k = len(data) // 2        # inside the values' member: its CRC-32 no longer matches
+        path.write_bytes(data[:k] + bytes([data[k] ^ 0x10]) + data[k + 1:])
+    elif damage == "not a zip":
+        path.write_text("hello\n")
+    else:
+        other = tmp_path / "other"
+        FuzzySurface(_moved_z(engine), n=41, cache_dir=other)
+        (theirs,) = other.glob("fuzzy-surface-*.npz")
+        path.write_bytes(theirs.read_bytes())
+    with pytest.warns(CacheWarning, match=r"fuzzy surface cache: ignoring unreadable .*recomputing"):
+        s = FuzzySurface(engine, n=41, cache_dir=tmp_path)
+    assert not s.from_cache
+    _same_surface(s, computed)
+    again = FuzzySurface(engine, n=41, cache_dir=tmp_path)     # replaced by a good file
+    assert again.from_cache
+    _same_surface(again, computed)
+
+
+def test_storing_a_surface_removes_those_of_other_code(tmp_path, engine):
+    """A file named for another version of fuzzy.py and fuzzy_sets.py goes; one of this
+    version (another surface of the same code) stays."""
+    FuzzySurface(engine, n=41, cache_dir=tmp_path)
+    (mine,) = tmp_path.glob("fuzzy-surface-*.npz")
+    code = mine.name[len("fuzzy-surface-"):].split("-")[0]
+    stale = tmp_path / f"fuzzy-surface-{'0' * len(code)}-{'1' * 32}.npz"
+    stale.write_bytes(mine.read_bytes())
+    unrelated = tmp_path / "notes.txt"
+    unrelated.write_text("mine\n")
+    FuzzySurface(engine, n=81, cache_dir=tmp_path)
+    left = sorted(p.name for p in tmp_path.iterdir())
+    assert stale.name not in left and mine.name in left and "notes.txt" in left
+    assert len([n for n in left if n.startswith(f"fuzzy-surface-{code}-")]) == 2
+
+
+def test_a_folder_that_cannot_hold_the_cache_costs_nothing_but_the_computation(tmp_path, engine, recwarn):
+    """A cache folder that cannot be made (its parent is a file) is not used, without a
+    warning: the surface is computed, as with no cache."""
+    blocker = tmp_path / "file"
+    blocker.write_text("x\n")
+    s = FuzzySurface(engine, n=41, cache_dir=blocker / "cache")
+    assert not s.from_cache and blocker.read_text() == "x\n"
+    assert not [w for w in recwarn if "surface" in str(w.message)]
+    _same_surface(s, FuzzySurface(engine, n=41, cache_dir=None))
+
+
+def test_the_surfaces_folder_is_the_users_and_off_with_the_cache(tmp_path, engine, monkeypatch):
+    """The user's cache folder, in a campaign too (its folder is not the surfaces'), and
+    nothing read or stored with the cache off (``--no-cache``)."""
+    from autopilot.plant.cache import settings
+
+    monkeypatch.setenv("AUTOPILOT_CACHE_DIR", str(tmp_path / "user"))
+    stored = tmp_path / "user" / "surfaces"
+    first = FuzzySurface(engine, n=41)
+    assert not first.from_cache and len(list(stored.glob("*.npz"))) == 1
+    assert FuzzySurface(engine, n=41).from_cache
+    with settings(folder=tmp_path / "campaign" / "cache"):
+        assert FuzzySurface(engine, n=41).from_cache
+        assert not (tmp_path / "campaign").exists()
+    with settings(enabled=False):
+        off = FuzzySurface(engine, n=41)
+        assert not off.from_cache and not FuzzySurface(engine, n=81).from_cache
+    assert len(list(stored.glob("*.npz"))) == 1   # nothing stored with the cache off
+    for s in (first, off):
+        _same_surface(s, FuzzySurface(engine, n=41, cache_dir=None))

@@ -454,8 +454,8 @@ _ALLOWED = {
     "autopilot/campaign/executor.py": "results.csv: an append-only journal, under the campaign's "
                                   "folder_lock",
     "autopilot/campaign/worker.py": "a run log's .part renamed once whole (the writer locks it)",
-    "autopilot/plant/cache.py": "the trim and gain schedule caches: private temporary files "
-                                "renamed whole (write_npz)",
+    "autopilot/files.py": "the caches' entries (trims, gain schedules, fuzzy surfaces): private "
+                          "temporary files renamed whole (write_npz)",
 }
 
 

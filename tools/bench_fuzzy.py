@@ -1,4 +1,4 @@
-"""Benchmark the fuzzy-PID hot path: surface lookup, FuzzyPID.step, PID.step, engine, build.
+"""Benchmark the fuzzy-PID hot path: surface lookup, FuzzyPID.step, PID.step, engine, surface.
 
 Usage: python tools/bench_fuzzy.py [--repeat N] [--json]
 
@@ -13,6 +13,7 @@ import argparse
 import json
 import math
 import sys
+import tempfile
 import time
 import timeit
 
@@ -54,8 +55,14 @@ def main(argv: list[str] | None = None) -> int:
 
     t = time.perf_counter()
     engine = FuzzyEngine(load_rule_table())
-    surface = FuzzySurface(engine)
+    surface = FuzzySurface(engine, cache_dir=None)        # computed, as with no disk cache
     build_s = time.perf_counter() - t
+    with tempfile.TemporaryDirectory() as d:
+        FuzzySurface(engine, cache_dir=d)                 # computed and stored
+        t = time.perf_counter()
+        read = FuzzySurface(engine, cache_dir=d)          # read back
+        read_s = time.perf_counter() - t
+    assert read.from_cache and read.values.tobytes() == surface.values.tobytes()
 
     rng = np.random.default_rng(0)
     pairs = [tuple(p) for p in rng.uniform(-1.2, 1.2, (1000, 2)).tolist()]
@@ -81,6 +88,7 @@ def main(argv: list[str] | None = None) -> int:
         "pid_step_us": _per_call_us(pid.step, errors, repeat=args.repeat),
         "engine_evaluate_us_per_input": engine_us,
         "surface_build_s": build_s,
+        "surface_cache_read_s": read_s,
         "surface_points": surface.n,
         "surface_max_error": dict(zip(("dKp", "dKi", "dKd"), err.tolist())),
         "surface_error_bound": SURFACE_ERROR_BOUND,

@@ -21,13 +21,22 @@ The sets and rules as data (`Partition`, `RuleTable`, their parsers and checks, 
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import hashlib
+import json
+import os
+import sys
+import warnings
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from autopilot.controllers import fast
 from autopilot.errors import ConfigError
+from autopilot.files import CacheWarning, default_cache_dir, write_npz
 # The sets and rules as data live below the profile that reads them; re-exported here.
 from autopilot.fuzzy_sets import (DEFAULT_GRID_POINTS, DEFAULT_PARTITION, GAINS, LABELS,
                                   FuzzyConfig, Partition, RuleTable, load_rule_table,
@@ -46,6 +55,9 @@ __all__ = [
     "FuzzySurface",
     "DEFAULT_GRID_POINTS",
     "SURFACE_ERROR_BOUND",
+    "FROM_SETTINGS",
+    "surface_cache_dir",
+    "surface_definition",
     "default_surface",
     "FuzzyConfig",
     "partition_from_corners",
@@ -263,6 +275,19 @@ def _centroid_kernel(
 SURFACE_ERROR_BOUND = 0.015
 
 
+class _FromSettings:
+    def __repr__(self) -> str:
+        return "FROM_SETTINGS"
+
+
+#: ``FuzzySurface(cache_dir=...)``'s default: `surface_cache_dir` (the notes above
+#: `_surface_stamps`).
+FROM_SETTINGS: Any = _FromSettings()
+#: Bumped when the file's layout changes.
+SURFACE_FORMAT = 1
+_SURFACE_PREFIX = "fuzzy-surface-"
+
+
 class FuzzySurface:
     """The engine precomputed on an n x n grid over (e, de) in [-1, 1]**2, looked up bilinearly.
 
@@ -275,6 +300,10 @@ class FuzzySurface:
         kinks where min and max switch over, so the error against the engine is O(h):
         at most about 0.027 at n = 201 and 0.014 at n = 401 for Table 3 and the default
         partition, whose knots are grid lines when ``n - 1`` is a multiple of 40.
+    cache_dir : path or None
+        The folder of the surfaces' disk cache, whose files give the same values read instead
+        of computed (the notes above `_surface_stamps`); by default the user's, unless the
+        cache is off (`surface_cache_dir`); None computes them and stores nothing.
 
     Attributes
     ----------
@@ -289,18 +318,22 @@ class FuzzySurface:
         `lookup` does.
     """
 
-    def __init__(self, engine: FuzzyEngine, *, n: int = DEFAULT_GRID_POINTS) -> None:
+    def __init__(self, engine: FuzzyEngine, *, n: int = DEFAULT_GRID_POINTS,
+                 cache_dir: str | os.PathLike | None = FROM_SETTINGS) -> None:
         if not isinstance(n, int) or isinstance(n, bool) or n < 2:
             raise ConfigError(f"FuzzySurface n = {n!r}; expected an int >= 2")
         self.engine = engine
         self.n = n
         self.h = 2.0 / (n - 1)
-        x = np.linspace(-1.0, 1.0, n)
-        values = np.empty((n, n, len(GAINS)))
-        # Chunks of about 4096 nodes keep the intermediates in cache (measured fastest).
-        rows = max(1, 4096 // n)
-        for i in range(0, n, rows):
-            values[i : i + rows] = engine.evaluate(x[i : i + rows, None], x[None, :])
+        folder = surface_cache_dir() if cache_dir is FROM_SETTINGS else cache_dir
+        path = _surface_path(engine, n, folder)
+        values = _read_surface(path, engine, n) if path is not None else None
+        #: Whether the values were read from the disk cache (else computed here).
+        self.from_cache = values is not None
+        if values is None:
+            values = _compute_surface(engine, n)
+            if path is not None:
+                _write_surface(path, engine, n, values)
         values.flags.writeable = False
         self.values = values
         self.output_range: tuple[float, float] = (float(values.min()), float(values.max()))
@@ -350,6 +383,133 @@ class FuzzySurface:
             + fx * (1 - fy) * v[i + 1, j]
             + fx * fy * v[i + 1, j + 1]
         )
+
+
+def _compute_surface(engine: FuzzyEngine, n: int) -> NDArray[np.float64]:
+    """``engine.evaluate`` at every node of the n x n grid, (n, n, 3)."""
+    x = np.linspace(-1.0, 1.0, n)
+    values = np.empty((n, n, len(GAINS)))
+    # Chunks of about 4096 nodes keep the intermediates in cache (measured fastest).
+    rows = max(1, 4096 // n)
+    for i in range(0, n, rows):
+        values[i : i + rows] = engine.evaluate(x[i : i + rows, None], x[None, :])
+    return values
+
+
+# ----------------------------------------------------------------------- the surfaces' disk cache
+# A surface costs about 0.5 s to compute (the default one, 401 x 401 nodes): a sixth of an
+# `autopilot run`, paid again by every process that flies a fuzzy controller (each campaign
+# worker, each command). So it is kept on disk, in the user's cache folder
+# (`autopilot.files.default_cache_dir`, as a gain schedule built outside a campaign), one
+# ``.npz`` a surface, named by the SHA-256 of everything that determines its bits -
+#
+# - the engine's definition: the rule table and the three partitions (their knots as exact
+#   hex floats), and n;
+# - the code that computes it: this module and autopilot.fuzzy_sets;
+# - what that code runs on: NumPy's version and build (its BLAS computes the centroids'
+#   sums, whose kernels differ from one CPU to another), the CPU and its features.
+#
+# A read gives the computed values bit for bit (float64 in NumPy's binary format). A file
+# that cannot be read (truncated, damaged, another format, another definition) is ignored
+# with a CacheWarning and replaced; writes are whole or not at all (`write_npz`). A folder
+# that cannot be made is not used, silently: the surface is computed, as without a cache.
+# Surfaces of older code are removed when a new one is stored. ``--no-cache`` (the settings'
+# ``enabled=False``) computes and stores nothing. A campaign's folder is not used: nothing a
+# campaign sets changes a surface, and in the user's folder every later run, campaign and
+# tune on the machine reads it (a campaign's two workers would both compute it in a new one).
+
+
+def surface_cache_dir() -> Path | None:
+    """The surfaces' folder, the user's (``surfaces/`` in `autopilot.files.default_cache_dir`),
+    or None with the cache off in this thread (`autopilot.plant.cache.settings`)."""
+    # Settings exist only once that module is imported: not imported, they are the defaults.
+    cache = sys.modules.get("autopilot.plant.cache")
+    if cache is not None and not cache.current_settings()[0]:
+        return None
+    return default_cache_dir() / "surfaces"
+
+
+@functools.lru_cache(maxsize=1)
+def _surface_stamps() -> tuple[str, str]:
+    """(the code's stamp, the platform's): SHA-256 hex digests (see above)."""
+    import platform
+
+    import llvmlite.binding as llvm
+
+    from autopilot import fuzzy_sets
+    from autopilot.kernel_cache import sources_stamp
+
+    code = sources_stamp((__file__, fuzzy_sets.__file__))
+    config = getattr(np.__config__, "CONFIG", {})
+    doc = {"format": SURFACE_FORMAT, "numpy": np.__version__, "machine": platform.machine(),
+           "build": config.get("Build Dependencies", {}), "cpu": llvm.get_host_cpu_name(),
+           "features": llvm.get_host_cpu_features().flatten()}
+    return code, hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def surface_definition(engine: FuzzyEngine, n: int) -> str:
+    """The engine's sets and rules and the grid, as the text the cache's key hashes."""
+    def sets(p: Partition) -> dict[str, Any]:
+        return {"labels": list(p.labels), "knots": [float(k).hex() for k in p.knots]}
+
+    r = engine.rules
+    return json.dumps({"n": n, "e": sets(engine.partition), "de": sets(engine.de_partition),
+                       "output": sets(engine.output_partition),
+                       "rules": {"e": list(r.e_labels), "de": list(r.de_labels),
+                                 "out": list(r.out_labels),
+                                 "cells": [[list(c) for c in row] for row in r.cells]}},
+                      sort_keys=True)
+
+
+def _surface_path(engine: FuzzyEngine, n: int, folder: str | os.PathLike | None) -> Path | None:
+    """The surface's file in ``folder``, or None: no folder, or one this process cannot write."""
+    if folder is None:
+        return None
+    folder = Path(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return None
+    if not os.access(folder, os.W_OK | os.X_OK):
+        return None
+    code, platform_ = _surface_stamps()
+    key = hashlib.sha256((platform_ + surface_definition(engine, n)).encode()).hexdigest()
+    return folder / f"{_SURFACE_PREFIX}{code[:16]}-{key[:32]}.npz"
+
+
+def _read_surface(path: Path, engine: FuzzyEngine, n: int) -> NDArray[np.float64] | None:
+    """The stored values, or None: no file, or one that is not this surface's (warned)."""
+    if not path.exists():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if int(z["format"][0]) != SURFACE_FORMAT:
+                raise ValueError(f"format {int(z['format'][0])}, expected {SURFACE_FORMAT}")
+            if str(z["definition"][()]) != surface_definition(engine, n):
+                raise ValueError("another surface's sets, rules or grid")
+            values = z["values"]
+        if values.dtype != np.float64 or values.shape != (n, n, len(GAINS)):
+            raise ValueError(f"values: expected float64 {(n, n, len(GAINS))} but found "
+                             f"{values.dtype} {values.shape}")
+        if not np.all(np.isfinite(values)):
+            raise ValueError("values: not finite")
+    except Exception as exc:   # noqa: BLE001 - any unreadable file is recomputed, never fatal
+        warnings.warn(f"fuzzy surface cache: ignoring unreadable {path} "
+                      f"({type(exc).__name__}: {exc}); recomputing", CacheWarning, stacklevel=3)
+        return None
+    return np.ascontiguousarray(values)       # np.load's own array: C order as stored
+
+
+def _write_surface(path: Path, engine: FuzzyEngine, n: int, values: NDArray[np.float64]) -> None:
+    """Store the values, and remove the surfaces of other versions of the code."""
+    write_npz(path, {"format": np.array([SURFACE_FORMAT]), "values": values,
+                     "definition": np.array(surface_definition(engine, n))},
+              what="fuzzy surface cache")
+    code = path.name[len(_SURFACE_PREFIX):].split("-", 1)[0]
+    for old in path.parent.glob(f"{_SURFACE_PREFIX}*.npz"):
+        if not old.name.startswith(f"{_SURFACE_PREFIX}{code}-"):
+            with contextlib.suppress(OSError):
+                old.unlink()
 
 
 @functools.lru_cache(maxsize=1)

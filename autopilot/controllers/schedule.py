@@ -46,6 +46,7 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from autopilot.errors import ConfigError, TrimError
+from autopilot.files import default_cache_dir
 
 __all__ = ["KCAS_GRID", "ALTITUDE_GRID_FT", "GainSchedule", "build_schedule", "SCHEDULABLE",
            "check_schedulable", "attach_schedule", "schedule_key", "default_cache_dir",
@@ -99,15 +100,6 @@ cache_stats = {"hits": 0, "disk_hits": 0, "misses": 0}
 SCHEDULE_FORMAT = 1
 _DESIGN_SOURCES = ("schedule.py", "autopilots.py", "lqr.py")
 _SUBFOLDER = "schedules"
-
-
-def default_cache_dir() -> Path:
-    """The user's cache folder for schedules built outside a campaign."""
-    env = os.environ.get("AUTOPILOT_CACHE_DIR")
-    if env:
-        return Path(env)
-    xdg = os.environ.get("XDG_CACHE_HOME")
-    return (Path(xdg) if xdg else Path.home() / ".cache") / "autopilot"
 
 
 def _design_digest() -> str:

@@ -42,7 +42,6 @@ import dataclasses
 import hashlib
 import json
 import os
-import tempfile
 import threading
 import warnings
 from collections import OrderedDict
@@ -54,6 +53,7 @@ import jsbsim
 import numpy as np
 
 import autopilot
+from autopilot.files import CacheWarning, write_npz
 from autopilot.plant.lateral import LateralModel, linearise_lateral
 from autopilot.plant.linearise import LongitudinalModel, linearise
 from autopilot.plant.session import JSBSimSession
@@ -68,10 +68,6 @@ __all__ = ["Linearisation", "LinearisationCache", "CacheWarning", "cache_key", "
 CACHE_FORMAT = 1
 _PLANT_SOURCES = ("trim.py", "linearise.py", "lateral.py", "session.py")
 _TRIM_FLOATS = tuple(f.name for f in dataclasses.fields(TrimPoint) if f.name != "aircraft")
-
-
-class CacheWarning(UserWarning):
-    """A cache file was unreadable or stale and has been recomputed."""
 
 
 @dataclass(frozen=True)
@@ -238,26 +234,6 @@ class LinearisationCache:
         path = self.path(key)
         if path is not None:
             write_npz(path, _pack(lin), what="linearisation cache")
-
-
-def write_npz(path: Path, arrays: Mapping[str, np.ndarray], *, what: str) -> None:
-    """Store a cache entry whole or not at all: a private temporary file in the same folder,
-    renamed over ``path``; a folder that cannot be written warns (CacheWarning) and the
-    entry stays in memory only."""
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem[:16]}-", suffix=".npz")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez(f, **arrays)
-            os.replace(tmp, path)
-        except BaseException:
-            with contextlib.suppress(OSError):
-                os.unlink(tmp)
-            raise
-    except OSError as exc:
-        warnings.warn(f"{what}: cannot write {path} ({exc}); keeping it in memory only",
-                      CacheWarning, stacklevel=4)
 
 
 # The process's settings: a campaign worker sets them per task (autopilot.campaign.worker.fly).
