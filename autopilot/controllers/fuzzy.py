@@ -441,9 +441,13 @@ def _surface_stamps() -> tuple[str, str]:
 
     code = sources_stamp((__file__, fuzzy_sets.__file__))
     config = getattr(np.__config__, "CONFIG", {})
+    try:
+        features = llvm.get_host_cpu_features().flatten()
+    except RuntimeError:        # LLVM cannot list them here: the CPU's name alone
+        features = ""
     doc = {"format": SURFACE_FORMAT, "numpy": np.__version__, "machine": platform.machine(),
            "build": config.get("Build Dependencies", {}), "cpu": llvm.get_host_cpu_name(),
-           "features": llvm.get_host_cpu_features().flatten()}
+           "features": features}
     return code, hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()
 
 
@@ -472,7 +476,10 @@ def _surface_path(engine: FuzzyEngine, n: int, folder: str | os.PathLike | None)
         return None
     if not os.access(folder, os.W_OK | os.X_OK):
         return None
-    code, platform_ = _surface_stamps()
+    try:
+        code, platform_ = _surface_stamps()
+    except OSError:             # the computing code's source is not there to stamp
+        return None
     key = hashlib.sha256((platform_ + surface_definition(engine, n)).encode()).hexdigest()
     return folder / f"{_SURFACE_PREFIX}{code[:16]}-{key[:32]}.npz"
 
