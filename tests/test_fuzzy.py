@@ -561,3 +561,36 @@ def test_the_surfaces_folder_is_the_users_and_off_with_the_cache(tmp_path, engin
     assert len(list(stored.glob("*.npz"))) == 1   # nothing stored with the cache off
     for s in (first, off):
         _same_surface(s, FuzzySurface(engine, n=41, cache_dir=None))
+
+
+def test_the_cache_keeps_the_most_recently_used_surfaces(tmp_path, engine, monkeypatch):
+    """A sweep over the sets stores each surface; the folder keeps SURFACE_CACHE_FILES of
+    them, the least recently used going first (a read counts as a use)."""
+    import os
+    import time
+
+    from autopilot.controllers import fuzzy
+
+    monkeypatch.setattr(fuzzy, "SURFACE_CACHE_FILES", 4)
+    files: dict[int, Path] = {}
+
+    def store(n: int, at_s: int) -> None:
+        before = set(tmp_path.glob("fuzzy-surface-*.npz"))
+        assert not FuzzySurface(engine, n=n, cache_dir=tmp_path).from_cache
+        (files[n],) = set(tmp_path.glob("fuzzy-surface-*.npz")) - before
+        os.utime(files[n], ns=(at_s * 10**9,) * 2)   # a clock that ticks between the uses
+
+    for k, n in enumerate(range(3, 7)):
+        store(n, k)
+    assert set(tmp_path.glob("fuzzy-surface-*.npz")) == set(files.values())   # 4: all kept
+    assert FuzzySurface(engine, n=3, cache_dir=tmp_path).from_cache           # n = 3 used:
+    assert files[3].stat().st_mtime > time.time() - 600                       # touched
+    os.utime(files[3], ns=(4 * 10**9,) * 2)
+    store(7, 5)                    # the least recently used, n = 4, goes
+    assert set(tmp_path.glob("fuzzy-surface-*.npz")) == {files[n] for n in (3, 5, 6, 7)}
+    store(8, 6)                    # then n = 5
+    assert set(tmp_path.glob("fuzzy-surface-*.npz")) == {files[n] for n in (3, 6, 7, 8)}
+    for n in (3, 6, 7, 8):
+        s = FuzzySurface(engine, n=n, cache_dir=tmp_path)
+        assert s.from_cache
+        _same_surface(s, FuzzySurface(engine, n=n, cache_dir=None))

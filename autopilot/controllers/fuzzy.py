@@ -285,6 +285,9 @@ class _FromSettings:
 FROM_SETTINGS: Any = _FromSettings()
 #: Bumped when the file's layout changes.
 SURFACE_FORMAT = 1
+#: Surfaces kept (the most recently used; a default one is 3.9 MB): a sweep over the sets
+#: stores each of its surfaces, and must not fill the disk.
+SURFACE_CACHE_FILES = 32
 _SURFACE_PREFIX = "fuzzy-surface-"
 
 
@@ -413,10 +416,11 @@ def _compute_surface(engine: FuzzyEngine, n: int) -> NDArray[np.float64]:
 # that cannot be read (truncated, damaged, another format, another definition) is ignored
 # with a CacheWarning and replaced; writes are whole or not at all (`write_npz`). A folder
 # that cannot be made is not used, silently: the surface is computed, as without a cache.
-# Surfaces of older code are removed when a new one is stored. ``--no-cache`` (the settings'
-# ``enabled=False``) computes and stores nothing. A campaign's folder is not used: nothing a
-# campaign sets changes a surface, and in the user's folder every later run, campaign and
-# tune on the machine reads it (a campaign's two workers would both compute it in a new one).
+# Surfaces of older code are removed when a new one is stored, and the least recently used
+# beyond `SURFACE_CACHE_FILES`. ``--no-cache`` (the settings' ``enabled=False``) computes and
+# stores nothing. A campaign's folder is not used: nothing a campaign sets changes a surface,
+# and in the user's folder every later run, campaign and tune on the machine reads it (a
+# campaign's two workers would both compute it in a new one).
 
 
 def surface_cache_dir() -> Path | None:
@@ -486,8 +490,6 @@ def _surface_path(engine: FuzzyEngine, n: int, folder: str | os.PathLike | None)
 
 def _read_surface(path: Path, engine: FuzzyEngine, n: int) -> NDArray[np.float64] | None:
     """The stored values, or None: no file, or one that is not this surface's (warned)."""
-    if not path.exists():
-        return None
     try:
         with np.load(path, allow_pickle=False) as z:
             if int(z["format"][0]) != SURFACE_FORMAT:
@@ -500,10 +502,14 @@ def _read_surface(path: Path, engine: FuzzyEngine, n: int) -> NDArray[np.float64
                              f"{values.dtype} {values.shape}")
         if not np.all(np.isfinite(values)):
             raise ValueError("values: not finite")
+    except FileNotFoundError:  # not stored yet (or just pruned by another process)
+        return None
     except Exception as exc:   # noqa: BLE001 - any unreadable file is recomputed, never fatal
         warnings.warn(f"fuzzy surface cache: ignoring unreadable {path} "
                       f"({type(exc).__name__}: {exc}); recomputing", CacheWarning, stacklevel=3)
         return None
+    with contextlib.suppress(OSError):        # used: the last to be pruned
+        os.utime(path)
     return np.ascontiguousarray(values)       # np.load's own array: C order as stored
 
 
@@ -513,10 +519,17 @@ def _write_surface(path: Path, engine: FuzzyEngine, n: int, values: NDArray[np.f
                      "definition": np.array(surface_definition(engine, n))},
               what="fuzzy surface cache")
     code = path.name[len(_SURFACE_PREFIX):].split("-", 1)[0]
+    kept = []
     for old in path.parent.glob(f"{_SURFACE_PREFIX}*.npz"):
-        if not old.name.startswith(f"{_SURFACE_PREFIX}{code}-"):
-            with contextlib.suppress(OSError):
+        with contextlib.suppress(OSError):       # gone already: another process pruned it
+            if not old.name.startswith(f"{_SURFACE_PREFIX}{code}-"):
                 old.unlink()
+            elif old != path:
+                kept.append((old.stat().st_mtime_ns, old.name, old))
+    # The most recently used (a read touches its file) beside the new one, no more.
+    for _, _, old in sorted(kept, reverse=True)[SURFACE_CACHE_FILES - 1:]:
+        with contextlib.suppress(OSError):
+            old.unlink()
 
 
 @functools.lru_cache(maxsize=1)
