@@ -515,20 +515,29 @@ def test_an_unreadable_surface_file_is_recomputed_and_replaced(tmp_path, engine,
     _same_surface(again, computed)
 
 
-def test_storing_a_surface_removes_those_of_other_code(tmp_path, engine):
-    """A file named for another version of fuzzy.py and fuzzy_sets.py goes; one of this
-    version (another surface of the same code) stays."""
+def test_surfaces_of_other_code_stay_and_a_killed_writers_temporary_file_goes(tmp_path, engine):
+    """Two checkouts can share the folder: a file named for other code is not removed by a
+    store (only the size bound removes files). A temporary file older than ten minutes (its
+    writer was killed) goes; a younger one (a write in progress) stays."""
+    import os
+    import time
+
     FuzzySurface(engine, n=41, cache_dir=tmp_path)
     (mine,) = tmp_path.glob("fuzzy-surface-*.npz")
     code = mine.name[len("fuzzy-surface-"):].split("-")[0]
-    stale = tmp_path / f"fuzzy-surface-{'0' * len(code)}-{'1' * 32}.npz"
-    stale.write_bytes(mine.read_bytes())
-    unrelated = tmp_path / "notes.txt"
-    unrelated.write_text("mine\n")
+    theirs = tmp_path / f"fuzzy-surface-{'0' * len(code)}-{'1' * 32}.npz"
+    theirs.write_bytes(mine.read_bytes())
+    killed = tmp_path / ".fuzzy-surface-0123-abcd.npz"
+    writing = tmp_path / ".fuzzy-surface-4567-efgh.npz"
+    for f in (killed, writing):
+        f.write_bytes(b"half a file")
+    old = time.time() - 601
+    os.utime(killed, (old, old))
+    (tmp_path / "notes.txt").write_text("mine\n")
     FuzzySurface(engine, n=81, cache_dir=tmp_path)
-    left = sorted(p.name for p in tmp_path.iterdir())
-    assert stale.name not in left and mine.name in left and "notes.txt" in left
-    assert len([n for n in left if n.startswith(f"fuzzy-surface-{code}-")]) == 2
+    left = {p.name for p in tmp_path.iterdir()}
+    assert {theirs.name, mine.name, writing.name, "notes.txt"} <= left and killed.name not in left
+    assert len([n for n in left if n.startswith("fuzzy-surface-")]) == 3
 
 
 def test_a_folder_that_cannot_hold_the_cache_costs_nothing_but_the_computation(tmp_path, engine, recwarn):
@@ -563,34 +572,149 @@ def test_the_surfaces_folder_is_the_users_and_off_with_the_cache(tmp_path, engin
         _same_surface(s, FuzzySurface(engine, n=41, cache_dir=None))
 
 
+def _one_rule(engine: FuzzyEngine, out: str) -> FuzzyEngine:
+    """The engine with rule (NB, NB)'s dKd changed to ``out``: another surface whose file is
+    the same size (the labels are two letters each)."""
+    cells = [list(row) for row in engine.rules.cells]
+    cells[0][0] = (cells[0][0][0], cells[0][0][1], out)
+    return FuzzyEngine(RuleTable(cells=tuple(tuple(r) for r in cells)))
+
+
 def test_the_cache_keeps_the_most_recently_used_surfaces(tmp_path, engine, monkeypatch):
-    """A sweep over the sets stores each surface; the folder keeps SURFACE_CACHE_FILES of
+    """A sweep over the sets stores each surface; the folder keeps SURFACE_CACHE_BYTES of
     them, the least recently used going first (a read counts as a use)."""
     import os
     import time
 
     from autopilot.controllers import fuzzy
 
-    monkeypatch.setattr(fuzzy, "SURFACE_CACHE_FILES", 4)
+    variants = {k: _one_rule(engine, out) for k, out in enumerate(("NB", "NM", "PS", "PM", "PB", "NS"))}
     files: dict[int, Path] = {}
 
-    def store(n: int, at_s: int) -> None:
+    def store(k: int, at_s: int) -> None:
         before = set(tmp_path.glob("fuzzy-surface-*.npz"))
-        assert not FuzzySurface(engine, n=n, cache_dir=tmp_path).from_cache
-        (files[n],) = set(tmp_path.glob("fuzzy-surface-*.npz")) - before
-        os.utime(files[n], ns=(at_s * 10**9,) * 2)   # a clock that ticks between the uses
+        assert not FuzzySurface(variants[k], n=41, cache_dir=tmp_path).from_cache
+        (files[k],) = set(tmp_path.glob("fuzzy-surface-*.npz")) - before
+        os.utime(files[k], ns=(at_s * 10**9,) * 2)   # a clock that ticks between the uses
 
-    for k, n in enumerate(range(3, 7)):
-        store(n, k)
+    store(0, 0)
+    size = files[0].stat().st_size
+    monkeypatch.setattr(fuzzy, "SURFACE_CACHE_BYTES", 4 * size)    # room for four
+    for k in (1, 2, 3):
+        store(k, k)
+    assert {f.stat().st_size for f in files.values()} == {size}
     assert set(tmp_path.glob("fuzzy-surface-*.npz")) == set(files.values())   # 4: all kept
-    assert FuzzySurface(engine, n=3, cache_dir=tmp_path).from_cache           # n = 3 used:
-    assert files[3].stat().st_mtime > time.time() - 600                       # touched
-    os.utime(files[3], ns=(4 * 10**9,) * 2)
-    store(7, 5)                    # the least recently used, n = 4, goes
-    assert set(tmp_path.glob("fuzzy-surface-*.npz")) == {files[n] for n in (3, 5, 6, 7)}
-    store(8, 6)                    # then n = 5
-    assert set(tmp_path.glob("fuzzy-surface-*.npz")) == {files[n] for n in (3, 6, 7, 8)}
-    for n in (3, 6, 7, 8):
-        s = FuzzySurface(engine, n=n, cache_dir=tmp_path)
+    assert FuzzySurface(variants[0], n=41, cache_dir=tmp_path).from_cache     # 0 used:
+    assert files[0].stat().st_mtime > time.time() - 600                       # touched
+    os.utime(files[0], ns=(4 * 10**9,) * 2)
+    store(4, 5)                    # the least recently used, 1, goes
+    assert set(tmp_path.glob("fuzzy-surface-*.npz")) == {files[k] for k in (0, 2, 3, 4)}
+    store(5, 6)                    # then 2
+    assert set(tmp_path.glob("fuzzy-surface-*.npz")) == {files[k] for k in (0, 3, 4, 5)}
+    for k in (0, 3, 4, 5):
+        s = FuzzySurface(variants[k], n=41, cache_dir=tmp_path)
         assert s.from_cache
-        _same_surface(s, FuzzySurface(engine, n=n, cache_dir=None))
+        _same_surface(s, FuzzySurface(variants[k], n=41, cache_dir=None))
+
+
+def test_a_stored_file_must_be_this_code_and_platforms_and_agree_with_it(tmp_path, engine, monkeypatch):
+    """The stamps are in the file and in its name, and a read computes the first and the last
+    chunk of rows again: a file that another version of the code or another platform wrote
+    (or whose values differ from what this process computes, with everything else right) is
+    not served."""
+    from autopilot.controllers import fuzzy
+    from autopilot.files import CacheWarning
+
+    computed = FuzzySurface(engine, n=41, cache_dir=None)
+    FuzzySurface(engine, n=41, cache_dir=tmp_path)
+    (path,) = tmp_path.glob("fuzzy-surface-*.npz")
+    with np.load(path) as z:
+        stored = {k: z[k] for k in z.files}
+    assert str(stored["code"][()]) == fuzzy._CODE and str(stored["platform"][()]) == fuzzy._platform_stamp()
+
+    # Another platform: another file name, so a miss (the first file stays for its platform).
+    monkeypatch.setattr(fuzzy, "_platform_stamp", lambda: "f" * 64)
+    other = FuzzySurface(engine, n=41, cache_dir=tmp_path)
+    assert not other.from_cache and len(list(tmp_path.glob("fuzzy-surface-*.npz"))) == 2
+    monkeypatch.undo()
+
+    def tampered(**change) -> None:
+        np.savez(path, **{**stored, **change})
+        with pytest.warns(CacheWarning, match=r"fuzzy surface cache: ignoring unreadable"):
+            s = FuzzySurface(engine, n=41, cache_dir=tmp_path)
+        assert not s.from_cache
+        _same_surface(s, computed)
+
+    tampered(platform=np.array("e" * 64))
+    tampered(code=np.array("d" * 64))
+    for row in (0, 40):                    # inside the first chunk, and the last row
+        values = stored["values"].copy()
+        values[row, 7, 1] = np.nextafter(values[row, 7, 1], 2.0)   # one ulp
+        tampered(values=values)
+    assert FuzzySurface(engine, n=41, cache_dir=tmp_path).from_cache      # replaced: a hit
+
+
+def test_no_home_folder_means_no_cache_not_an_error(tmp_path):
+    """With no HOME and a user the password database does not know (a container run as an
+    arbitrary uid), Path.home() raises: the surface is computed, and nothing is said. The
+    child imports as root, then becomes uid 54321, which has no passwd entry."""
+    import os
+    import pwd
+    import subprocess
+    import sys
+
+    if os.geteuid() != 0:
+        pytest.skip("needs root to become a uid with no passwd entry")
+    try:
+        pwd.getpwuid(54321)
+        pytest.skip("uid 54321 has a passwd entry here")
+    except KeyError:
+        pass
+    code = ("import os, warnings\n"
+            "from autopilot.controllers.fuzzy import FuzzySurface, FuzzyEngine, load_rule_table, "
+            "surface_cache_dir\n"
+            "engine = FuzzyEngine(load_rule_table())\n"
+            "os.setuid(54321)\n"
+            "warnings.simplefilter('error')\n"
+            "assert surface_cache_dir() is None\n"
+            "s = FuzzySurface(engine, n=41)\n"
+            "print(s.from_cache, s.values.shape)\n")
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("HOME", "XDG_CACHE_HOME", "AUTOPILOT_CACHE_DIR")}
+    env["PYTHONPATH"] = str(REPO)
+    r = subprocess.run([sys.executable, "-c", code], env=env, cwd=tmp_path, capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "False (41, 41, 3)"
+
+
+def test_processes_sharing_the_folder_store_read_and_prune_it_at_once(tmp_path):
+    """Three processes store, read and prune one folder at the same time (Dask workers,
+    pytest-xdist): no error, no warning, every surface bit for bit the computed one."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import sys, warnings\n"
+            "warnings.simplefilter('error')\n"
+            "from autopilot.controllers import fuzzy\n"
+            "from autopilot.controllers.fuzzy import FuzzySurface, FuzzyEngine, load_rule_table\n"
+            "fuzzy.SURFACE_CACHE_BYTES = 3 * 16 * 16 * 3 * 8   # about three of them: pruning\n"
+            "engine = FuzzyEngine(load_rule_table())\n"
+            "hits = 0\n"
+            "for k in range(40):\n"
+            "    n = 11 + (k * 7 + int(sys.argv[1])) % 5\n"
+            "    s = FuzzySurface(engine, n=n, cache_dir=sys.argv[2])\n"
+            "    assert s.values.tobytes() == FuzzySurface(engine, n=n, cache_dir=None).values.tobytes()\n"
+            "    hits += s.from_cache\n"
+            "print(hits)\n")
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    folder = tmp_path / "shared"
+    procs = [subprocess.Popen([sys.executable, "-c", code, str(i), str(folder)], env=env,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for i in range(3)]
+    for p in procs:
+        out, err = p.communicate(timeout=300)
+        assert p.returncode == 0, err
+        assert 0 <= int(out) <= 40
+    assert not list(folder.glob(".fuzzy-surface-*"))        # no temporary file left behind

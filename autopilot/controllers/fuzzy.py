@@ -27,6 +27,7 @@ import hashlib
 import json
 import os
 import sys
+import time
 import warnings
 from pathlib import Path
 from typing import Any
@@ -37,6 +38,7 @@ from numpy.typing import ArrayLike, NDArray
 from autopilot.controllers import fast
 from autopilot.errors import ConfigError
 from autopilot.files import CacheWarning, default_cache_dir, write_npz
+from autopilot.kernel_cache import sources_stamp
 # The sets and rules as data live below the profile that reads them; re-exported here.
 from autopilot.fuzzy_sets import (DEFAULT_GRID_POINTS, DEFAULT_PARTITION, GAINS, LABELS,
                                   FuzzyConfig, Partition, RuleTable, load_rule_table,
@@ -281,14 +283,19 @@ class _FromSettings:
 
 
 #: ``FuzzySurface(cache_dir=...)``'s default: `surface_cache_dir` (the notes above
-#: `_surface_stamps`).
+#: `_code_stamp`).
 FROM_SETTINGS: Any = _FromSettings()
 #: Bumped when the file's layout changes.
-SURFACE_FORMAT = 1
-#: Surfaces kept (the most recently used; a default one is 3.9 MB): a sweep over the sets
-#: stores each of its surfaces, and must not fill the disk.
-SURFACE_CACHE_FILES = 32
+SURFACE_FORMAT = 2
+#: Bytes of surfaces kept, the most recently used (a default one is 3.9 MB, one of 2001 x
+#: 2001 nodes 96 MB): a sweep over the sets stores each of its surfaces, and must not fill
+#: the disk. The newest is kept whatever its size.
+SURFACE_CACHE_BYTES = 256 * 2**20
 _SURFACE_PREFIX = "fuzzy-surface-"
+#: Environment variables that choose the arithmetic's kernels at run time (OpenBLAS's,
+#: MKL's, NumPy's own dispatch): part of the platform's stamp.
+_KERNEL_ENV = ("OPENBLAS_CORETYPE", "MKL_CBWR", "MKL_ENABLE_INSTRUCTIONS", "MKL_DEBUG_CPU_TYPE",
+               "NPY_DISABLE_CPU_FEATURES", "NPY_ENABLE_CPU_FEATURES")
 
 
 class FuzzySurface:
@@ -305,7 +312,7 @@ class FuzzySurface:
         partition, whose knots are grid lines when ``n - 1`` is a multiple of 40.
     cache_dir : path or None
         The folder of the surfaces' disk cache, whose files give the same values read instead
-        of computed (the notes above `_surface_stamps`); by default the user's, unless the
+        of computed (the notes above `_code_stamp`); by default the user's, unless the
         cache is off (`surface_cache_dir`); None computes them and stores nothing.
 
     Attributes
@@ -389,14 +396,25 @@ class FuzzySurface:
 
 
 def _compute_surface(engine: FuzzyEngine, n: int) -> NDArray[np.float64]:
-    """``engine.evaluate`` at every node of the n x n grid, (n, n, 3)."""
-    x = np.linspace(-1.0, 1.0, n)
+    """``engine.evaluate`` at every node of the n x n grid, (n, n, 3), a chunk of rows at a
+    time (`_chunks`)."""
     values = np.empty((n, n, len(GAINS)))
-    # Chunks of about 4096 nodes keep the intermediates in cache (measured fastest).
-    rows = max(1, 4096 // n)
-    for i in range(0, n, rows):
-        values[i : i + rows] = engine.evaluate(x[i : i + rows, None], x[None, :])
+    for i, j in _chunks(n):
+        values[i:j] = _chunk(engine, n, i, j)
     return values
+
+
+def _chunks(n: int) -> list[tuple[int, int]]:
+    """The grid's chunks of rows, [i, j): about 4096 nodes each, which keeps the
+    intermediates in cache (measured fastest)."""
+    rows = max(1, 4096 // n)
+    return [(i, min(i + rows, n)) for i in range(0, n, rows)]
+
+
+def _chunk(engine: FuzzyEngine, n: int, i: int, j: int) -> NDArray[np.float64]:
+    """Rows i to j of the surface, computed as `_compute_surface` computes them."""
+    x = np.linspace(-1.0, 1.0, n)
+    return engine.evaluate(x[i:j, None], x[None, :])
 
 
 # ----------------------------------------------------------------------- the surfaces' disk cache
@@ -404,55 +422,78 @@ def _compute_surface(engine: FuzzyEngine, n: int) -> NDArray[np.float64]:
 # `autopilot run`, paid again by every process that flies a fuzzy controller (each campaign
 # worker, each command). So it is kept on disk, in the user's cache folder
 # (`autopilot.files.default_cache_dir`, as a gain schedule built outside a campaign), one
-# ``.npz`` a surface, named by the SHA-256 of everything that determines its bits -
+# ``.npz`` a surface, named by the stamps of everything that determines its bits and holding
+# them (SHA-256 digests):
 #
 # - the engine's definition: the rule table and the three partitions (their knots as exact
 #   hex floats), and n;
-# - the code that computes it: this module and autopilot.fuzzy_sets;
-# - what that code runs on: NumPy's version and build (its BLAS computes the centroids'
-#   sums, whose kernels differ from one CPU to another), the CPU and its features.
+# - the code that computes it: this module and autopilot.fuzzy_sets, as they were when this
+#   module was imported (`_CODE`: a source edited since does not rename the running code's
+#   surfaces);
+# - what that code runs on (`_platform_stamp`): NumPy's version and build, the C library
+#   (its pow), the CPU and its features, and the variables that choose BLAS's and NumPy's
+#   kernels at run time (`_KERNEL_ENV`): BLAS sums the centroids with kernels that differ
+#   from one CPU to another.
 #
-# A read gives the computed values bit for bit (float64 in NumPy's binary format). A file
-# that cannot be read (truncated, damaged, another format, another definition) is ignored
-# with a CacheWarning and replaced; writes are whole or not at all (`write_npz`). A folder
-# that cannot be made is not used, silently: the surface is computed, as without a cache.
-# Surfaces of older code are removed when a new one is stored, and the least recently used
-# beyond `SURFACE_CACHE_FILES`. ``--no-cache`` (the settings' ``enabled=False``) computes and
-# stores nothing. A campaign's folder is not used: nothing a campaign sets changes a surface,
-# and in the user's folder every later run, campaign and tune on the machine reads it (a
-# campaign's two workers would both compute it in a new one).
+# What a key cannot name (another BLAS behind the same NumPy, say) a read still catches: the
+# first and the last chunk of rows are computed again and must equal the file's, bit for bit
+# (about 15 ms of the 0.5 s). A file that fails any of this or cannot be read (truncated,
+# damaged, another format, definition, code or platform) is ignored with a CacheWarning and
+# replaced; writes are whole or not at all (`write_npz`). A folder that cannot be made or
+# named (no home) is not used, silently: the surface is computed, as without a cache. The
+# folder keeps the most recently used surfaces, of any version of the code (two checkouts can
+# share it), up to `SURFACE_CACHE_BYTES`, and a killed writer's temporary file goes after ten
+# minutes. ``--no-cache`` (the settings' ``enabled=False``) computes and stores nothing. A
+# campaign's folder is not used: nothing a campaign sets changes a surface, and in the user's
+# folder every later run, campaign and tune on the machine reads it (a campaign's two workers
+# would both compute it in a new one).
+
+
+def _code_stamp() -> str | None:
+    """SHA-256 of the computing code's source, or None where it is not there to read."""
+    from autopilot import fuzzy_sets
+
+    try:
+        return sources_stamp((__file__, fuzzy_sets.__file__))
+    except OSError:
+        return None
+
+
+#: The running code's stamp, taken at import.
+_CODE = _code_stamp()
 
 
 def surface_cache_dir() -> Path | None:
     """The surfaces' folder, the user's (``surfaces/`` in `autopilot.files.default_cache_dir`),
-    or None with the cache off in this thread (`autopilot.plant.cache.settings`)."""
+    or None: the cache off in this thread (`autopilot.plant.cache.settings`), or no folder to
+    name (no home)."""
     # Settings exist only once that module is imported: not imported, they are the defaults.
     cache = sys.modules.get("autopilot.plant.cache")
     if cache is not None and not cache.current_settings()[0]:
         return None
-    return default_cache_dir() / "surfaces"
+    try:
+        return default_cache_dir() / "surfaces"
+    except (RuntimeError, OSError):     # Path.home() with no HOME and no passwd entry
+        return None
 
 
 @functools.lru_cache(maxsize=1)
-def _surface_stamps() -> tuple[str, str]:
-    """(the code's stamp, the platform's): SHA-256 hex digests (see above)."""
+def _platform_stamp() -> str:
+    """SHA-256 of what the computing code runs on (see above)."""
     import platform
 
     import llvmlite.binding as llvm
 
-    from autopilot import fuzzy_sets
-    from autopilot.kernel_cache import sources_stamp
-
-    code = sources_stamp((__file__, fuzzy_sets.__file__))
     config = getattr(np.__config__, "CONFIG", {})
     try:
         features = llvm.get_host_cpu_features().flatten()
     except RuntimeError:        # LLVM cannot list them here: the CPU's name alone
         features = ""
     doc = {"format": SURFACE_FORMAT, "numpy": np.__version__, "machine": platform.machine(),
-           "build": config.get("Build Dependencies", {}), "cpu": llvm.get_host_cpu_name(),
-           "features": features}
-    return code, hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()
+           "build": config.get("Build Dependencies", {}), "libc": platform.libc_ver(),
+           "cpu": llvm.get_host_cpu_name(), "features": features,
+           "env": {k: os.environ.get(k) for k in _KERNEL_ENV}}
+    return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()
 
 
 def surface_definition(engine: FuzzyEngine, n: int) -> str:
@@ -470,8 +511,9 @@ def surface_definition(engine: FuzzyEngine, n: int) -> str:
 
 
 def _surface_path(engine: FuzzyEngine, n: int, folder: str | os.PathLike | None) -> Path | None:
-    """The surface's file in ``folder``, or None: no folder, or one this process cannot write."""
-    if folder is None:
+    """The surface's file in ``folder``, or None: no folder, one this process cannot write,
+    or no source to stamp the code with."""
+    if folder is None or _CODE is None:
         return None
     folder = Path(folder)
     try:
@@ -480,12 +522,8 @@ def _surface_path(engine: FuzzyEngine, n: int, folder: str | os.PathLike | None)
         return None
     if not os.access(folder, os.W_OK | os.X_OK):
         return None
-    try:
-        code, platform_ = _surface_stamps()
-    except OSError:             # the computing code's source is not there to stamp
-        return None
-    key = hashlib.sha256((platform_ + surface_definition(engine, n)).encode()).hexdigest()
-    return folder / f"{_SURFACE_PREFIX}{code[:16]}-{key[:32]}.npz"
+    key = hashlib.sha256((_platform_stamp() + surface_definition(engine, n)).encode()).hexdigest()
+    return folder / f"{_SURFACE_PREFIX}{_CODE[:16]}-{key[:32]}.npz"
 
 
 def _read_surface(path: Path, engine: FuzzyEngine, n: int) -> NDArray[np.float64] | None:
@@ -496,12 +534,16 @@ def _read_surface(path: Path, engine: FuzzyEngine, n: int) -> NDArray[np.float64
                 raise ValueError(f"format {int(z['format'][0])}, expected {SURFACE_FORMAT}")
             if str(z["definition"][()]) != surface_definition(engine, n):
                 raise ValueError("another surface's sets, rules or grid")
+            if str(z["code"][()]) != _CODE or str(z["platform"][()]) != _platform_stamp():
+                raise ValueError("another version of the code's, or another platform's")
             values = z["values"]
         if values.dtype != np.float64 or values.shape != (n, n, len(GAINS)):
             raise ValueError(f"values: expected float64 {(n, n, len(GAINS))} but found "
                              f"{values.dtype} {values.shape}")
-        if not np.all(np.isfinite(values)):
-            raise ValueError("values: not finite")
+        chunks = _chunks(n)
+        for i, j in {chunks[0], chunks[-1]}:
+            if _chunk(engine, n, i, j).tobytes() != values[i:j].tobytes():
+                raise ValueError(f"rows {i} to {j - 1} are not what this process computes")
     except FileNotFoundError:  # not stored yet (or just pruned by another process)
         return None
     except Exception as exc:   # noqa: BLE001 - any unreadable file is recomputed, never fatal
@@ -514,22 +556,37 @@ def _read_surface(path: Path, engine: FuzzyEngine, n: int) -> NDArray[np.float64
 
 
 def _write_surface(path: Path, engine: FuzzyEngine, n: int, values: NDArray[np.float64]) -> None:
-    """Store the values, and remove the surfaces of other versions of the code."""
+    """Store the values, then prune the folder (see above)."""
     write_npz(path, {"format": np.array([SURFACE_FORMAT]), "values": values,
-                     "definition": np.array(surface_definition(engine, n))},
+                     "definition": np.array(surface_definition(engine, n)),
+                     "code": np.array(_CODE), "platform": np.array(_platform_stamp())},
               what="fuzzy surface cache")
-    code = path.name[len(_SURFACE_PREFIX):].split("-", 1)[0]
-    kept = []
-    for old in path.parent.glob(f"{_SURFACE_PREFIX}*.npz"):
-        with contextlib.suppress(OSError):       # gone already: another process pruned it
-            if not old.name.startswith(f"{_SURFACE_PREFIX}{code}-"):
-                old.unlink()
-            elif old != path:
-                kept.append((old.stat().st_mtime_ns, old.name, old))
-    # The most recently used (a read touches its file) beside the new one, no more.
-    for _, _, old in sorted(kept, reverse=True)[SURFACE_CACHE_FILES - 1:]:
+    _prune(path)
+
+
+def _prune(newest: Path) -> None:
+    """Keep the most recently used surfaces up to `SURFACE_CACHE_BYTES` (``newest`` always),
+    and remove temporary files older than ten minutes (a writer killed mid-write)."""
+    now = time.time()
+    used = []
+    for f in newest.parent.glob(f"{_SURFACE_PREFIX}*.npz"):
+        with contextlib.suppress(OSError):     # gone already: another process pruned it
+            st = f.stat()
+            if f != newest:
+                used.append((st.st_mtime_ns, f.name, st.st_size, f))
+    for f in newest.parent.glob(f".{_SURFACE_PREFIX}*.npz"):
         with contextlib.suppress(OSError):
-            old.unlink()
+            if now - f.stat().st_mtime > 600:
+                f.unlink()
+    try:
+        total = newest.stat().st_size
+    except OSError:
+        return
+    for _, _, size, f in sorted(used, reverse=True):
+        total += size
+        if total > SURFACE_CACHE_BYTES:
+            with contextlib.suppress(OSError):
+                f.unlink()
 
 
 @functools.lru_cache(maxsize=1)

@@ -230,14 +230,18 @@ def build_schedule(profile, *, rate_hz: float, mass: Mapping[str, float] | None,
         if hit is not None:
             cache_stats["hits"] += 1
             return hit
-    path = _path(folder if folder is not None else default_cache_dir(), key)
-    sched = _read(path)
+    try:
+        path = _path(folder if folder is not None else default_cache_dir(), key)
+    except (RuntimeError, OSError):    # no home to name the user's folder by: memory only
+        path = None
+    sched = _read(path) if path is not None else None
     if sched is not None:
         cache_stats["disk_hits"] += 1
     else:
         cache_stats["misses"] += 1
         sched = _build(profile, rate_hz=rate_hz, mass=mass, configure=configure)
-        _write(path, sched)
+        if path is not None:
+            _write(path, sched)
     with _lock:
         _schedules[key] = sched
     return sched
