@@ -718,3 +718,36 @@ def test_processes_sharing_the_folder_store_read_and_prune_it_at_once(tmp_path):
         assert p.returncode == 0, err
         assert 0 <= int(out) <= 40
     assert not list(folder.glob(".fuzzy-surface-*"))        # no temporary file left behind
+
+
+def test_a_blas_kernel_chosen_at_run_time_is_another_platform(tmp_path):
+    """OPENBLAS_CORETYPE picks OpenBLAS's kernels when NumPy starts, and other kernels sum
+    the centroids to other bits: a process under another choice does not read the
+    surfaces of this one, and reads its own."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import sys, hashlib\n"
+            "from autopilot.controllers.fuzzy import FuzzySurface, FuzzyEngine, load_rule_table\n"
+            "s = FuzzySurface(FuzzyEngine(load_rule_table()), n=41, cache_dir=sys.argv[1])\n"
+            "print(s.from_cache, hashlib.sha256(s.values.tobytes()).hexdigest())\n")
+
+    def child(coretype: str | None) -> tuple[bool, str]:
+        env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_CORETYPE"}
+        env["PYTHONPATH"] = str(REPO)
+        if coretype:
+            env["OPENBLAS_CORETYPE"] = coretype
+        r = subprocess.run([sys.executable, "-c", code, str(tmp_path)], env=env,
+                           capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stderr
+        hit, digest = r.stdout.split()
+        return hit == "True", digest
+
+    assert child(None)[0] is False
+    native = child(None)
+    assert native[0] is True
+    first = child("Prescott")
+    assert first[0] is False                       # not served the native kernels' surface
+    assert child("Prescott") == (True, first[1])   # its own, read back
+    assert child(None) == native
