@@ -83,14 +83,21 @@ def read_file(path: str | Path, *, max_bytes: int | None = None) -> bytes:
             os.close(fd)
 
 
-def default_cache_dir() -> Path:
+def default_cache_dir() -> Path | None:
     """The user's cache folder, for the caches' entries made outside a campaign:
-    ``$AUTOPILOT_CACHE_DIR``, else ``$XDG_CACHE_HOME/autopilot``, else ``~/.cache/autopilot``."""
+    ``$AUTOPILOT_CACHE_DIR``, else ``$XDG_CACHE_HOME/autopilot``, else ``~/.cache/autopilot``;
+    None when there is no home to name it by (no ``HOME`` and a user the password database
+    does not know, a container run as an arbitrary uid): the caches keep to memory."""
     env = os.environ.get("AUTOPILOT_CACHE_DIR")
     if env:
         return Path(env)
     xdg = os.environ.get("XDG_CACHE_HOME")
-    return (Path(xdg) if xdg else Path.home() / ".cache") / "autopilot"
+    if xdg:
+        return Path(xdg) / "autopilot"
+    try:
+        return Path.home() / ".cache" / "autopilot"
+    except (RuntimeError, OSError):     # "Could not determine home directory."
+        return None
 
 
 def write_npz(path: Path, arrays: Mapping[str, np.ndarray], *, what: str) -> None:

@@ -676,7 +676,8 @@ def test_no_home_folder_means_no_cache_not_an_error(tmp_path):
             "engine = FuzzyEngine(load_rule_table())\n"
             "os.setuid(54321)\n"
             "warnings.simplefilter('error')\n"
-            "assert surface_cache_dir() is None\n"
+            "from autopilot.files import default_cache_dir\n"
+            "assert default_cache_dir() is None and surface_cache_dir() is None\n"
             "s = FuzzySurface(engine, n=41)\n"
             "print(s.from_cache, s.values.shape)\n")
     env = {k: v for k, v in os.environ.items()
@@ -699,7 +700,7 @@ def test_processes_sharing_the_folder_store_read_and_prune_it_at_once(tmp_path):
             "warnings.simplefilter('error')\n"
             "from autopilot.controllers import fuzzy\n"
             "from autopilot.controllers.fuzzy import FuzzySurface, FuzzyEngine, load_rule_table\n"
-            "fuzzy.SURFACE_CACHE_BYTES = 3 * 16 * 16 * 3 * 8   # about three of them: pruning\n"
+            "fuzzy.SURFACE_CACHE_BYTES = 3 * 17_000   # three of the five files (14-17 kB)\n"
             "engine = FuzzyEngine(load_rule_table())\n"
             "hits = 0\n"
             "for k in range(40):\n"
@@ -713,10 +714,13 @@ def test_processes_sharing_the_folder_store_read_and_prune_it_at_once(tmp_path):
     procs = [subprocess.Popen([sys.executable, "-c", code, str(i), str(folder)], env=env,
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
              for i in range(3)]
+    hits = []
     for p in procs:
         out, err = p.communicate(timeout=300)
         assert p.returncode == 0, err
-        assert 0 <= int(out) <= 40
+        hits.append(int(out))
+    assert sum(hits) > 0                 # surfaces were read, not only computed and pruned
+    assert len(list(folder.glob("fuzzy-surface-*.npz"))) <= 4   # the bound held (3 + newest)
     assert not list(folder.glob(".fuzzy-surface-*"))        # no temporary file left behind
 
 

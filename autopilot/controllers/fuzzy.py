@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from autopilot import fuzzy_sets
 from autopilot.controllers import fast
 from autopilot.errors import ConfigError
 from autopilot.files import CacheWarning, default_cache_dir, write_npz
@@ -451,8 +452,6 @@ def _chunk(engine: FuzzyEngine, n: int, i: int, j: int) -> NDArray[np.float64]:
 
 def _code_stamp() -> str | None:
     """SHA-256 of the computing code's source, or None where it is not there to read."""
-    from autopilot import fuzzy_sets
-
     try:
         return sources_stamp((__file__, fuzzy_sets.__file__))
     except OSError:
@@ -471,10 +470,8 @@ def surface_cache_dir() -> Path | None:
     cache = sys.modules.get("autopilot.plant.cache")
     if cache is not None and not cache.current_settings()[0]:
         return None
-    try:
-        return default_cache_dir() / "surfaces"
-    except (RuntimeError, OSError):     # Path.home() with no HOME and no passwd entry
-        return None
+    home = default_cache_dir()
+    return home / "surfaces" if home is not None else None
 
 
 @functools.lru_cache(maxsize=1)

@@ -24,7 +24,7 @@ of the plant modules, of this module and of the design (autopilots.py, lqr.py), 
 of numpy, scipy and python-control (the Riccati solve), the rate, the mass and the grid. The
 folder is the campaign's (``DIR/cache/schedules/``, the thread's `settings`) or else the
 user's (`default_cache_dir`: ``$AUTOPILOT_CACHE_DIR``, else ``$XDG_CACHE_HOME/autopilot``,
-else ``~/.cache/autopilot``), so a second process or a campaign worker reads the file (a few
+else ``~/.cache/autopilot``; with no home to name it by, memory only), so a second process or a campaign worker reads the file (a few
 ms) instead of building. A hit is the built table bit for bit (float64 in NumPy's format); a
 file that cannot be read is ignored with a `CacheWarning` and rewritten; writes are atomic.
 ``--no-cache`` (the settings' ``enabled=False``) builds and stores nothing.
@@ -46,7 +46,7 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from autopilot.errors import ConfigError, TrimError
-from autopilot.files import default_cache_dir
+from autopilot.files import CacheWarning, default_cache_dir, write_npz
 
 __all__ = ["KCAS_GRID", "ALTITUDE_GRID_FT", "GainSchedule", "build_schedule", "SCHEDULABLE",
            "check_schedulable", "attach_schedule", "schedule_key", "default_cache_dir",
@@ -157,7 +157,6 @@ def _path(folder: str | os.PathLike, key: str) -> Path:
 def _read(path: Path) -> GainSchedule | None:
     """The schedule in ``path``; None (and a CacheWarning if it exists) when unreadable."""
     from autopilot.controllers import fast
-    from autopilot.plant.cache import CacheWarning
 
     if not path.exists():
         return None
@@ -185,8 +184,6 @@ def _read(path: Path) -> GainSchedule | None:
 
 
 def _write(path: Path, sched: GainSchedule) -> None:
-    from autopilot.plant.cache import write_npz
-
     write_npz(path, {"format": np.array([SCHEDULE_FORMAT]), "table": sched.table,
                      "trimmed": sched.trimmed, "kcas": np.array(sched.kcas),
                      "altitude_ft": np.array(sched.altitude_ft)}, what="gain schedule cache")
@@ -230,10 +227,8 @@ def build_schedule(profile, *, rate_hz: float, mass: Mapping[str, float] | None,
         if hit is not None:
             cache_stats["hits"] += 1
             return hit
-    try:
-        path = _path(folder if folder is not None else default_cache_dir(), key)
-    except (RuntimeError, OSError):    # no home to name the user's folder by: memory only
-        path = None
+    base = folder if folder is not None else default_cache_dir()
+    path = _path(base, key) if base is not None else None     # None: no home, memory only
     sched = _read(path) if path is not None else None
     if sched is not None:
         cache_stats["disk_hits"] += 1
